@@ -1,0 +1,147 @@
+"""Centre height and inflated volume of a pouch from its five markers (paper Eq. 6–8).
+
+The height is the signed distance of the centre marker (index 2) from the
+least-squares plane through the four corner markers (1, 0, 3, 4, clockwise seen
+from above), minus its value at rest. "Up" is fixed by the corners' clockwise
+order, so the sign does not depend on how the pouch sits in the capture volume.
+
+The volume is twice a rounded-square frustum of base b, top t and corner radius r:
+
+    ΔV = (2h/3) · (b² + b·t + t² + 6·r·b + 6·r·t + 3·π·r²)
+
+which for b = 20, t = 15, r = 2 mm is (2690 + 24π)/3 · h  (mm³ = µL). The volume is
+kept signed (a noisy rest state gives small negative values): clipping would bias
+every average and break the linearity between predicted heights and volumes.
+
+One Numba implementation serves both the per-frame path and whole arrays, so
+the two can never disagree.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numba as nb
+import numpy as np
+
+from .messages import CENTRE, CORNERS
+
+__all__ = ["PAPER_POUCH", "PouchGeometry", "height", "heights", "volume", "volume_per_mm"]
+
+_C0, _C1, _C2, _C3 = CORNERS  # 1, 0, 3, 4
+
+
+class PouchGeometry(msgspec.Struct, kw_only=True, frozen=True):
+    """Frustum dimensions of one pouch, in mm (paper Eq. 7; defaults give Eq. 8)."""
+
+    b_mm: float = 20.0
+    t_mm: float = 15.0
+    r_mm: float = 2.0
+
+
+PAPER_POUCH = PouchGeometry()
+
+
+def volume_per_mm(g: PouchGeometry = PAPER_POUCH) -> float:
+    """dV/dh in µL per mm of centre height (Eq. 7 is linear in h)."""
+    b, t, r = g.b_mm, g.t_mm, g.r_mm
+    return (2.0 / 3.0) * (b * b + b * t + t * t + 6 * r * b + 6 * r * t + 3 * math.pi * r * r)
+
+
+def volume(h: np.ndarray | float, g: PouchGeometry = PAPER_POUCH) -> np.ndarray | float:
+    """Inflated volume in µL for centre height(s) ``h`` in mm."""
+    return volume_per_mm(g) * h
+
+
+@nb.njit(cache=True, fastmath=False)
+def height(markers: np.ndarray, rest: float = 0.0) -> float:
+    """Centre height (mm) of one frame: ``markers`` is (5, 3); NaN if corners are degenerate."""
+    # Centroid and scatter matrix of the four corners.
+    cx = cy = cz = 0.0
+    for k in (_C0, _C1, _C2, _C3):
+        cx += markers[k, 0]
+        cy += markers[k, 1]
+        cz += markers[k, 2]
+    cx *= 0.25
+    cy *= 0.25
+    cz *= 0.25
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for k in (_C0, _C1, _C2, _C3):
+        dx = markers[k, 0] - cx
+        dy = markers[k, 1] - cy
+        dz = markers[k, 2] - cz
+        a00 += dx * dx
+        a01 += dx * dy
+        a02 += dx * dz
+        a11 += dy * dy
+        a12 += dy * dz
+        a22 += dz * dz
+    # Smallest eigenvalue of the symmetric 3x3 (trigonometric method).
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:
+        return np.nan
+    p = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
+    b01, b02, b12 = a01 / p, a02 / p, a12 / p
+    det = (
+        b00 * (b11 * b22 - b12 * b12)
+        - b01 * (b01 * b22 - b12 * b02)
+        + b02 * (b01 * b12 - b11 * b02)
+    )
+    r = min(1.0, max(-1.0, 0.5 * det))
+    lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+    # Its eigenvector: the largest cross product of two rows of (A - lam I).
+    m00, m11, m22 = a00 - lam, a11 - lam, a22 - lam
+    r0 = (m00, a01, a02)
+    r1 = (a01, m11, a12)
+    r2 = (a02, a12, m22)
+    best = -1.0
+    nx = ny = nz = 0.0
+    for u, v in ((r0, r1), (r0, r2), (r1, r2)):
+        x = u[1] * v[2] - u[2] * v[1]
+        y = u[2] * v[0] - u[0] * v[2]
+        z = u[0] * v[1] - u[1] * v[0]
+        s = x * x + y * y + z * z
+        if s > best:
+            best, nx, ny, nz = s, x, y, z
+    if not best > 0.0:
+        return np.nan
+    inv = 1.0 / math.sqrt(best)
+    nx, ny, nz = nx * inv, ny * inv, nz * inv
+    # Orient "up" by the clockwise corner order: diagonals (p0 - p4) x (p1 - p3).
+    ux, uy, uz = (
+        markers[0, 0] - markers[4, 0],
+        markers[0, 1] - markers[4, 1],
+        markers[0, 2] - markers[4, 2],
+    )
+    vx, vy, vz = (
+        markers[1, 0] - markers[3, 0],
+        markers[1, 1] - markers[3, 1],
+        markers[1, 2] - markers[3, 2],
+    )
+    ox = uy * vz - uz * vy
+    oy = uz * vx - ux * vz
+    oz = ux * vy - uy * vx
+    if nx * ox + ny * oy + nz * oz < 0.0:
+        nx, ny, nz = -nx, -ny, -nz
+    c = markers[CENTRE]
+    return (c[0] - cx) * nx + (c[1] - cy) * ny + (c[2] - cz) * nz - rest
+
+
+@nb.njit(cache=True)
+def _heights(frames: np.ndarray, rest: float, out: np.ndarray) -> None:
+    for i in range(frames.shape[0]):
+        out[i] = height(frames[i], rest)
+
+
+def heights(frames: np.ndarray, rest: float = 0.0) -> np.ndarray:
+    """Centre heights (mm) of many frames: ``frames`` is (..., 5, 3) or (..., 15)."""
+    a = np.ascontiguousarray(frames, dtype=np.float64)
+    lead = a.shape[:-2] if a.shape[-2:] == (5, 3) else a.shape[:-1]
+    flat = a.reshape(-1, 5, 3)
+    out = np.empty(flat.shape[0])
+    _heights(flat, float(rest), out)
+    return out.reshape(lead)

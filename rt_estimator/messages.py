@@ -1,0 +1,281 @@
+"""The messages on the bus, as msgspec Structs: the single source of truth.
+
+Every message travels as JSON, on Zenoh and in MCAP alike, so a plain
+subscriber in any language (or Foxglove) can read it. The JSON Schemas under
+``schemas/`` are generated from these Structs (``rt-estimator schemas``) and a
+test fails when they drift.
+
+Validation lives in the types (``Meta`` constraints), so one ``decode`` call
+both parses and checks a payload: a coordinate outside ±1e6 mm (which is also
+how an ``inf`` from ``1e999`` shows up), a wrong number of markers, or a pouch
+id that is not ``[A-Za-z0-9_-]+`` all raise :class:`MessageError`.
+
+Units are in the field names: ``_mm``, ``_ul`` (µL = mm³), ``_s``, ``_ns``.
+Timestamps are integer nanoseconds of the wall clock (``time.time_ns()``), so
+processes on one machine can compare them.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+
+__all__ = [
+    "ControlState",
+    "Estimate",
+    "Flags",
+    "Health",
+    "HeaterCommand",
+    "Latency",
+    "MarkerFrame",
+    "MessageError",
+    "Prediction",
+    "RecorderStatus",
+    "Status",
+    "Target",
+    "Truth",
+    "decode",
+    "encode",
+    "json_schema",
+]
+
+N_MARKERS = 5
+CENTRE = 2
+"""Index of the centre marker. Markers 1, 0, 3, 4 are the corners, clockwise seen from above."""
+CORNERS = (1, 0, 3, 4)
+
+PouchId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]+$", min_length=1, max_length=64)]
+Coord = Annotated[float, msgspec.Meta(ge=-1e6, le=1e6, description="mm")]
+Marker = tuple[Coord, Coord, Coord]
+Seq = Annotated[int, msgspec.Meta(ge=0)]
+TimeNs = Annotated[int, msgspec.Meta(ge=0, description="wall-clock time, integer ns")]
+Duty = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Finite = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12)]
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message. The text says what was wrong and where."""
+
+
+class _Message(msgspec.Struct, kw_only=True, omit_defaults=False):
+    pass
+
+
+class MarkerFrame(_Message):
+    """One motion-capture frame of one pouch (``lpm/<pouch>/markers``, 120 Hz).
+
+    ``markers`` holds 5 markers in the paper's order; an occluded marker is
+    ``null``.
+    """
+
+    pouch: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    markers: Annotated[list[Marker | None], msgspec.Meta(min_length=5, max_length=5)]
+
+
+class HeaterCommand(_Message):
+    """Heater state for one pouch (``lpm/<pouch>/heater``).
+
+    Sent on every transition and as a heartbeat; a twin or rig that stops
+    hearing heartbeats turns its heater off by itself.
+    """
+
+    pouch: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    on: bool
+    duty: Duty = 0.0
+    reason: Literal["transition", "heartbeat", "max_on_time", "stop", "control", "deadman"] = (
+        "transition"
+    )
+    source: Literal["schedule", "explicit", "control", "manual"] = "schedule"
+    cycle: int | None = None
+    """Index of the (t_on, t_off) pair in the schedule."""
+    repeat: int | None = None
+    """Repetition of the pair within its cycle (0 … m−1)."""
+    t_on_s: float | None = None
+    t_off_s: float | None = None
+
+
+class Flags(_Message):
+    """Quality of an estimate."""
+
+    warming_up: bool = False
+    """The reservoir has seen fewer frames than its washout since it (re)started."""
+    gap: bool = False
+    """The state was restarted because frames were missing for too long."""
+    filled: list[int] = []
+    """Markers that were occluded and filled from their last good value."""
+    relabelled: bool = False
+    """Corner labels were swapped by the capture system and put back in order."""
+
+
+class Prediction(_Message):
+    """The predicted state H frames after the frame an estimate answers."""
+
+    horizon_frames: int
+    horizon_s: float
+    markers: list[Marker]
+    height_mm: float
+    volume_ul: float
+
+
+class Estimate(_Message):
+    """The estimator's answer to one accepted frame (``lpm/<pouch>/estimate``)."""
+
+    pouch: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    """Capture time of the frame this answers."""
+    publish_ns: TimeNs
+    model_id: str
+    height_mm: float
+    """Measured centre height of that frame, above its rest value."""
+    volume_ul: float
+    """Measured inflated volume of that frame (Eq. 8)."""
+    predictions: list[Prediction]
+    flags: Flags = msgspec.field(default_factory=Flags)
+
+
+class Truth(_Message):
+    """The twin's noise-free state (``lpm/<pouch>/truth``), for evaluation only."""
+
+    pouch: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    markers: Annotated[list[Marker], msgspec.Meta(min_length=5, max_length=5)]
+    height_mm: float
+    volume_ul: float
+    heater: Duty
+    plate_c: float
+    liquid_c: float
+    vapour_ul: float
+
+
+class Target(_Message):
+    """A target volume for closed-loop control (``lpm/<pouch>/target``); null releases."""
+
+    pouch: PouchId
+    t_ns: TimeNs
+    volume_ul: Annotated[float, msgspec.Meta(ge=0.0, le=1e6)] | None
+
+
+class ControlState(_Message):
+    """What a volume controller decided and why (``lpm/<pouch>/control``)."""
+
+    pouch: PouchId
+    t_ns: TimeNs
+    target_ul: float | None
+    measured_ul: float
+    predicted_ul: float
+    error_ul: float
+    heater_on: bool
+    mode: str
+
+
+class Latency(_Message):
+    """Percentiles of capture → publish latency over a reporting window, in µs."""
+
+    n: int = 0
+    p50_us: float = 0.0
+    p90_us: float = 0.0
+    p99_us: float = 0.0
+    max_us: float = 0.0
+
+
+class RecorderStatus(_Message):
+    ok: bool
+    file: str | None = None
+    messages: int = 0
+    error: str | None = None
+
+
+class Health(_Message):
+    """Estimator health (``lpm/@estimator/<name>/health``, 1 Hz)."""
+
+    name: str
+    t_ns: TimeNs
+    uptime_s: float
+    model_id: str
+    pouches: int
+    frames_in: int
+    estimates_out: int
+    rejected: dict[str, int]
+    """Frames not estimated, by reason (``malformed``, ``duplicate``, ``out_of_order``, …)."""
+    dropped: int
+    """Frames lost before decoding: the receive queue overflowed."""
+    latency: Latency
+    recording: RecorderStatus | None = None
+
+
+class Status(_Message):
+    """Reply of the ``lpm/@estimator/<name>/status`` queryable."""
+
+    name: str
+    version: str
+    t_ns: TimeNs
+    uptime_s: float
+    key: str
+    model_id: str
+    model_path: str
+    variant: str
+    horizons: list[int]
+    pouches: list[str]
+    frames_in: int
+    estimates_out: int
+    rejected: dict[str, int]
+    reloads: int
+    last_reload_error: str | None = None
+
+
+MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
+    MarkerFrame,
+    HeaterCommand,
+    Estimate,
+    Truth,
+    Target,
+    ControlState,
+    Health,
+    Status,
+)
+
+T = TypeVar("T", bound=msgspec.Struct)
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in MESSAGE_TYPES}
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """Serialise a message to JSON bytes."""
+    return _encoder.encode(msg)
+
+
+def decode(kind: type[T], payload: bytes | bytearray | memoryview) -> T:
+    """Parse and validate ``payload`` as a ``kind``; raise :class:`MessageError` if it is not."""
+    try:
+        return _decoders[kind].decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise MessageError(f"invalid {kind.__name__}: {exc}") from None
+
+
+def json_schema(kind: type[msgspec.Struct]) -> dict[str, Any]:
+    """The JSON Schema of a message, with the object at its root (Foxglove requires it).
+
+    msgspec puts a ``$ref`` at the root; we lift the referenced definition up and
+    keep the others (nested Structs) in ``$defs``.
+    """
+    raw = msgspec.json.schema(kind)
+    defs = dict(raw.get("$defs", {}))
+    root = defs.pop(kind.__name__)
+    schema: dict[str, Any] = {"$schema": "https://json-schema.org/draft/2020-12/schema", **root}
+    if defs:
+        schema["$defs"] = defs
+    return schema
+
+
+def schema_text(kind: type[msgspec.Struct]) -> str:
+    """The schema as committed under ``schemas/``: stable key order, trailing newline."""
+    return json.dumps(json_schema(kind), indent=2, sort_keys=True) + "\n"
