@@ -13,6 +13,12 @@ which for b = 20, t = 15, r = 2 mm is (2690 + 24π)/3 · h  (mm³ = µL). The vo
 kept signed (a noisy rest state gives small negative values): clipping would bias
 every average and break the linearity between predicted heights and volumes.
 
+A pouch can sit anywhere in the capture volume, so models work in the pouch's
+own *local frame* (:func:`pouch_frame`): origin at the corners' centroid, z up
+through the least-squares plane of the corners, x from the left edge (markers
+1, 4) to the right edge (0, 3). A model trained on one pouch then serves another
+at a different pose.
+
 One Numba implementation serves both the per-frame path and whole arrays, so
 the two can never disagree.
 """
@@ -27,7 +33,17 @@ import numpy as np
 
 from .messages import CENTRE, CORNERS
 
-__all__ = ["PAPER_POUCH", "PouchGeometry", "height", "heights", "volume", "volume_per_mm"]
+__all__ = [
+    "PAPER_POUCH",
+    "PouchGeometry",
+    "height",
+    "heights",
+    "pouch_frame",
+    "to_global",
+    "to_local",
+    "volume",
+    "volume_per_mm",
+]
 
 _C0, _C1, _C2, _C3 = CORNERS  # 1, 0, 3, 4
 
@@ -54,10 +70,9 @@ def volume(h: np.ndarray | float, g: PouchGeometry = PAPER_POUCH) -> np.ndarray 
     return volume_per_mm(g) * h
 
 
-@nb.njit(cache=True, fastmath=False)
-def height(markers: np.ndarray, rest: float = 0.0) -> float:
-    """Centre height (mm) of one frame: ``markers`` is (5, 3); NaN if corners are degenerate."""
-    # Centroid and scatter matrix of the four corners.
+@nb.njit(cache=True)
+def _corner_plane(markers: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """Centroid and upward unit normal of the corners' least-squares plane (NaN normal if none)."""
     cx = cy = cz = 0.0
     for k in (_C0, _C1, _C2, _C3):
         cx += markers[k, 0]
@@ -77,12 +92,13 @@ def height(markers: np.ndarray, rest: float = 0.0) -> float:
         a11 += dy * dy
         a12 += dy * dz
         a22 += dz * dz
-    # Smallest eigenvalue of the symmetric 3x3 (trigonometric method).
+    nan = np.nan
+    # Smallest eigenvalue of the symmetric 3x3 scatter matrix (trigonometric method).
     q = (a00 + a11 + a22) / 3.0
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
-    if p2 <= 0.0:
-        return np.nan
+    if not p2 > 0.0:
+        return cx, cy, cz, nan, nan, nan
     p = math.sqrt(p2 / 6.0)
     b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
     b01, b02, b12 = a01 / p, a02 / p, a12 / p
@@ -94,10 +110,9 @@ def height(markers: np.ndarray, rest: float = 0.0) -> float:
     r = min(1.0, max(-1.0, 0.5 * det))
     lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
     # Its eigenvector: the largest cross product of two rows of (A - lam I).
-    m00, m11, m22 = a00 - lam, a11 - lam, a22 - lam
-    r0 = (m00, a01, a02)
-    r1 = (a01, m11, a12)
-    r2 = (a02, a12, m22)
+    r0 = (a00 - lam, a01, a02)
+    r1 = (a01, a11 - lam, a12)
+    r2 = (a02, a12, a22 - lam)
     best = -1.0
     nx = ny = nz = 0.0
     for u, v in ((r0, r1), (r0, r2), (r1, r2)):
@@ -108,7 +123,7 @@ def height(markers: np.ndarray, rest: float = 0.0) -> float:
         if s > best:
             best, nx, ny, nz = s, x, y, z
     if not best > 0.0:
-        return np.nan
+        return cx, cy, cz, nan, nan, nan
     inv = 1.0 / math.sqrt(best)
     nx, ny, nz = nx * inv, ny * inv, nz * inv
     # Orient "up" by the clockwise corner order: diagonals (p0 - p4) x (p1 - p3).
@@ -122,11 +137,15 @@ def height(markers: np.ndarray, rest: float = 0.0) -> float:
         markers[1, 1] - markers[3, 1],
         markers[1, 2] - markers[3, 2],
     )
-    ox = uy * vz - uz * vy
-    oy = uz * vx - ux * vz
-    oz = ux * vy - uy * vx
-    if nx * ox + ny * oy + nz * oz < 0.0:
+    if nx * (uy * vz - uz * vy) + ny * (uz * vx - ux * vz) + nz * (ux * vy - uy * vx) < 0.0:
         nx, ny, nz = -nx, -ny, -nz
+    return cx, cy, cz, nx, ny, nz
+
+
+@nb.njit(cache=True)
+def height(markers: np.ndarray, rest: float = 0.0) -> float:
+    """Centre height (mm) of one frame: ``markers`` is (5, 3); NaN if corners are degenerate."""
+    cx, cy, cz, nx, ny, nz = _corner_plane(markers)
     c = markers[CENTRE]
     return (c[0] - cx) * nx + (c[1] - cy) * ny + (c[2] - cz) * nz - rest
 
@@ -145,3 +164,31 @@ def heights(frames: np.ndarray, rest: float = 0.0) -> np.ndarray:
     out = np.empty(flat.shape[0])
     _heights(flat, float(rest), out)
     return out.reshape(lead)
+
+
+def pouch_frame(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pouch's local frame ``(R, origin)`` from one (5, 3) frame or the mean of many.
+
+    Rows of ``R`` are the local x, y, z axes in capture coordinates, so
+    ``local = (p - origin) @ R.T``. Average several rest frames (NaN-free) for a
+    frame that does not wobble with the capture noise.
+    """
+    m = np.asarray(frames, dtype=np.float64).reshape(-1, 5, 3).mean(axis=0)
+    cx, cy, cz, nx, ny, nz = _corner_plane(m)
+    z = np.array([nx, ny, nz])
+    if not np.all(np.isfinite(z)):
+        raise ValueError("corner markers are degenerate: no plane through them")
+    x = (m[0] + m[3]) / 2 - (m[1] + m[4]) / 2  # left edge → right edge
+    x -= (x @ z) * z
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z]), np.array([cx, cy, cz])
+
+
+def to_local(frames: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Capture coordinates (..., 5, 3) → the pouch's local frame."""
+    return (np.asarray(frames, dtype=np.float64) - origin) @ rot.T
+
+
+def to_global(local: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """The pouch's local frame (..., 5, 3) → capture coordinates."""
+    return np.asarray(local, dtype=np.float64) @ rot + origin

@@ -89,3 +89,25 @@ def test_eq7_with_other_dimensions():
     by_hand = (2 / 3) * (100 + 80 + 64 + 60 + 48 + 3 * math.pi)
     assert volume(2.0, g) == pytest.approx(2 * by_hand)
     np.testing.assert_allclose(volume(np.array([0.0, 1.0]), g), [0.0, by_hand])
+
+
+def test_pouch_frame_undoes_any_rigid_pose():
+    from rt_estimator.geometry import pouch_frame, to_global, to_local
+
+    m = flat_pouch()
+    m[2, 2] = 1.0
+    for seed in range(10):
+        rot = rotation(seed)
+        moved = m @ rot.T + np.array([300.0, -20.0, 55.0])
+        r, o = pouch_frame(moved)
+        local = to_local(moved, r, o)
+        # corner centroid at the origin, corners in z = 0, centre on the +z axis, x left → right
+        np.testing.assert_allclose(local, m, atol=1e-9)
+        np.testing.assert_allclose(to_global(local, r, o), moved, atol=1e-9)
+
+
+def test_pouch_frame_refuses_degenerate_corners():
+    from rt_estimator.geometry import pouch_frame
+
+    with pytest.raises(ValueError, match="degenerate"):
+        pouch_frame(np.zeros((5, 3)))
