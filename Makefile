@@ -20,10 +20,10 @@ test: $(STAMP) lint
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
+	$(BIN)/ruff format --check rt_estimator tests bench examples
 
 fmt: $(STAMP)
-	$(BIN)/ruff format .
+	$(BIN)/ruff format rt_estimator tests bench examples
 	$(BIN)/ruff check --fix .
 
 schemas: $(STAMP)

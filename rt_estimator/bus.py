@@ -14,6 +14,7 @@ Key expressions (the public interface, see README):
 
     lpm/<pouch>/markers | heater | estimate | truth | target | control
     lpm/@estimator/<name>/health | status,  liveliness lpm/@estimator/<name>
+    lpm/@recorder/<name>/status
 """
 
 from __future__ import annotations
@@ -21,23 +22,35 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import threading
 from dataclasses import dataclass, field
 
 import msgspec
 import zenoh
 
-from .messages import ControlState, Estimate, Health, HeaterCommand, MarkerFrame, Target, Truth
+from .messages import (
+    ControlState,
+    Estimate,
+    Health,
+    HeaterCommand,
+    MarkerFrame,
+    RecorderStatus,
+    Target,
+    Truth,
+)
 
 __all__ = [
     "DEFAULT_HUB",
     "BusOptions",
     "add_bus_arguments",
+    "child_argv",
     "estimator_key",
     "key",
     "message_type",
     "open_session",
     "options_from_args",
     "parse_key",
+    "recorder_key",
     "zenoh_config",
 ]
 
@@ -55,6 +68,7 @@ TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {
 TOPICS = tuple(TOPIC_TYPES)
 _KEY_RE = re.compile(r"^lpm/([A-Za-z0-9_-]+)/([a-z]+)$")
 _HEALTH_RE = re.compile(r"^lpm/@estimator/[A-Za-z0-9_-]+/health$")
+_RECORDER_RE = re.compile(r"^lpm/@recorder/[A-Za-z0-9_-]+/status$")
 
 
 def key(pouch: str, topic: str) -> str:
@@ -79,7 +93,9 @@ def message_type(key_expr: str) -> type[msgspec.Struct] | None:
     parsed = parse_key(key_expr)
     if parsed is not None:
         return TOPIC_TYPES[parsed[1]]
-    return Health if _HEALTH_RE.match(key_expr) else None
+    if _HEALTH_RE.match(key_expr):
+        return Health
+    return RecorderStatus if _RECORDER_RE.match(key_expr) else None
 
 
 def estimator_key(name: str, what: str | None = None) -> str:
@@ -88,6 +104,13 @@ def estimator_key(name: str, what: str | None = None) -> str:
         raise ValueError(f"invalid estimator name {name!r}: expected [A-Za-z0-9_-]+")
     base = f"{ROOT}/@estimator/{name}"
     return f"{base}/{what}" if what else base
+
+
+def recorder_key(name: str) -> str:
+    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz."""
+    if not POUCH_RE.match(name):
+        raise ValueError(f"invalid recorder name {name!r}: expected [A-Za-z0-9_-]+")
+    return f"{ROOT}/@recorder/{name}/status"
 
 
 @dataclass(frozen=True)
@@ -173,3 +196,33 @@ def options_from_args(args: argparse.Namespace) -> BusOptions:
         lowlatency=bool(args.lowlatency),
         explicit=frozenset(explicit),
     )
+
+
+def child_argv(opts: BusOptions) -> list[str]:
+    """Bus flags for a child process that joins the same bus as a process with ``opts``.
+
+    The child dials what the parent dials plus the parent's own listen endpoints
+    (it cannot listen on them too), listens on a free loopback port, and is a
+    peer when the parent is a router. A Zenoh config file is passed on as is.
+    """
+    argv = ["--zenoh-config", opts.config_file] if opts.config_file else []
+    wanted = opts.explicit if opts.config_file else {"mode", "connect", "listen", "lowlatency"}
+    if "mode" in wanted:
+        argv += ["--mode", "peer" if opts.mode == "router" else opts.mode]
+    if wanted & {"connect", "listen"}:
+        dial = dict.fromkeys((*opts.connect, *(e for e in opts.listen if not e.endswith(":0"))))
+        for endpoint in dial:
+            argv += ["--connect", endpoint]
+    if "lowlatency" in wanted and opts.lowlatency:
+        argv.append("--lowlatency")
+    return argv
+
+
+def run_router(opts: BusOptions, stop: threading.Event) -> None:
+    """Be a Zenoh router until ``stop`` is set (``rt-estimator router``).
+
+    There is no ``zenohd`` on PyPI, and a Python session in router mode routes
+    for client-mode sessions just as well; a real ``zenohd`` can replace it.
+    """
+    with open_session(opts):
+        stop.wait()

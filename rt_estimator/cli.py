@@ -8,7 +8,9 @@ stays instant and a command never pays for Numba or Zenoh it does not use.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -46,9 +48,430 @@ def _schemas(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, for commands that run until told to stop."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _run(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser("run", help="the estimator daemon: frames in, estimates out, until stopped")
+    p.add_argument("--model", help="model file (.npz); overrides the config's `model`")
+    p.add_argument("--key", help="marker frames to serve (default lpm/*/markers)")
+    p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
+    p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
+    p.add_argument("--name", help="estimator name on the bus (default: estimator)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        import msgspec
+
+        from .bus import options_from_args
+        from .config import ConfigError, load_config
+        from .daemon import run_daemon
+        from .model import ModelError
+
+        _logging(args.verbose)
+        try:
+            cfg = load_config(args.config)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        over = {
+            k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v
+        }
+        if args.record:
+            over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
+        cfg = msgspec.structs.replace(cfg, **over)
+        cli_bus = options_from_args(args)
+        bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
+        try:
+            return run_daemon(cfg, bus)
+        except (ModelError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _router(sub: argparse._SubParsersAction) -> None:
+    from .bus import DEFAULT_HUB, add_bus_arguments
+
+    p = sub.add_parser("router", help="a Zenoh router for client-mode processes (scale-out)")
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from dataclasses import replace
+
+        from .bus import options_from_args, run_router
+
+        _logging(False)
+        opts = options_from_args(args)
+        opts = replace(
+            opts,
+            mode="router",
+            listen=opts.listen or (DEFAULT_HUB,),
+            connect=opts.connect if "connect" in opts.explicit else (),
+            explicit=opts.explicit | {"mode", "listen", "connect"},
+        )
+        print(f"router listening on {', '.join(opts.listen)}", flush=True)
+        run_router(opts, _stop_on_signals())
+        return 0
+
+    p.set_defaults(handler=run)
+
+
+def _logging(verbose: bool) -> None:
+    import logging
+
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def _record(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "record",
+        help="record the bus to MCAP files in DIR until stopped",
+        description="Record every message on --key into DIR/<prefix>_<N>.mcap (json + "
+        "jsonschema channels, zstd, flushed every second, rotated by size and duration). "
+        "Publishes its status on lpm/@recorder/<name>/status once a second. A full or "
+        "unwritable disk is reported there and recording resumes when it works again.",
+    )
+    p.add_argument("dir", type=Path, help="directory of the recording (created if missing)")
+    p.add_argument("--key", default="lpm/**", help="key expression to record (default lpm/**)")
+    p.add_argument("--prefix", help="file name prefix (default rec-<date>-<time>)")
+    p.add_argument("--max-mb", type=float, help="start a new file after this many MiB")
+    p.add_argument("--max-minutes", type=float, help="start a new file after this many minutes")
+    p.add_argument("--name", default="recorder", help="name in the status key (default recorder)")
+    p.add_argument(
+        "--meta",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra metadata for every file (repeatable)",
+    )
+    p.add_argument("--parent", type=int, metavar="PID", help="stop when this parent process dies")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from .bus import options_from_args
+        from .recorder import record
+
+        _logging(args.verbose)
+        bad = [m for m in args.meta if "=" not in m]
+        if bad:
+            print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
+            return 2
+        try:
+            record(
+                args.dir,
+                args.key,
+                options_from_args(args),
+                name=args.name,
+                prefix=args.prefix,
+                max_mb=args.max_mb,
+                max_minutes=args.max_minutes,
+                metadata=dict(m.split("=", 1) for m in args.meta),
+                parent_pid=args.parent,
+                stop=_stop_on_signals(),
+            )
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
+
+    p.set_defaults(handler=run)
+
+
+def _replay(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "replay",
+        help="publish recorded messages onto the bus, like `ros2 bag play`",
+        description="Publish the messages of MCAP files (or directories of them) on their "
+        "topics, with their recorded spacing. By default only the inputs of an estimator "
+        "(lpm/*/markers, heater, truth, target), so a live estimator answers them with its "
+        "own estimates; --all or --key replays other topics.",
+    )
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="time scale (default 1.0)")
+    pace.add_argument("--max", action="store_true", help="as fast as possible")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--key", action="append", help="key expression to replay (repeatable)")
+    which.add_argument("--all", action="store_true", help="replay every topic")
+    p.add_argument(
+        "--wait", type=float, default=2.0, help="seconds to wait for a subscriber (default 2)"
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from .bus import options_from_args
+        from .replay import INPUT_KEYS, replay
+
+        _logging(args.verbose)
+        if not args.max and not args.speed > 0:
+            print("error: --speed must be > 0", file=sys.stderr)
+            return 2
+        keys = None if args.all else tuple(args.key or INPUT_KEYS)
+        try:
+            report = replay(
+                args.files,
+                options_from_args(args),
+                keys=keys,
+                speed=None if args.max else args.speed,
+                stop=_stop_on_signals(),
+                wait_s=args.wait,
+            )
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        print(
+            f"replayed {report.messages} messages on {len(report.topics)} topics "
+            f"in {report.duration_s:.2f} s"
+        )
+        return 0
+
+    p.set_defaults(handler=run)
+
+
+def _info(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("info", help="what is in MCAP files: messages per topic, duration")
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
+    p.add_argument("--json", action="store_true", help="one JSON object per file")
+
+    def run(args: argparse.Namespace) -> int:
+        import msgspec
+
+        from .replay import recording_files, summary
+
+        status = 0
+        for path in recording_files(args.files):
+            try:
+                s = summary(path)
+            except (OSError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                status = 1
+                continue
+            if args.json:
+                print(msgspec.json.encode(s).decode())
+                continue
+            state = "complete" if s.complete else "NO FOOTER (crashed? run `rt-estimator recover`)"
+            print(f"{path}: {s.messages} messages, {s.duration_s:.1f} s, {state}")
+            for topic, n in sorted(s.topics.items()):
+                print(f"  {n:>9}  {topic}")
+        return status
+
+    p.set_defaults(handler=run)
+
+
+def _recover(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "recover",
+        help="rewrite crashed MCAP files (no footer) into valid ones",
+        description="Rewrite every readable message of a crashed MCAP file into a valid file. "
+        "Without -o the file is replaced and the damaged original kept as FILE.crashed.",
+    )
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files")
+    p.add_argument("-o", "--output", type=Path, help="write here instead (one input file only)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .recorder import recover
+
+        if args.output and len(args.files) != 1:
+            print("error: -o takes exactly one input file", file=sys.stderr)
+            return 2
+        status = 0
+        for path in args.files:
+            try:
+                r = recover(path, args.output)
+            except (OSError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                status = 1
+                continue
+            if r.already_valid:
+                print(f"{path}: already complete, left as is")
+                continue
+            print(
+                f"{path}: recovered {r.messages} messages on {r.channels} channels "
+                f"({r.duration_s:.1f} s) into {r.output}; readable up to byte "
+                f"{r.readable_bytes} of {r.size}"
+                + (f", {r.bad_chunks} bad chunks skipped" if r.bad_chunks else "")
+                + (f"; stopped: {r.stopped}" if r.stopped else "")
+            )
+        return status
+
+    p.set_defaults(handler=run)
+
+
+def _schedule_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("schedule (random from --seed and the pouch id, or explicit)")
+    g.add_argument("--pairs", type=int, default=1000, help="random (t_on, t_off) pairs (1000)")
+    g.add_argument("--schedule", metavar="T_ON:T_OFF,…", help='explicit pairs, e.g. "10:5,20:8"')
+    g.add_argument("--schedule-file", type=Path, help="explicit pairs, T_ON:T_OFF per line")
+    g.add_argument("--repeats", type=int, default=5, help="repeats of each pair (5)")
+    g.add_argument("--pause", type=float, default=7.5, help="s off after each pair's repeats")
+
+
+def _capture_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("capture model (defaults in parentheses)")
+    g.add_argument("--rate", type=float, help="frames per second (120)")
+    g.add_argument("--noise", type=float, metavar="MM", help="noise σ per axis (0.2 mm)")
+    g.add_argument("--jitter-ms", type=float, help="timestamp jitter σ (0.25 ms)")
+    g.add_argument("--occlusion-rate", type=float, metavar="HZ", help="per marker (0.02/s)")
+    g.add_argument("--swap-rate", type=float, metavar="HZ", help="corner label swaps (0.005/s)")
+    g.add_argument("--clean", action="store_true", help="perfect capture (rates and noise 0)")
+
+
+def _actuate(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "actuate",
+        help="drive pouch heaters on the paper's schedule (lpm/<pouch>/heater)",
+        description="Publish HeaterCommands on every transition plus a heartbeat, with a "
+        "maximum continuous on-time; the last command is always OFF (end, SIGINT, SIGTERM, "
+        "error). Random schedule: t_on 1-40 s, t_off 5-15 s, each pair 5 times, then 7.5 s off.",
+    )
+    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random schedules (0)")
+    p.add_argument("--max-on", type=float, default=45.0, help="max continuous heating, s (45)")
+    p.add_argument("--cooldown", type=float, default=5.0, help="s off after a max-on trip (5)")
+    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s (0.5)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    _schedule_arguments(p)
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from . import actuator
+
+        _logging(args.verbose)
+        try:
+            return actuator.main(args, _stop_on_signals())
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _simulate(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "simulate",
+        help="the pouch twin: live on the bus, or --offline to a file",
+        description="Live: follow lpm/<pouch>/heater, publish lpm/<pouch>/markers at 120 Hz "
+        "(and lpm/<pouch>/truth with --truth); heater off when commands stop for --deadman s. "
+        "--offline: run the schedule (as `actuate` would drive it) as fast as the CPU allows "
+        "and write markers, heater and truth to -o run.mcap (or the arrays to run.npz).",
+    )
+    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
+    p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
+    p.add_argument("--deadman", type=float, default=2.0, help="live: s without commands (2)")
+    p.add_argument("--duration", type=float, help="s to run (live: until stopped)")
+    p.add_argument("--offline", action="store_true", help="simulate a schedule run to -o")
+    p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
+    p.add_argument("--start-ns", type=int, help="offline: wall-clock ns of the first frame")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    _schedule_arguments(p)
+    _capture_arguments(p)
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        _logging(args.verbose)
+        if args.offline and not (args.output and args.duration):
+            print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
+            return 2
+        try:
+            if args.offline:
+                from .twin import main_offline
+
+                return main_offline(args)
+            from . import twin_live
+
+            return twin_live.main(args, _stop_on_signals())
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _dataset(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "dataset",
+        help="a paper-shaped data set (experiments, frames, 16) from the twin, as .npy",
+        description="Each experiment is one (t_on, t_off) pair x 5 + 7.5 s, simulated at "
+        "120 Hz for its real duration and resampled to --frames, as in the paper. float32; "
+        "columns: marker 0-4 x, y, z, then the heater; occluded markers are NaN. A JSON "
+        "sidecar (same name, .json) lists the pairs, pouches and mislabelled experiments.",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, help="data.npy")
+    p.add_argument("--experiments", type=int, default=416, help="(416)")
+    p.add_argument("--frames", type=int, default=19588, help="frames per experiment (19588)")
+    p.add_argument("--pouches", type=int, default=8, help="pouches sharing the experiments (8)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--truth", type=Path, metavar="FILE", help="also write true heights (E, F)")
+    _capture_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from . import twin
+
+        try:
+            return twin.main_dataset(args)
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _plot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plot", help="plot a run (.mcap or twin .npz): heater, height, markers")
+    p.add_argument("run", type=Path, help="run.mcap or run.npz")
+    p.add_argument("-o", "--output", type=Path, required=True, help="image, e.g. run.png")
+    p.add_argument("--pouch", help="which pouch (default: the first)")
+
+    def run(args: argparse.Namespace) -> int:
+        from .plots import plot_run
+
+        try:
+            print(plot_run(args.run, args.output, args.pouch))
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
+
+    p.set_defaults(handler=run)
+
+
 # Each entry adds one subcommand. Keep them in the order a newcomer meets them.
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _run,
+    _router,
     _schemas,
+    _record,
+    _replay,
+    _info,
+    _recover,
+    _actuate,
+    _simulate,
+    _dataset,
+    _plot,
 ]
 
 

@@ -48,7 +48,7 @@ __all__ = [
 _C0, _C1, _C2, _C3 = CORNERS  # 1, 0, 3, 4
 
 
-class PouchGeometry(msgspec.Struct, kw_only=True, frozen=True):
+class PouchGeometry(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """Frustum dimensions of one pouch, in mm (paper Eq. 7; defaults give Eq. 8)."""
 
     b_mm: float = 20.0

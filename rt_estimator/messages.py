@@ -187,14 +187,24 @@ class Latency(_Message):
 
 
 class RecorderStatus(_Message):
+    """A recorder's state (``lpm/@recorder/<name>/status``, 1 Hz), folded into Health."""
+
     ok: bool
+    """Recording now: the last write to the current file succeeded."""
     file: str | None = None
+    """The file being written (None while no file could be opened)."""
     messages: int = 0
+    """Messages safely in files (flushed), since the recorder started."""
+    lost: int = 0
+    """Messages received but not in any file: the disk was full or unwritable."""
+    rejected: int = 0
+    """Payloads that were not JSON, not recorded (every channel's encoding is json)."""
     error: str | None = None
+    """The last failure, kept until recording resumes."""
 
 
 class Health(_Message):
-    """Estimator health (``lpm/@estimator/<name>/health``, 1 Hz)."""
+    """Estimator health (``lpm/@estimator/<name>/health``, 1 Hz). Counters are since start."""
 
     name: str
     t_ns: TimeNs
@@ -205,9 +215,14 @@ class Health(_Message):
     estimates_out: int
     rejected: dict[str, int]
     """Frames not estimated, by reason (``malformed``, ``duplicate``, ``out_of_order``, …)."""
-    dropped: int
-    """Frames lost before decoding: the receive queue overflowed."""
-    latency: Latency
+    repaired: dict[str, int] = {}
+    """Frames estimated after a repair, by kind (``filled``, ``relabelled``, ``gap``, …)."""
+    missing: int = 0
+    """Frames never received: holes in the pouches' sequence numbers."""
+    late: int = 0
+    """Estimates published later than the latency budget after capture."""
+    latency: Latency = msgspec.field(default_factory=Latency)
+    """Capture → publish latency over the last reporting window."""
     recording: RecorderStatus | None = None
 
 
@@ -239,6 +254,7 @@ MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
     Target,
     ControlState,
     Health,
+    RecorderStatus,
     Status,
 )
 

@@ -117,7 +117,7 @@ def test_every_type_decodes_what_it_encodes():
         frames_in=10,
         estimates_out=9,
         rejected={"duplicate": 1},
-        dropped=0,
+        repaired={"filled": 3},
         latency=Latency(n=9, p50_us=100.0),
     )
     assert decode(Health, encode(h)) == h

@@ -1,0 +1,99 @@
+"""The estimator's configuration: a TOML file decoded into typed Structs.
+
+Everything has a safe default, so a daemon runs with no file at all; command-line
+flags win over the file. An example with every key is in
+``examples/estimator.toml``. Unknown keys are errors: a typo should not silently
+fall back to a default on a rig.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import msgspec
+
+from .bus import DEFAULT_HUB, BusOptions
+from .geometry import PouchGeometry
+
+__all__ = ["BusConfig", "ConfigError", "EstimatorConfig", "RecordingConfig", "load_config"]
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the text says which key and why."""
+
+
+class _Section(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    pass
+
+
+class BusConfig(_Section):
+    mode: str = "peer"
+    connect: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_HUB])
+    listen: list[str] = []
+    zenoh_config: str | None = None
+    """Path of a Zenoh JSON5 config (routers, TLS, access control), used as is."""
+    lowlatency: bool = False
+
+    def options(self) -> BusOptions:
+        return BusOptions(
+            mode=self.mode,
+            connect=tuple(self.connect),
+            listen=tuple(self.listen),
+            config_file=self.zenoh_config,
+            lowlatency=self.lowlatency,
+            explicit=frozenset(),
+        )
+
+
+class RecordingConfig(_Section):
+    dir: str | None = None
+    """Record every topic on ``key`` into this directory; None turns recording off."""
+    key: str = "lpm/**"
+    prefix: str = "estimator"
+    max_mb: float = 512.0
+    max_minutes: float = 30.0
+
+
+class EstimatorConfig(_Section):
+    name: str = "estimator"
+    key: str = "lpm/*/markers"
+    """Marker frames to serve; shard across processes with narrower keys (``lpm/L-*/markers``)."""
+    model: str | None = None
+    pouches: list[str] = []
+    """Serve only these pouches (empty: any valid id, up to ``max_pouches``)."""
+    max_pouches: int = 1024
+    gap_frames: int = 12
+    """More missing frames than this in a row restart a pouch's state with a washout."""
+    pose_frames: int = 24
+    """Frames averaged to fix each pouch's local frame when it (re)starts."""
+    latency_budget_ms: float = 5.0
+    """Estimates later than this after capture are counted as late."""
+    health_period_s: float = 1.0
+    queue: int = 4096
+    """Frames buffered between Zenoh and the estimating thread."""
+    geometry: PouchGeometry = PouchGeometry()
+    geometry_by_pouch: dict[str, PouchGeometry] = {}
+    rest_height_mm: dict[str, float] = {}
+    """Per-pouch rest height of the centre marker; default: the model's."""
+    bus: BusConfig = msgspec.field(default_factory=BusConfig)
+    recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
+
+    def geometry_of(self, pouch: str) -> PouchGeometry:
+        return self.geometry_by_pouch.get(pouch, self.geometry)
+
+
+def load_config(path: str | Path | None) -> EstimatorConfig:
+    """Read a TOML config (None: all defaults). Raises :class:`ConfigError`."""
+    if path is None:
+        return EstimatorConfig()
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return msgspec.convert(data, EstimatorConfig)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

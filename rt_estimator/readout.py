@@ -1,0 +1,308 @@
+"""Inputs, targets and the trained linear readout.
+
+- :class:`InputEncoding` turns the 15 marker coordinates, in the pouch's local frame
+  (:func:`rt_estimator.geometry.to_local`), into the reservoir input u(t): relative
+  to the rest pose, divided by a scale, optionally followed by the heater state. Its
+  inverse turns predicted outputs back into local coordinates.
+- :func:`targets`: the coordinates H frames ahead, one 15-block per horizon.
+- :class:`RidgeAccumulator`: streaming ridge regression. XᵀX and XᵀY are summed chunk
+  by chunk, so memory is constant in the number of frames, and one eigendecomposition
+  of XᵀX gives the solution for any number of ridge parameters β. β = 0 is the
+  pseudo-inverse readout of the reference (``pinv(X) @ Y``).
+- :func:`fit`: segments → reservoir → features → accumulate → solve.
+
+The features are ``[x, 1]`` (the design's readout with a bias column) or, with
+``direct_input``, ``[x, u, 1]`` (the usual ESN option of feeding the input straight
+to the readout).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import msgspec
+import numba as nb
+import numpy as np
+from tqdm import tqdm
+
+from .reservoir import Reservoir
+
+__all__ = [
+    "DEFAULT_HORIZONS",
+    "N_COORDS",
+    "InputEncoding",
+    "RidgeAccumulator",
+    "accumulate",
+    "fit",
+    "predict",
+    "readout_rows",
+    "targets",
+]
+
+N_COORDS = 15
+"""5 markers × (x, y, z)."""
+
+DEFAULT_HORIZONS = (1, 30, 60, 120)
+"""Prediction horizons in frames (at 120 Hz: 8 ms, 0.25 s, 0.5 s, 1 s)."""
+
+
+class InputEncoding(msgspec.Struct, kw_only=True, frozen=True):
+    """u = (local − rest) / scale, per coordinate (15 values each), then the heater (0–1)."""
+
+    rest: tuple[float, ...]
+    scale: tuple[float, ...]
+    heater: bool = True
+
+    def __post_init__(self) -> None:
+        if len(self.rest) != N_COORDS or len(self.scale) != N_COORDS:
+            raise ValueError(f"rest and scale need {N_COORDS} values each")
+        if not all(np.isfinite(self.rest)):
+            raise ValueError("rest must be finite")
+        if not all(np.isfinite(s) and s > 0 for s in self.scale):
+            raise ValueError("scale must be finite and > 0")
+
+    @classmethod
+    def from_rest(
+        cls, rest_frames: np.ndarray, scale_mm: float | Sequence[float] = 1.0, heater: bool = True
+    ) -> InputEncoding:
+        """Rest pose = mean of local rest frames (..., 5, 3), NaN ignored; one scale or 15."""
+        rest = np.nanmean(np.asarray(rest_frames, dtype=np.float64).reshape(-1, N_COORDS), axis=0)
+        scale = np.broadcast_to(np.asarray(scale_mm, dtype=np.float64), (N_COORDS,))
+        return cls(rest=tuple(map(float, rest)), scale=tuple(map(float, scale)), heater=heater)
+
+    @property
+    def n_inputs(self) -> int:
+        return N_COORDS + int(self.heater)
+
+    def encode(self, local: np.ndarray, heater: np.ndarray | float | None = None) -> np.ndarray:
+        """Local coordinates (..., 5, 3) or (..., 15), heater (...) → inputs (..., D)."""
+        c = np.asarray(local, dtype=np.float64)
+        c = c.reshape(*c.shape[:-2], N_COORDS) if c.shape[-2:] == (5, 3) else c
+        if c.shape[-1] != N_COORDS:
+            raise ValueError(f"coordinates must be (..., 5, 3) or (..., 15), got {c.shape}")
+        u = (c - np.asarray(self.rest)) / np.asarray(self.scale)
+        if not self.heater:
+            return u
+        if heater is None:
+            raise ValueError("this encoding takes the heater state")
+        h = np.broadcast_to(np.asarray(heater, dtype=np.float64), c.shape[:-1])
+        return np.concatenate([u, h[..., None]], axis=-1)
+
+    def decode(self, y: np.ndarray) -> np.ndarray:
+        """Outputs (..., 15·k) in encoded units → local coordinates (..., k, 5, 3)."""
+        y = np.asarray(y, dtype=np.float64)
+        if y.shape[-1] % N_COORDS:
+            raise ValueError(f"outputs must be 15-blocks, got {y.shape}")
+        blocks = y.reshape(*y.shape[:-1], -1, N_COORDS)
+        return (blocks * np.asarray(self.scale) + np.asarray(self.rest)).reshape(
+            *blocks.shape[:-1], 5, 3
+        )
+
+
+def targets(
+    z: np.ndarray, horizons: Sequence[int], start: int = 0, stop: int | None = None
+) -> np.ndarray:
+    """Rows ``start:stop`` of the targets: row t is [z(t + H) for H in horizons] (T', K·n_h).
+
+    ``stop`` defaults to the last frame that has a target for every horizon.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    last = len(z) - max(horizons)
+    stop = last if stop is None else stop
+    if stop > last or start < 0 or min(horizons) < 0:
+        raise ValueError(f"rows {start}:{stop} with horizons {tuple(horizons)} exceed {len(z)}")
+    return np.concatenate([z[start + h : stop + h] for h in horizons], axis=1)
+
+
+def readout_rows(n_units: int, n_inputs: int, direct_input: bool = False) -> int:
+    """Rows of W_out: one per feature of ``[x, (u,) 1]``."""
+    return n_units + (n_inputs if direct_input else 0) + 1
+
+
+def predict(states: np.ndarray, w_out: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
+    """Readout of states (T, N): ``[x, (u,) 1] · W_out`` (pass u for a direct-input readout)."""
+    n = states.shape[-1]
+    y = states @ w_out[:n] + w_out[-1]
+    if u is not None:
+        y += u @ w_out[n:-1]
+    elif w_out.shape[0] != n + 1:
+        raise ValueError(f"W_out has {w_out.shape[0]} rows: a direct-input readout needs u")
+    return y
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=True)
+def _readout(x, u, w_t, y):
+    """y ← [x, u, 1] · W_out, W_out given transposed (K, F); u may be empty.
+
+    Sums are in the dtype of x (pass float32 x and W for the fast path); four outputs
+    per pass over x, so x is read K/4 times from L1 and W_out once.
+    """
+    n, nu, k = x.shape[0], w_t.shape[1] - x.shape[0] - 1, w_t.shape[0]
+    for c in range(0, k, 4):
+        last = k - 1
+        r0, r1, r2, r3 = w_t[c], w_t[min(c + 1, last)], w_t[min(c + 2, last)], w_t[min(c + 3, last)]
+        s0 = s1 = s2 = s3 = x.dtype.type(0)
+        for j in range(n):
+            xj = x[j]
+            s0 += xj * r0[j]
+            s1 += xj * r1[j]
+            s2 += xj * r2[j]
+            s3 += xj * r3[j]
+        for d in range(nu):
+            ud = u[d]
+            s0 += ud * r0[n + d]
+            s1 += ud * r1[n + d]
+            s2 += ud * r2[n + d]
+            s3 += ud * r3[n + d]
+        for i, s in enumerate((s0 + r0[-1], s1 + r1[-1], s2 + r2[-1], s3 + r3[-1])):
+            if c + i < k:
+                y[c + i] = s
+
+
+class RidgeAccumulator:
+    """Streaming ridge regression with an unpenalised bias: W_out = [W; b] for y ≈ f·W + b.
+
+    Sums Σ(f − c)(f − c)ᵀ, Σ(f − c)(y − d)ᵀ, Σ(f − c), Σ(y − d) over any number of
+    chunks, with (c, d) the means of the first chunk. Centring matters: reservoir
+    states share a large common mean, and without it that one direction dominates
+    FᵀF and the small eigenvalues that carry the signal drown in rounding (NARMA10
+    loses half its accuracy). float64 throughout; memory is constant in the rows.
+    """
+
+    def __init__(self, n_features: int, n_outputs: int) -> None:
+        self.n_rows = 0
+        self.gram = np.zeros((n_features, n_features))
+        self.cross = np.zeros((n_features, n_outputs))
+        self._sum_f = np.zeros(n_features)
+        self._sum_y = np.zeros(n_outputs)
+        self._shift_f = self._shift_y = None
+        self._scratch = np.empty((0, n_features + n_outputs + 1))
+        self._joint = np.empty((n_features + n_outputs + 1,) * 2)
+        self._eig: tuple[np.ndarray, np.ndarray] | None = None
+
+    def add(self, features: np.ndarray, targets: np.ndarray) -> None:
+        """Add rows: features (T, F) without the bias column, targets (T, K)."""
+        f = np.asarray(features, dtype=np.float64)
+        y = np.asarray(targets, dtype=np.float64)
+        if f.ndim != 2 or f.shape[1] != len(self.gram) or y.shape != (len(f), self.cross.shape[1]):
+            raise ValueError(
+                f"expected features (T, {len(self.gram)}) and targets "
+                f"(T, {self.cross.shape[1]}), got {f.shape} and {y.shape}"
+            )
+        if len(f) == 0:
+            return
+        if self._shift_f is None:
+            self._shift_f, self._shift_y = f.mean(axis=0), y.mean(axis=0)
+        n_f, n_y = self.cross.shape
+        if len(self._scratch) < len(f):
+            self._scratch = np.empty((len(f), n_f + n_y + 1))
+            self._scratch[:, -1] = 1.0
+        # One syrk on [f − c, y − d, 1] gives FᵀF, FᵀY and the column sums at BLAS-3 speed,
+        # into a preallocated product (fresh pages cost more than the arithmetic here).
+        fy = self._scratch[: len(f)]
+        np.subtract(f, self._shift_f, out=fy[:, :n_f])
+        np.subtract(y, self._shift_y, out=fy[:, n_f:-1])
+        joint = np.dot(fy.T, fy, out=self._joint)
+        self.gram += joint[:n_f, :n_f]
+        self.cross += joint[:n_f, n_f:-1]
+        self._sum_f += joint[-1, :n_f]
+        self._sum_y += joint[-1, n_f:-1]
+        self.n_rows += len(f)
+        self._eig = None
+
+    def solve(self, beta: float = 0.0, rcond: float | None = None) -> np.ndarray:
+        """W_out (F + 1, K), bias last, for ridge β ≥ 0; β = 0 is least squares (pinv)."""
+        return self.solve_many([beta], rcond)[0]
+
+    def solve_many(self, betas: Sequence[float], rcond: float | None = None) -> np.ndarray:
+        """W_out for each β, (n_β, F + 1, K), from one eigendecomposition.
+
+        With β = 0, eigen-directions below ``rcond`` · the largest (default: machine
+        epsilon, the smallest that a Gram matrix resolves) get no weight, as in a
+        pseudo-inverse.
+        """
+        if self.n_rows == 0:
+            raise ValueError("no rows accumulated")
+        mean_f, mean_y = self._sum_f / self.n_rows, self._sum_y / self.n_rows
+        if self._eig is None:
+            gram = self.gram - self.n_rows * np.outer(mean_f, mean_f)
+            self._eig = np.linalg.eigh(gram)
+        s, v = self._eig
+        s = np.maximum(s, 0.0)
+        cut = (np.finfo(np.float64).eps if rcond is None else rcond) * s.max()
+        vty = v.T @ (self.cross - self.n_rows * np.outer(mean_f, mean_y))
+        out = []
+        for beta in betas:
+            if not beta >= 0:
+                raise ValueError(f"ridge β must be ≥ 0, got {beta}")
+            d = s + beta
+            if beta == 0:
+                d[s <= cut] = np.inf
+            w = v @ (vty / d[:, None])
+            bias = self._shift_y + mean_y - (self._shift_f + mean_f) @ w
+            out.append(np.vstack([w, bias]))
+        return np.stack(out)
+
+
+def accumulate(
+    reservoir: Reservoir,
+    segments: Iterable[tuple[np.ndarray, np.ndarray]],
+    horizons: Sequence[int] = DEFAULT_HORIZONS,
+    *,
+    washout: int = 100,
+    direct_input: bool = False,
+    chunk_frames: int = 8192,
+    progress: bool = True,
+    total_frames: int | None = None,
+) -> RidgeAccumulator:
+    """Stream segments ``(u (T, D), z (T, K))`` through the reservoir into a ridge accumulator.
+
+    Each segment starts from x0; its first ``washout`` frames and its last max(H)
+    frames (which have no target) are left out. The target of frame t is
+    [z(t + H) for H in horizons]. Segments may come from a generator, so a data set
+    of any size streams through in chunks of ``chunk_frames``; ``total_frames`` then
+    gives the progress bar its end.
+    """
+    n, d = reservoir.n_units, reservoir.n_inputs
+    width = readout_rows(n, d, direct_input) - 1
+    acc: RidgeAccumulator | None = None
+    buf = np.empty((chunk_frames, width))
+    if isinstance(segments, Sequence):
+        total_frames = sum(len(u) for u, _ in segments)
+    with tqdm(total=total_frames, unit="frame", unit_scale=True, disable=not progress) as bar:
+        for u, z in segments:
+            u = np.asarray(u, dtype=np.float64)
+            z = np.asarray(z, dtype=np.float64)
+            if z.ndim != 2 or len(z) != len(u):
+                raise ValueError(f"z must be (T, K) with T = {len(u)}, got {z.shape}")
+            if acc is None:
+                acc = RidgeAccumulator(width, z.shape[1] * len(horizons))
+            states = reservoir.new_states(1)
+            stop = len(u) - max(horizons)
+            for a in range(0, max(stop, 0), chunk_frames):
+                b = min(a + chunk_frames, stop)
+                f = buf[: b - a]
+                reservoir.run(u[a:b], states, 0, out=f)
+                if direct_input:
+                    f[:, n : n + d] = u[a:b]
+                lo = max(a, washout)
+                if lo < b:
+                    acc.add(f[lo - a :], targets(z, horizons, lo, b))
+                bar.update(b - a)
+            bar.update(len(u) - max(stop, 0))
+    if acc is None:
+        raise ValueError("no segments")
+    return acc
+
+
+def fit(
+    reservoir: Reservoir,
+    segments: Iterable[tuple[np.ndarray, np.ndarray]],
+    horizons: Sequence[int] = DEFAULT_HORIZONS,
+    *,
+    beta: float = 0.0,
+    **kw: Any,
+) -> np.ndarray:
+    """W_out (rows, K·n_h), bias last, fitted with ridge β (arguments: :func:`accumulate`)."""
+    return accumulate(reservoir, segments, horizons, **kw).solve(beta)

@@ -1,0 +1,393 @@
+"""The reservoir: PhysRes (Caremel, Kawahara, Nakajima 2024), one frame at a time.
+
+One step of the published hysteretic reservoir, for input u(t) ∈ R^D and state x ∈ R^N::
+
+    z    = u(t) · W_in + x(t − τ)                 (+ sin φ in "sinewave" mode)
+    z    = 2 (z − min z) / (max z − min z) − 1    ("minmax" mode only)
+    x(t) = [0]*λ ++ sigmoid(α z)[0 : N − λ]
+
+with x(t) = x0 for t < τ, exactly as the reference ``PhysRes.Run`` (which never
+reads u(t) for t < τ). Other variants (an ESN, a hybrid) plug in as one more step
+kernel behind the same interface: :class:`ReservoirSpec` names the variant and
+carries its fields, :data:`_VARIANTS` packs them for the kernels, and ``_step``
+dispatches. Nothing downstream (training, the estimator, the model file) knows
+which variant it runs.
+
+State lives in preallocated arrays (:class:`States`), one slot per pouch, each a
+τ-deep ring of past states, so one process holds hundreds of pouches. The
+streaming step, the batch ``run`` and the parallel ``run_many`` all call the same
+inner kernel, so they give bit-for-bit the same states.
+
+The sigmoid is the hot spot: 1000 scalar ``exp`` calls (libm, ≈ 4 µs here) would
+cost more than the rest of the step. ``exp`` is computed instead as ``p(y)^(2^m)``
+with ``y = x / 2^m``, ``|y| ≤ 0.25`` and ``p`` the degree-11 Taylor polynomial: pure
+arithmetic, so the loops vectorise, and accurate to a few ulps (the oracle tests
+hold it to 1e-12 of the reference). After min-max the argument is bounded by α, so
+m is known; in "sinewave" mode it comes from the operand's range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Literal, NamedTuple
+
+import msgspec
+import numba as nb
+import numpy as np
+
+__all__ = ["Reservoir", "ReservoirSpec", "States", "input_weights"]
+
+
+class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
+    """Hyper-parameters of a reservoir (defaults: paper Table II, reference W_in range)."""
+
+    variant: Literal["physres"] = "physres"
+    n_units: int = 1000
+    alpha: float = 1.0
+    lam: int = 1
+    """Latency λ: the state is shifted by λ units, zeros in front (0 = no shift)."""
+    tau: int = 1
+    """State delay τ: x(t) depends on x(t − τ)."""
+    x0: float = 0.0
+    normalization: Literal["minmax", "sinewave"] = "minmax"
+    seed: int = 0
+    """Seed of W_in (:func:`input_weights`)."""
+
+    def __post_init__(self) -> None:
+        if self.n_units < 1:
+            raise ValueError(f"n_units must be ≥ 1, got {self.n_units}")
+        if not 0 <= self.lam < self.n_units:
+            raise ValueError(f"lam must be in [0, n_units), got {self.lam}")
+        if self.tau < 1:
+            raise ValueError(f"tau must be ≥ 1, got {self.tau}")
+        if not (np.isfinite(self.alpha) and np.isfinite(self.x0)):
+            raise ValueError("alpha and x0 must be finite")
+
+
+def input_weights(spec: ReservoirSpec, n_inputs: int) -> np.ndarray:
+    """W_in of shape (D, N), Uniform(0, 0.5) as in the reference, seeded by ``spec.seed``.
+
+    The draws are rounded to float32 (and returned as float64): the step then
+    streams W_in at half the bytes with exactly the same values.
+    """
+    rng = np.random.default_rng(spec.seed)
+    w = rng.uniform(0.0, 0.5, size=(n_inputs, spec.n_units))
+    return w.astype(np.float32).astype(np.float64)
+
+
+class States(NamedTuple):
+    """Per-slot reservoir state: ``ring[slot, t % τ]`` holds x(t − τ) before step t."""
+
+    ring: np.ndarray  # (capacity, τ, N) float64
+    t: np.ndarray  # (capacity,) int64: steps taken since reset
+
+
+# --- kernels -------------------------------------------------------------------------------
+
+_PHYSRES = 0
+_SINE = 1.0
+_MAGNITUDE = np.int64(0x7FFFFFFFFFFFFFFF)
+_EXP_REDUCED = 0.25  # |y| bound of the Taylor polynomial: 0.25¹²/12! < 2⁻⁵²
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _order_key(bits):
+    """An involution of the int64 image of a double, monotone for non-NaN values."""
+    return bits ^ ((bits >> 63) & _MAGNITUDE)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _min_max(z):
+    """(min z, max z) of a contiguous array without NaN, exactly.
+
+    Float min/max reductions do not vectorise (NaN rules); integer ones do, so this
+    runs on the doubles' order-preserving integer image: 2.3× faster here.
+    """
+    zi = z.view(np.int64)
+    lo = hi = _order_key(zi[0])
+    for j in range(zi.shape[0]):
+        k = _order_key(zi[j])
+        lo = min(lo, k)
+        hi = max(hi, k)
+    return np.int64(_order_key(lo)).view(np.float64), np.int64(_order_key(hi)).view(np.float64)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _copy(src, dst):
+    """dst ← src as a plain loop (it vectorises; Numba's slice assignment does not)."""
+    for j in range(src.shape[0]):
+        dst[j] = src[j]
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _drive(w_in, u, x, z):
+    """z ← x + u · W_in: one pass over z per 16 input rows, then per 4, then per row.
+
+    Within a pass, four independent chains of products and a small tree: the pass is
+    bound by reading W_in, not by the latency of one long chain (D = 16 is one pass).
+    """
+    n, dim = x.shape[0], w_in.shape[0]
+    if dim < 16:
+        _copy(x, z)
+    b = 0
+    while b + 16 <= dim:
+        a0, a1, a2, a3, a4, a5, a6, a7 = u[b : b + 8]
+        a8, a9, a10, a11, a12, a13, a14, a15 = u[b + 8 : b + 16]
+        r0, r1, r2, r3 = w_in[b], w_in[b + 1], w_in[b + 2], w_in[b + 3]
+        r4, r5, r6, r7 = w_in[b + 4], w_in[b + 5], w_in[b + 6], w_in[b + 7]
+        r8, r9, r10, r11 = w_in[b + 8], w_in[b + 9], w_in[b + 10], w_in[b + 11]
+        r12, r13, r14, r15 = w_in[b + 12], w_in[b + 13], w_in[b + 14], w_in[b + 15]
+        src = x if b == 0 else z  # the first pass starts from x itself
+        for j in range(n):
+            p0 = a0 * r0[j] + a4 * r4[j] + a8 * r8[j] + a12 * r12[j]
+            p1 = a1 * r1[j] + a5 * r5[j] + a9 * r9[j] + a13 * r13[j]
+            p2 = a2 * r2[j] + a6 * r6[j] + a10 * r10[j] + a14 * r14[j]
+            p3 = a3 * r3[j] + a7 * r7[j] + a11 * r11[j] + a15 * r15[j]
+            z[j] = src[j] + ((p0 + p1) + (p2 + p3))
+        b += 16
+    while b + 4 <= dim:
+        a0, a1, a2, a3 = u[b : b + 4]
+        r0, r1, r2, r3 = w_in[b], w_in[b + 1], w_in[b + 2], w_in[b + 3]
+        for j in range(n):
+            z[j] += (a0 * r0[j] + a1 * r1[j]) + (a2 * r2[j] + a3 * r3[j])
+        b += 4
+    for e in range(b, dim):
+        a, r = u[e], w_in[e]
+        for j in range(n):
+            z[j] += a * r[j]
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _sigmoid_shifted(z, lo, gain, offset, alpha, bound, lam, x):
+    """x[λ:] ← sigmoid(α v)[: N − λ], x[:λ] ← 0, for v = (z − lo)·gain + offset, |α v| ≤ bound.
+
+    exp(−α v) = p(y)^(2^m) with y = −α v / 2^m, |y| ≤ 0.25, p the degree-11 Taylor
+    polynomial: plain arithmetic, so every loop here vectorises.
+    """
+    c, m = -alpha, 0
+    while bound > _EXP_REDUCED:
+        bound *= 0.5
+        c *= 0.5
+        m += 1
+    n = z.shape[0]
+    for j in range(n):
+        y = c * ((z[j] - lo) * gain + offset)
+        p = 1.0 / 39916800.0
+        p = p * y + 1.0 / 3628800.0
+        p = p * y + 1.0 / 362880.0
+        p = p * y + 1.0 / 40320.0
+        p = p * y + 1.0 / 5040.0
+        p = p * y + 1.0 / 720.0
+        p = p * y + 1.0 / 120.0
+        p = p * y + 1.0 / 24.0
+        p = p * y + 1.0 / 6.0
+        p = p * y + 0.5
+        p = p * y + 1.0
+        z[j] = p * y + 1.0
+    for _ in range(m):
+        for j in range(n):
+            z[j] *= z[j]
+    for j in range(n - lam):
+        x[j + lam] = 1.0 / (1.0 + z[j])
+    for j in range(lam):
+        x[j] = 0.0
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _physres_step(w_in, aux, params, u, x, z):
+    """x ← x(t) from x = x(t − τ), in place; z is scratch (N,). params = (α, λ, mode)."""
+    alpha, lam = params[0], int(params[1])
+    _drive(w_in, u, x, z)
+    if params[2] == _SINE:
+        s = aux[0]
+        for j in range(z.shape[0]):
+            z[j] += s[j]
+        lo, hi = _min_max(z)
+        # No min-max: v = z itself.
+        _sigmoid_shifted(z, 0.0, 1.0, 0.0, alpha, abs(alpha) * max(-lo, hi), lam, x)
+    else:
+        lo, hi = _min_max(z)
+        span = hi - lo
+        # A constant operand (span 0, where the reference gives NaN) maps to the midpoint 0.
+        gain = 2.0 / span if span > 0.0 else 0.0
+        _sigmoid_shifted(z, lo, gain, -1.0 if span > 0.0 else 0.0, alpha, abs(alpha), lam, x)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _step(kind, w_in, aux, params, u, x, z):
+    """One step of the variant ``kind`` on x = x(t − τ), in place. New variants go here."""
+    if kind == _PHYSRES:
+        _physres_step(w_in, aux, params, u, x, z)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _advance(kind, w_in, aux, params, u, ring, t, slot, z):
+    """Step ``slot`` once (z: scratch (N,)); return the ring row that now holds x(t)."""
+    tau = ring.shape[1]
+    r = t[slot] % tau
+    if t[slot] >= tau:
+        _step(kind, w_in, aux, params, u, ring[slot, r], z)
+    t[slot] += 1
+    return r
+
+
+@nb.njit(cache=True, error_model="numpy", nogil=True)
+def _run(kind, w_in, aux, params, ring, t, slot, u, out):
+    n = ring.shape[2]
+    z = np.empty(n)
+    for i in range(u.shape[0]):
+        r = _advance(kind, w_in, aux, params, u[i], ring, t, slot, z)
+        _copy(ring[slot, r], out[i, :n])
+
+
+@nb.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
+def _run_many(kind, w_in, aux, params, ring, t, u, offsets, out):
+    n = ring.shape[2]
+    for s in nb.prange(offsets.shape[0] - 1):
+        z = np.empty(n)
+        for i in range(offsets[s], offsets[s + 1]):
+            r = _advance(kind, w_in, aux, params, u[i], ring, t, s, z)
+            _copy(ring[s, r], out[i, :n])
+
+
+# --- variants: how a spec becomes kernel arguments ------------------------------------------
+
+
+class _Variant(NamedTuple):
+    kind: int
+    params: Callable[[ReservoirSpec], np.ndarray]
+    aux: Callable[[ReservoirSpec], np.ndarray]
+
+
+def _physres_params(spec: ReservoirSpec) -> np.ndarray:
+    return np.array([spec.alpha, spec.lam, _SINE if spec.normalization == "sinewave" else 0.0])
+
+
+def _physres_aux(spec: ReservoirSpec) -> np.ndarray:
+    if spec.normalization == "sinewave":
+        return np.sin(np.linspace(0.0, 2.0 * np.pi, spec.n_units))[None, :]
+    return np.zeros((0, spec.n_units))
+
+
+_VARIANTS = {"physres": _Variant(_PHYSRES, _physres_params, _physres_aux)}
+
+
+class Reservoir:
+    """A reservoir with fixed weights: reservoirpy-like ``step`` / ``run`` / ``run_many``.
+
+    ``step`` advances one slot of a :class:`States` by one input; ``run`` feeds a
+    whole sequence through one slot; ``run_many`` runs independent sequences from
+    x0 in parallel. All three call the same kernel.
+    """
+
+    def __init__(self, spec: ReservoirSpec, w_in: np.ndarray) -> None:
+        w_in = np.ascontiguousarray(w_in, dtype=np.float64)
+        if w_in.ndim != 2 or w_in.shape[1] != spec.n_units:
+            raise ValueError(f"W_in must be (D, {spec.n_units}), got {w_in.shape}")
+        if not np.all(np.isfinite(w_in)):
+            raise ValueError("W_in has non-finite values")
+        narrow = w_in.astype(np.float32)
+        variant = _VARIANTS[spec.variant]
+        self.spec = spec
+        self.w_in = w_in
+        # The kernels read the narrowest copy that holds W_in exactly (same values, half the bytes).
+        self.w_kernel = narrow if np.array_equal(narrow, w_in) else w_in
+        self.kind = variant.kind
+        self.params = variant.params(spec)
+        self.aux = variant.aux(spec)
+
+    @property
+    def n_inputs(self) -> int:
+        return self.w_in.shape[0]
+
+    @property
+    def n_units(self) -> int:
+        return self.spec.n_units
+
+    @property
+    def kernel_args(self) -> tuple:
+        """The variant's weights as the kernels take them: (kind, W_in, aux, params)."""
+        return self.kind, self.w_kernel, self.aux, self.params
+
+    def new_states(self, capacity: int = 1) -> States:
+        """States for ``capacity`` slots, all at x0."""
+        shape = (capacity, self.spec.tau, self.spec.n_units)
+        return States(np.full(shape, self.spec.x0), np.zeros(capacity, dtype=np.int64))
+
+    def reset(self, states: States, slot: int) -> None:
+        """Put one slot back to x0 at t = 0."""
+        states.ring[slot] = self.spec.x0
+        states.t[slot] = 0
+
+    def step(self, states: States, slot: int, u: np.ndarray) -> np.ndarray:
+        """Advance ``slot`` by one input u (D,); return x(t), a view valid until its next step."""
+        u = self._inputs(u, 1)
+        self._check(states, slot)
+        r = _advance(*self.kernel_args, u, states.ring, states.t, slot, np.empty(self.n_units))
+        return states.ring[slot, r]
+
+    def run(
+        self,
+        u: np.ndarray,
+        states: States | None = None,
+        slot: int = 0,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """States (T, N) for inputs (T, D), continuing ``slot`` of ``states`` (fresh if None).
+
+        ``out`` may be wider than N (a C-contiguous (T, F ≥ N) feature buffer): the
+        states fill its first N columns and the rest is left alone.
+        """
+        u = self._inputs(u, 2)
+        if states is None:
+            states = self.new_states(1)
+        self._check(states, slot)
+        out = self._out(out, u.shape[0])
+        _run(*self.kernel_args, states.ring, states.t, slot, u, out)
+        return out
+
+    def run_many(self, seqs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """States of several independent sequences, each from x0, in parallel."""
+        us = [self._inputs(u, 2) for u in seqs]
+        if not us:
+            return []
+        offsets = np.cumsum([0] + [len(u) for u in us]).astype(np.int64)
+        out = np.empty((offsets[-1], self.n_units))
+        states = self.new_states(len(us))
+        _run_many(*self.kernel_args, states.ring, states.t, np.concatenate(us), offsets, out)
+        return np.split(out, offsets[1:-1])
+
+    def _inputs(self, u: np.ndarray, ndim: int) -> np.ndarray:
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.ndim != ndim or u.shape[-1] != self.n_inputs:
+            want = "(D,)" if ndim == 1 else "(T, D)"
+            raise ValueError(f"inputs must be {want} with D = {self.n_inputs}, got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError("inputs must be finite")
+        return u
+
+    def _check(self, states: States, slot: int) -> None:
+        """The kernels do not bounds-check: refuse a foreign state or a slot out of range."""
+        if (
+            states.ring.shape[1:] != (self.spec.tau, self.n_units)
+            or states.ring.dtype != np.float64
+        ):
+            raise ValueError(f"states are not of this reservoir: ring {states.ring.shape}")
+        if not 0 <= slot < len(states.t):
+            raise IndexError(f"slot {slot} out of range for {len(states.t)} slots")
+
+    def _out(self, out: np.ndarray | None, n_rows: int) -> np.ndarray:
+        if out is None:
+            return np.empty((n_rows, self.n_units))
+        if (
+            out.dtype != np.float64
+            or out.ndim != 2
+            or out.shape[0] != n_rows
+            or out.shape[1] < self.n_units
+            or not out.flags.c_contiguous
+        ):
+            raise ValueError(
+                f"out must be C-contiguous float64 ({n_rows}, ≥ {self.n_units}), "
+                f"got {out.dtype} {out.shape}"
+            )
+        return out

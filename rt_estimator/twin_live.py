@@ -1,0 +1,175 @@
+"""The live twin: pouches on the bus in real time (``rt-estimator simulate``).
+
+Each pouch follows its heater commands (``lpm/<pouch>/heater``) and publishes a
+:class:`~rt_estimator.messages.MarkerFrame` on ``lpm/<pouch>/markers`` every
+1/120 s (and its :class:`~rt_estimator.messages.Truth` on ``lpm/<pouch>/truth``
+if asked), all pouches of a process on one clock:
+
+- frames go out on absolute deadlines ``start + k / rate``: the rate never drifts,
+  and the loop sleeps between frames rather than spinning (2-core machines);
+- a loop that falls far behind (suspended, starved) skips ahead and the skipped
+  frames are missing from the bus, as a capture system drops frames; the physics
+  still integrates them;
+- the **dead-man**: a pouch that hears no command for ``deadman_s`` (default 2 s)
+  turns its heater off by itself, until commands come back; malformed commands
+  are rejected, counted and logged at a bounded rate;
+- heater commands are drained from a ``RingChannel`` in the loop's own thread,
+  never handled inside a Zenoh callback.
+
+A command's duty is applied as ``duty`` if ``on`` and ``duty > 0``, 1 if ``on``
+with no duty, else 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+import time
+
+import msgspec
+import numpy as np
+import zenoh
+
+from . import capture as cap
+from .bus import key, open_session, options_from_args
+from .capture import CaptureParams, marker_frame
+from .messages import HeaterCommand, MessageError, decode, encode
+from .twin import PouchParams, Twin, draw_pouch
+
+__all__ = ["LiveStats", "main", "run_live", "warm_up"]
+
+log = logging.getLogger(__name__)
+
+
+class _HeaterInput:
+    """The heater commands one pouch hears, with the dead-man: silence → heater off."""
+
+    def __init__(self, pouch: str, sub, deadman_s: float) -> None:
+        self.pouch, self.sub, self.deadman_s = pouch, sub, deadman_s
+        self.duty = 0.0
+        self.heard: float | None = None
+        self.tripped = False
+        self.rejected = 0
+
+    def poll(self, now: float) -> float:
+        """The duty to apply now (drains the queue; never blocks)."""
+        while (sample := self.sub.try_recv()) is not None:
+            try:
+                cmd = decode(HeaterCommand, sample.payload.to_bytes())
+                if cmd.pouch != self.pouch:
+                    raise MessageError(f"command for {cmd.pouch!r} on {self.pouch!r}'s key")
+            except MessageError as exc:
+                self.rejected += 1
+                if self.rejected & (self.rejected - 1) == 0:  # 1st, 2nd, 4th, … : bounded log
+                    log.warning("%s: rejected heater command #%d: %s", self.pouch, self.rejected,
+                                exc)  # fmt: skip
+                continue
+            self.duty = (cmd.duty if cmd.duty > 0 else 1.0) if cmd.on else 0.0
+            self.heard = now
+            if self.tripped:
+                log.info("%s: heater commands again", self.pouch)
+                self.tripped = False
+        if self.heard is None:
+            return 0.0
+        if now - self.heard <= self.deadman_s:
+            return self.duty
+        if self.duty > 0 and not self.tripped:
+            log.warning("%s: no heater command for %.1f s: heater off", self.pouch,
+                        self.deadman_s)  # fmt: skip
+            self.tripped = True
+        return 0.0
+
+
+class LiveStats(msgspec.Struct):
+    """How well the live loop kept its deadlines."""
+
+    frames: int = 0
+    skipped: int = 0
+    late_p50_us: float = 0.0
+    late_p99_us: float = 0.0
+    late_max_us: float = 0.0
+
+
+def run_live(
+    session,
+    twins: dict[str, Twin],
+    stop: threading.Event,
+    *,
+    truth: bool = False,
+    deadman_s: float = 2.0,
+    duration_s: float | None = None,
+    max_lag_s: float = 0.25,
+) -> LiveStats:
+    """Publish every twin's frames in real time until ``stop`` (or ``duration_s``).
+
+    Frames go out on absolute deadlines start + k / rate (sleeping, not spinning, in
+    between), so the rate never drifts; a loop that falls more than ``max_lag_s``
+    behind (suspended, starved) skips ahead, as a capture system drops frames.
+    """
+    if not deadman_s > 0:
+        raise ValueError(f"the dead-man timeout must be > 0 s, got {deadman_s}")
+    rates = {t.capture.rate_hz for t in twins.values()}
+    if len(rates) != 1:
+        raise ValueError(f"all twins of one loop need the same capture rate, got {rates}")
+    rate = rates.pop()
+    period = 1.0 / rate
+    heat = {
+        p: _HeaterInput(p, session.declare_subscriber(key(p, "heater"),
+                                                      zenoh.handlers.RingChannel(64)), deadman_s)
+        for p in twins
+    }  # fmt: skip
+    markers = {p: session.declare_publisher(key(p, "markers")) for p in twins}
+    truths = {p: session.declare_publisher(key(p, "truth")) for p in twins} if truth else {}
+    late = np.zeros(1 << 16)
+    stats = LiveStats()
+    wall0, start = time.time_ns(), time.perf_counter()
+    k = 0
+    while not stop.is_set() and (duration_s is None or k * period < duration_s):
+        deadline = start + k * period
+        wait = deadline - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        lag = time.perf_counter() - deadline
+        behind = int(lag / period) if lag > max_lag_s else 0
+        now = time.monotonic()
+        for p, twin in twins.items():
+            duty = heat[p].poll(now)
+            for _ in range(behind):
+                twin.step(duty)
+            twin.step(duty)
+            t_ns = wall0 + round((k + behind) * period * 1e9) + twin.jitter_ns
+            markers[p].put(encode(marker_frame(p, k + behind, t_ns, twin.markers)))
+            if truth:
+                truths[p].put(encode(twin.truth(p, k + behind, t_ns, duty)))
+        late[stats.frames % late.size] = lag
+        stats.frames += 1
+        stats.skipped += behind
+        k += 1 + behind
+    lags = late[: min(stats.frames, late.size)] * 1e6
+    if lags.size:
+        stats.late_p50_us, stats.late_p99_us = np.percentile(lags, [50, 99]).tolist()
+        stats.late_max_us = float(lags.max())
+    return stats
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernels now, so the first live frame is not the slow one."""
+    Twin(PouchParams(), CaptureParams()).step(1.0)
+
+
+def main(args: argparse.Namespace, stop: threading.Event) -> int:
+    """``rt-estimator simulate``: the live twins of ``args.pouch`` on the bus until ``stop``."""
+    capture = cap.capture_from_args(args)
+    twins = {
+        p: Twin(draw_pouch(args.seed, p), capture, seed=args.seed, pouch=p) for p in args.pouch
+    }
+    warm_up()
+    with open_session(options_from_args(args)) as session:
+        log.info("publishing %s at %g Hz", ", ".join(twins), capture.rate_hz)
+        stats = run_live(
+            session, twins, stop, truth=args.truth, deadman_s=args.deadman, duration_s=args.duration
+        )
+    log.info("stopped: %s", json.dumps(msgspec.to_builtins(stats)))
+    return 0
