@@ -125,6 +125,29 @@ class BusOptions:
     explicit: frozenset[str] = field(default_factory=frozenset)
     """Options given on the command line, which win over a config file."""
 
+    def sibling(self) -> BusOptions:
+        """Options for another session (or child process) joining the same bus as this one.
+
+        It dials what this one dials plus this one's own listen endpoints (it cannot
+        listen on them too), listens on a free loopback port, and is a peer when this
+        one is a router. A Zenoh config file is passed on as is.
+        """
+        wanted = self.explicit if self.config_file else {"mode", "connect", "listen", "lowlatency"}
+        explicit = set(wanted & {"mode", "lowlatency"})
+        connect = self.connect
+        if wanted & {"connect", "listen"}:
+            dial = (*self.connect, *(e for e in self.listen if not e.endswith(":0")))
+            connect = tuple(dict.fromkeys(dial))
+            explicit |= {"connect", "listen"}
+        return BusOptions(
+            mode="peer" if self.mode == "router" else self.mode,
+            connect=connect,
+            listen=(),
+            config_file=self.config_file,
+            lowlatency=self.lowlatency,
+            explicit=frozenset(explicit),
+        )
+
 
 def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
     """Build the Zenoh config for ``opts``."""
@@ -199,21 +222,15 @@ def options_from_args(args: argparse.Namespace) -> BusOptions:
 
 
 def child_argv(opts: BusOptions) -> list[str]:
-    """Bus flags for a child process that joins the same bus as a process with ``opts``.
-
-    The child dials what the parent dials plus the parent's own listen endpoints
-    (it cannot listen on them too), listens on a free loopback port, and is a
-    peer when the parent is a router. A Zenoh config file is passed on as is.
-    """
-    argv = ["--zenoh-config", opts.config_file] if opts.config_file else []
-    wanted = opts.explicit if opts.config_file else {"mode", "connect", "listen", "lowlatency"}
-    if "mode" in wanted:
-        argv += ["--mode", "peer" if opts.mode == "router" else opts.mode]
-    if wanted & {"connect", "listen"}:
-        dial = dict.fromkeys((*opts.connect, *(e for e in opts.listen if not e.endswith(":0"))))
-        for endpoint in dial:
+    """Bus flags for a child process that joins the same bus as a process with ``opts``."""
+    sib = opts.sibling()
+    argv = ["--zenoh-config", sib.config_file] if sib.config_file else []
+    if "mode" in sib.explicit:
+        argv += ["--mode", sib.mode]
+    if "connect" in sib.explicit:
+        for endpoint in sib.connect:
             argv += ["--connect", endpoint]
-    if "lowlatency" in wanted and opts.lowlatency:
+    if "lowlatency" in sib.explicit and sib.lowlatency:
         argv.append("--lowlatency")
     return argv
 

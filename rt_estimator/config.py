@@ -58,7 +58,7 @@ class RecordingConfig(_Section):
 class EstimatorConfig(_Section):
     name: str = "estimator"
     key: str = "lpm/*/markers"
-    """Marker frames to serve; shard across processes with narrower keys (``lpm/L-*/markers``)."""
+    """Marker frames to serve; shard with narrower keys (``lpm/L-$*/markers``, $* in a chunk)."""
     model: str | None = None
     pouches: list[str] = []
     """Serve only these pouches (empty: any valid id, up to ``max_pouches``)."""
@@ -66,7 +66,9 @@ class EstimatorConfig(_Section):
     gap_frames: int = 12
     """More missing frames than this in a row restart a pouch's state with a washout."""
     pose_frames: int = 24
-    """Frames averaged to fix each pouch's local frame when it (re)starts."""
+    """Frames averaged to calibrate a pouch (local frame, rest pose) when it first appears."""
+    moved_mm: float = 3.0
+    """After a restart, corners this far from their calibrated places mean: calibrate again."""
     latency_budget_ms: float = 5.0
     """Estimates later than this after capture are counted as late."""
     health_period_s: float = 1.0

@@ -77,6 +77,13 @@ class Daemon:
     def __init__(self, config: EstimatorConfig, bus: BusOptions) -> None:
         if not config.model:
             raise ValueError("no model: pass --model FILE or set `model` in the config")
+        try:
+            zenoh.KeyExpr(config.key)
+        except zenoh.ZError as exc:
+            raise ValueError(
+                f"invalid key expression {config.key!r} ({exc}); inside a chunk, "
+                "write $* (lpm/gripper-$*/markers), not *"
+            ) from None
         self.config = config
         self.bus = bus
         self.model_path = Path(config.model)
@@ -109,60 +116,36 @@ class Daemon:
         with open_session(self.bus) as out_s:
             self._out = out_s
             self._start_recorder()
-            token = out_s.liveliness().declare_token(estimator_key(name))
-            status_q = out_s.declare_queryable(
-                estimator_key(name, "status"), zenoh.handlers.FifoChannel(16)
-            )
-            reload_q = out_s.declare_queryable(
-                estimator_key(name, "reload"), zenoh.handlers.FifoChannel(4)
-            )
+            fifo = zenoh.handlers.FifoChannel
+            status_q = out_s.declare_queryable(estimator_key(name, "status"), fifo(16))
+            reload_q = out_s.declare_queryable(estimator_key(name, "reload"), fifo(4))
             health_pub = out_s.declare_publisher(estimator_key(name, "health"))
             rec_sub = None
             if self._recorder is not None:
-                rec_sub = out_s.declare_subscriber(
-                    self._recorder.status_key, zenoh.handlers.RingChannel(1)
-                )
-            with open_session(self.bus) as in_s:
-                self._in = in_s
-                frames = in_s.declare_subscriber(
-                    self.config.key, zenoh.handlers.RingChannel(self.config.queue)
-                )
-                heater = in_s.declare_subscriber("lpm/*/heater", zenoh.handlers.RingChannel(256))
-                threads = [
-                    threading.Thread(target=self._frames_loop, args=(frames,), name="frames"),
-                    threading.Thread(target=self._heater_loop, args=(heater,), name="heater"),
-                    threading.Thread(
-                        target=self._control_loop,
-                        args=(status_q, self._answer_status),
-                        name="status",
-                    ),
-                    threading.Thread(
-                        target=self._control_loop,
-                        args=(reload_q, self._answer_reload),
-                        name="reload",
-                    ),
-                    threading.Thread(
-                        target=self._health_loop, args=(health_pub, rec_sub), name="health"
-                    ),
-                ]
-                for t in threads:
-                    t.daemon = True
-                    t.start()
-                log.info(
-                    "serving %s with model %s as %r",
-                    self.config.key,
-                    self.estimator.model.model_id,
-                    name,
-                )
+                ring = zenoh.handlers.RingChannel(1)
+                rec_sub = out_s.declare_subscriber(self._recorder.status_key, ring)
+                self._await_recorder(rec_sub)
+            _start(
+                (self._control_loop, status_q, self._answer_status),
+                (self._control_loop, reload_q, self._answer_reload),
+                (self._health_loop, health_pub, rec_sub),
+            )
+            with open_session(self.bus.sibling()) as in_s:
+                ring = zenoh.handlers.RingChannel
+                frames = in_s.declare_subscriber(self.config.key, ring(self.config.queue))
+                heater = in_s.declare_subscriber("lpm/*/heater", ring(256))
+                # Last, on the input session: whoever sees it knows the subscriptions are in place.
+                token = in_s.liveliness().declare_token(estimator_key(name))  # noqa: F841
+                workers = _start((self._frames_loop, frames), (self._heater_loop, heater))
+                log.info("serving %s with model %s as %r", self.config.key, self.model_id, name)
                 while not self._stopping.wait(0.2):
                     if self._reload_asked.is_set():
                         self._reload_asked.clear()
                         self.reload(None)
-            # Input session closed: the frames thread drains its queue, then ends.
-            threads[0].join(10)
-            threads[1].join(2)
+            # The input session is closed: the frames thread drains its queue, then ends.
+            for t in workers:
+                t.join(10)
             self._stop_recorder()
-            token.undeclare()
             self._publish_health(health_pub)
         log.info(
             "stopped after %.1f s: %d frames in, %d estimates out",
@@ -171,6 +154,10 @@ class Daemon:
             self.estimates_out,
         )
         return 0
+
+    @property
+    def model_id(self) -> str:
+        return self.estimator.model.model_id
 
     def stop(self) -> None:
         self._stopping.set()
@@ -228,7 +215,7 @@ class Daemon:
             except MessageError as exc:
                 self._rate_log.warning("heater", str(exc))
                 continue
-            track.add(cmd.pouch, cmd.t_ns, cmd.duty if cmd.on else 0.0)
+            track.add(cmd.pouch, cmd.t_ns, cmd.level)
 
     def _control_loop(self, queryable: zenoh.Queryable, answer) -> None:
         while True:
@@ -247,7 +234,7 @@ class Daemon:
     def _answer_reload(self, query: zenoh.Query) -> bytes:
         raw = query.payload.to_bytes().decode(errors="replace").strip() if query.payload else ""
         error = self.reload(Path(raw) if raw else None)
-        model_id = self.estimator.model.model_id
+        model_id = self.model_id
         return msgspec.json.encode({"ok": error is None, "model_id": model_id, "error": error})
 
     def _health_loop(self, pub: zenoh.Publisher, rec_sub) -> None:
@@ -281,7 +268,7 @@ class Daemon:
             name=self.config.name,
             t_ns=time.time_ns(),
             uptime_s=self.uptime,
-            model_id=self.estimator.model.model_id,
+            model_id=self.model_id,
             pouches=len(self.estimator.pouches),
             frames_in=self.frames_in,
             estimates_out=self.estimates_out,
@@ -329,7 +316,7 @@ class Daemon:
             stream = self.estimator.prepare(model)
         except (ModelError, OSError, ValueError) as exc:
             self.last_reload_error = f"{path}: {exc}"
-            log.error("reload refused, still serving %s: %s", self.estimator.model.model_id, exc)
+            log.error("reload refused, still serving %s: %s", self.model_id, exc)
             return self.last_reload_error
         with self._lock:
             self.estimator.use(model, stream)
@@ -356,15 +343,36 @@ class Daemon:
             max_minutes=rec.max_minutes,
             metadata={
                 "estimator": self.config.name,
-                "model_id": self.estimator.model.model_id,
+                "model_id": self.model_id,
                 "model_path": str(self.model_path),
                 "config": msgspec.json.encode(self.config).decode(),
             },
         )
 
+    def _await_recorder(self, rec_sub: zenoh.Subscriber, timeout_s: float = 15.0) -> None:
+        """Wait for the recorder's first status: frames are served only once they are recorded."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self._recorder.poll() is None:
+            sample = rec_sub.try_recv()
+            if sample is not None:
+                self._recorder_status = decode(RecorderStatus, sample.payload.to_bytes())
+                return
+            time.sleep(0.02)
+        log.error("the recorder did not report within %.0f s: serving anyway", timeout_s)
+
     def _stop_recorder(self) -> None:
         if self._recorder is not None:
             self._recorder.stop()
+
+
+def _start(*jobs: tuple) -> list[threading.Thread]:
+    """One daemon thread per ``(function, *args)``, started."""
+    threads = [
+        threading.Thread(target=f, args=args, name=f.__name__, daemon=True) for f, *args in jobs
+    ]
+    for t in threads:
+        t.start()
+    return threads
 
 
 def _latency(ns: list[float]) -> Latency:

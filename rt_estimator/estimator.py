@@ -7,10 +7,14 @@ and volume (:mod:`.geometry`) — and nothing about threads or Zenoh. The daemon
 the replay tests and offline evaluation all run this same code, so a live
 estimate and an offline one of the same frame are the same numbers.
 
-Each pouch gets a *slot* on its first frame. Whenever its state (re)starts, the
-pouch's local frame is fixed from the mean of its first ``pose_frames`` frames,
-then the reservoir starts once more from that settled pose; estimates are
-flagged ``warming_up`` until the model's washout has passed.
+Each pouch gets a *slot* on its first frame, and is calibrated
+(:func:`.geometry.calibrate`: local frame, rest pose, rest height) from the mean
+of its first ``pose_frames`` frames — a rig starts with its pouches at rest. The
+reservoir starts on the first frame and once more when the calibration settles.
+After a gap or a source restart only the reservoir restarts; the calibration is
+kept unless the corners have moved (someone moved the pouch), in which case it is
+taken again. Estimates are flagged ``warming_up`` until the model's washout has
+passed.
 """
 
 from __future__ import annotations
@@ -22,22 +26,32 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import EstimatorConfig
-from .geometry import pouch_frame, volume_per_mm
+from .geometry import Calibration, calibrate, to_global, volume_per_mm
 from .intake import Accepted, Intake, IntakeOptions, Rejected
-from .messages import Estimate, Flags, Prediction
+from .messages import CORNERS, Estimate, Flags, Prediction
 from .model import Model, StreamingEstimator
 
-__all__ = ["Estimator", "HeaterTrack"]
+__all__ = ["HEATER_LAG_NS", "Estimator", "HeaterTrack", "heater_at"]
+
+
+HEATER_LAG_NS = 20_000_000
+"""The heater state of a frame is the command in force this long before its capture.
+
+A command and a frame travel on different keys and threads, so a command sent just
+before a frame may be handled just after it; looking 20 ms back makes the input
+the same live, in replay and offline. The pouch answers the heater over seconds,
+so the model loses nothing by it.
+"""
 
 
 class HeaterTrack:
-    """The latest heater commands per pouch, to look up the heater state at a frame's time.
+    """The latest heater commands per pouch, to look up the heater state of a frame.
 
     Written by the thread that receives heater commands, read by the estimating
     thread: a bounded deque per pouch is safe to share for that.
     """
 
-    def __init__(self, depth: int = 16) -> None:
+    def __init__(self, depth: int = 64) -> None:
         self._depth = depth
         self._by_pouch: dict[str, deque[tuple[int, float]]] = {}
 
@@ -48,23 +62,36 @@ class HeaterTrack:
         q.append((t_ns, duty))
 
     def at(self, pouch: str, t_ns: int) -> float:
-        """Duty of the newest command issued at or before ``t_ns`` (0 when none is known)."""
+        """Heater duty for a frame captured at ``t_ns`` (0 when no command is known)."""
         q = self._by_pouch.get(pouch)
         if not q:
             return 0.0
+        t_ns -= HEATER_LAG_NS
         for t, duty in reversed(q):
             if t <= t_ns:
                 return duty
         return 0.0
 
 
+def heater_at(cmd_t_ns: np.ndarray, cmd_duty: np.ndarray, frame_t_ns: np.ndarray) -> np.ndarray:
+    """:meth:`HeaterTrack.at` for whole arrays (commands sorted by time): for offline use."""
+    cmd_t_ns = np.asarray(cmd_t_ns, dtype=np.int64)
+    i = np.searchsorted(cmd_t_ns, np.asarray(frame_t_ns, dtype=np.int64) - HEATER_LAG_NS, "right")
+    duty = np.concatenate([[0.0], np.asarray(cmd_duty, dtype=np.float64)])
+    return duty[i]
+
+
 @dataclass
 class _Slot:
     index: int
     since_reset: int = 0
-    pose_n: int = 0
-    pose_sum: np.ndarray | None = None
-    posed: bool = False
+    calibration: Calibration | None = None
+    rest_sum: np.ndarray | None = None
+    rest_n: int = 0
+
+    @property
+    def settled(self) -> bool:
+        return self.rest_sum is None
 
 
 class Estimator:
@@ -83,7 +110,7 @@ class Estimator:
         )
         self.heater = HeaterTrack()
         self._slots: dict[str, _Slot] = {}
-        self._per_pouch: dict[str, tuple[float, float]] = {}
+        self._per_pouch: dict[str, float] = {}
         self.use(model)
 
     @property
@@ -115,23 +142,28 @@ class Estimator:
         slot = self._slots.get(a.pouch)
         if slot is None:
             slot = self._slots[a.pouch] = _Slot(index=len(self._slots))
-        if a.restart:
-            slot.pose_n, slot.pose_sum, slot.posed = 0, np.zeros((5, 3)), False
-        if not slot.posed:
-            self._settle_pose(slot, a.markers)
+            self._start_calibration(slot)
+        elif a.restart:
+            if self._moved(slot, a.markers):
+                self._start_calibration(slot)
+            else:
+                self._reset(slot, a.pouch)
+        if not slot.settled:
+            self._calibrate(slot, a.pouch, a.markers)
 
         heater = self.heater.at(a.pouch, a.frame.t_ns) if self.model.encoding.heater else 0.0
         markers, heights = self._stream.update(slot.index, a.markers, heater)
         slot.since_reset += 1
 
-        rest, dv_dh = self._pouch_constants(a.pouch)
+        rest = float(self._stream.rest_heights[slot.index])
+        dv_dh = self._dv_dh(a.pouch)
         preds = [
             Prediction(
                 horizon_frames=h,
                 horizon_s=hs,
                 markers=markers[i].tolist(),
-                height_mm=float(heights[i]) - rest,
-                volume_ul=(float(heights[i]) - rest) * dv_dh,
+                height_mm=float(heights[i]),
+                volume_ul=float(heights[i]) * dv_dh,
             )
             for i, (h, hs) in enumerate(zip(self.model.horizons, self._horizons_s, strict=True))
         ]
@@ -146,26 +178,42 @@ class Estimator:
             volume_ul=h_now * dv_dh,
             predictions=preds,
             flags=Flags(
-                warming_up=slot.since_reset <= self.model.washout or not slot.posed,
+                warming_up=slot.since_reset <= self.model.washout or not slot.settled,
                 gap=a.gap,
                 filled=a.filled,
                 relabelled=a.relabelled,
             ),
         )
 
-    def _settle_pose(self, slot: _Slot, markers: np.ndarray) -> None:
-        """Average the first frames into the pouch's local frame; restart once it is settled."""
-        slot.pose_sum += markers
-        slot.pose_n += 1
-        slot.posed = slot.pose_n >= self.config.pose_frames
-        if slot.pose_n == 1 or slot.posed:
-            self._stream.reset(slot.index, *pouch_frame(slot.pose_sum / slot.pose_n))
-            slot.since_reset = 0
+    def _start_calibration(self, slot: _Slot) -> None:
+        slot.rest_sum, slot.rest_n = np.zeros((5, 3)), 0
 
-    def _pouch_constants(self, pouch: str) -> tuple[float, float]:
-        consts = self._per_pouch.get(pouch)
-        if consts is None:
-            rest = self.config.rest_height_mm.get(pouch, self.model.rest_height_mm)
-            consts = (rest, volume_per_mm(self.config.geometry_of(pouch)))
-            self._per_pouch[pouch] = consts
-        return consts
+    def _calibrate(self, slot: _Slot, pouch: str, markers: np.ndarray) -> None:
+        """Average the first frames into the calibration; restart the reservoir when it settles."""
+        slot.rest_sum += markers
+        slot.rest_n += 1
+        done = slot.rest_n >= self.config.pose_frames
+        if slot.rest_n == 1 or done:
+            slot.calibration = calibrate(slot.rest_sum / slot.rest_n)
+            self._reset(slot, pouch)
+        if done:
+            slot.rest_sum = None
+
+    def _reset(self, slot: _Slot, pouch: str) -> None:
+        cal = slot.calibration
+        rest = self.config.rest_height_mm.get(pouch, cal.rest_height_mm)
+        self._stream.reset(slot.index, cal.rot, cal.origin, rest, cal.rest_local)
+        slot.since_reset = 0
+
+    def _moved(self, slot: _Slot, markers: np.ndarray) -> bool:
+        """Have the corners left their calibrated places (by more than the corners' play)?"""
+        cal = slot.calibration
+        rest = to_global(cal.rest_local, cal.rot, cal.origin)
+        corners = list(CORNERS)
+        return bool(np.max(np.abs(markers[corners] - rest[corners])) > self.config.moved_mm)
+
+    def _dv_dh(self, pouch: str) -> float:
+        dv_dh = self._per_pouch.get(pouch)
+        if dv_dh is None:
+            dv_dh = self._per_pouch[pouch] = volume_per_mm(self.config.geometry_of(pouch))
+        return dv_dh

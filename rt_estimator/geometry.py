@@ -26,6 +26,7 @@ the two can never disagree.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import msgspec
 import numba as nb
@@ -35,7 +36,9 @@ from .messages import CENTRE, CORNERS
 
 __all__ = [
     "PAPER_POUCH",
+    "Calibration",
     "PouchGeometry",
+    "calibrate",
     "height",
     "heights",
     "pouch_frame",
@@ -192,3 +195,30 @@ def to_local(frames: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> np.ndar
 def to_global(local: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """The pouch's local frame (..., 5, 3) → capture coordinates."""
     return np.asarray(local, dtype=np.float64) @ rot + origin
+
+
+class Calibration(NamedTuple):
+    """What a pouch looks like at rest: its local frame, its markers there, its centre height."""
+
+    rot: np.ndarray
+    """(3, 3) rows: the local axes in capture coordinates."""
+    origin: np.ndarray
+    """(3,) the corners' centroid."""
+    rest_local: np.ndarray
+    """(5, 3) the markers at rest, in the local frame: inputs are measured from here."""
+    rest_height_mm: float
+    """Centre height above the corner plane at rest: heights are measured from here."""
+
+
+def calibrate(frames: np.ndarray) -> Calibration:
+    """Calibrate a pouch from frames taken at rest (..., 5, 3), occluded (NaN) values ignored.
+
+    The estimator and the trainer both calibrate each pouch this way, from the first
+    frames they see of it, so a model never depends on where a pouch sits in the
+    capture volume, or on where exactly its markers were stuck.
+    """
+    mean = np.nanmean(np.asarray(frames, dtype=np.float64).reshape(-1, 5, 3), axis=0)
+    if not np.all(np.isfinite(mean)):
+        raise ValueError("every marker must be seen at least once to calibrate")
+    rot, origin = pouch_frame(mean)
+    return Calibration(rot, origin, to_local(mean, rot, origin), float(height(mean, 0.0)))

@@ -99,6 +99,11 @@ class HeaterCommand(_Message):
     t_on_s: float | None = None
     t_off_s: float | None = None
 
+    @property
+    def level(self) -> float:
+        """The heater power this command asks for, 0–1: ``duty`` when on (full if it is 0)."""
+        return (self.duty if self.duty > 0 else 1.0) if self.on else 0.0
+
 
 class Flags(_Message):
     """Quality of an estimate."""

@@ -251,14 +251,16 @@ def load_model(path: str | os.PathLike) -> Model:
 
 @nb.njit(cache=True, error_model="numpy")
 def _update(
-    kind, w_in, aux, params, w_out_t, enc, ring, t, pose, rest_h, work, feat, slot, markers, heater
+    kind, w_in, aux, params, w_out_t, scale, ring, t, pose, rest_l, rest_h, work, feat, slot,
+    markers, heater,
 ):  # fmt: skip
     """One frame of one pouch; False (and nothing changed) if a coordinate is not finite.
 
-    enc = (rest, scale) (2, 15); pose[slot] = (R rows, origin) (4, 3); rest_h[slot] the
-    pouch's rest height; work = (z (N), u (D), y (K), predicted markers (K = n_h·15),
-    their heights (n_h)); feat: the readout's features (N + D) in the dtype of its sums.
-    Every array is an argument, preallocated: the frame allocates nothing.
+    scale (15,) of the encoding; pose[slot] = (R rows, origin) (4, 3); rest_l[slot] (15,)
+    the pouch's local rest pose and rest_h[slot] its rest height; work = (z (N), u (D),
+    y (K), predicted markers (K = n_h·15), their heights (n_h)); feat: the readout's
+    features (N + D) in the dtype of its sums. Every array is an argument, preallocated:
+    the frame allocates nothing.
     """
     for i in range(5):
         for c in range(3):
@@ -277,7 +279,7 @@ def _update(
             s = 0.0
             for c in range(3):
                 s += (markers[i, c] - org[c]) * rot[a, c]
-            u[3 * i + a] = (s - enc[0, 3 * i + a]) / enc[1, 3 * i + a]
+            u[3 * i + a] = (s - rest_l[slot, 3 * i + a]) / scale[3 * i + a]
     if dim > N_COORDS:
         u[N_COORDS] = heater
     r = _advance(kind, w_in, aux, params, u, ring, t, slot, z)
@@ -292,7 +294,7 @@ def _update(
                 s = org[c]
                 for a in range(3):
                     m = 3 * i + a
-                    s += (y[N_COORDS * h + m] * enc[1, m] + enc[0, m]) * rot[a, c]
+                    s += (y[N_COORDS * h + m] * scale[m] + rest_l[slot, m]) * rot[a, c]
                 p[i, c] = s
         out_h[h] = height(p, rest_h[slot])
     return True
@@ -326,13 +328,14 @@ class StreamingEstimator:
         self.poses = np.zeros((capacity, 4, 3))
         self.poses[:, :3] = np.eye(3)
         self.rest_heights = np.full(capacity, float(model.rest_height_mm))
+        self.rest_locals = np.tile(np.asarray(model.encoding.rest, dtype=np.float64), (capacity, 1))
         self.bounds_mm = readout_bounds_mm(model)
         if precision == "auto":
             precision = next(p for p, b in self.bounds_mm.items() if b <= tolerance_mm)
         self.precision = precision
         store, arith = _DTYPES[precision]
         w_t = np.ascontiguousarray(model.w_out.T, dtype=store)
-        self._enc = np.array([model.encoding.rest, model.encoding.scale])
+        self._scale = np.asarray(model.encoding.scale, dtype=np.float64)
         k, n_h = w_t.shape[0], len(model.horizons)
         self._work = np.zeros(res.n_units + res.n_inputs + 2 * k + n_h)
         outputs = self._work[res.n_units + res.n_inputs + k :]
@@ -343,7 +346,7 @@ class StreamingEstimator:
         self._feat = np.empty(res.n_units + res.n_inputs, dtype=arith)
         self.weight_bytes = res.w_kernel.nbytes + w_t.nbytes
         """Bytes of W_in and W_out read per frame (the rest of the frame stays in L1)."""
-        self._model_args = (*res.kernel_args, w_t, self._enc)
+        self._model_args = (*res.kernel_args, w_t, self._scale)
         # Everything but (slot, markers, heater) is bound once: the frame pays for no lookups.
         self._step = functools.partial(
             _update,
@@ -351,6 +354,7 @@ class StreamingEstimator:
             self.states.ring,
             self.states.t,
             self.poses,
+            self.rest_locals,
             self.rest_heights,
             self._work,
             self._feat,
@@ -362,11 +366,14 @@ class StreamingEstimator:
         rot: np.ndarray | None = None,
         origin: np.ndarray | None = None,
         rest_height_mm: float | None = None,
+        rest_local: np.ndarray | None = None,
     ) -> None:
-        """Start ``slot`` afresh (x0) for a pouch with local frame (rot, origin) and rest height.
+        """Start ``slot`` afresh (x0) for a pouch with its local frame and rest pose.
 
-        ``rot`` and ``origin`` come from :func:`rt_estimator.geometry.pouch_frame`;
-        defaults: the capture frame itself and the model's rest height.
+        All four come from :func:`rt_estimator.geometry.calibrate` on the pouch's rest
+        frames: (rot, origin) its local frame, its rest height, and its markers at rest
+        in the local frame (5, 3), from which inputs are measured. Defaults: the
+        capture frame itself, and the model's rest height and rest pose.
         """
         rot = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64)
         origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
@@ -377,10 +384,18 @@ class StreamingEstimator:
         rest = self.model.rest_height_mm if rest_height_mm is None else float(rest_height_mm)
         if not np.isfinite(rest):
             raise ValueError("rest_height_mm must be finite")
+        local = (
+            np.asarray(self.model.encoding.rest, dtype=np.float64)
+            if rest_local is None
+            else np.asarray(rest_local, dtype=np.float64).reshape(-1)
+        )
+        if local.shape != (N_COORDS,) or not np.all(np.isfinite(local)):
+            raise ValueError("rest_local must be 5 × 3 finite coordinates")
         self.model.reservoir.reset(self.states, slot)
         self.poses[slot, :3] = rot
         self.poses[slot, 3] = origin
         self.rest_heights[slot] = rest
+        self.rest_locals[slot] = local
 
     def frames(self, slot: int) -> int:
         """Frames consumed by ``slot`` since its reset (for a warming-up flag)."""
@@ -411,7 +426,8 @@ class StreamingEstimator:
         poses[0, :3] = np.eye(3)
         rest = np.asarray(self.model.encoding.rest).reshape(5, 3)
         scratch = (np.empty_like(a) for a in (self._work, self._feat))
-        args = (*self._model_args, states.ring, states.t, poses, self.rest_heights[:1], *scratch)
+        args = (*self._model_args, states.ring, states.t, poses, self.rest_locals[:1],
+                self.rest_heights[:1], *scratch)  # fmt: skip
         for _ in range(res.spec.tau + 1):
             _update(*args, 0, rest, 0.0)
 

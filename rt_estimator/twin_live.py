@@ -66,7 +66,7 @@ class _HeaterInput:
                     log.warning("%s: rejected heater command #%d: %s", self.pouch, self.rejected,
                                 exc)  # fmt: skip
                 continue
-            self.duty = (cmd.duty if cmd.duty > 0 else 1.0) if cmd.on else 0.0
+            self.duty = cmd.level
             self.heard = now
             if self.tripped:
                 log.info("%s: heater commands again", self.pouch)

@@ -100,3 +100,72 @@ def procs() -> Iterator[Procs]:
     ps = Procs()
     yield ps
     ps.close()
+
+
+def make_model(n_units: int = 64, horizons=(1, 30), seed: int = 0, heater: bool = True):
+    """A small valid model with a random readout: for testing the machinery, not accuracy."""
+    import numpy as np
+
+    from rt_estimator.model import Model
+    from rt_estimator.readout import InputEncoding, readout_rows
+    from rt_estimator.reservoir import ReservoirSpec, input_weights
+
+    spec = ReservoirSpec(n_units=n_units, seed=seed)
+    enc = InputEncoding(rest=(0.0,) * 15, scale=(1.0,) * 15, heater=heater)
+    rng = np.random.default_rng(seed)
+    w_out = rng.normal(0, 0.01, (readout_rows(n_units, enc.n_inputs), 15 * len(horizons)))
+    return Model(
+        spec=spec,
+        w_in=input_weights(spec, enc.n_inputs),
+        encoding=enc,
+        horizons=tuple(horizons),
+        w_out=w_out,
+        washout=30,
+        provenance={"source": "tests/conftest.py: random readout"},
+    )
+
+
+@pytest.fixture(scope="session")
+def model_file(tmp_path_factory) -> Path:
+    from rt_estimator.model import save_model
+
+    path = tmp_path_factory.mktemp("models") / "tiny.npz"
+    save_model(path, make_model())
+    return path
+
+
+def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05):
+    """Poll ``predicate`` until it returns something truthy; that value, or None on timeout."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    return None
+
+
+def drain(sub, timeout: float = 0.5) -> list:
+    """Everything a channel subscriber holds, waiting up to ``timeout`` for stragglers."""
+    import time
+
+    out, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.01)
+            continue
+        out.append(s)
+        deadline = time.monotonic() + timeout
+    return out
+
+
+def query_one(session, key_expr: str, payload: bytes | None = None, timeout: float = 5.0):
+    """The payload bytes of the first reply to a Zenoh query, or None."""
+    kw = {"payload": payload} if payload is not None else {}
+    for reply in session.get(key_expr, timeout=timeout, **kw):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+    return None

@@ -1,0 +1,253 @@
+"""The estimator daemon as a real process on a real Zenoh bus (loopback, free ports)."""
+
+import contextlib
+import signal
+import time
+
+import msgspec
+import zenoh
+
+from rt_estimator.capture import marker_frame
+from rt_estimator.messages import Estimate, Health, Status, decode, encode
+from rt_estimator.model import save_model
+from rt_estimator.recorder import is_complete
+from rt_estimator.replay import read_messages, summary
+from rt_estimator.twin import Twin, draw_pouch
+
+from .conftest import drain, make_model, query_one, wait_for
+
+
+def start_daemon(procs, hub, model, *extra, name="est"):
+    p = procs.start("run", "--model", str(model), "--connect", hub, "--name", name, *extra)
+    return p
+
+
+def wait_alive(session, name="est", timeout=30.0) -> bool:
+    def alive():
+        return any(r.ok is not None for r in session.liveliness().get(f"lpm/@estimator/{name}"))
+
+    return bool(wait_for(alive, timeout, 0.2))
+
+
+class Pouch:
+    """A twin pouch whose frames the test publishes itself, one call at a time."""
+
+    def __init__(self, session, pouch="p1", seed=1):
+        self.twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
+        self.pouch = pouch
+        self.seq = 0
+        # BLOCK: this test's own bursts must not make Zenoh drop frames at the sender.
+        block = zenoh.CongestionControl.BLOCK
+        self.pub = session.declare_publisher(f"lpm/{pouch}/markers", congestion_control=block)
+
+    def send(self, n: int, pace_s: float = 0.0005) -> None:
+        for _ in range(n):
+            m = self.twin.step(0.0)
+            frame = marker_frame(self.pouch, self.seq, time.time_ns(), m)
+            self.pub.put(encode(frame))
+            self.seq += 1
+            time.sleep(pace_s)
+
+
+def estimates(samples) -> list[Estimate]:
+    return [decode(Estimate, s.payload.to_bytes()) for s in samples]
+
+
+def test_serves_one_estimate_per_frame_and_reports_health(sessions, hub, procs, model_file):
+    bus = sessions(listen=True)
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(10_000))
+    health_sub = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(8))
+    d = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus), d.stdout.read() if d.poll() is not None else "daemon not alive"
+    a, b = Pouch(bus, "p1", 1), Pouch(bus, "p2", 2)
+    for _ in range(10):
+        a.send(20)
+        b.send(20)
+    got = estimates(drain(est_sub))
+    by = {p: [e.seq for e in got if e.pouch == p] for p in ("p1", "p2")}
+    assert by == {"p1": list(range(200)), "p2": list(range(200))}
+    e = got[-1]
+    assert len(e.predictions) == 2 and e.model_id
+    assert all(len(p.markers) == 5 for p in e.predictions)
+
+    def latest_health():
+        samples = drain(health_sub, 0.1)
+        h = decode(Health, samples[-1].payload.to_bytes()) if samples else None
+        return h if h and h.frames_in == 400 else None
+
+    h = wait_for(latest_health, 5)
+    assert h is not None and h.name == "est" and h.pouches == 2
+    assert h.latency.p50_us > 0
+    assert h.estimates_out == 400 and not h.rejected
+
+    status = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
+    assert sorted(status.pouches) == ["p1", "p2"] and status.horizons == [1, 30]
+    assert procs.stop(d, signal.SIGTERM) == 0
+
+
+def test_garbage_is_counted_and_valid_pouches_keep_getting_estimates(
+    sessions, hub, procs, model_file
+):
+    bus = sessions(listen=True)
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(10_000))
+    d = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus)
+    good = Pouch(bus, "p1")
+    good.send(50)
+    ok = good.twin.markers.tolist()
+    frame = {"pouch": "p1", "seq": 999, "t_ns": 1}
+    garbage = [
+        ("lpm/p1/markers", b"\x00\x01garbage"),
+        ("lpm/p1/markers", b'{"pouch": "p1", "seq": "x"}'),
+        ("lpm/p1/markers", b"[" * 10_000),
+        ("lpm/p1/markers", msgspec.json.encode({**frame, "markers": [[1e999, 0, 0]] * 5})),
+        ("lpm/p1/markers", msgspec.json.encode({**frame, "markers": [[0.0] * 3] * 5000})),
+        ("lpm/p1/markers", msgspec.json.encode({**frame, "pouch": "zz", "markers": ok})),
+        ("lpm/x y/markers", msgspec.json.encode({**frame, "markers": ok})),
+    ]
+    for key_expr, payload in garbage * 20:
+        with contextlib.suppress(zenoh.ZError):  # an invalid key never leaves the publisher
+            bus.put(key_expr, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    good.send(50)
+    seqs = [e.seq for e in estimates(drain(est_sub)) if e.pouch == "p1"]
+    assert seqs == list(range(100))
+    status = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
+    assert status.rejected == {"malformed": 100, "bad_key": 40}
+    assert d.poll() is None
+    assert procs.stop(d) == 0
+
+
+def test_hot_reload_swaps_the_model_and_refuses_a_bad_file(sessions, hub, procs, tmp_path):
+    bus = sessions(listen=True)
+    path = tmp_path / "model.npz"
+    save_model(path, make_model(seed=1))
+    d = start_daemon(procs, hub, path)
+    assert wait_alive(bus)
+    first = decode(Status, query_one(bus, "lpm/@estimator/est/status")).model_id
+
+    save_model(path, make_model(seed=2))
+    d.send_signal(signal.SIGHUP)
+
+    def reloaded():
+        s = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
+        return s if s.reloads == 1 else None
+
+    s = wait_for(reloaded, 10)
+    assert s is not None and s.model_id != first
+
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    reply = msgspec.json.decode(query_one(bus, "lpm/@estimator/est/reload", str(bad).encode()))
+    assert reply["ok"] is False and "bad.npz" in reply["error"]
+    assert reply["model_id"] == s.model_id
+
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(1000))
+    Pouch(bus).send(30)
+    got = estimates(drain(est_sub))
+    assert len(got) == 30 and {e.model_id for e in got} == {s.model_id}
+
+    save_model(path, make_model(seed=3))
+    reply = msgspec.json.decode(query_one(bus, "lpm/@estimator/est/reload", b""))
+    assert reply["ok"] is True and reply["model_id"] not in (first, s.model_id)
+    assert procs.stop(d) == 0
+
+
+def test_records_everything_and_finishes_the_file_on_sigterm(sessions, hub, procs, model_file,
+                                                             tmp_path):  # fmt: skip
+    bus = sessions(listen=True)
+    rec = tmp_path / "rec"
+    d = start_daemon(procs, hub, model_file, "--record", str(rec))
+    assert wait_alive(bus)
+    status_sub = bus.declare_subscriber("lpm/@recorder/*/status", zenoh.handlers.RingChannel(4))
+    assert wait_for(lambda: status_sub.try_recv(), 10)  # the recorder child is up
+    bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.RingChannel(1))
+    Pouch(bus).send(240)
+    time.sleep(1.5)  # at least one health report
+    assert procs.stop(d, signal.SIGTERM) == 0
+    files = sorted(rec.glob("*.mcap"))
+    assert len(files) == 1 and is_complete(files[0])
+    topics = summary(files[0]).topics
+    assert topics["lpm/p1/markers"] == 240 and topics["lpm/p1/estimate"] == 240
+    assert topics["lpm/@estimator/est/health"] >= 1
+
+
+def test_scale_out_through_a_router_each_pouch_served_once(sessions, procs, tmp_path):
+    from .conftest import free_port
+
+    router = f"tcp/127.0.0.1:{free_port()}"
+    r = procs.start("router", "--listen", router)
+    assert wait_for(lambda: "listening" in r.stdout.readline(), 10)
+    m1, m2 = tmp_path / "a.npz", tmp_path / "b.npz"
+    save_model(m1, make_model(seed=1))
+    save_model(m2, make_model(seed=2))
+    client = ("--mode", "client", "--connect", router)
+    procs.start("run", "--model", str(m1), "--name", "left", "--key", "lpm/L-$*/markers", *client)
+    procs.start("run", "--model", str(m2), "--name", "right", "--key", "lpm/R-$*/markers", *client)
+    sim = procs.start("simulate", "--pouch", "L-1", "--pouch", "L-2", "--pouch", "R-1",
+                      "--pouch", "R-2", *client)  # fmt: skip
+
+    from rt_estimator.bus import BusOptions, open_session
+
+    with open_session(BusOptions(mode="client", connect=(router,))) as s:
+        sub = s.declare_subscriber("lpm/*/estimate", zenoh.handlers.RingChannel(20_000))
+        seen: dict[str, set[str]] = {}
+
+        def all_four():
+            while (sample := sub.try_recv()) is not None:
+                e = decode(Estimate, sample.payload.to_bytes())
+                seen.setdefault(e.pouch, set()).add(e.model_id)
+            return len(seen) == 4
+
+        assert wait_for(all_four, 60, 0.1), seen
+        time.sleep(1.0)
+        all_four()
+        ids = {p: ids for p, ids in seen.items()}
+        left, right = make_model(seed=1).model_id, make_model(seed=2).model_id
+        assert ids == {"L-1": {left}, "L-2": {left}, "R-1": {right}, "R-2": {right}}
+        for name, want in (("left", ["L-1", "L-2"]), ("right", ["R-1", "R-2"])):
+            st = decode(Status, query_one(s, f"lpm/@estimator/{name}/status"))
+            assert sorted(st.pouches) == want
+    assert procs.stop(sim) == 0
+
+
+def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, model_file, tmp_path):
+    """About 20 s of the whole system; every frame after warm-up gets its estimate."""
+    bus = sessions(listen=True)
+    rec = tmp_path / "rec"
+    d = start_daemon(procs, hub, model_file, "--record", str(rec))
+    assert wait_alive(bus)
+    frames = bus.declare_subscriber("lpm/*/markers", zenoh.handlers.FifoChannel(20_000))
+    ests = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(20_000))
+    sim = procs.start("simulate", "--pouch", "g-L", "--pouch", "g-R", "--connect", hub)
+    act = procs.start("actuate", "--pouch", "g-L", "--pouch", "g-R", "--schedule", "3:2",
+                      "--connect", hub)  # fmt: skip
+    time.sleep(20)
+    for p in (act, sim):
+        assert procs.stop(p) == 0
+    time.sleep(0.5)
+    assert procs.stop(d, signal.SIGTERM) == 0
+    seen = {}
+    for s in drain(frames):
+        f = msgspec.json.decode(s.payload.to_bytes())
+        seen.setdefault(f["pouch"], []).append(f["seq"])
+    answered = {}
+    for e in estimates(drain(ests)):
+        answered.setdefault(e.pouch, []).append(e.seq)
+    assert set(seen) == {"g-L", "g-R"}
+    late_frames = {}
+    for pouch, seqs in seen.items():
+        assert len(seqs) > 20 * 120 * 0.8
+        # after warm-up (the first second), every frame got exactly one estimate
+        late_frames[pouch] = [s for s in seqs if s >= 120]
+        assert [s for s in answered[pouch] if s >= 120] == late_frames[pouch]
+    files = sorted(rec.glob("*.mcap"))
+    assert files and all(is_complete(f) for f in files)
+    recorded: dict[str, list[int]] = {}
+    for topic, msg, _ in read_messages(files):
+        if topic.endswith(("/markers", "/estimate", "/heater")):
+            recorded.setdefault(topic, []).append(msg.seq)
+    for pouch in ("g-L", "g-R"):
+        # Peers discover each other as they start: after the first second, nothing is missing.
+        assert [s for s in recorded[f"lpm/{pouch}/markers"] if s >= 120] == late_frames[pouch]
+        assert [s for s in recorded[f"lpm/{pouch}/estimate"] if s >= 120] == late_frames[pouch]
+        assert recorded[f"lpm/{pouch}/heater"]

@@ -1,0 +1,162 @@
+"""The per-frame path without the bus: calibration, warm-up, restarts, heater lookups."""
+
+import msgspec
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rt_estimator.capture import CLEAN, marker_frame
+from rt_estimator.config import EstimatorConfig
+from rt_estimator.estimator import HEATER_LAG_NS, Estimator, HeaterTrack, heater_at
+from rt_estimator.geometry import volume_per_mm
+from rt_estimator.intake import Rejected
+from rt_estimator.messages import Estimate, encode
+from rt_estimator.twin import Twin, draw_pouch
+
+from .conftest import make_model
+
+T0 = 1_700_000_000_000_000_000
+DT = 1_000_000_000 // 120
+
+
+def twin_frames(n: int, pouch: str = "p1", seed: int = 1, duty: float = 0.0, capture=CLEAN):
+    twin = Twin(draw_pouch(seed, pouch), capture, seed=seed, pouch=pouch)
+    for i in range(n):
+        m = twin.step(duty).copy()
+        yield i, m, twin.height_mm
+
+
+def payload(pouch, seq, markers, t_ns=None) -> bytes:
+    return encode(marker_frame(pouch, seq, T0 + seq * DT if t_ns is None else t_ns, markers))
+
+
+@pytest.fixture(scope="module")
+def model():
+    return make_model(n_units=64, horizons=(1, 30))
+
+
+def test_one_estimate_per_frame_with_calibrated_height(model):
+    est = Estimator(model, EstimatorConfig(pose_frames=24))
+    outs = [est.process("lpm/p1/markers", payload("p1", i, m)) for i, m, _ in twin_frames(200)]
+    assert all(isinstance(o, Estimate) for o in outs)
+    assert [o.seq for o in outs] == list(range(200))
+    # a pouch at rest, clean capture: the measured height is 0 after calibration
+    assert abs(outs[-1].height_mm) < 1e-9
+    assert outs[-1].volume_ul == pytest.approx(outs[-1].height_mm * volume_per_mm())
+    assert [p.horizon_frames for p in outs[-1].predictions] == [1, 30]
+    assert outs[-1].predictions[1].horizon_s == pytest.approx(0.25)
+    # warming up through calibration (the 24th frame restarts the state) and the washout
+    warm = [o.flags.warming_up for o in outs]
+    assert all(warm[: 23 + 30]) and not any(warm[23 + 30 :])
+
+
+def test_pouch_pose_does_not_change_the_estimates(model):
+    """Two pouches with identical physics and capture at different poses get the same heights.
+
+    (With a noisy capture: PhysRes's min-max rescales whatever varies, so on an exactly
+    still, noise-free pouch it would amplify rounding differences of 1e-16.)
+    """
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q if np.linalg.det(q) > 0 else -q
+    est = Estimator(model)
+    for i, m, _ in twin_frames(150, duty=1.0, capture=None):
+        a = est.process("lpm/a/markers", payload("a", i, m))
+        b = est.process("lpm/b/markers", payload("b", i, m @ q.T + [500.0, -200.0, 40.0]))
+        assert a.height_mm == pytest.approx(b.height_mm, abs=1e-9)
+        for pa, pb in zip(a.predictions, b.predictions, strict=True):
+            assert pa.height_mm == pytest.approx(pb.height_mm, abs=1e-6)
+
+
+def test_a_gap_restarts_the_state_but_keeps_the_calibration(model):
+    est = Estimator(model)
+    frames = list(twin_frames(300))
+    for i, m, _ in frames[:100]:
+        est.process("lpm/p1/markers", payload("p1", i, m))
+    after = est.process("lpm/p1/markers", payload("p1", 200, frames[200][1]))
+    assert after.flags.gap and after.flags.warming_up
+    assert abs(after.height_mm) < 1e-9  # same rest height: calibration kept
+    outs = [est.process("lpm/p1/markers", payload("p1", i, m)) for i, m, _ in frames[201:]]
+    assert not outs[-1].flags.warming_up  # washout only (30), no new calibration (24 + 30)
+    assert outs[30].flags.warming_up is False
+
+
+def test_a_moved_pouch_is_calibrated_again(model):
+    est = Estimator(model)
+    frames = list(twin_frames(200))
+    for i, m, _ in frames[:60]:
+        est.process("lpm/p1/markers", payload("p1", i, m))
+    moved = [(i, m + np.array([30.0, 0.0, 0.0])) for i, m, _ in frames[100:]]
+    outs = [est.process("lpm/p1/markers", payload("p1", i, m)) for i, m in moved]
+    assert outs[0].flags.gap
+    assert all(o.flags.warming_up for o in outs[: 23 + 30])
+    assert abs(outs[-1].height_mm) < 1e-9
+
+
+def test_rejected_frames_get_no_estimate_and_change_nothing(model):
+    est = Estimator(model)
+    frames = list(twin_frames(80))
+    for i, m, _ in frames[:60]:
+        est.process("lpm/p1/markers", payload("p1", i, m))
+    ref = Estimator(model)
+    for i, m, _ in frames[:60]:
+        ref.process("lpm/p1/markers", payload("p1", i, m))
+    for bad in (b"{", payload("p1", 59, frames[59][1]), payload("p1", 10, frames[10][1])):
+        assert isinstance(est.process("lpm/p1/markers", bad), Rejected)
+    a = est.process("lpm/p1/markers", payload("p1", 60, frames[60][1]))
+    b = ref.process("lpm/p1/markers", payload("p1", 60, frames[60][1]))
+    assert msgspec.structs.replace(a, publish_ns=0) == msgspec.structs.replace(b, publish_ns=0)
+
+
+def test_heater_lookup_is_lagged_the_same_live_and_offline():
+    track = HeaterTrack()
+    cmds = [(1_000_000_000, 1.0), (3_000_000_000, 0.0), (3_500_000_000, 0.5)]
+    for t, d in cmds:
+        track.add("p", t, d)
+    frames = np.array([0, 1_000_000_000, 1_000_000_000 + HEATER_LAG_NS, 3_400_000_000, 4e9])
+    live = [track.at("p", int(t)) for t in frames]
+    assert live == [0.0, 0.0, 1.0, 0.0, 0.5]
+    offline = heater_at([c[0] for c in cmds], [c[1] for c in cmds], frames.astype(np.int64))
+    assert list(offline) == live
+    assert track.at("unknown", 10**18) == 0.0
+
+
+def test_the_heater_reaches_the_model_input(model):
+    heated = Estimator(model)
+    cold = Estimator(model)
+    heated.heater.add("p1", 0, 1.0)
+    for i, m, _ in twin_frames(60):
+        a = heated.process("lpm/p1/markers", payload("p1", i, m))
+        b = cold.process("lpm/p1/markers", payload("p1", i, m))
+    assert a.predictions[0].height_mm != b.predictions[0].height_mm
+
+
+coords = st.one_of(st.floats(-50, 50), st.floats(), st.sampled_from([1e7, -1e7, 0.0]))
+row = st.one_of(st.none(), st.lists(coords, min_size=3, max_size=3))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 40),
+            st.integers(-(10**12), 10**12),
+            st.lists(row, min_size=5, max_size=5),
+        ),
+        max_size=40,
+    )
+)
+def test_decode_and_step_never_crash(model, frames):
+    """Whatever arrives (valid or not), each frame is answered or rejected; states stay finite."""
+    est = Estimator(model)
+    rest = next(twin_frames(1))[1].tolist()
+    for seq, dt, markers in frames:
+        ms = [None if r is None else [rest[k][j] + v for j, v in enumerate(r)] for k, r in
+              enumerate(markers)]  # fmt: skip
+        data = msgspec.json.encode({"pouch": "p1", "seq": seq, "t_ns": T0 + dt, "markers": ms})
+        out = est.process("lpm/p1/markers", data)
+        assert isinstance(out, Estimate | Rejected)
+        if isinstance(out, Estimate):
+            assert np.isfinite(out.height_mm)
+            assert all(np.isfinite(p.height_mm) for p in out.predictions)
