@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint fmt schemas bench clean
+.PHONY: demo test lint fmt schemas bench samples clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,9 @@ fmt: $(STAMP)
 
 schemas: $(STAMP)
 	$(BIN)/rt-estimator schemas
+
+samples: $(STAMP)  # remake recordings/ (sample, shipped models) and bench/results/eval.*
+	$(BIN)/python recordings/make_samples.py --paper
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,plots,bench]'

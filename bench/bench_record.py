@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -29,10 +27,12 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from rt_estimator.messages import Estimate, MarkerFrame, Prediction, encode
-from rt_estimator.recorder import RecordingWriter, versions
+from rt_estimator.recorder import RecordingWriter
 from rt_estimator.replay import read_messages, read_raw
 
-RESULTS = Path(__file__).resolve().parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write
+
 LIVE_RATE = 360
 """One pouch on a rig: markers, truth (or heater) and estimates at 120 Hz each."""
 
@@ -131,17 +131,6 @@ def bench_case(name: str, msgs: list[tuple[str, bytes]], tmp: Path, repeats: int
     }
 
 
-def machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        **{k: v for k, v in versions().items() if k != "python"},
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-    }
-
-
 def markdown(result: dict) -> str:
     rows = [
         ("payload (bytes/msg)", "payload_bytes_per_msg"),
@@ -157,11 +146,6 @@ def markdown(result: dict) -> str:
     ]
     cases = list(result["cases"])
     lines = [
-        "# Recording benchmark",
-        "",
-        f"`{result['command']}` — {result['machine']['date']}, "
-        f"{result['machine']['cores']} cores, {result['machine']['platform']}, "
-        f"Python {result['machine']['python']}, mcap {result['machine'].get('mcap')}. "
         f"Medians of {result['repeats']} rounds; rotation off.",
         "",
         "| | " + " | ".join(cases) + " |",
@@ -185,7 +169,6 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100_000, help="messages per case (default 100000)")
     ap.add_argument("--repeats", type=int, default=5, help="rounds per case (default 5)")
-    ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
 
     p = payloads(args.n)
@@ -199,20 +182,12 @@ def main(argv: list[str] | None = None) -> int:
             for m in (("lpm/gripper-L/markers", pair[0]), ("lpm/gripper-L/estimate", pair[1]))
         ],
     }
-    result: dict = {
-        "benchmark": "record",
-        "command": " ".join(["python bench/bench_record.py", *(argv or sys.argv[1:])]),
-        "machine": machine(),
-        "repeats": args.repeats,
-        "cases": {},
-    }
+    result: dict = {"repeats": args.repeats, "cases": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for name, msgs in cases.items():
             result["cases"][name] = r = bench_case(name, msgs, Path(tmp), args.repeats)
             print(name, json.dumps(r), flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "record.json").write_text(json.dumps(result, indent=2) + "\n")
-    (args.out / "record.md").write_text(markdown(result))
+    write("record", "Recording benchmark", result, markdown(result))
     print(markdown(result))
     return 0
 

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import re
 import signal
 import socket
@@ -35,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import cpu_seconds, write
+
 RATE = 120
 
 
@@ -43,12 +43,6 @@ def free_hub() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def bench_live(seconds: float, pouches: int) -> dict:
@@ -161,10 +155,6 @@ def bench_behaviour() -> list[dict]:
 def markdown(res: dict) -> str:
     live, off = res["live"], res["offline"]
     lines = [
-        "# Twin benchmark",
-        "",
-        f"`python bench/bench_twin.py` — {res['when']}, {res['machine']}.",
-        "",
         f"## Live: {live['pouches']} pouches in one `simulate` process, {live['seconds']:g} s",
         "",
         "Arrival times at a subscriber on the same loopback bus; capture jitter off, so "
@@ -228,16 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-dataset", action="store_true", help="skip the full-size data set")
     args = ap.parse_args(argv)
     res = {
-        "when": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-        "machine": f"{os.cpu_count()} cores, {platform.platform()}, Python "
-        f"{platform.python_version()}",
         "live": bench_live(args.seconds, args.pouches),
         "offline": bench_offline(args.skip_dataset),
         "behaviour": bench_behaviour(),
     }
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "twin.json").write_text(json.dumps(res, indent=2) + "\n")
-    (RESULTS / "twin.md").write_text(markdown(res))
+    write("twin", "Twin benchmark", res, markdown(res))
     print(markdown(res))
     return 0
 

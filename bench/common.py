@@ -6,10 +6,13 @@ their baselines in the same run, and say what machine they ran on.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
 import resource
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from importlib import metadata
@@ -62,6 +65,79 @@ def percentiles(samples_ns: Sequence[float] | np.ndarray) -> dict[str, float]:
         "mean_us": float(a.mean()),
         "min_us": float(a.min()),
     }
+
+
+TAIL_KEYS = ("p50_us", "p90_us", "p99_us", "p99.9_us")
+
+
+def tails(samples_ns: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """Latency percentiles for the end-to-end benchmarks, in µs: p50 … p99.9 and max."""
+    a = np.asarray(samples_ns, dtype=np.float64) / 1e3
+    if a.size == 0:
+        return {"n": 0}
+    qs = np.percentile(a, [50, 90, 99, 99.9])
+    return {"n": int(a.size), **dict(zip(TAIL_KEYS, map(float, qs), strict=True)),
+            "max_us": float(a.max())}  # fmt: skip
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_model(workdir: Path) -> tuple[Path, str]:
+    """The model the end-to-end benchmarks serve, and what it is.
+
+    The shipped ``recordings/model.npz`` when it exists (what the demo runs);
+    otherwise a paper-sized stand-in written to ``workdir`` (N = 1000, D = 16,
+    horizons 1/30/60/120, random readout). The cost per frame depends on the
+    readout's precision (the weights' magnitudes decide it), so it is named too.
+    """
+    from rt_estimator.model import Model, load_model, save_model
+    from rt_estimator.readout import DEFAULT_HORIZONS, InputEncoding, readout_rows
+    from rt_estimator.reservoir import ReservoirSpec, input_weights
+
+    def about(path: Path, what: str) -> tuple[Path, str]:
+        stream = load_model(path).streaming(1)
+        return path, f"{what}; {stream.precision} readout, {stream.weight_bytes >> 10} KiB/frame"
+
+    shipped = Path(__file__).resolve().parent.parent / "recordings" / "model.npz"
+    if shipped.exists():
+        return about(shipped, f"shipped {shipped.relative_to(shipped.parents[1])}")
+
+    spec = ReservoirSpec(n_units=1000)
+    enc = InputEncoding(rest=(0.0,) * 15, scale=(1.0,) * 15, heater=True)
+    rows = readout_rows(spec.n_units, enc.n_inputs)
+    w_out = np.random.default_rng(0).normal(0, 0.01, (rows, 15 * len(DEFAULT_HORIZONS)))
+    model = Model(spec=spec, w_in=input_weights(spec, enc.n_inputs), encoding=enc,
+                  horizons=DEFAULT_HORIZONS, w_out=w_out,
+                  provenance={"source": "bench/common.py: random readout"})  # fmt: skip
+    path = Path(workdir) / "bench-model.npz"
+    save_model(path, model)
+    return about(path, "stand-in: N = 1000, horizons 1/30/60/120, random readout")
+
+
+def serve(args: argparse.Namespace, work: Callable) -> None:
+    """A benchmark's helper process: ``work(session, stop, zenoh)`` in a thread on the bus.
+
+    The bus is the one ``args`` (the standard bus flags) name. Runs until ``work``
+    returns or SIGINT/SIGTERM; then the session closes, which ends a ``recv()`` that
+    ``work`` is blocked in, so it can finish.
+    """
+    import zenoh
+
+    from rt_estimator.bus import open_session, options_from_args
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(options_from_args(args)) as s:
+        worker = threading.Thread(target=work, args=(s, stop, zenoh), daemon=True)
+        worker.start()
+        while not stop.wait(0.1) and worker.is_alive():
+            pass
+    worker.join(5)
 
 
 def time_calls(fn: Callable[[int], object], n: int) -> np.ndarray:

@@ -323,10 +323,25 @@ def schedule_from_args(args: argparse.Namespace, pouch: str) -> Schedule:
     return Schedule.random(args.seed, pouch, args.pairs, **kw)
 
 
+MAX_ON_S = {"schedule": 45.0, "control": 300.0}
+"""Default maximum continuous heating: holding a volume needs heat all along (a controller
+also cuts the heater above its volume cut-off); a schedule's pulses are at most 40 s."""
+
+
 def main(args: argparse.Namespace, stop: threading.Event) -> int:
-    """``rt-estimator actuate``: drive the pouches' heaters until the schedule ends or ``stop``."""
+    """``rt-estimator actuate``: drive the pouches' heaters until the schedule ends or ``stop``.
+
+    With ``--target-volume`` a volume controller (:mod:`.control`) is the decision source.
+    """
     from .bus import open_session, options_from_args
 
+    mode = "schedule" if getattr(args, "target_volume", None) is None else "control"
+    if args.max_on is None:
+        args.max_on = MAX_ON_S[mode]
+    if mode == "control":
+        from . import control
+
+        return control.main(args, stop)
     t0_ns = time.time_ns()
     actuators = [
         Actuator(

@@ -66,6 +66,12 @@ TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {
     "control": ControlState,
 }
 TOPICS = tuple(TOPIC_TYPES)
+RECONNECT = '{"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}'
+"""How often a lost connect endpoint (a restarted router or hub) is dialled again.
+
+Zenoh's default backs off to every 4 s: after a long router outage, clients came back
+up to 2.7 s after the router did (bench/bench_faults.py); with at most 1 s, within 1 s.
+"""
 _KEY_RE = re.compile(r"^lpm/([A-Za-z0-9_-]+)/([a-z]+)$")
 _HEALTH_RE = re.compile(r"^lpm/@estimator/[A-Za-z0-9_-]+/health$")
 _RECORDER_RE = re.compile(r"^lpm/@recorder/[A-Za-z0-9_-]+/status$")
@@ -157,6 +163,7 @@ def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("connect/retry", RECONNECT)
         wanted = frozenset({"mode", "connect", "listen", "lowlatency"})
     if "mode" in wanted:
         cfg.insert_json5("mode", json.dumps(opts.mode))

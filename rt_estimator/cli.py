@@ -335,6 +335,22 @@ def _capture_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--clean", action="store_true", help="perfect capture (rates and noise 0)")
 
 
+def _control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> None:
+    g = p.add_argument_group("closed-loop volume control (rt_estimator.control)")
+    g.add_argument("--target-volume", type=float, metavar="UL", required=grasp,
+                   help="hold this volume (µL) from the pouch's estimates instead of a schedule; "
+                   "change it at run time with a Target on lpm/<pouch>/target")  # fmt: skip
+    g.add_argument(
+        "--controller",
+        choices=("predictive", "thermostat"),
+        default="predictive",
+        help="on the predicted volume (default) or bang-bang on the measured",
+    )
+    g.add_argument("--min-volume", type=float, metavar="UL", help="reachable range, low (100)")
+    g.add_argument("--max-volume", type=float, metavar="UL", help="reachable range, high (2200)")
+    g.add_argument("--timeout", type=float, metavar="S", help="heater off without estimates (1)")
+
+
 def _actuate(sub: argparse._SubParsersAction) -> None:
     from .bus import add_bus_arguments
 
@@ -347,11 +363,12 @@ def _actuate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random schedules (0)")
-    p.add_argument("--max-on", type=float, default=45.0, help="max continuous heating, s (45)")
+    p.add_argument("--max-on", type=float, help="max continuous heating, s (45; control: 300)")
     p.add_argument("--cooldown", type=float, default=5.0, help="s off after a max-on trip (5)")
     p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s (0.5)")
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     _schedule_arguments(p)
+    _control_arguments(p)
     add_bus_arguments(p)
 
     def run(args: argparse.Namespace) -> int:
@@ -378,7 +395,10 @@ def _simulate(sub: argparse._SubParsersAction) -> None:
         "--offline: run the schedule (as `actuate` would drive it) as fast as the CPU allows "
         "and write markers, heater and truth to -o run.mcap (or the arrays to run.npz).",
     )
-    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--pouch", action="append", default=[], metavar="ID", help="(repeatable)")
+    p.add_argument("--count", type=int, default=0, metavar="N",
+                   help="also N pouches <prefix>0 … <prefix>N-1, all in this process")  # fmt: skip
+    p.add_argument("--prefix", default="pouch-", help="name prefix for --count (pouch-)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
     p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
     p.add_argument("--deadman", type=float, default=2.0, help="live: s without commands (2)")
@@ -393,6 +413,10 @@ def _simulate(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         _logging(args.verbose)
+        args.pouch = [*args.pouch, *(f"{args.prefix}{i}" for i in range(max(args.count, 0)))]
+        if not args.pouch:
+            print("error: give --pouch ID (repeatable) or --count N", file=sys.stderr)
+            return 2
         if args.offline and not (args.output and args.duration):
             print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
             return 2
@@ -473,6 +497,228 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _dataset,
     _plot,
 ]
+
+
+def _train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="fit a model on recordings (MCAP or data.npy); held-out segments score it",
+        description="Read recordings as the daemon would (intake, per-pouch calibration, "
+        "heater lookup), cut them into segments at gaps and heater cycles, hold out a seeded "
+        "test and validation split by segment, stream the ridge system over the training "
+        "segments, choose β (and any comma-separated hyper-parameters) on validation, score "
+        "on the test segments and write the model with its provenance and metrics.",
+    )
+
+    def run(args: argparse.Namespace) -> int:
+        from .model import ModelError
+        from .training import main
+
+        try:
+            return main(args)
+        except (OSError, ValueError, ModelError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    from .training import add_arguments
+
+    add_arguments(p)
+    p.set_defaults(handler=run)
+
+
+def _evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="the causal protocol: a model (and baselines) vs persistence, per horizon",
+        description="Run MODEL (and each --baseline model) forward over the recordings as the "
+        "daemon would, and score each horizon on the same frames against the measured frames "
+        "and, on twin data, the truth (with the noise floor), beside persistence.",
+    )
+    p.add_argument("model", type=Path, help="model file (.npz)")
+    p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, data.npy")
+    p.add_argument("--baseline", action="append", type=Path, metavar="MODEL",
+                   help="another model scored beside it, e.g. an ESN (repeatable)")  # fmt: skip
+    p.add_argument("--arx-train", action="append", type=Path, metavar="FILE",
+                   help="fit the ARX baseline on this recording's training and validation "
+                   "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
+    p.add_argument("--json", type=Path, help="write the full report here")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
+    p.add_argument("--floor", type=float, default=20.0, help="µL below which Eq. 10 skips (20)")
+    p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+    def run(args: argparse.Namespace) -> int:
+        from .evaluation import main_evaluate
+        from .model import ModelError
+
+        try:
+            return main_evaluate(args)
+        except (OSError, ValueError, ModelError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _paper_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "paper-eval",
+        help="the paper's offline protocol on a (416, 19588, 16) array, then the causal one",
+        description="Reproduce tatung/liquidpouch_reservoir's script exactly (pruned list, NaN "
+        "to 0, seed 42, permutation, Fortran-order flattening, half shift, experiment index as "
+        "reservoir time, pinv readout on 70 %%), then the causal protocol on the same data.",
+    )
+    p.add_argument("data", type=Path, help="data.npy (rt-estimator dataset -o data.npy)")
+    p.add_argument("--units", type=int, default=1000, help="reservoir size (1000, as published)")
+    p.add_argument("--block-rows", type=int, default=8192, help="rows of W_in drawn at a time")
+    p.add_argument("--no-causal", action="store_true", help="only the paper's protocol")
+    p.add_argument("--causal-units", type=int, default=1000, help="causal model's N (1000)")
+    p.add_argument("--causal-scale", type=float, default=300.0, help="its input scale, mm (300)")
+    p.add_argument("--causal-heater-scale", type=float, default=10.0, help="its heater's (10)")
+    p.add_argument("--json", type=Path, help="write both results here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from .evaluation import main_paper
+
+        try:
+            return main_paper(args)
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+COMMANDS += [_train, _evaluate, _paper_eval]
+
+
+def _demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the whole system for about a minute: twin, actuator, estimator, recording",
+        description="Start the twin of a two-pouch gripper (gripper-L, gripper-R), the actuator "
+        "on the paper's schedule and the estimator with the shipped model and recording on, as "
+        "real processes on a private loopback bus; show a live status line; then stop "
+        "everything, print latency and the accuracy of the live estimates against the twin's "
+        "truth, and write the recording, a plot and summary.json under --out.",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=Path("recordings/model.npz"),
+        help="model to serve (recordings/model.npz)",
+    )
+    p.add_argument("--seconds", type=float, default=60.0, help="how long to run (60)")
+    p.add_argument("--seed", type=int, help="pouches and schedule (default: both inflate early)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("recordings/demo"),
+        help="each run writes a new <date>-<time> directory here (recordings/demo)",
+    )
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG")
+
+    def run(args: argparse.Namespace) -> int:
+        from . import demo
+
+        if args.seed is None:
+            args.seed = demo.SEED
+        return demo.main(args)
+
+    p.set_defaults(handler=run)
+
+
+def _bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="run the benchmarks in bench/ (results in bench/results, BENCHMARKS.md)",
+        description="Run one benchmark (with its own flags after the name) or all of them. "
+        "They live in the source tree's bench/ directory, not in the installed package.",
+    )
+    p.add_argument("name", help="all, table, or one: step, latency, capacity, train, record, "
+                   "twin (and, not in all: control, faults, fuzz, soak)")  # fmt: skip
+    p.add_argument("args", nargs=argparse.REMAINDER, help="flags for that benchmark")
+
+    def run(args: argparse.Namespace) -> int:
+        import subprocess
+
+        script = Path(__file__).resolve().parent.parent / "bench" / "run_all.py"
+        if not script.exists():
+            print("error: no bench/ here: run from a source checkout", file=sys.stderr)
+            return 2
+        return subprocess.call([sys.executable, str(script), args.name, *args.args])
+
+    p.set_defaults(handler=run)
+
+
+COMMANDS += [_demo, _bench]
+
+
+def _grasp(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "grasp",
+        help="two-finger gripper: close both pouches on a volume, hold, release, plot",
+        description="Drive every --pouch to --target-volume with the volume controller, hold "
+        "for --hold s once all are there, release (heaters off), and save a PNG of target, "
+        "predicted and measured volume (and the twin's truth, if published) and heater. "
+        "Needs the estimator (and the pouches, or `simulate --truth`) running on the bus.",
+    )
+    p.add_argument("--pouch", action="append", metavar="ID", help="(default gripper-L, gripper-R)")
+    p.add_argument("--hold", type=float, default=20.0, help="s to hold the grip (20)")
+    p.add_argument("--close-timeout", type=float, default=90.0, help="s to reach the volume (90)")
+    p.add_argument("--release", type=float, default=15.0, help="s to watch the release (15)")
+    p.add_argument("-o", "--output", type=Path, default=Path("grasp.png"), help="(grasp.png)")
+    p.add_argument("--max-on", type=float, default=300.0, help="max continuous heating, s (300)")
+    p.add_argument("--cooldown", type=float, default=5.0, help="s off after a max-on trip (5)")
+    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s (0.5)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    _control_arguments(p, grasp=True)
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from . import control
+
+        _logging(args.verbose)
+        args.pouch = args.pouch or ["gripper-L", "gripper-R"]
+        try:
+            return control.main_grasp(args, _stop_on_signals())
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+def _target(sub: argparse._SubParsersAction) -> None:
+    from .bus import add_bus_arguments
+
+    p = sub.add_parser(
+        "target",
+        help="set the target volume of running controllers (a Target on lpm/<pouch>/target)",
+        description="Publish a Target to each pouch's controller and print its answer (the "
+        "target taken, or refused and why). VOLUME in µL, or `release` (heater off).",
+    )
+    p.add_argument("volume", help="µL, or release")
+    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--wait", type=float, default=3.0, help="s to wait for a controller (3)")
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from . import control
+
+        try:
+            return control.main_target(args)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+
+    p.set_defaults(handler=run)
+
+
+COMMANDS += [_grasp, _target]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -248,6 +248,7 @@ class Daemon:
                     with contextlib.suppress(MessageError):
                         self._recorder_status = decode(RecorderStatus, sample.payload.to_bytes())
             self._publish_health(pub)
+            self._restart_dead_recorder(rec_sub)
 
     def _publish_health(self, pub: zenoh.Publisher) -> None:
         with contextlib.suppress(zenoh.ZError):  # the session may be closing
@@ -359,6 +360,22 @@ class Daemon:
                 return
             time.sleep(0.02)
         log.error("the recorder did not report within %.0f s: serving anyway", timeout_s)
+
+    def _restart_dead_recorder(self, rec_sub: zenoh.Subscriber) -> None:
+        """Start a new recorder if ours died (killed, crashed): a rig never stops recording.
+
+        Its crashed file stays in the directory for ``rt-estimator recover``; the new one
+        writes the next file and reports on the same status key.
+        """
+        rec = self._recorder
+        if rec is None or rec.poll() is None or self._stopping.is_set():
+            return
+        error = f"recorder exited with code {rec.returncode}; started a new one"
+        self._rate_log.warning("recorder", error)
+        while rec_sub.try_recv() is not None:  # the dead one's last word is not the new one's
+            pass
+        self._recorder_status = RecorderStatus(ok=False, error=error)
+        self._start_recorder()
 
     def _stop_recorder(self) -> None:
         if self._recorder is not None:

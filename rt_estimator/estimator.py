@@ -157,15 +157,12 @@ class Estimator:
 
         rest = float(self._stream.rest_heights[slot.index])
         dv_dh = self._dv_dh(a.pouch)
+        # One tolist() each: indexing and float() per horizon cost more than the readout itself.
+        per_horizon = zip(self.model.horizons, self._horizons_s, markers.tolist(),
+                          heights.tolist(), strict=True)  # fmt: skip
         preds = [
-            Prediction(
-                horizon_frames=h,
-                horizon_s=hs,
-                markers=markers[i].tolist(),
-                height_mm=float(heights[i]),
-                volume_ul=float(heights[i]) * dv_dh,
-            )
-            for i, (h, hs) in enumerate(zip(self.model.horizons, self._horizons_s, strict=True))
+            Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * dv_dh)
+            for h, hs, m, z in per_horizon
         ]
         h_now = a.height_mm - rest
         return Estimate(

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numba as nb
 import numpy as np
@@ -72,7 +73,7 @@ class IntakeOptions:
     """A relabelling must explain the frame better than the labels by this much (summed)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class Accepted:
     """A clean frame, ready to step the reservoir."""
 
@@ -89,14 +90,14 @@ class Accepted:
     """Measured centre height above the corner plane (rest value not yet subtracted)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class Rejected:
     reason: str
     detail: str
     pouch: str | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class _Track:
     seq: int
     t_ns: int
@@ -160,22 +161,20 @@ class Intake:
             if not restart and abs(dt_s - step / opts.fps) > opts.clock_jump_s:
                 self.counts["clock_jump"] += 1
 
-        m = np.array([p if p is not None else _NAN3 for p in f.markers], dtype=np.float64)
-        if track is None:
-            if any(p is None for p in f.markers):
-                missing = [i for i, p in enumerate(f.markers) if p is None]
-                return self._reject("occluded_start", f"markers {missing} occluded", f.pouch)
-            filled_bits, relabelled = 0, False
-        else:
-            filled_bits, relabelled = _repair(m, track.last, opts.swap_margin_mm)
-        filled = [i for i in range(5) if filled_bits >> i & 1]
+        occluded = None in f.markers
+        if track is None and occluded:
+            missing = [i for i, p in enumerate(f.markers) if p is None]
+            return self._reject("occluded_start", f"markers {missing} occluded", f.pouch)
+        rows = [p if p is not None else _NAN3 for p in f.markers] if occluded else f.markers
+        m = np.fromiter(chain.from_iterable(rows), np.float64, 15).reshape(5, 3)  # 2× np.array
+        last = m if track is None else track.last
+        filled_bits, relabelled, h = _clean(m, last, opts.swap_margin_mm, track is not None)
+        filled = [i for i in range(5) if filled_bits >> i & 1] if filled_bits else []
         if filled:
             self.counts["filled"] += 1
         if relabelled:
             self.counts["relabelled"] += 1
-
-        h = height(m, 0.0)
-        if not np.isfinite(h):
+        if not math.isfinite(h):
             return self._reject("degenerate", "corners span no plane", f.pouch)
 
         if track is None:
@@ -188,6 +187,16 @@ class Intake:
     def _reject(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
         self.counts[reason] += 1
         return Rejected(reason, detail, pouch)
+
+
+@nb.njit(cache=True)
+def _clean(m: np.ndarray, last: np.ndarray, margin: float, repair: bool) -> tuple[int, bool, float]:
+    """:func:`_repair` (unless ``repair`` is False: a first frame), then the centre height.
+
+    One kernel call per frame: the call, not the arithmetic, is what costs here.
+    """
+    filled, relabelled = _repair(m, last, margin) if repair else (0, False)
+    return filled, relabelled, height(m, 0.0)
 
 
 @nb.njit(cache=True)

@@ -169,16 +169,29 @@ class Target(_Message):
 
 
 class ControlState(_Message):
-    """What a volume controller decided and why (``lpm/<pouch>/control``)."""
+    """What a volume controller saw and decided (``lpm/<pouch>/control``), one per estimate."""
 
     pouch: PouchId
     t_ns: TimeNs
+    """Capture time of the estimate this answers (or the time of a refused target)."""
+    controller: Literal["predictive", "thermostat"]
+    status: Literal["tracking", "released", "invalid", "over_volume", "refused"]
+    """``invalid``: the estimate was flagged (warming up, gap), heater off; ``refused``: the
+    last target was not taken (``note`` says why); ``over_volume``: above the cut-off."""
     target_ul: float | None
+    reference_ul: float | None
+    """Where the controller steers now (a ramp towards the target)."""
     measured_ul: float
     predicted_ul: float
+    """The volume the decision rests on: the filtered prediction ``horizon_s`` ahead."""
+    horizon_s: float
+    """0 for a controller on the measured volume."""
     error_ul: float
+    """target − predicted (0 when released)."""
+    duty: Duty
+    """The heater duty the controller asks for (the actuator's safety may still cut it)."""
     heater_on: bool
-    mode: str
+    note: str | None = None
 
 
 class Latency(_Message):
@@ -267,6 +280,11 @@ T = TypeVar("T", bound=msgspec.Struct)
 
 _encoder = msgspec.json.Encoder()
 _decoders: dict[type, msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in MESSAGE_TYPES}
+MAX_INPUT_BYTES = 1 << 14
+"""Inputs larger than this are refused unread (a MarkerFrame is ≈ 300 bytes). msgspec reads
+a whole array before checking its length, ≈ 50 ms for 3 MB of markers: a flood of such
+garbage would starve the estimator of the good frames queued behind it."""
+_SMALL = (MarkerFrame, HeaterCommand, Target)
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -276,10 +294,14 @@ def encode(msg: msgspec.Struct) -> bytes:
 
 def decode(kind: type[T], payload: bytes | bytearray | memoryview) -> T:
     """Parse and validate ``payload`` as a ``kind``; raise :class:`MessageError` if it is not."""
+    if len(payload) > MAX_INPUT_BYTES and kind in _SMALL:
+        raise MessageError(f"invalid {kind.__name__}: {len(payload)} bytes, over {MAX_INPUT_BYTES}")
     try:
         return _decoders[kind].decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError) as exc:
         raise MessageError(f"invalid {kind.__name__}: {exc}") from None
+    except RecursionError:  # msgspec skips unknown fields recursively: {"x": [[[[… is one
+        raise MessageError(f"invalid {kind.__name__}: JSON nested too deeply") from None
 
 
 def json_schema(kind: type[msgspec.Struct]) -> dict[str, Any]:

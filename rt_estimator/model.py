@@ -209,7 +209,7 @@ def load_model(path: str | os.PathLike) -> Model:
         raise ModelError(f"{path}: missing {', '.join(sorted(missing))}")
     try:
         raw = msgspec.json.decode(str(entries["header"]))
-    except (msgspec.DecodeError, ValueError) as e:
+    except (msgspec.DecodeError, ValueError, RecursionError) as e:
         raise ModelError(f"{path}: header is not JSON ({e})") from e
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise ModelError(f"{path}: not an {FORMAT} file")
@@ -256,11 +256,11 @@ def _update(
 ):  # fmt: skip
     """One frame of one pouch; False (and nothing changed) if a coordinate is not finite.
 
-    scale (15,) of the encoding; pose[slot] = (R rows, origin) (4, 3); rest_l[slot] (15,)
-    the pouch's local rest pose and rest_h[slot] its rest height; work = (z (N), u (D),
-    y (K), predicted markers (K = n_h·15), their heights (n_h)); feat: the readout's
-    features (N + D) in the dtype of its sums. Every array is an argument, preallocated:
-    the frame allocates nothing.
+    scale (16,) of the encoding, the heater's last; pose[slot] = (R rows, origin) (4, 3);
+    rest_l[slot] (15,) the pouch's local rest pose and rest_h[slot] its rest height;
+    work = (z (N), u (D), y (K), predicted markers (K = n_h·15), their heights (n_h));
+    feat: the readout's features (N + D) in the dtype of its sums. Every array is an
+    argument, preallocated: the frame allocates nothing.
     """
     for i in range(5):
         for c in range(3):
@@ -281,7 +281,7 @@ def _update(
                 s += (markers[i, c] - org[c]) * rot[a, c]
             u[3 * i + a] = (s - rest_l[slot, 3 * i + a]) / scale[3 * i + a]
     if dim > N_COORDS:
-        u[N_COORDS] = heater
+        u[N_COORDS] = heater / scale[N_COORDS]
     r = _advance(kind, w_in, aux, params, u, ring, t, slot, z)
     nu = w_out_t.shape[1] - n - 1
     _copy(ring[slot, r], feat[:n])
@@ -335,7 +335,8 @@ class StreamingEstimator:
         self.precision = precision
         store, arith = _DTYPES[precision]
         w_t = np.ascontiguousarray(model.w_out.T, dtype=store)
-        self._scale = np.asarray(model.encoding.scale, dtype=np.float64)
+        enc = model.encoding
+        self._scale = np.asarray([*enc.scale[:N_COORDS], enc.heater_scale], dtype=np.float64)
         k, n_h = w_t.shape[0], len(model.horizons)
         self._work = np.zeros(res.n_units + res.n_inputs + 2 * k + n_h)
         outputs = self._work[res.n_units + res.n_inputs + k :]
@@ -442,7 +443,7 @@ def readout_bounds_mm(model: Model) -> dict[str, float]:
     A direct-input readout's inputs are unbounded, so only "float64" is safe for it.
     """
     w = model.w_out
-    scale = np.tile(model.encoding.scale, len(model.horizons))
+    scale = np.tile(model.encoding.scale[:N_COORDS], len(model.horizons))
     bounds = {}
     for name, (store, arith) in _DTYPES.items():
         if name == "float64":

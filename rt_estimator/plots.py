@@ -19,7 +19,7 @@ import numpy as np
 from .geometry import heights, pouch_frame, to_local, volume
 from .messages import CORNERS
 
-__all__ = ["Trace", "load_trace", "plot_run"]
+__all__ = ["Trace", "load_trace", "plot_control", "plot_evaluation", "plot_live", "plot_run"]
 
 REST_S = 1.0
 SMOOTH_FRAMES = 30
@@ -169,6 +169,254 @@ def plot_run(path: str | Path, out: str | Path, pouch: str | None = None) -> Pat
     for a, y in ((ax[1], h), (ax[2], volume(h)), (ax[3], dz), (ax[4], draw)):
         a.set_ylim(*_robust_limits(y))  # label swaps throw markers ~20 mm: keep them off-scale
         a.legend(loc="upper right", fontsize=8, ncol=5)
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+# --- evaluation figures (like the paper's Fig. 4, 5 and 7) ----------------------------------
+
+AXES = "xyz"
+WINDOW_S = 120.0
+"""Figures 4 and 5 show this much of the longest segment, around its largest inflation."""
+_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple")
+
+
+def plot_evaluation(report, trace, out_dir: str | Path) -> list[Path]:
+    """Fig. 4-, 5- and 7-like PNGs of an evaluation (:func:`rt_estimator.evaluation.evaluate`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    k = _plot_horizon([h.seconds for h in report.horizons])
+    paths = []
+    if trace is not None and len(trace.t_s) > trace.washout + trace.horizons[k]:
+        paths += [_fig4(trace, k, out_dir / "fig4_estimates.png"),
+                  _fig5(trace, k, out_dir / "fig5_space.png")]  # fmt: skip
+    paths.append(_fig7(report, k, out_dir / "fig7_errors.png"))
+    return paths
+
+
+def _plot_horizon(seconds: list[float]) -> int:
+    """The first horizon of at least 0.25 s (the shortest the target counts), else the last."""
+    return next((i for i, s in enumerate(seconds) if s >= 0.25), len(seconds) - 1)
+
+
+def _window(trace, k: int) -> tuple[slice, slice]:
+    """Rows of the predictions (t) and of their targets (t + H) in the window shown."""
+    h, t = trace.horizons[k], len(trace.t_s)
+    n = min(t - h - trace.washout, round(WINDOW_S * trace.fps))
+    peak = int(np.nanargmax(_moving_mean(trace.measured[:, 3 * 2 + 2], SMOOTH_FRAMES)))
+    a = min(max(trace.washout, peak - n // 2), t - h - n)
+    return slice(a, a + n), slice(a + h, a + h + n)
+
+
+def _fig4(trace, k: int, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    now, ahead = _window(trace, k)
+    t = trace.t_s[ahead]
+    fig, ax = plt.subplots(5, 3, figsize=(14, 12), sharex=True, constrained_layout=True)
+    for m in range(5):
+        for a in range(3):
+            c = 3 * m + a
+            axis = ax[m, a]
+            axis.plot(t, trace.measured[ahead, c], color="0.75", lw=0.4, label="measured")
+            if trace.truth is not None:
+                axis.plot(t, trace.truth[ahead, c], color="k", lw=0.9, label="truth")
+            for i, (name, p) in enumerate(trace.predicted.items()):
+                axis.plot(t, p[now, k, c], color=_COLOURS[i % 4], lw=0.8, label=name)
+            axis.set_ylim(*_robust_limits(trace.measured[ahead, c]))
+            axis.set_title(f"marker {m}{' (centre)' if m == 2 else ''} {AXES[a]}", fontsize=9)
+        ax[m, 0].set_ylabel("displacement (mm)")
+    for a in range(3):
+        ax[-1, a].set_xlabel("time (s)")
+    ax[0, 0].legend(loc="upper left", fontsize=8)
+    h = trace.horizons[k]
+    fig.suptitle(f"{trace.name}: each frame predicted {h} frames ({h / trace.fps:.2f} s) ahead")
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def _fig5(trace, k: int, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    now, ahead = _window(trace, k)
+    ref = trace.truth if trace.truth is not None else trace.measured
+    pos = (ref[ahead] + trace.rest).reshape(-1, 5, 3)
+    name, p = next(iter(trace.predicted.items()))
+    est = (p[now, k] + trace.rest).reshape(-1, 5, 3)
+    fig = plt.figure(figsize=(15, 5), constrained_layout=True)
+    label = "truth" if trace.truth is not None else "measured"
+    for i, (title, rows) in enumerate((("initial state", [0]),
+                                       ("states over time", range(0, len(pos), 12)),
+                                       ("final state", [len(pos) - 1]))):  # fmt: skip
+        axis = fig.add_subplot(1, 3, i + 1, projection="3d")
+        rows = list(rows)
+        # Grey (early) to blue (late), as in the paper's figure.
+        shade = np.repeat(np.linspace(0.2, 1.0, len(rows)), 5)[:, None]
+        colour = np.hstack([0.5 * (1 - shade), 0.5 * (1 - shade), shade])
+        axis.scatter(*pos[rows].reshape(-1, 3).T, marker="o", s=18, c=colour, label=label)
+        axis.scatter(*est[rows].reshape(-1, 3).T, marker="^", s=18, color="tab:red", alpha=0.6,
+                     label=f"{name} estimate")  # fmt: skip
+        axis.set_title(title)
+        axis.set_xlabel("x (mm)")
+        axis.set_ylabel("y (mm)")
+        axis.set_zlabel("z (mm)")
+        axis.legend(loc="upper left", fontsize=8)
+    fig.suptitle(f"{trace.name}: the markers in the pouch frame (z exaggerated by the axes)")
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def _fig7(report, k: int, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    ref = "truth" if any("truth" in r for r in report.per_segment.values()) else "measured"
+    names = [n for n in report.per_segment if ref in report.per_segment[n]]
+    names = [n for n in names if n != "noise floor"] + [n for n in names if n == "noise floor"]
+    fig, axis = plt.subplots(figsize=(14, 5), constrained_layout=True)
+    width = 0.8 / max(1, len(names))
+    for i, name in enumerate(names):
+        e = np.array(report.per_segment[name][ref], dtype=np.float64)[:, k, :]
+        mu, sd = np.nanmean(e, axis=0), np.nanstd(e, axis=0)
+        colour = "0.6" if name in ("persistence", "noise floor") else _COLOURS[i % 4]
+        axis.bar(np.arange(15) + i * width, mu, width, yerr=sd, capsize=2, label=name,
+                 color=colour, hatch="//" if name == "noise floor" else None)  # fmt: skip
+    axis.set_xticks(np.arange(15) + 0.4 - width / 2)
+    axis.set_xticklabels([f"m{m} {a}" for m in range(5) for a in AXES])
+    axis.set_ylabel(f"RMSE vs {ref}, mm (mean ± std over segments)")
+    h = report.horizons[k]
+    axis.set_title(f"error per marker and axis, {h.frames} frames ({h.seconds:.2f} s) ahead, "
+                   f"{report.segments} segments")  # fmt: skip
+    axis.legend(fontsize=8)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+# --- live estimates (the demo) ------------------------------------------------------------------
+
+
+def plot_live(paths, out: str | Path) -> Path:
+    """Every pouch of a live recording: heater, truth, measured and predicted volume (PNG).
+
+    The prediction for the longest horizon H is drawn at the time it is *for* (its
+    frame's capture time + H), so where it meets the truth it was right H ahead.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .replay import read_messages
+
+    by_kind: dict[str, dict[str, list]] = {"estimate": {}, "truth": {}, "heater": {}}
+    for topic, msg, _ in read_messages(paths, [f"lpm/*/{kind}" for kind in by_kind]):
+        by_kind[topic.rsplit("/", 1)[1]].setdefault(msg.pouch, []).append(msg)
+    est, truth, heat = by_kind.values()
+    pouches = sorted(est)
+    if not pouches:
+        raise ValueError("no estimates in the recording: nothing to plot")
+    t0 = min(min(m.t_ns for m in est[p]) for p in pouches)
+    fig, axes = plt.subplots(len(pouches), 1, figsize=(11, 3.6 * len(pouches)), sharex=True,
+                             squeeze=False, constrained_layout=True)  # fmt: skip
+    for ax, pouch in zip(axes[:, 0], pouches, strict=True):
+        e = est[pouch]
+        k = len(e[-1].predictions) - 1
+        ahead_s = e[-1].predictions[k].horizon_s
+        t = (np.array([m.t_ns for m in e]) - t0) / 1e9
+        ax.plot(t, [m.volume_ul for m in e], color="0.75", lw=0.5, label="measured")
+        if pouch in truth:
+            tt = (np.array([m.t_ns for m in truth[pouch]]) - t0) / 1e9
+            ax.plot(tt, [m.volume_ul for m in truth[pouch]], color="k", lw=1.2, label="truth")
+        ready = np.array([not m.flags.warming_up for m in e])
+        pred = np.array([m.predictions[k].volume_ul for m in e])
+        ax.plot(t[ready] + ahead_s, pred[ready], color="tab:red", lw=0.9,
+                label=f"predicted {ahead_s:g} s ahead")  # fmt: skip
+        for on, off in _on_spans(heat.get(pouch, []), e[-1].t_ns):
+            ax.axvspan((on - t0) / 1e9, (off - t0) / 1e9, color="tab:orange", alpha=0.15, lw=0)
+        ax.set_ylabel("volume (µL)")
+        ax.set_title(f"{pouch} (orange: heater on)", fontsize=10)
+        ax.legend(loc="upper left", fontsize=8)
+    axes[-1, 0].set_xlabel("time (s)")
+    out = Path(out)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _on_spans(commands: list, end_ns: int) -> list[tuple[int, int]]:
+    """(on, off) times of the heater from its commands (heartbeats repeat the state)."""
+    spans, since = [], None
+    for cmd in sorted(commands, key=lambda c: c.t_ns):
+        if cmd.on and since is None:
+            since = cmd.t_ns
+        elif not cmd.on and since is not None:
+            spans.append((since, cmd.t_ns))
+            since = None
+    return spans + ([(since, end_ns)] if since is not None else [])
+
+
+# --- closed-loop control (rt_estimator.control) ---------------------------------------------
+
+
+def plot_control(traces, out: str | Path, *, phases=(), title: str | None = None) -> Path:
+    """Volume (target, reference, predicted, measured, truth) and heater duty per pouch.
+
+    ``traces`` maps pouch → :class:`rt_estimator.control.ControlTrace`; ``phases`` are
+    :class:`rt_estimator.control.Phase` spans (close, hold, release), shaded.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    traces = {p: t for p, t in traces.items() if t.states}
+    if not traces:
+        raise ValueError("no controller states to plot")
+    t0 = min(t.states[0].t_ns for t in traces.values())
+    fig, ax = plt.subplots(2 * len(traces), 1, figsize=(11, 4.2 * len(traces)), sharex=True,
+                           gridspec_kw={"height_ratios": [3, 1] * len(traces)},
+                           constrained_layout=True)  # fmt: skip
+    shade = {"close": "tab:blue", "hold": "tab:green", "release": "tab:orange"}
+    for i, (pouch, tr) in enumerate(traces.items()):
+        vol, heat = ax[2 * i], ax[2 * i + 1]
+        t = (np.array([s.t_ns for s in tr.states]) - t0) / 1e9
+        names = ("target_ul", "reference_ul", "measured_ul", "predicted_ul", "duty")
+        col = {k: np.array([getattr(s, k) for s in tr.states], dtype=np.float64) for k in names}
+        horizon = max(s.horizon_s for s in tr.states)
+        vol.plot(t, col["measured_ul"], color="0.8", lw=0.4, label="measured (markers)")
+        vol.plot(t, col["predicted_ul"], color="tab:blue", lw=0.9,
+                 label=f"predicted {horizon:g} s ahead" if horizon else "decided on")  # fmt: skip
+        if tr.truth:
+            tt, tv = np.array(tr.truth, dtype=np.float64).T
+            vol.plot((tt - t0) / 1e9, tv, color="k", lw=1.1, label="truth (twin)")
+        vol.step(t, col["target_ul"], where="post", color="tab:red", ls="--", label="target")
+        if np.isfinite(col["reference_ul"]).any() and horizon:
+            vol.plot(t, col["reference_ul"], color="tab:red", lw=0.7, ls=":", label="reference")
+        vol.set_ylabel("volume (µL)")
+        vol.set_ylim(*_robust_limits(np.r_[col["measured_ul"], 0.0]))
+        vol.set_title(f"{pouch} ({tr.states[0].controller})", fontsize=10)
+        vol.legend(loc="upper right", fontsize=8, ncol=3)
+        heat.step(t, col["duty"], where="post", color="tab:red", lw=0.8)
+        heat.set_ylim(-0.05, 1.05)
+        heat.set_ylabel("heater duty")
+        for a in (vol, heat):
+            for ph in phases:
+                a.axvspan((ph.start_ns - t0) / 1e9, (ph.end_ns - t0) / 1e9, alpha=0.08,
+                          color=shade.get(ph.name, "0.5"), lw=0)  # fmt: skip
+        for ph in phases:
+            at = (ph.start_ns - t0) / 1e9
+            vol.text(at, 1.0, f" {ph.name}", va="top", fontsize=8, color=shade.get(ph.name, "0.3"),
+                     transform=vol.get_xaxis_transform())  # fmt: skip
+    ax[-1].set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title)
     out = Path(out)
     fig.savefig(out, dpi=110)
     plt.close(fig)

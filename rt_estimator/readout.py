@@ -48,15 +48,19 @@ DEFAULT_HORIZONS = (1, 30, 60, 120)
 
 
 class InputEncoding(msgspec.Struct, kw_only=True, frozen=True):
-    """u = (local − rest) / scale, per coordinate (15 values each), then the heater (0–1)."""
+    """u = (local − rest) / scale, per coordinate (15 values each), then the heater (0–1).
+
+    A 16th scale divides the heater: its 0/1 steps can then weigh as little in the
+    drive as the coordinates' millimetres do (without one, the heater is the level).
+    """
 
     rest: tuple[float, ...]
     scale: tuple[float, ...]
     heater: bool = True
 
     def __post_init__(self) -> None:
-        if len(self.rest) != N_COORDS or len(self.scale) != N_COORDS:
-            raise ValueError(f"rest and scale need {N_COORDS} values each")
+        if len(self.rest) != N_COORDS or len(self.scale) not in (N_COORDS, N_COORDS + self.heater):
+            raise ValueError(f"rest needs {N_COORDS} values, scale {N_COORDS} (+ the heater's)")
         if not all(np.isfinite(self.rest)):
             raise ValueError("rest must be finite")
         if not all(np.isfinite(s) and s > 0 for s in self.scale):
@@ -75,18 +79,23 @@ class InputEncoding(msgspec.Struct, kw_only=True, frozen=True):
     def n_inputs(self) -> int:
         return N_COORDS + int(self.heater)
 
+    @property
+    def heater_scale(self) -> float:
+        """What the heater level is divided by (1 without a 16th scale)."""
+        return self.scale[N_COORDS] if len(self.scale) > N_COORDS else 1.0
+
     def encode(self, local: np.ndarray, heater: np.ndarray | float | None = None) -> np.ndarray:
         """Local coordinates (..., 5, 3) or (..., 15), heater (...) → inputs (..., D)."""
         c = np.asarray(local, dtype=np.float64)
         c = c.reshape(*c.shape[:-2], N_COORDS) if c.shape[-2:] == (5, 3) else c
         if c.shape[-1] != N_COORDS:
             raise ValueError(f"coordinates must be (..., 5, 3) or (..., 15), got {c.shape}")
-        u = (c - np.asarray(self.rest)) / np.asarray(self.scale)
+        u = (c - np.asarray(self.rest)) / np.asarray(self.scale[:N_COORDS])
         if not self.heater:
             return u
         if heater is None:
             raise ValueError("this encoding takes the heater state")
-        h = np.broadcast_to(np.asarray(heater, dtype=np.float64), c.shape[:-1])
+        h = np.broadcast_to(np.asarray(heater, dtype=np.float64) / self.heater_scale, c.shape[:-1])
         return np.concatenate([u, h[..., None]], axis=-1)
 
     def decode(self, y: np.ndarray) -> np.ndarray:
@@ -95,7 +104,7 @@ class InputEncoding(msgspec.Struct, kw_only=True, frozen=True):
         if y.shape[-1] % N_COORDS:
             raise ValueError(f"outputs must be 15-blocks, got {y.shape}")
         blocks = y.reshape(*y.shape[:-1], -1, N_COORDS)
-        return (blocks * np.asarray(self.scale) + np.asarray(self.rest)).reshape(
+        return (blocks * np.asarray(self.scale[:N_COORDS]) + np.asarray(self.rest)).reshape(
             *blocks.shape[:-1], 5, 3
         )
 
@@ -176,6 +185,7 @@ class RidgeAccumulator:
         self.cross = np.zeros((n_features, n_outputs))
         self._sum_f = np.zeros(n_features)
         self._sum_y = np.zeros(n_outputs)
+        self._sum_yy = np.zeros(n_outputs)
         self._shift_f = self._shift_y = None
         self._scratch = np.empty((0, n_features + n_outputs + 1))
         self._joint = np.empty((n_features + n_outputs + 1,) * 2)
@@ -208,8 +218,35 @@ class RidgeAccumulator:
         self.cross += joint[:n_f, n_f:-1]
         self._sum_f += joint[-1, :n_f]
         self._sum_y += joint[-1, n_f:-1]
+        self._sum_yy += np.diagonal(joint)[n_f:-1]
         self.n_rows += len(f)
         self._eig = None
+
+    def errors(self, w_out: np.ndarray) -> np.ndarray:
+        """Sum of squared residuals (K,) of the readout ``w_out`` (F + 1, K) on the rows added.
+
+        From the sums alone, so a validation set scores any number of readouts
+        without its features being kept or run again.
+        """
+        if self.n_rows == 0:
+            raise ValueError("no rows accumulated")
+        w, b = w_out[:-1], w_out[-1]
+        e = b + self._shift_f @ w - self._shift_y  # the offset, in centred coordinates
+        sse = (
+            self._sum_yy
+            + np.einsum("fk,fk->k", w, self.gram @ w)
+            + self.n_rows * e * e
+            - 2.0 * np.einsum("fk,fk->k", w, self.cross)
+            - 2.0 * e * self._sum_y
+            + 2.0 * e * (self._sum_f @ w)
+        )
+        return np.maximum(sse, 0.0)
+
+    @property
+    def target_var(self) -> np.ndarray:
+        """Variance (K,) of each target over the rows added."""
+        mean = self._sum_y / self.n_rows
+        return self._sum_yy / self.n_rows - mean * mean
 
     def solve(self, beta: float = 0.0, rcond: float | None = None) -> np.ndarray:
         """W_out (F + 1, K), bias last, for ridge β ≥ 0; β = 0 is least squares (pinv)."""
@@ -255,6 +292,7 @@ def accumulate(
     chunk_frames: int = 8192,
     progress: bool = True,
     total_frames: int | None = None,
+    into: RidgeAccumulator | None = None,
 ) -> RidgeAccumulator:
     """Stream segments ``(u (T, D), z (T, K))`` through the reservoir into a ridge accumulator.
 
@@ -262,11 +300,12 @@ def accumulate(
     frames (which have no target) are left out. The target of frame t is
     [z(t + H) for H in horizons]. Segments may come from a generator, so a data set
     of any size streams through in chunks of ``chunk_frames``; ``total_frames`` then
-    gives the progress bar its end.
+    gives the progress bar its end. ``into`` continues an accumulator (e.g. one per
+    data split, fed segment by segment) instead of starting a new one.
     """
     n, d = reservoir.n_units, reservoir.n_inputs
     width = readout_rows(n, d, direct_input) - 1
-    acc: RidgeAccumulator | None = None
+    acc = into
     buf = np.empty((chunk_frames, width))
     if isinstance(segments, Sequence):
         total_frames = sum(len(u) for u, _ in segments)

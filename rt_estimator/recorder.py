@@ -151,8 +151,12 @@ class RecordingWriter:
             self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self._mcap.start(library=f"rt_estimator {__version__}; {LIBRARY_IDENTIFIER}")
             self._mcap.add_metadata(METADATA_NAME, {**versions(), **_strings(metadata or {})})
+            # On disk now: killed before its first chunk, the file is still one recover reads.
+            self._file.flush()
         except BaseException:
-            self._file.close()
+            with contextlib.suppress(OSError):  # closing flushes again, and fails again
+                self._file.close()
+            self.path.unlink(missing_ok=True)  # a full disk: no empty file left behind
             raise
         self.opened_ns = self.flushed_ns = time.monotonic_ns()
         self._flush_at = self.opened_ns + self._interval_ns
@@ -169,7 +173,7 @@ class RecordingWriter:
         """Append one message; ``publish_time_ns`` defaults to ``log_time_ns``."""
         try:
             _JSON.decode(payload)
-        except msgspec.DecodeError:
+        except (msgspec.DecodeError, RecursionError):  # RecursionError: nested too deeply
             self.rejected += 1
             return
         channel = self._channels.get(topic) or self._new_channel(topic)

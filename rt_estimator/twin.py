@@ -86,7 +86,14 @@ import numba as nb
 import numpy as np
 
 from . import capture as cap
-from .actuator import Actuator, Schedule, ScheduleSource, derive_rng, schedule_from_args
+from .actuator import (
+    Actuator,
+    DecisionSource,
+    Schedule,
+    ScheduleSource,
+    derive_rng,
+    schedule_from_args,
+)
 from .capture import CaptureParams, marker_frame
 from .geometry import PAPER_POUCH, PouchGeometry, volume_per_mm
 from .messages import CENTRE, HeaterCommand, Truth, encode
@@ -660,16 +667,18 @@ def record_offline(
     duration_s: float,
     *,
     seed: int = 0,
-    schedules: dict[str, Schedule] | None = None,
+    schedules: dict[str, Schedule | DecisionSource] | None = None,
     capture: CaptureParams | None = None,
     truth: bool = True,
     t0_ns: int | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
 
-    The heater follows the commands the actuator would publish (heartbeats and safety
-    included); ``.mcap`` gets markers, heater (and truth) on their key expressions with
-    log time = capture time; ``.npz`` gets the arrays (:func:`save_runs`).
+    Each pouch follows its schedule, or any decision source (e.g. random duty levels to
+    train a model for control). The heater follows the commands the actuator would
+    publish (heartbeats and safety included); ``.mcap`` gets markers, heater (and truth)
+    on their key expressions with log time = capture time; ``.npz`` gets the arrays
+    (:func:`save_runs`).
     """
     from .bus import key
 
@@ -682,7 +691,8 @@ def record_offline(
     runs, cmds = {}, {}
     for p in pouches:
         sched = (schedules or {}).get(p) or Schedule.random(seed, p)
-        cmds[p] = _commands(Actuator(p, ScheduleSource(sched), t0_ns=t0_ns), duration_s)
+        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
+        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
         t_cmd = np.array([c.t_ns for c in cmds[p]])
         duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
         frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -102,6 +103,45 @@ def procs() -> Iterator[Procs]:
     ps.close()
 
 
+@contextlib.contextmanager
+def tmpfs(directory: Path, size: str = "256k") -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted on ``directory`` (created) while in the block.
+
+    Needs root and a sandbox that allows mounts: else ``pytest.skip`` (benchmarks catch
+    ``pytest.skip.Exception``).
+    """
+    directory.mkdir(exist_ok=True)
+    try:
+        out = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(directory)],
+            capture_output=True,
+            text=True,
+        )
+    except FileNotFoundError:
+        pytest.skip("no mount command")
+    if out.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+    try:
+        yield directory
+    finally:
+        subprocess.run(["umount", "-l", str(directory)], check=False)
+
+
+@pytest.fixture
+def tiny_disk(tmp_path, request):
+    """A 256 KiB tmpfs, or another size by indirect parametrization."""
+    with tmpfs(tmp_path / "disk", getattr(request, "param", "256k")) as disk:
+        yield disk
+
+
+def fill(disk: Path) -> Path:
+    filler = disk / "filler"
+    with open(filler, "wb", buffering=0) as f, contextlib.suppress(OSError):
+        while True:
+            f.write(bytes(4096))
+    return filler
+
+
 def make_model(n_units: int = 64, horizons=(1, 30), seed: int = 0, heater: bool = True):
     """A small valid model with a random readout: for testing the machinery, not accuracy."""
     import numpy as np
@@ -169,3 +209,56 @@ def query_one(session, key_expr: str, payload: bytes | None = None, timeout: flo
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
     return None
+
+
+# ---- the estimator daemon as a real process (test_daemon.py, test_reliability.py) ---------------
+
+
+def start_daemon(procs, hub, model, *extra, name="est"):
+    p = procs.start("run", "--model", str(model), "--connect", hub, "--name", name, *extra)
+    return p
+
+
+def wait_alive(session, name="est", timeout=30.0) -> bool:
+    def alive():
+        return any(r.ok is not None for r in session.liveliness().get(f"lpm/@estimator/{name}"))
+
+    return bool(wait_for(alive, timeout, 0.2))
+
+
+class Pouch:
+    """A twin pouch whose frames the test publishes itself, one call at a time."""
+
+    def __init__(self, session, pouch="p1", seed=1):
+        import zenoh
+
+        from rt_estimator.twin import Twin, draw_pouch
+
+        self.twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
+        self.pouch = pouch
+        self.seq = 0
+        self.sent: list[bytes] = []
+        """Every payload published, in order (for tests that send one again)."""
+        # BLOCK: this test's own bursts must not make Zenoh drop frames at the sender.
+        block = zenoh.CongestionControl.BLOCK
+        self.pub = session.declare_publisher(f"lpm/{pouch}/markers", congestion_control=block)
+
+    def send(self, n: int, pace_s: float = 0.0005) -> None:
+        import time
+
+        from rt_estimator.capture import marker_frame
+        from rt_estimator.messages import encode
+
+        for _ in range(n):
+            m = self.twin.step(0.0)
+            payload = encode(marker_frame(self.pouch, self.seq, time.time_ns(), m))
+            self.pub.put(payload)
+            self.sent.append(payload)
+            self.seq += 1
+            time.sleep(pace_s)
+
+
+def estimates(samples) -> list:
+    from rt_estimator.messages import Estimate, decode
+
+    return [decode(Estimate, s.payload.to_bytes()) for s in samples]

@@ -7,50 +7,21 @@ import time
 import msgspec
 import zenoh
 
-from rt_estimator.capture import marker_frame
-from rt_estimator.messages import Estimate, Health, Status, decode, encode
+from rt_estimator.messages import Estimate, Health, Status, decode
 from rt_estimator.model import save_model
 from rt_estimator.recorder import is_complete
 from rt_estimator.replay import read_messages, summary
-from rt_estimator.twin import Twin, draw_pouch
 
-from .conftest import drain, make_model, query_one, wait_for
-
-
-def start_daemon(procs, hub, model, *extra, name="est"):
-    p = procs.start("run", "--model", str(model), "--connect", hub, "--name", name, *extra)
-    return p
-
-
-def wait_alive(session, name="est", timeout=30.0) -> bool:
-    def alive():
-        return any(r.ok is not None for r in session.liveliness().get(f"lpm/@estimator/{name}"))
-
-    return bool(wait_for(alive, timeout, 0.2))
-
-
-class Pouch:
-    """A twin pouch whose frames the test publishes itself, one call at a time."""
-
-    def __init__(self, session, pouch="p1", seed=1):
-        self.twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
-        self.pouch = pouch
-        self.seq = 0
-        # BLOCK: this test's own bursts must not make Zenoh drop frames at the sender.
-        block = zenoh.CongestionControl.BLOCK
-        self.pub = session.declare_publisher(f"lpm/{pouch}/markers", congestion_control=block)
-
-    def send(self, n: int, pace_s: float = 0.0005) -> None:
-        for _ in range(n):
-            m = self.twin.step(0.0)
-            frame = marker_frame(self.pouch, self.seq, time.time_ns(), m)
-            self.pub.put(encode(frame))
-            self.seq += 1
-            time.sleep(pace_s)
-
-
-def estimates(samples) -> list[Estimate]:
-    return [decode(Estimate, s.payload.to_bytes()) for s in samples]
+from .conftest import (
+    Pouch,
+    drain,
+    estimates,
+    make_model,
+    query_one,
+    start_daemon,
+    wait_alive,
+    wait_for,
+)
 
 
 def test_serves_one_estimate_per_frame_and_reports_health(sessions, hub, procs, model_file):

@@ -6,7 +6,6 @@ Real files read back with the ``mcap`` package and with an independent reader
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import os
@@ -44,6 +43,8 @@ from rt_estimator.recorder import (
     subscription_keys,
 )
 from rt_estimator.replay import read_messages
+
+from .conftest import fill
 
 ROOT = Path(__file__).resolve().parent.parent
 NODE_READER = ROOT / "tests" / "mcap_reader"
@@ -208,33 +209,6 @@ def test_unwritable_directory_counts_losses_and_resumes(tmp_path):
     assert st.ok and st.error is None and st.file and (st.messages, st.lost) == (10, 10)
     rec.close()
     assert [m.seq for _, m, _ in read_messages(blocker / "rec")] == list(range(10, 20))
-
-
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 256 KiB tmpfs (needs root and a sandbox that allows mounts: else skipped)."""
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    try:
-        out = subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(disk)],
-            capture_output=True,
-            text=True,
-        )
-    except FileNotFoundError:
-        pytest.skip("no mount command")
-    if out.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
-    yield disk
-    subprocess.run(["umount", "-l", str(disk)], check=False)
-
-
-def fill(disk: Path) -> Path:
-    filler = disk / "filler"
-    with open(filler, "wb", buffering=0) as f, contextlib.suppress(OSError):
-        while True:
-            f.write(bytes(4096))
-    return filler
 
 
 def test_disk_full_counts_every_loss_and_resumes(tiny_disk):

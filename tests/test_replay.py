@@ -11,11 +11,11 @@ from collections import Counter
 
 import pytest
 import zenoh
-from test_recorder import estimate, frame
 
 from rt_estimator.messages import HeaterCommand, MarkerFrame, encode
 from rt_estimator.recorder import RecordingWriter, RotatingRecorder
 from rt_estimator.replay import read_messages, read_raw, summary
+from tests.test_recorder import estimate, frame
 
 T0 = 1_800_000_000_000_000_000
 

@@ -249,12 +249,12 @@ def test_paper_shaped_data_set_small(tmp_path):
         assert side.duration_s[e] == 5 * (t_on + t_off) + 7.5
         on_fraction = data[e, :, 15].mean()
         assert on_fraction == pytest.approx(5 * t_on / side.duration_s[e], abs=0.01)
-    h = np.load(hts)
+    h = np.load(hts, allow_pickle=False)
     assert h.shape == (8, 3000) and h.min() >= 0 and h.max() < 3.5
     assert side.mislabelled and all(0 <= e < 8 for e in side.mislabelled)
     again = tmp_path / "again.npy"
     make_dataset(again, experiments=8, frames=3000, seed=2, pouches=3)
-    np.testing.assert_array_equal(np.load(again), data)
+    np.testing.assert_array_equal(np.load(again, allow_pickle=False), data)
 
 
 def test_a_paper_sized_data_set_mislabels_exactly_the_experiments_the_paper_drops():
@@ -270,7 +270,7 @@ def test_dataset_command(tmp_path):
            "--experiments", "3", "--frames", "200", "--pouches", "1", "--clean"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    data = np.load(out)
+    data = np.load(out, allow_pickle=False)
     assert data.shape == (3, 200, 16)
     mislabelled = json.loads((tmp_path / "d.json").read_text())["mislabelled"]
     assert np.isfinite(np.delete(data, mislabelled, axis=0)).all()  # clean: no occlusions

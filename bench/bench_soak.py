@@ -1,0 +1,91 @@
+"""Soak: one daemon, one twin process with 100 pouches at 120 Hz, for 10 minutes.
+
+    python bench/bench_soak.py [--minutes 10] [--pouches 100] [--warmup 60]
+
+What ``tests/test_reliability.py::test_soak…`` runs for 30 s at 25 pouches, here at
+full size with a full-size model (N = 1000, horizons 1, 30, 60, 120). Goals: the
+daemon's RSS grows by no more than 5 % from the first minute after warm-up to the last;
+the latency percentiles (capture → publish, from the daemon's 1 Hz Health) do not drift
+between those two minutes; no frame is dropped (``Health.missing`` = 0, every frame
+received is answered, and a separate subscriber sees the estimates). Writes
+``bench/results/soak.json`` and ``soak.md``. No recording: at 100 pouches that is
+≈ 8 MB/s of MCAP (the recorder's own rate is in ``bench_record.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT))
+
+from common import table, write  # noqa: E402
+
+from rt_estimator.model import save_model  # noqa: E402
+from tests import test_reliability as rel  # noqa: E402
+from tests.conftest import Procs, make_model  # noqa: E402
+
+DRIFT = 1.5
+"""Last-minute percentile / first-minute percentile above which latency has drifted."""
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--pouches", type=int, default=100)
+    ap.add_argument("--warmup", type=float, default=60.0, help="seconds before measuring (60)")
+    args = ap.parse_args()
+    procs = Procs()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            model = Path(tmp) / "model.npz"
+            save_model(model, make_model(n_units=1000, horizons=(1, 30, 60, 120)))
+            r = rel.soak(procs, model, seconds=args.minutes * 60, pouches=args.pouches,
+                         warmup_s=args.warmup)  # fmt: skip
+    finally:
+        procs.close()
+    first, last = r["first"], r["last"]
+    drift = {k: last[k] / first[k] for k in ("p50_us", "p99_us")}
+    checks = {
+        "RSS growth ≤ 5 %": r["rss_growth_pct"] <= 5.0,
+        f"latency drift ≤ {DRIFT}× (p50, p99)": max(drift.values()) <= DRIFT,
+        "no frame missing (Health.missing = 0, none skipped by the twin)":
+            r["missing"] == 0 and r["skipped_by_twin"] == 0,
+        "every frame received answered": r["estimates_out"] == r["frames_in"]
+            and not r["rejected"],
+    }  # fmt: skip
+    r["drift"], r["checks"] = drift, checks
+    lost = r["estimates_sent_to_seen"] - r["estimates_seen"]
+    rows = [[name, first[k], last[k], round(last[k] / first[k], 3)] for name, k in (
+        ("latency p50 (µs)", "p50_us"), ("latency p99 (µs)", "p99_us"),
+        ("latency max (µs)", "max_us"), ("daemon RSS (MiB)", "rss_mib"))]  # fmt: skip
+    body = f"""
+{args.pouches} pouches at 120 Hz from one `rt-estimator simulate` process into one
+`rt-estimator run` for {args.minutes:g} min; model N = 1000, 4 horizons. "First" is the
+{r["window_s"]:g} s after a {args.warmup:g} s warm-up, "last" the final {r["window_s"]:g} s
+(medians of the daemon's per-second Health percentiles; RSS sampled every second from /proc).
+Latency is capture timestamp → publish: it includes the twin sending its pouches' frames
+one after the other each tick.
+
+{table(["", "first", "last", "last / first"], rows)}
+
+Frames: {r["frames_sent"]:,} sent by the twin ({r["skipped_by_twin"]} skipped), {r["frames_in"]:,}
+received by the daemon, {r["estimates_out"]:,} answered, {r["missing"]} missing, rejected
+{r["rejected"] or "none"}; {r["late"]:,} estimates later than the 5 ms budget. A separate
+subscriber (this script, one Python callback per estimate, on the first 10 pouches) saw
+{r["estimates_seen"]:,} of their ≈ {r["estimates_sent_to_seen"]:,} ({lost:,} lost: estimates
+are published with Zenoh's "drop" congestion control, so a subscriber that cannot keep up
+loses estimates rather than slowing the estimator).
+
+{table(["goal", "met"], [[k, "yes" if v else "**no**"] for k, v in checks.items()])}
+"""  # fmt: skip
+    write("soak", f"Soak: {args.pouches} pouches for {args.minutes:g} minutes", r, body)
+    return 0 if all(checks.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Run the benchmarks and refresh BENCHMARKS.md (``make bench``, ``rt-estimator bench …``).
+
+    python bench/run_all.py all [--full-train]
+    python bench/run_all.py latency --seconds 20      # one benchmark, with its own flags
+    python bench/run_all.py table                     # only rebuild BENCHMARKS.md's tables
+
+Each benchmark runs in its own process (so its peak memory is its own) and writes
+``bench/results/<name>.json`` and ``.md``; then the results section of
+``BENCHMARKS.md`` is rebuilt from the JSON files there. Paper-scale training takes
+≈ 2.5 min on 2 cores, so ``all`` runs ``bench_train.py --small`` (a quick check that
+prints and keeps the last full result) unless ``--full-train`` is given. The long
+ones (control, faults, fuzz, soak: minutes each) run only by name.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+BENCHMARKS_MD = HERE.parent / "BENCHMARKS.md"
+BENCHES = {
+    "step": "bench_step.py",
+    "latency": "bench_latency.py",
+    "capacity": "bench_capacity.py",
+    "train": "bench_train.py",
+    "record": "bench_record.py",
+    "twin": "bench_twin.py",
+}
+LONG = {
+    "control": "bench_control.py",
+    "faults": "bench_faults.py",
+    "fuzz": "bench_fuzz.py",
+    "soak": "bench_soak.py",
+}
+"""Run by name only, not by ``all``: minutes each (the soak alone is 10)."""
+SCRIPTS = BENCHES | LONG
+START, END = "<!-- results: start (bench/run_all.py writes this) -->", "<!-- results: end -->"
+
+
+def run(name: str, args: list[str]) -> int:
+    print(f"== {name}: {SCRIPTS[name]} {' '.join(args)}", flush=True)
+    t0 = time.monotonic()
+    code = subprocess.call([sys.executable, str(HERE / SCRIPTS[name]), *args])
+    print(f"== {name}: exit {code} after {time.monotonic() - t0:.0f} s", flush=True)
+    return code
+
+
+def _load(name: str) -> dict | None:
+    path = HERE / "results" / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _date(r: dict) -> str:
+    m = r.get("machine")
+    return str(m["date"] if isinstance(m, dict) else r.get("when"))[:16]  # older files: "when"
+
+
+def headline_rows() -> list[list[str]]:
+    """One row per measured quantity: what, value, baseline of the same run, ratio, date."""
+    rows = []
+    if r := _load("step"):
+        pf = r["per_frame"]
+        ours, ref = pf["ours (float32)"]["median_us"], pf["numpy reference"]["median_us"]
+        what = "per-frame compute, N = 1000 (median)"
+        rows.append([what, f"{ours:.1f} µs", f"numpy reference {ref:.1f} µs",
+                     f"{ref / ours:.1f}× faster", _date(r)])  # fmt: skip
+    if r := _load("latency"):
+        for run_ in r["runs"]:
+            e2e, floor = run_["capture_to_received"], run_["floor_paced_round_trip"]
+            tag = f"{run_['transport']}, recording {'on' if run_['recording'] else 'off'}"
+            rows.append([f"capture → estimate, p50 / p99 ({tag})",
+                         f"{e2e['p50_us'] / 1e3:.2f} / {e2e['p99_us'] / 1e3:.2f} ms",
+                         f"bare paced round trip p50 {floor['p50_us'] / 1e3:.2f} ms",
+                         f"{run_['p50_ratio_to_floor']:.2f}× (goal ≤ 1.2×, p99 ≤ 1.5 ms)",
+                         _date(r)])  # fmt: skip
+    if r := _load("capacity"):
+        best = [s for s in r["steps"] if s["passed"] and not s["echo"]]
+        cpu = f", {best[-1]['cpu_per_pouch_percent']:.2f} % CPU per pouch" if best else ""
+        ip = r["in_process"]
+        rows.append(["capacity: 120 Hz pouches, one process", f"{r['capacity']}{cpu}",
+                     f"in-process ceiling {ip['pouches_per_core']:.0f} / core "
+                     f"({ip['per_frame_us']:.1f} µs/frame)", "goal ≥ 200", _date(r)])  # fmt: skip
+    if r := _load("train"):
+        o = r["ours"]
+        rows.append(["training, 399 × 19588 frames, N = 1000",
+                     f"{o['total_s']:.0f} s, peak RSS {o['peak_rss_mb']:.0f} MiB",
+                     f"pinv needs the {r['reference_state_matrix_gb']:.0f} GB state matrix",
+                     "streams in constant memory", _date(r)])  # fmt: skip
+    if r := _load("record"):
+        c = r["cases"]["mixed"]
+        rows.append(["recording, markers + estimates", f"{c['write_msgs_per_s']:,} msg/s, "
+                     f"{c['bytes_per_msg_1s_chunks_at_360_per_s']:.0f} B/msg",
+                     f"bare mcap Writer {c['bare_mcap_msgs_per_s']:,} msg/s",
+                     f"{c['write_cost_vs_bare_mcap']:.2f}× its cost", _date(r)])  # fmt: skip
+    if r := _load("twin"):
+        live = r["live"]
+        per = next(iter(live["per_pouch"].values()))["period_us"]
+        rows.append(["twin, live frame period p50 / p99",
+                     f"{per['p50'] / 1e3:.3f} / {per['p99'] / 1e3:.3f} ms",
+                     "nominal 8.333 ms", f"{100 * live['twin_cpu_fraction']:.1f} % CPU",
+                     _date(r)])  # fmt: skip
+    return rows
+
+
+def refresh_benchmarks_md() -> None:
+    """Rewrite the block between the markers in BENCHMARKS.md from the JSON results."""
+    sys.path.insert(0, str(HERE))
+    from common import table
+
+    heads = ["what", "measured", "baseline (same run)", "ratio / goal", "when"]
+    block = f"{START}\n{table(heads, headline_rows())}\n{END}"
+    text = BENCHMARKS_MD.read_text()
+    pattern = re.compile(re.escape(START) + ".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"{BENCHMARKS_MD}: no results markers to replace")
+    BENCHMARKS_MD.write_text(pattern.sub(lambda _: block, text))
+    print(f"updated {BENCHMARKS_MD.name}")
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        print(f"\nbenchmarks: {', '.join(BENCHES)}; by name only: {', '.join(LONG)}")
+        return 0 if argv else 2
+    name, args = argv[0], argv[1:]
+    if name == "all":
+        train = [] if "--full-train" in args else ["--small"]
+        codes = [run(n, train if n == "train" else []) for n in BENCHES]
+        status = max(codes)
+    elif name in SCRIPTS:
+        status = run(name, args)
+    elif name == "table":
+        status = 0
+    else:
+        print(f"unknown benchmark {name!r}: all, table, {', '.join(SCRIPTS)}", file=sys.stderr)
+        return 2
+    refresh_benchmarks_md()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

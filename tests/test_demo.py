@@ -1,0 +1,104 @@
+"""The demo machinery for real: twin, actuator, estimator and recorder processes on loopback."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rt_estimator.demo import POUCHES, run_demo
+from rt_estimator.recorder import is_complete
+from rt_estimator.replay import summary
+
+from .conftest import ROOT, wait_for
+
+
+def on_bus(hub: str) -> dict[int, str]:
+    """pid → command line of the processes still running that were started for the bus ``hub``."""
+    found = {}
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit() and int(proc.name) != os.getpid():
+            try:
+                cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if hub in cmd:
+                found[int(proc.name)] = cmd
+    return found
+
+
+@pytest.mark.slow
+def test_demo_runs_everything_summarises_and_leaves_nothing_behind(model_file, tmp_path):
+    lines: list[str] = []
+    s = run_demo(model_file, tmp_path, seconds=8, status=lines.append)
+    assert s["bus"] in lines[0]
+    assert any("latency p50" in line for line in lines)
+    assert set(s["pouches"]) == set(POUCHES)
+    for p in s["pouches"].values():
+        assert p["frames"] > 500 and p["estimates"] > 500
+    assert s["latency_us"]["p50"] > 0
+    assert s["estimator"]["missing"] == 0 and not s["estimator"]["rejected"]
+    assert [a["horizon_frames"] for a in s["accuracy"]] == [0, 1, 30]
+    files = [Path(f) for f in s["files"]]
+    assert files and all(is_complete(f) for f in files)
+    topics = summary(files[0]).topics
+    for pouch in POUCHES:
+        assert topics[f"lpm/{pouch}/estimate"] > 500 and topics[f"lpm/{pouch}/heater"]
+    assert Path(s["plot"]).stat().st_size > 10_000
+    assert json.loads((tmp_path / "summary.json").read_text())["model_id"] == s["model_id"]
+    assert wait_for(lambda: not on_bus(s["bus"]), 5), on_bus(s["bus"])
+
+
+def start_demo(model: Path, out: Path) -> tuple[subprocess.Popen, str]:
+    """``rt-estimator demo`` as a user runs it; returns it and its bus once it is up."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "rt_estimator.cli", "demo", "--model", str(model),
+         "--seconds", "120", "--out", str(out), "--no-plot"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,
+    )  # fmt: skip
+    first = p.stdout.readline()
+    hub = re.search(r"bus (tcp/\S+):", first)
+    assert hub, first
+    return p, hub.group(1)
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_everything_cleanly_and_still_summarises(model_file, tmp_path):
+    demo, hub = start_demo(model_file, tmp_path)
+    try:
+        assert wait_for(lambda: any(" simulate " in c for c in on_bus(hub).values()), 60)
+        assert wait_for(lambda: list(tmp_path.glob("*/rec/*.mcap")), 30)
+        time.sleep(4)
+        demo.send_signal(signal.SIGINT)
+        out = demo.communicate(timeout=60)[0]
+    finally:
+        if demo.poll() is None:
+            os.killpg(demo.pid, signal.SIGKILL)
+    assert demo.returncode == 0, out
+    assert "(stopped early)" in out and "accuracy against the twin's truth" in out
+    assert all(is_complete(f) for f in tmp_path.glob("*/rec/*.mcap"))
+    assert wait_for(lambda: not on_bus(hub), 5), on_bus(hub)
+
+
+@pytest.mark.slow
+def test_a_child_that_dies_stops_the_demo_and_the_others(model_file, tmp_path):
+    demo, hub = start_demo(model_file, tmp_path)
+    try:
+        twin = wait_for(lambda: [pid for pid, c in on_bus(hub).items() if " simulate " in c], 60)
+        assert twin
+        time.sleep(2)
+        os.kill(twin[0], signal.SIGKILL)
+        out = demo.communicate(timeout=60)[0]
+    finally:
+        if demo.poll() is None:
+            os.killpg(demo.pid, signal.SIGKILL)
+    assert demo.returncode == 1
+    assert "twin" in out and "exited with code -9" in out
+    assert all(is_complete(f) for f in tmp_path.glob("*/rec/*.mcap"))
+    assert wait_for(lambda: not on_bus(hub), 5), on_bus(hub)

@@ -1,0 +1,1206 @@
+"""Reliability (issue 8): bad input, crashes, restarts, a full disk, load, security defaults.
+
+The CI-sized runs. ``bench/bench_fuzz.py``, ``bench_faults.py`` and ``bench_soak.py``
+call the same functions for longer and write the figures quoted in RELIABILITY.md, so
+a figure there and a test here always measure the same thing.
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import copy
+import functools
+import math
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from zenoh import SampleKind
+
+from rt_estimator.capture import marker_frame
+from rt_estimator.config import EstimatorConfig
+from rt_estimator.estimator import Estimator
+from rt_estimator.intake import REJECTIONS, Rejected
+from rt_estimator.messages import (
+    MESSAGE_TYPES,
+    ControlState,
+    Estimate,
+    Flags,
+    Health,
+    HeaterCommand,
+    Latency,
+    MarkerFrame,
+    MessageError,
+    Prediction,
+    RecorderStatus,
+    Status,
+    Target,
+    Truth,
+    decode,
+    encode,
+)
+from rt_estimator.twin import Twin, draw_pouch
+
+from .conftest import (
+    Pouch,
+    drain,
+    estimates,
+    fill,
+    free_port,
+    make_model,
+    query_one,
+    start_daemon,
+    wait_alive,
+    wait_for,
+)
+
+T0 = 1_700_000_000_000_000_000
+DT = 1_000_000_000 // 120
+FUZZ_EXAMPLES = int(os.environ.get("RT_FUZZ_EXAMPLES", "300"))
+"""Generated cases per property: a few hundred in CI, ``bench_fuzz.py`` asks for 10,000+."""
+OUTCOMES: Counter = Counter()
+"""What the fuzzing properties saw, by outcome (``bench_fuzz.py`` reports it)."""
+fuzz = settings(
+    max_examples=FUZZ_EXAMPLES,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+
+
+# ---- bad input: every decoder ------------------------------------------------------------------
+
+
+@functools.cache
+def twin_payloads(pouch: str = "p1", n: int = 400, seed: int = 1) -> tuple[bytes, ...]:
+    """``n`` consecutive frames of a twin pouch (noise, occlusions, label swaps), as sent."""
+    twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
+    return tuple(encode(marker_frame(pouch, i, T0 + i * DT, twin.step(0.0))) for i in range(n))
+
+
+def sample_messages() -> dict[type, msgspec.Struct]:
+    """One valid message of every type on the bus: the seeds the mutations start from."""
+    twin = Twin(draw_pouch(1, "p1"), seed=1, pouch="p1")
+    twin.step(1.0)
+    xyz = [(1.5, -2.0, 30.25)] * 5
+    rec = RecorderStatus(ok=False, file="rec_3.mcap", messages=9, lost=2, error="disk full")
+    return {
+        MarkerFrame: decode(MarkerFrame, twin_payloads()[7]),
+        HeaterCommand: HeaterCommand(
+            pouch="p1",
+            seq=3,
+            t_ns=T0,
+            on=True,
+            duty=0.5,
+            cycle=1,
+            repeat=2,
+            t_on_s=10.0,
+            t_off_s=5.0,
+        ),
+        Estimate: Estimate(
+            pouch="p1",
+            seq=8,
+            t_ns=T0,
+            publish_ns=T0 + 1,
+            model_id="abc",
+            height_mm=0.5,
+            volume_ul=3.0,
+            predictions=[
+                Prediction(
+                    horizon_frames=30, horizon_s=0.25, markers=xyz, height_mm=0.7, volume_ul=4.0
+                )
+            ],
+            flags=Flags(filled=[1], gap=True),
+        ),
+        Truth: twin.truth("p1", 1, T0, 1.0),
+        Target: Target(pouch="p1", t_ns=T0, volume_ul=20.0),
+        ControlState: ControlState(
+            pouch="p1",
+            t_ns=T0,
+            controller="predictive",
+            status="tracking",
+            target_ul=20.0,
+            reference_ul=10.0,
+            measured_ul=3.0,
+            predicted_ul=5.0,
+            horizon_s=0.5,
+            error_ul=15.0,
+            duty=0.5,
+            heater_on=True,
+        ),
+        Health: Health(
+            name="est",
+            t_ns=T0,
+            uptime_s=3.0,
+            model_id="abc",
+            pouches=2,
+            frames_in=10,
+            estimates_out=8,
+            rejected={"duplicate": 2},
+            latency=Latency(n=8, p50_us=90.0),
+            recording=rec,
+        ),
+        RecorderStatus: rec,
+        Status: Status(
+            name="est",
+            version="0",
+            t_ns=T0,
+            uptime_s=1.0,
+            key="lpm/*/markers",
+            model_id="abc",
+            model_path="m.npz",
+            variant="physres",
+            horizons=[1, 30],
+            pouches=["p1"],
+            frames_in=1,
+            estimates_out=1,
+            rejected={},
+            reloads=0,
+        ),
+    }
+
+
+SAMPLES = {kind: msgspec.to_builtins(msg) for kind, msg in sample_messages().items()}
+
+json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=12),
+    lambda inner: (
+        st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=8), inner, max_size=6)
+    ),
+    max_leaves=24,
+)
+NON_FINITE = (b"NaN", b"-NaN", b"Infinity", b"-Infinity", b"1e999", b"-1e999", b"inf", b"1e309")
+NUMBER = re.compile(rb"-?\d+(\.\d+)?([eE][-+]?\d+)?")
+OVERSIZED = (
+    b"[" * 100_000,
+    b'{"pouch":' * 20_000,
+    b"[" * 5_000 + b"]" * 5_000,
+    b"",
+    b"null",
+    b"\xef\xbb\xbf{}",
+    b'"\xff\xfe"',
+    b'"\\ud800"',
+    b'{"pouch": "p1", "seq": 100000000000000000000000000000000, "t_ns": 1, "markers": []}',
+    b'{"pouch": "' + b"a" * 1_000_000 + b'"}',
+    b'{"markers": [' + b"[0.0, 0.0, 0.0]," * 100_000 + b"null]}",
+)
+"""Deep nesting, empty input, a BOM, invalid UTF-8, a lone surrogate, huge ints, strings, arrays."""
+
+
+def _slots(doc, path=()):
+    """Every place in a JSON document: (path to its container, key or index)."""
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield path, k
+            yield from _slots(v, (*path, k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield path, i
+            yield from _slots(v, (*path, i))
+
+
+@st.composite
+def mutated(draw, doc) -> bytes:
+    """``doc`` with one field replaced, deleted, added or grown, anywhere in the tree."""
+    doc = copy.deepcopy(doc)
+    path, k = draw(st.sampled_from(list(_slots(doc))))
+    parent = functools.reduce(lambda node, step: node[step], path, doc)
+    how = draw(st.sampled_from(("replace", "delete", "add", "grow")))
+    if how == "replace":
+        parent[k] = draw(json_values)
+    elif how == "delete":
+        del parent[k]
+    elif how == "add" and isinstance(parent, dict):
+        parent[draw(st.text(max_size=8))] = draw(json_values)
+    else:  # "grow": the list holding it made much longer, or the value made a long list
+        copies = [parent[k]] * draw(st.integers(1, 3000))
+        if isinstance(parent, list):
+            parent.extend(copies)
+        else:
+            parent[k] = copies
+    return msgspec.json.encode(doc)
+
+
+@st.composite
+def non_finite(draw, payload: bytes) -> bytes:
+    """``payload`` with one of its numbers written as NaN, ±Infinity or an overflowing literal."""
+    spans = [m.span() for m in NUMBER.finditer(payload)]
+    if not spans:
+        return payload
+    a, b = draw(st.sampled_from(spans))
+    return payload[:a] + draw(st.sampled_from(NON_FINITE)) + payload[b:]
+
+
+@st.composite
+def damaged(draw, payload: bytes) -> bytes:
+    """``payload`` truncated, or with a few bytes overwritten."""
+    if draw(st.booleans()):
+        return payload[: draw(st.integers(0, len(payload) - 1))]
+    out = bytearray(payload)
+    for _ in range(draw(st.integers(1, 4))):
+        out[draw(st.integers(0, len(out) - 1))] = draw(st.integers(0, 255))
+    return bytes(out)
+
+
+@functools.cache
+def payloads(kind: type) -> st.SearchStrategy[bytes]:
+    """Bad (and occasionally good) payloads for ``kind``, from raw bytes to a one-field change."""
+    doc = SAMPLES[kind]
+    valid = msgspec.json.encode(doc)
+    return st.one_of(
+        st.binary(max_size=200),
+        json_values.map(msgspec.json.encode),
+        mutated(doc),
+        non_finite(valid),
+        damaged(valid),
+        st.sampled_from(OVERSIZED),
+        st.just(valid),
+    )
+
+
+def judge_payload(kind: type, payload: bytes) -> str:
+    """``decoded`` or ``rejected``; any exception other than MessageError is a bug and escapes."""
+    try:
+        msg = decode(kind, payload)
+    except MessageError as exc:
+        assert str(exc).startswith(f"invalid {kind.__name__}: ")
+        return "rejected"
+    again = encode(msg)  # whatever decodes can be encoded again
+    assert decode(kind, again) == msg
+    return "decoded"
+
+
+def test_every_message_type_has_a_fuzzing_seed():
+    assert set(SAMPLES) == set(MESSAGE_TYPES)
+    for kind, doc in SAMPLES.items():
+        assert judge_payload(kind, msgspec.json.encode(doc)) == "decoded"
+
+
+@fuzz
+@given(kind=st.sampled_from(MESSAGE_TYPES), data=st.data())
+def test_every_decoder_returns_a_message_or_raises_message_error(kind, data):
+    """Any bytes, for every message type: a valid message or one clear MessageError."""
+    outcome = judge_payload(kind, data.draw(payloads(kind), label="payload"))
+    OUTCOMES[f"decode {kind.__name__}: {outcome}"] += 1
+
+
+def test_a_model_file_nested_too_deeply_is_refused(tmp_path):
+    from rt_estimator.model import ModelError, load_model
+
+    path = tmp_path / "deep.npz"
+    np.savez(path, header=np.array('{"a": ' + "[" * 100_000), w_in=np.zeros(1), w_out=np.zeros(1))
+    with pytest.raises(ModelError, match="header is not JSON"):
+        load_model(path)
+
+
+# ---- bad input: the daemon's frame path ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model():
+    return make_model(n_units=64, horizons=(1, 30))
+
+
+G_DOC = {**SAMPLES[MarkerFrame], "pouch": "g"}
+WRONG_KEYS = ("lpm/g/markers", "lpm/x y/markers", "lpm/*/markers", "lpm/p1/markers/x", "lpm/p1")
+GARBAGE = st.one_of(
+    st.tuples(st.just("lpm/p1/markers"), st.binary(max_size=200)),
+    st.tuples(st.just("lpm/p1/markers"), json_values.map(msgspec.json.encode)),
+    st.tuples(st.just("lpm/p1/markers"), st.sampled_from(OVERSIZED)),
+    st.tuples(st.just("lpm/g/markers"), mutated(G_DOC) | damaged(msgspec.json.encode(G_DOC))),
+    st.tuples(st.just("non-finite"), st.tuples(st.integers(0, 99), st.sampled_from(NON_FINITE))),
+    st.tuples(st.just("resend"), st.floats(0, 1)),
+    st.tuples(st.sampled_from(WRONG_KEYS), st.none()),
+)
+"""What may arrive on the markers keys besides p1's frames, none of it a p1 frame.
+
+Damaged or mutated frames go to pouch ``g`` (whatever of them happens to be valid
+concerns ``g`` only); p1 gets non-frames, NaN/inf in its last frame, exact resends of
+frames it already had (duplicates or out of order), and its last frame on other keys.
+"""
+
+
+def materialize(item: tuple, frames: tuple[bytes, ...], seq: int) -> tuple[str, bytes]:
+    """A :data:`GARBAGE` item as (key, payload), now that p1 has sent ``frames[: seq + 1]``."""
+    key_expr, what = item
+    if key_expr == "non-finite":
+        spans = [m.span() for m in NUMBER.finditer(frames[seq])]
+        a, b = spans[what[0] % len(spans)]
+        return "lpm/p1/markers", frames[seq][:a] + what[1] + frames[seq][b:]
+    if key_expr == "resend":
+        return "lpm/p1/markers", frames[int(what * seq)]
+    return key_expr, frames[seq] if what is None else what
+
+
+@fuzz
+@given(data=st.data())
+def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
+    """Frames of p1 with garbage in between get exactly the estimates they get alone.
+
+    Whatever arrives is answered or rejected (never an exception), every payload is
+    counted once by reason, every estimate is finite, and p1's state is not touched by
+    anything that was not a p1 frame: estimate for estimate, p1 matches an estimator that
+    only ever saw p1's frames.
+    """
+    frames = twin_payloads()
+    config = EstimatorConfig(max_pouches=4)  # small: fast to create, capacity still ample
+    est, ref = Estimator(model, config), Estimator(model, config)
+    seq, n_sent = -1, 0
+    for step in data.draw(st.lists(st.integers(1, 20), min_size=1, max_size=40), label="steps"):
+        seq += step
+        if seq >= len(frames):
+            break
+        a = est.process("lpm/p1/markers", frames[seq])
+        b = ref.process("lpm/p1/markers", frames[seq])
+        n_sent += 1
+        same = isinstance(a, Rejected) and isinstance(b, Rejected) and a.reason == b.reason
+        assert same or msgspec.structs.replace(a, publish_ns=0) == msgspec.structs.replace(
+            b, publish_ns=0
+        )
+        for item in data.draw(st.lists(GARBAGE, max_size=4), label="garbage"):
+            out = est.process(*materialize(item, frames, seq))
+            n_sent += 1
+            if isinstance(out, Rejected):
+                OUTCOMES[f"frame path: rejected {out.reason}"] += 1
+                continue
+            OUTCOMES["frame path: estimated (pouch g)"] += 1
+            assert out.pouch == "g" and np.isfinite(out.height_mm)
+            assert all(math.isfinite(p.height_mm) for p in out.predictions)
+    counts = est.intake.counts
+    assert sum(counts[r] for r in REJECTIONS) + counts["accepted"] == n_sent
+
+
+# ---- bad input, live: garbage to a running daemon -----------------------------------------------
+
+BAD_KEYS = (
+    "lpm/p2/markers",
+    "lpm/x y/markers",
+    "lpm/p.1/markers",
+    "lpm/é/markers",
+    "lpm/*/markers",
+    "lpm/**/markers",
+    "lpm/a$*/markers",
+)
+"""Keys the daemon receives on ``lpm/*/markers`` that cannot carry a p1 frame: ``bad_key``."""
+REFUSED_KEYS = ("lpm//markers", "lpm/#/markers", "lpm/a*/markers", "/lpm/p1/markers", "lpm/p1/")
+"""Not key expressions at all: Zenoh refuses them at the publisher, nothing reaches the bus."""
+UNROUTED_KEYS = ("lpm/p1/markers/x", "lpm/p1/marker", "lpm/@x/markers", "lab/p1/markers")
+"""Valid keys outside ``lpm/*/markers``: the daemon never sees them."""
+WRONG_TYPES = {
+    "pouch": (5, "", "a/b", "x" * 65, None, ["p1"]),
+    "seq": ("7", -1, 1.5, None, [], True),
+    "t_ns": ("1", -5, 2.5, {}, None),
+    "markers": ({}, [[0, 0]] * 5, [[0, 0, 0]] * 4, [[0, 0, 0]] * 6, [["a", 0, 0]] * 5, "x"),
+}
+CASES = (
+    "bytes",
+    "json",
+    "wrong_type",
+    "huge",
+    "non_finite",
+    "deep",
+    "bad_key",
+    "refused",
+    "unrouted",
+    "duplicate",
+    "out_of_order",
+    "capacity",
+)
+
+
+def random_json(rng: np.random.Generator, depth: int = 0):
+    """A random JSON value (never a MarkerFrame)."""
+    kind = rng.integers(0, 7 if depth < 4 else 5)
+    if kind == 0:
+        return None
+    if kind == 1:
+        return bool(rng.integers(2))
+    if kind == 2:
+        return int(rng.integers(-(2**62), 2**62))
+    if kind == 3:
+        return float(rng.normal() * 10.0 ** rng.integers(-5, 300))
+    if kind == 4:
+        return "".join(chr(c) for c in rng.integers(32, 0x2FF, rng.integers(0, 12)))
+    if kind == 5:
+        return [random_json(rng, depth + 1) for _ in range(rng.integers(0, 6))]
+    return {str(random_json(rng, 4)): random_json(rng, depth + 1) for _ in range(6)}
+
+
+def garbage_case(rng: np.random.Generator, p1, huge_rows: int = 100_000) -> tuple[str, bytes, str]:
+    """One bad message for a daemon serving pouches p1 and p2 only (``max_pouches = 2``).
+
+    Returns (key, payload, what the daemon must make of it): a rejection reason, or
+    ``refused`` (the publisher raises) or ``unrouted`` (the daemon never receives it).
+    Nothing here changes p1's state: its frames are only resent, never advanced.
+    """
+    case = CASES[rng.integers(len(CASES))]
+    last = p1.sent[-1]
+    doc = msgspec.json.decode(last)
+    pick = lambda seq: seq[rng.integers(len(seq))]  # noqa: E731
+    if case == "bytes":
+        return "lpm/p1/markers", rng.bytes(int(rng.integers(0, 2000))), "malformed"
+    if case == "json":
+        return "lpm/p1/markers", msgspec.json.encode(random_json(rng)), "malformed"
+    if case == "wrong_type":
+        field = pick(list(WRONG_TYPES))
+        bad = {**doc, field: pick(WRONG_TYPES[field])}
+        return "lpm/p1/markers", msgspec.json.encode(bad), "malformed"
+    if case == "huge":
+        rows = [[0.0, 0.0, 0.0]] * int(rng.integers(6, huge_rows))
+        return "lpm/p1/markers", msgspec.json.encode({**doc, "markers": rows}), "malformed"
+    if case == "non_finite":
+        start = last.index(b'"markers"')  # a coordinate, not seq or t_ns
+        a, b = pick([m.span() for m in NUMBER.finditer(last, start)])
+        return "lpm/p1/markers", last[:a] + pick(NON_FINITE) + last[b:], "malformed"
+    if case == "deep":
+        return "lpm/p1/markers", b'{"x": ' + b"[" * int(rng.integers(1000, 200_000)), "malformed"
+    if case in ("bad_key", "refused", "unrouted"):
+        keys = {"bad_key": BAD_KEYS, "refused": REFUSED_KEYS, "unrouted": UNROUTED_KEYS}[case]
+        return pick(keys), last, "bad_key" if case == "bad_key" else case
+    if case == "duplicate":
+        return "lpm/p1/markers", last, "duplicate"
+    if case == "out_of_order":
+        return "lpm/p1/markers", pick(p1.sent[:-1]), "out_of_order"
+    pouch = f"c{rng.integers(1000)}"
+    return f"lpm/{pouch}/markers", last.replace(b'"p1"', f'"{pouch}"'.encode()), "capacity"
+
+
+def publish_garbage(session, rng, p1, others, n: int, every: int = 4, **kw) -> Counter:
+    """Publish ``n`` garbage cases, with a frame of p1 and of each of ``others`` every ``every``.
+
+    Returns what was sent, by what the daemon must make of it.
+    """
+    import zenoh
+
+    sent: Counter = Counter()
+    block = zenoh.CongestionControl.BLOCK
+    for i in range(n):
+        key_expr, payload, reason = garbage_case(rng, p1, **kw)
+        try:
+            session.put(key_expr, payload, congestion_control=block)
+        except zenoh.ZError:
+            assert reason == "refused", key_expr
+        sent[reason] += 1
+        if i % every == every - 1:
+            for p in (p1, *others):
+                p.send(1, pace_s=0.0)
+    return sent
+
+
+def status_of(session, name: str = "est") -> Status:
+    return decode(Status, query_one(session, f"lpm/@estimator/{name}/status"))
+
+
+def latest_health(sub, timeout: float = 3.0) -> Health | None:
+    """The newest Health a RingChannel subscriber holds (waiting for one if it is empty)."""
+    samples = drain(sub, 0.05) or [s for s in [wait_for(sub.try_recv, timeout, 0.02)] if s]
+    return decode(Health, samples[-1].payload.to_bytes()) if samples else None
+
+
+@pytest.mark.slow
+def test_garbage_to_a_running_daemon_is_counted_by_reason(
+    sessions, hub, procs, model_file, tmp_path
+):
+    """Random bytes, wrong types, huge arrays, NaN/inf, bad and invalid keys, resends and
+    pouches beyond capacity, between the frames of two good pouches: the daemon answers every
+    good frame, rejects every bad one for the reason it must, and says so in Status/Health."""
+    import zenoh
+
+    config = tmp_path / "est.toml"
+    config.write_text("max_pouches = 2\n")
+    bus = sessions(listen=True)
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(20_000))
+    health = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(4))
+    d = start_daemon(procs, hub, model_file, "--config", str(config))
+    assert wait_alive(bus)
+    p1, p2 = Pouch(bus, "p1", 1), Pouch(bus, "p2", 2)
+    for p in (p1, p2):
+        p.send(30)
+    sent = publish_garbage(bus, np.random.default_rng(8), p1, [p2], 400, huge_rows=20_000)
+    for p in (p1, p2):
+        p.send(30)
+
+    delivered = {r: n for r, n in sent.items() if r not in ("refused", "unrouted")}
+    frames_in = sum(delivered.values()) + p1.seq + p2.seq
+    st_ = wait_for(lambda: (s := status_of(bus)).frames_in >= frames_in and s, 20)
+    assert st_ and st_.frames_in == frames_in, (st_, sent)
+    assert st_.rejected == delivered
+    got = estimates(drain(est_sub))
+    for p in (p1, p2):
+        assert [e.seq for e in got if e.pouch == p.pouch] == list(range(p.seq))
+    h = wait_for(lambda: (h := latest_health(health)) and h.frames_in == frames_in and h, 5)
+    assert h and h.rejected == delivered and h.missing == 0 and h.estimates_out == len(got)
+    assert d.poll() is None
+    assert procs.stop(d) == 0
+
+
+# ---- crash: kill -9 the daemon's recorder -------------------------------------------------------
+
+
+def children(pid: int) -> list[int]:
+    """The live child processes of ``pid``, from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
+        except (OSError, IndexError):
+            continue
+        if int(ppid) == pid and state != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+class Paced:
+    """A :class:`Pouch` sending at ``rate_hz`` in its own thread, keeping each frame's send time."""
+
+    def __init__(self, pouch, rate_hz: float = 120.0) -> None:
+        self.pouch, self.period = pouch, 1.0 / rate_hz
+        self.sent_at: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        while not self._stop.is_set():
+            self.sent_at.append(time.monotonic())
+            self.pouch.send(1, pace_s=0.0)
+            self._stop.wait(max(0.0, start + len(self.sent_at) * self.period - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def recording_into(sub, other_than: str | None = None) -> str | None:
+    """The file of the newest RecorderStatus on ``sub`` (a RingChannel) if it says it is
+    recording, has messages on disk, and writes another file than ``other_than``."""
+    sample = sub.try_recv()
+    st_ = decode(RecorderStatus, sample.payload.to_bytes()) if sample else None
+    ok = st_ is not None and st_.ok and st_.messages > 0 and st_.file != other_than
+    return st_.file if ok else None
+
+
+def recorder_kills(bus, procs, hub, model_file, directory: Path, rounds: int, seed: int = 0):
+    """Serve a 120 Hz pouch with ``--record``; kill -9 the recorder child ``rounds`` times.
+
+    Each kill comes at a random moment 0.5–2.5 s after the recorder (the first, or the
+    one the daemon started again) reported its first messages on disk (its chunks close
+    every second, so that is any phase of the flush cycle). Afterwards every crashed file is
+    recovered. Returns, per kill, how much was lost and how long recording stopped:
+    ``lost_s`` — messages sent before the kill that are in no file (what the crash cost:
+    the unflushed chunk), and ``gap_s`` — from the kill to the first message the next
+    recorder kept (the crash plus the restart). Also returns the sequence numbers that got
+    an estimate, and the sender.
+    """
+    import zenoh
+
+    from rt_estimator.recorder import is_complete, recover
+    from rt_estimator.replay import read_messages
+
+    rng = np.random.default_rng(seed)
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(100_000))
+    d = start_daemon(procs, hub, model_file, "--record", str(directory))
+    assert wait_alive(bus)
+    status = bus.declare_subscriber("lpm/@recorder/*/status", zenoh.handlers.RingChannel(1))
+    sender = Paced(Pouch(bus, "p1"))
+    kills, file = [], None
+    for _ in range(rounds):
+        (rec,) = wait_for(lambda: children(d.pid), 20)
+        file = wait_for(lambda f=file: recording_into(status, f), 20)
+        assert file, "the recorder never reported"
+        time.sleep(rng.uniform(0.5, 2.5))
+        os.kill(rec, signal.SIGKILL)
+        kills.append(time.monotonic())
+        assert wait_for(lambda old=[rec]: children(d.pid) not in ([], old), 20), "no new recorder"
+    assert wait_for(lambda f=file: recording_into(status, f), 20)
+    time.sleep(1.0)
+    sender.stop()
+    time.sleep(0.5)
+    assert procs.stop(d, signal.SIGTERM) == 0
+
+    files = sorted(directory.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    assert len(files) == rounds + 1
+    rounds_out = []
+    for i, (path, t_kill) in enumerate(zip(files, kills, strict=False)):
+        assert not is_complete(path)
+        recover(path)
+        seqs = [m.seq for _, m, _ in read_messages(path, "lpm/p1/markers")]
+        after = [m.seq for _, m, _ in read_messages(files[i + 1], "lpm/p1/markers")]
+        assert seqs == list(range(seqs[0], seqs[-1] + 1))  # no hole inside a file
+        sent_at = sender.sent_at
+        rounds_out.append(
+            {"lost_s": t_kill - sent_at[seqs[-1] + 1], "gap_s": sent_at[after[0]] - t_kill}
+        )
+    assert all(is_complete(p) for p in files)
+    answered = [e.seq for e in estimates(drain(est_sub))]
+    return rounds_out, answered, sender
+
+
+@pytest.mark.slow
+def test_kill9_of_the_daemons_recorder_loses_about_a_second_and_recording_resumes(
+    sessions, hub, procs, model_file, tmp_path
+):
+    bus = sessions(listen=True)
+    rounds, answered, sender = recorder_kills(bus, procs, hub, model_file, tmp_path, rounds=1)
+    print("kill -9 of the recorder child:", rounds)
+    assert all(r["lost_s"] <= 1.2 for r in rounds)
+    assert all(r["gap_s"] < 10 for r in rounds)  # the daemon started a new recorder
+    assert answered == list(range(len(sender.sent_at)))  # estimating never stopped
+
+
+# ---- restart: kill -9 and restart each process, one at a time -----------------------------------
+
+
+class Tap:
+    """Arrival time and payload of every sample on ``keys``, and the estimator's liveliness."""
+
+    def __init__(self, session, keys=("lpm/*/estimate", "lpm/*/truth", "lpm/*/markers",
+                                      "lpm/*/heater")) -> None:  # fmt: skip
+        self.samples: list[tuple[float, str, bytes]] = []
+        self.alive: list[tuple[float, bool]] = []
+        self._subs = [session.declare_subscriber(k, self._on) for k in keys]
+        self._subs.append(
+            session.liveliness().declare_subscriber("lpm/@estimator/*", self._on_token)
+        )
+
+    def _on(self, sample) -> None:  # only appends: nothing in a Zenoh callback may block
+        self.samples.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_token(self, sample) -> None:
+        self.alive.append((time.monotonic(), sample.kind == SampleKind.PUT))
+
+    def forget(self, before: float) -> None:
+        """Drop what arrived before ``before`` (long runs would otherwise pile it up)."""
+        del self.samples[: bisect.bisect_left(self.samples, (before,))]
+
+    def times(self, topic: str, since: float = 0.0, until: float = math.inf) -> list[float]:
+        return [t for t, k, _ in list(self.samples) if k.endswith(topic) and since <= t < until]
+
+    def first(self, topic: str, since: float, timeout: float = 30.0) -> float | None:
+        """Arrival of the first ``topic`` sample after ``since`` (waiting for it)."""
+        hit = wait_for(lambda: self.times(topic, since), timeout, 0.02)
+        return hit[0] if hit else None
+
+    def heater(self, since: float) -> list[tuple[float, str, float]]:
+        """(arrival, pouch, heater duty) of every Truth since ``since``."""
+        truths = [(t, decode(Truth, p)) for t, k, p in list(self.samples)
+                  if k.endswith("/truth") and t >= since]  # fmt: skip
+        return [(t, m.pouch, m.heater) for t, m in truths]
+
+
+def listens(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:``port``."""
+    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 1):
+        return True
+    return False
+
+
+class Rig:
+    """Twin, actuator and estimator (and a router) as real processes on loopback.
+
+    ``mode="peer"``: this process listens on the hub and the others are peers connecting
+    to it. ``mode="router"``: an ``rt-estimator router`` and clients. Any process can be
+    killed with SIGKILL and started again while the others keep running; :class:`Tap`
+    sees what the bus carries meanwhile.
+    """
+
+    POUCHES = ("r1", "r2")
+
+    def __init__(self, procs, model_file, mode: str = "peer", lowlatency: bool = False) -> None:
+        from rt_estimator.bus import BusOptions, open_session
+
+        self.procs, self.mode = procs, mode
+        port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.port = port
+        low = ["--lowlatency"] if lowlatency else []
+        bus = ["--connect", self.endpoint, *low]
+        if mode == "router":
+            bus = ["--mode", "client", *bus]
+            opts = BusOptions(mode="client", connect=(self.endpoint,), lowlatency=lowlatency)
+        else:
+            opts = BusOptions(listen=(self.endpoint,), explicit=frozenset({"listen"}),
+                              lowlatency=lowlatency)  # fmt: skip
+        pouches = [a for p in self.POUCHES for a in ("--pouch", p)]
+        self.argv = {
+            "router": ["router", "--listen", self.endpoint, *low],
+            "twin": ["simulate", *pouches, "--truth", *bus],
+            "actuator": ["actuate", *pouches, "--schedule", "40:5", *bus],
+            "estimator": ["run", "--model", str(model_file), "--name", "est", *bus],
+        }
+        self.running: dict[str, object] = {}
+        if mode == "router":
+            self.start("router")
+        self.session = open_session(opts)
+        self.tap = Tap(self.session)
+        for role in ("estimator", "twin", "actuator"):
+            self.start(role)
+
+    def start(self, role: str) -> float:
+        self.running[role] = self.procs.start(*self.argv[role], stdout=subprocess.DEVNULL)
+        t = time.monotonic()
+        if role == "router":
+            assert wait_for(lambda: listens(self.port), 20, 0.01), "the router did not start"
+        return t
+
+    def kill(self, role: str) -> float:
+        p = self.running.pop(role)
+        p.kill()
+        p.wait(10)
+        return time.monotonic()
+
+    def restart(self, role: str, down_s: float = 0.5) -> dict[str, float]:
+        """Kill ``role``, leave it dead ``down_s``, start it again; how the bus fared.
+
+        ``resume_s``: from the restarted process being ready (the router accepting
+        connections, the twin's first frame, the estimator's liveliness token, the
+        actuator's first command) to the next estimate; ``outage_s``: the longest time
+        without an estimate, kill to recovery; ``heater_off_s`` (actuator): from the kill
+        to the twin's Truth showing the heater off (its dead-man).
+        """
+        tap = self.tap
+        tap.forget(time.monotonic() - 1.0)
+        assert tap.first("/estimate", time.monotonic() - 0.5, 60), "no estimates before"
+        out = {}
+        if role == "actuator":
+            assert wait_for(lambda: self.heating(time.monotonic() - 0.1), 20), "heater not on"
+        t_kill = self.kill(role)
+        time.sleep(down_s)
+        if role == "actuator":  # gone for good as far as the twin knows: its dead-man trips
+            off = [wait_for(lambda p=p: self.heater_off(p, t_kill), 10, 0.05) for p in self.POUCHES]
+            out["heater_off_s"] = max(t or math.inf for t in off)
+        t_start = self.start(role)
+        ready = {
+            "router": lambda: time.monotonic() if listens(self.port) else None,
+            "twin": lambda: tap.first("/markers", t_start),
+            "estimator": lambda: next((t for t, up in tap.alive if up and t > t_start), None),
+            "actuator": lambda: tap.first("/heater", t_start),
+        }[role]
+        t_ready = wait_for(ready, 60, 0.01)
+        t_next = tap.first("/estimate", t_ready or t_start, 60)
+        assert t_ready and t_next, f"no estimates after restarting the {role}"
+        around = [t_kill - 0.5, *tap.times("/estimate", t_kill - 0.5, t_next + 1e-6)]
+        out |= {
+            "resume_s": t_next - t_ready,
+            "since_spawn_s": t_next - t_start,
+            "outage_s": float(np.max(np.diff(around))),
+        }
+        if role == "actuator":
+            on = wait_for(lambda: self.heating(t_start), 10, 0.05)
+            out["heater_back_s"] = on - t_start if on else math.inf
+        return out
+
+    def heating(self, since: float) -> float | None:
+        """When every pouch's Truth first showed its heater on, since ``since`` (or None)."""
+        firsts = [next((t for t, pouch, duty in self.tap.heater(since) if pouch == p and duty > 0),
+                       None) for p in self.POUCHES]  # fmt: skip
+        return None if None in firsts else max(firsts)
+
+    def heater_off(self, pouch: str, since: float) -> float | None:
+        """Seconds from ``since`` to the first Truth of ``pouch`` with its heater off."""
+        off = [t for t, p, duty in self.tap.heater(since) if p == pouch and duty == 0.0]
+        return off[0] - since if off else None
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture
+def rig(procs, model_file, request):
+    r = Rig(procs, model_file, mode=request.param)
+    yield r
+    r.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("rig", "roles"),
+    [("peer", ("twin", "actuator", "estimator")), ("router", ("router",))],
+    indirect=["rig"],
+)
+def test_each_process_restarts_alone_and_estimates_resume(rig, roles):
+    for role in roles:
+        got = rig.restart(role)
+        print(rig.mode, role, {k: round(v, 3) for k, v in got.items()})
+        assert got["resume_s"] <= 2.0, (role, got)
+        if role == "actuator":  # while it was gone, the twin's dead-man turned the heater off
+            assert got["heater_off_s"] <= 3.5 and got["heater_back_s"] < 5.0
+
+
+# ---- disk full, end to end through the daemon ---------------------------------------------------
+
+
+def health_where(sub, predicate, timeout: float = 15.0) -> Health | None:
+    """The first Health on ``sub`` (a RingChannel) for which ``predicate`` holds."""
+    return wait_for(lambda: (h := latest_health(sub, 0.5)) is not None and predicate(h) and h,
+                    timeout, 0.05)  # fmt: skip
+
+
+def disk_full(bus, procs, hub, model_file, disk: Path, out_dir: Path) -> dict:
+    """``run --record`` on the small file system ``disk``; fill it up, then free it.
+
+    Checks that the daemon keeps answering every frame, reports the failure in Health
+    and in its log, and records again once there is room; that every file reads back
+    (the one the disk filled up after ``recover`` into ``out_dir``). Returns how long the
+    failure and the recovery took to show in Health, and what was lost.
+    """
+    import zenoh
+
+    from rt_estimator.recorder import is_complete, recover
+    from rt_estimator.replay import read_messages
+
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(100_000))
+    health = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(1))
+    rec = disk / "rec"
+    d = start_daemon(procs, hub, model_file, "--record", str(rec))
+    assert wait_alive(bus)
+    sender = Paced(Pouch(bus, "p1"))
+    assert health_where(health, lambda h: h.recording and h.recording.ok and h.recording.messages)
+
+    t_fill = time.monotonic()
+    filler = fill(disk)
+    full = health_where(health, lambda h: h.recording and not h.recording.ok)
+    t_full = time.monotonic()
+    assert full and "No space left" in full.recording.error and full.recording.lost > 0
+
+    filler.unlink()
+    t_free = time.monotonic()
+    back = health_where(health, lambda h: h.recording.ok and h.recording.error is None, 20)
+    t_back = time.monotonic()
+    assert back and back.estimates_out > full.estimates_out  # it never stopped estimating
+    time.sleep(0.5)
+    sender.stop()
+    time.sleep(0.5)
+    assert procs.stop(d, signal.SIGTERM) == 0
+    log = d.stdout.read()
+    assert "recording failed" in log and "No space left" in log and "recording resumed" in log
+
+    answered = [e.seq for e in estimates(drain(est_sub))]
+    assert answered == list(range(len(sender.sent_at)))
+    files = [p if is_complete(p) else recover(p, out_dir / p.name).output
+             for p in sorted(rec.glob("*.mcap"))]  # fmt: skip
+    assert len(files) == 2  # the one the disk filled up, and the one after
+    recorded = [m.seq for _, m, _ in read_messages(files, "lpm/p1/markers")]
+    assert recorded == sorted(set(recorded)) and recorded[-1] == answered[-1]
+    return {
+        "reported_s": t_full - t_fill,
+        "resumed_s": t_back - t_free,
+        "lost_messages": back.recording.lost,
+        "frames": len(answered),
+        "frames_recorded": len(recorded),
+        "error": full.recording.error,
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tiny_disk", ["1m"], indirect=True)
+def test_a_full_disk_is_reported_estimating_goes_on_and_recording_resumes(
+    sessions, hub, procs, model_file, tiny_disk, tmp_path
+):
+    print(disk_full(sessions(listen=True), procs, hub, model_file, tiny_disk, tmp_path))
+
+
+# ---- load: a soak at many pouches -------------------------------------------------------------
+
+
+def rss_mib(pid: int) -> float:
+    """Resident memory of a process now, MiB (from /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise ValueError(f"no VmRSS for {pid}")
+
+
+def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> dict:
+    """One twin process with ``pouches`` pouches at 120 Hz into one daemon for ``seconds``.
+
+    Samples the daemon's RSS every second and keeps every Health (its latency
+    percentiles cover one second each). Returns the counts (frames sent by the twin,
+    received, answered, missing, rejected; estimates of the first ten pouches seen by a
+    separate subscriber: all of them would cost this process a core) and RSS and latency
+    over the first and the last minute after ``warmup_s``.
+    """
+    import zenoh
+
+    from rt_estimator.bus import BusOptions, open_session
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    seen = [0]
+    lock = threading.Lock()
+
+    def count(_sample) -> None:
+        with lock:  # uncontended: one link, one receiving thread
+            seen[0] += 1
+
+    names = [f"s{i:03d}" for i in range(pouches)]
+    with open_session(BusOptions(listen=(hub,), explicit=frozenset({"listen"}))) as bus:
+        bus.declare_subscriber("lpm/s00$*/estimate", count)  # s000 … s009
+        health = bus.declare_subscriber("lpm/@estimator/soak/health",
+                                        zenoh.handlers.FifoChannel(100_000))  # fmt: skip
+        d = start_daemon(procs, hub, model_file, name="soak")
+        assert wait_alive(bus, "soak"), "the daemon did not start"
+        twin = procs.start("simulate", *(a for p in names for a in ("--pouch", p)), "-v",
+                           "--connect", hub)  # fmt: skip
+        t0, wall0 = time.monotonic(), time.time_ns()
+        rss = []
+        while (t := time.monotonic() - t0) < seconds:
+            rss.append((t, rss_mib(d.pid)))
+            time.sleep(1.0 - (time.monotonic() - t0) % 1.0)
+        assert procs.stop(twin) == 0
+        stats = msgspec.json.decode(twin.stdout.read().rsplit("stopped: ", 1)[1].splitlines()[0])
+        reports: list[tuple[float, Health]] = []
+
+        def drained() -> bool:
+            while (s := health.try_recv()) is not None:
+                h = decode(Health, s.payload.to_bytes())
+                reports.append(((h.t_ns - wall0) / 1e9, h))
+            return len(reports) > 2 and reports[-1][1].frames_in == reports[-3][1].frames_in
+
+        assert wait_for(drained, 30, 0.2), "the daemon never caught up"
+        assert procs.stop(d) == 0
+    last = reports[-1][1]
+
+    def window(a: float, b: float) -> dict:
+        lat = [h.latency for t, h in reports if a <= t < b and h.latency.n]
+        mem = [m for t, m in rss if a <= t < b]
+        return {
+            "p50_us": float(np.median([x.p50_us for x in lat])),
+            "p99_us": float(np.median([x.p99_us for x in lat])),
+            "max_us": float(max(x.max_us for x in lat)),
+            "rss_mib": float(np.median(mem)),
+        }
+
+    span = min(60.0, (seconds - warmup_s) / 3)
+    first, final = window(warmup_s, warmup_s + span), window(seconds - span, seconds)
+    return {
+        "seconds": seconds,
+        "pouches": pouches,
+        "frames_sent": stats["frames"] * pouches,
+        "skipped_by_twin": stats["skipped"] * pouches,
+        "frames_in": last.frames_in,
+        "estimates_out": last.estimates_out,
+        "estimates_seen": seen[0],
+        "estimates_sent_to_seen": last.estimates_out * min(10, pouches) // pouches,
+        "missing": last.missing,
+        "rejected": last.rejected,
+        "late": last.late,
+        "window_s": span,
+        "first": first,
+        "last": final,
+        "rss_growth_pct": 100 * (final["rss_mib"] / first["rss_mib"] - 1),
+        "rss_mib": [round(m, 2) for _, m in rss],
+        "latency": [(round(t, 1), h.latency.p50_us, h.latency.p99_us) for t, h in reports],
+    }
+
+
+@pytest.mark.slow
+def test_soak_every_frame_answered_and_memory_flat(procs, model_file):
+    """30 s at 25 pouches (bench_soak.py: 10 minutes at 100): no frame dropped, none late in
+    coming out, and the daemon's memory flat after warm-up (latency drift: bench only)."""
+    r = soak(procs, model_file, seconds=30, pouches=25, warmup_s=10)
+    print({k: v for k, v in r.items() if k not in ("rss_mib", "latency")})
+    assert r["skipped_by_twin"] == 0 and r["missing"] == 0 and not r["rejected"]
+    assert r["estimates_out"] == r["frames_in"]
+    # Estimates go out with Zenoh's congestion control "drop": a subscriber that falls behind
+    # (this one, on a busy machine) may lose a few rather than slow the estimator down.
+    assert r["estimates_seen"] >= 0.98 * r["estimates_sent_to_seen"]
+    assert r["frames_in"] >= r["frames_sent"] - 2 * 120 * r["pouches"]  # peers meet in ≤ 2 s
+    assert r["rss_growth_pct"] <= 5.0
+
+
+# ---- security defaults ----------------------------------------------------------------------
+
+
+def sockets(pid: int) -> list[tuple[str, str, int, str]]:
+    """The inet sockets a process holds: (protocol, local address, port, TCP state)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(OSError):
+            target = os.readlink(fd)
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    found = []
+    for proto in ("tcp", "tcp6", "udp", "udp6"):
+        for line in Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[9] not in inodes:
+                continue
+            addr, port = fields[1].split(":")
+            raw = b"".join(bytes.fromhex(addr[i : i + 8])[::-1] for i in range(0, len(addr), 8))
+            family = socket.AF_INET6 if proto.endswith("6") else socket.AF_INET
+            state = {"0A": "LISTEN", "01": "ESTABLISHED"}.get(fields[3], fields[3])
+            found.append((proto, socket.inet_ntop(family, raw), int(port, 16), state))
+    return found
+
+
+@pytest.mark.slow
+def test_default_config_listens_on_loopback_only_and_does_not_scout(sessions, hub, procs,
+                                                                    model_file):  # fmt: skip
+    """The real sockets of a daemon and a twin started with nothing but where the hub is."""
+    import ipaddress
+
+    bus = sessions(listen=True)
+    d = start_daemon(procs, hub, model_file)
+    twin = procs.start("simulate", "--pouch", "s1", "--connect", hub)
+    assert wait_alive(bus)
+    assert wait_for(lambda: any(s[3] == "ESTABLISHED" for s in sockets(twin.pid)), 20)
+    for p in (d, twin):
+        held = sockets(p.pid)
+        listening = [(a, port) for proto, a, port, state in held if state == "LISTEN"]
+        assert listening, held
+        assert all(ipaddress.ip_address(a).is_loopback for a, _ in listening), held
+        assert not [s for s in held if s[0].startswith("udp")], held  # no multicast scouting
+
+
+def test_no_pickle_anywhere():
+    """No module of the package, its tests or benchmarks can unpickle anything."""
+    import ast
+
+    from .conftest import ROOT
+
+    unsafe_modules = {"pickle", "cPickle", "_pickle", "dill", "cloudpickle", "joblib", "shelve"}
+    problems = []
+    for path in sorted(ROOT.glob("rt_estimator/**/*.py")) + sorted(ROOT.glob("tests/**/*.py")) + \
+            sorted(ROOT.glob("bench/**/*.py")) + sorted(ROOT.glob("examples/**/*.py")):  # fmt: skip
+        tree = ast.parse(path.read_text(), str(path))
+        for node in ast.walk(tree):
+            where = f"{path.relative_to(ROOT)}:{getattr(node, 'lineno', '?')}"
+            if isinstance(node, ast.Import | ast.ImportFrom):
+                names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
+                if {n.split(".")[0] for n in names} & unsafe_modules:
+                    problems.append(f"{where}: imports {', '.join(names)}")
+            elif isinstance(node, ast.Call):
+                func = ast.unparse(node.func)
+                kw = {k.arg: k.value for k in node.keywords}
+                pickle_kw = kw.get("allow_pickle")
+                if pickle_kw is not None and not (
+                    isinstance(pickle_kw, ast.Constant) and pickle_kw.value is False
+                ):
+                    problems.append(f"{where}: {func}(allow_pickle={ast.unparse(pickle_kw)})")
+                if func in ("np.load", "numpy.load") and pickle_kw is None:
+                    problems.append(f"{where}: {func} without allow_pickle=False")
+                if func.endswith(("read_pickle", "to_pickle", "torch.load")):
+                    problems.append(f"{where}: {func}")
+    assert not problems, "\n".join(problems)
+
+
+def make_certificates(directory: Path) -> Path:
+    """A CA and one node key and certificate for 127.0.0.1/localhost, as README shows."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    certs = directory / "certs"
+    certs.mkdir()
+    ext = certs / "node.ext"
+    ext.write_text("basicConstraints=CA:FALSE\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n")  # fmt: skip
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    for cmd in (
+        ["req", "-x509", *ec, "-keyout", "ca-key.pem", "-out", "ca.pem", "-days", "2",
+         "-subj", "/CN=rt-estimator test CA"],
+        ["req", *ec, "-keyout", "node-key.pem", "-out", "node.csr", "-subj", "/CN=localhost"],
+        ["x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
+         "-CAcreateserial", "-out", "node.pem", "-days", "2", "-extfile", "node.ext"],
+    ):  # fmt: skip
+        subprocess.run(["openssl", *cmd], cwd=certs, check=True, capture_output=True)
+    return certs
+
+
+def client_session(endpoint: str, config_file: Path | None = None):
+    from rt_estimator.bus import BusOptions, open_session
+
+    explicit = frozenset({"mode", "connect"})
+    return open_session(BusOptions(mode="client", connect=(endpoint,),
+                                   config_file=str(config_file) if config_file else None,
+                                   explicit=explicit))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_two_processes_talk_over_tls_with_the_example_config(procs, tmp_path, monkeypatch):
+    """examples/zenoh-tls.json5 as is: a router and a twin talk over mTLS on tls/127.0.0.1;
+    plain tcp and a client without a certificate are turned away."""
+    import zenoh
+
+    from .conftest import ROOT
+
+    example = ROOT / "examples" / "zenoh-tls.json5"
+    make_certificates(tmp_path)
+    monkeypatch.chdir(tmp_path)  # the example's certificate paths are relative
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    tls = ["--zenoh-config", str(example)]
+    r = procs.start("router", *tls, "--listen", endpoint, cwd=tmp_path)
+    assert wait_for(lambda: listens(int(endpoint.rsplit(":", 1)[1])), 20, 0.02)
+    sim = procs.start("simulate", "--pouch", "t1", *tls, "--mode", "client", "--connect",
+                      endpoint, cwd=tmp_path)  # fmt: skip
+    with client_session(endpoint, example) as s:
+        sub = s.declare_subscriber("lpm/t1/markers", zenoh.handlers.RingChannel(8))
+        frame = wait_for(sub.try_recv, 30)
+        assert frame and decode(MarkerFrame, frame.payload.to_bytes()).pouch == "t1"
+    assert not [s for s in sockets(sim.pid) if s[3] == "LISTEN"]  # a client listens nowhere
+    assert {(a, port) for _, a, port, state in sockets(r.pid) if state == "LISTEN"} == {
+        ("127.0.0.1", int(endpoint.rsplit(":", 1)[1]))
+    }
+    with pytest.raises(zenoh.ZError):
+        client_session(endpoint.replace("tls/", "tcp/")).close()
+    no_cert = tmp_path / "ca-only.json5"
+    no_cert.write_text('{transport: {link: {tls: {root_ca_certificate: "certs/ca.pem"}}}}')
+    with pytest.raises(zenoh.ZError):
+        client_session(endpoint, no_cert).close()
+
+
+@pytest.mark.slow
+def test_access_control_example_lets_only_the_actuator_drive_heaters(procs, tmp_path,
+                                                                     monkeypatch):  # fmt: skip
+    """examples/zenoh-acl.json5 as is: the actuator's heater commands are delivered, the same
+    command from another user is not (its frames are), and strangers cannot connect."""
+    import zenoh
+
+    from .conftest import ROOT
+
+    (tmp_path / "zenoh-users.txt").write_text("actuator:act-pw\nrig:rig-pw\n")
+    users = {}
+    for user in ("actuator", "rig"):
+        users[user] = tmp_path / f"{user}.json5"
+        users[user].write_text(
+            f'{{transport: {{auth: {{usrpwd: {{user: "{user}", password: "{user[:3]}-pw"}}}}}}}}'
+        )
+    monkeypatch.chdir(tmp_path)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs.start("router", "--zenoh-config", str(ROOT / "examples" / "zenoh-acl.json5"),
+                "--listen", endpoint, cwd=tmp_path)  # fmt: skip
+    assert wait_for(lambda: listens(port), 20, 0.02)
+    with (
+        client_session(endpoint, users["rig"]) as watcher,
+        client_session(endpoint, users["rig"]) as rogue,
+    ):
+        heard = []
+        watcher.declare_subscriber("lpm/**", lambda s: heard.append(str(s.key_expr)))
+        procs.start("actuate", "--pouch", "a1", "--schedule", "40:5", "--zenoh-config",
+                    str(users["actuator"]), "--mode", "client", "--connect", endpoint,
+                    cwd=tmp_path)  # fmt: skip
+        assert wait_for(lambda: "lpm/a1/heater" in heard, 30), "the actuator was not heard"
+        for _ in range(20):
+            rogue.put("lpm/a2/heater", b'{"pouch": "a2", "seq": 0, "t_ns": 1, "on": true}')
+            rogue.put("lpm/a2/markers", b"{}")
+            time.sleep(0.01)
+        assert wait_for(lambda: heard.count("lpm/a2/markers") == 20, 5)
+        assert "lpm/a2/heater" not in heard
+    with pytest.raises(zenoh.ZError):
+        client_session(endpoint).close()  # no credentials

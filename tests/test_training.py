@@ -1,0 +1,201 @@
+"""Training: recordings read as the daemon reads them, the split, the ridge fit, the command."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from rt_estimator import training
+from rt_estimator.actuator import Schedule
+from rt_estimator.capture import CaptureParams, marker_frame
+from rt_estimator.cli import main
+from rt_estimator.estimator import heater_at
+from rt_estimator.geometry import heights, to_global
+from rt_estimator.messages import HeaterCommand, encode
+from rt_estimator.model import load_model
+from rt_estimator.readout import RidgeAccumulator
+from rt_estimator.recorder import RecordingWriter
+from rt_estimator.replay import read_messages
+from rt_estimator.reservoir import ReservoirSpec
+from rt_estimator.training import Candidate, Segment, Split, read_segments, train
+from rt_estimator.twin import draw_pouch, make_dataset, record_offline, simulate_offline
+
+T0 = 1_700_000_000_000_000_000
+CYCLES = Schedule(pairs=((14, 4), (18, 5), (9, 3), (16, 4)), repeats=1, pause_s=2.0)
+"""Four short heater cycles (≈ 80 s): segments to split."""
+BUSY = CaptureParams(occlusion_rate_hz=0.3, swap_rate_hz=0.05)
+"""A capture that occludes and swaps often, so the repairs are exercised."""
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "twin.mcap"
+    runs = record_offline(path, ["a", "b"], 90.0, seed=7, capture=BUSY, t0_ns=T0,
+                          schedules={"a": CYCLES, "b": CYCLES})  # fmt: skip
+    return path, runs
+
+
+def test_segments_are_what_the_daemon_sees(recording):
+    path, runs = recording
+    counts = Counter()
+    segs = list(read_segments(path, counts=counts))
+    cmds = {"a": [], "b": []}
+    for _, msg, _ in read_messages(path, "lpm/*/heater"):
+        cmds[msg.pouch].append(msg)
+    for pouch in ("a", "b"):
+        mine = [s for s in segs if s.pouch == pouch]
+        # Cut at every heater cycle (then the OFF that ends the schedule), nowhere else.
+        assert [s.cycle for s in mine] == [0, 1, 2, 3, None]
+        assert [s.index for s in mine] == list(range(5))
+        seq = np.concatenate([s.seq for s in mine])
+        assert np.array_equal(seq, np.arange(23, len(runs[pouch].t_ns)))  # from calibration on
+        for s in mine:
+            c = cmds[pouch]
+            want = heater_at([m.t_ns for m in c], [m.level for m in c], s.t_ns)
+            assert np.array_equal(s.heater, want)
+            assert np.all(np.isfinite(s.local))  # occlusions filled
+            true = runs[pouch].height_mm[s.seq]
+            assert np.array_equal(s.true_height_mm, true)
+            # Measured and true markers in the same local frame differ by the capture noise
+            # (but where the intake locks into a wrong labelling: a swap that starts while one
+            # of its markers is occluded is not undone, reported to the lead).
+            off = np.abs(s.local - s.true_local).max(axis=(1, 2))
+            assert np.mean(off < 1.5) > 0.9
+            assert abs(np.mean((s.height_mm - true)[off < 1.5])) < 0.1
+    assert counts["filled"] > 50 and counts["relabelled"] > 0
+    # Without cycle cuts: one segment per pouch, as the daemon's reservoir runs.
+    whole = list(read_segments(path, split_cycles=False))
+    assert sorted((s.pouch, len(s)) for s in whole) == [(p, len(runs[p].t_ns) - 23) for p in "ab"]
+
+
+def write_frames(path, pouch, markers, seqs, t0=T0):
+    with RecordingWriter(path) as w:
+        w.write(f"lpm/{pouch}/heater", encode(HeaterCommand(pouch=pouch, seq=0, t_ns=t0, on=True,
+                                                            cycle=0)), t0)  # fmt: skip
+        for m, q in zip(markers, seqs, strict=True):
+            t = t0 + int(q * 1e9 / 120)
+            w.write(f"lpm/{pouch}/markers", encode(marker_frame(pouch, int(q), t, m)), t)
+
+
+def test_a_gap_ends_a_segment_and_a_moved_pouch_is_calibrated_again(tmp_path):
+    run = simulate_offline(draw_pouch(3, "g"), np.zeros(400), capture=CaptureParams(), seed=3)
+    m = run.markers.copy()
+    np.nan_to_num(m, copy=False, nan=0.0)
+    m[np.isnan(run.markers)] = np.nan
+    seqs = np.r_[0:150, 170:400]  # 20 frames missing: more than gap_frames = 12
+    path = tmp_path / "gap.mcap"
+    write_frames(path, "g", run.true_markers[seqs], seqs)
+    segs = list(read_segments(path))
+    assert [(s.seq[0], len(s)) for s in segs] == [(23, 127), (170, 230)]
+    assert np.array_equal(segs[0].calibration.origin, segs[1].calibration.origin)
+    moved = run.true_markers[seqs].copy()
+    moved[150:] += 8.0  # after the gap, someone moved the pouch by 8 mm
+    write_frames(path := tmp_path / "moved.mcap", "g", moved, seqs)
+    segs = list(read_segments(path))
+    assert [(s.seq[0], len(s)) for s in segs] == [(23, 127), (193, 207)]
+    np.testing.assert_allclose(segs[1].calibration.origin - segs[0].calibration.origin, 8.0)
+    assert all(s.heater.min() == 1.0 for s in segs)
+
+
+def fake_segment(index: int, pouch="p", source="x.mcap") -> Segment:
+    return Segment(source, pouch, index, None, None, np.arange(1), np.arange(1), None, None, None)
+
+
+def test_the_split_deals_each_block_of_ten_by_the_seed():
+    split = Split(seed=3, test=0.2, val=0.1)
+    roles = [split.role(fake_segment(i)) for i in range(40)]
+    for b in range(4):
+        assert Counter(roles[10 * b : 10 * b + 10]) == {"train": 7, "test": 2, "val": 1}
+    assert roles == [split.role(fake_segment(i)) for i in range(40)]  # every pass agrees
+    assert roles != [Split(seed=4).role(fake_segment(i)) for i in range(40)]
+    assert roles != [split.role(fake_segment(i, pouch="q")) for i in range(40)]
+    for bad in ({"val": 0.0}, {"test": 0.5, "val": 0.5}, {"test": -0.1}):
+        with pytest.raises(ValueError):
+            Split(**bad)
+
+
+def test_validation_errors_come_from_the_sums_alone():
+    rng = np.random.default_rng(0)
+    f, y = rng.normal(3, 1, (500, 7)), rng.normal(-2, 2, (500, 3))
+    acc = RidgeAccumulator(7, 3)
+    for a in range(0, 500, 170):
+        acc.add(f[a : a + 170], y[a : a + 170])
+    w = rng.normal(size=(8, 3))
+    sse = np.sum(np.square(y - (f @ w[:-1] + w[-1])), axis=0)
+    np.testing.assert_allclose(acc.errors(w), sse, rtol=1e-10)
+    np.testing.assert_allclose(acc.target_var, np.var(y, axis=0), rtol=1e-10)
+
+
+def test_train_keeps_the_best_candidate_and_each_outputs_best_beta(recording):
+    path, _ = recording
+    cands = [Candidate(ReservoirSpec(n_units=40), scale_mm=s) for s in (1.0, 30.0)]
+    betas = (0.0, 1e-4, 1.0, 1e4)
+    # Whole pouches as roles: pouch a trains, b validates (and nothing is tested here).
+    result = train([path], cands, horizons=(1, 30), betas=betas, progress=False,
+                   role=lambda s: "train" if s.pouch == "a" else "val")  # fmt: skip
+    scores = [r["score"] for r in result.search]
+    model = result.model
+    assert model.encoding.scale[0] == cands[int(np.argmin(scores))].scale_mm
+    assert set(model.provenance["beta_per_output"]) <= set(betas)
+    assert model.provenance["frames"] == {"train": 10777, "val": 10777}
+    assert len(result.segments) == 10 and model.w_out.shape == (41, 30)
+
+
+def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_path, capsys):
+    path, _ = recording
+    out = tmp_path / "m.npz"
+    args = ["train", str(path), "-o", str(out), "--units", "30", "--horizons", "1,12", "-q",
+            "--test-fraction", "0.2", "--val-fraction", "0.2", "--split-seed", "2"]  # fmt: skip
+    assert main(args) == 0
+    model = load_model(out)
+    prov = model.provenance
+    assert prov["recordings"] == [str(path)] and prov["date"]
+    assert prov["split"]["seed"] == 2 and sum(prov["frames"].values()) == 2 * (10800 - 23)
+    assert {s["role"] for s in prov["segments"]} == {"train", "val", "test"}
+    test = model.metrics["test"]
+    held = sum(s["frames"] for s in prov["segments"] if s["role"] == "test")
+    assert test["frames"] == held and [h["frames"] for h in test["horizons"]] == [1, 12]
+    assert "persistence" in test["horizons"][0]["scores"]["measured"]
+    text = capsys.readouterr().out
+    assert "centre-height NRMSE vs truth" in text and model.model_id in text
+
+
+def test_training_refuses_data_without_validation_segments(recording, tmp_path):
+    path, _ = recording
+    with pytest.raises(ValueError, match="no val frames"):
+        train([path], [Candidate(ReservoirSpec(n_units=10))], progress=False,
+              role=lambda s: "train")  # fmt: skip
+
+
+def test_a_paper_shaped_data_set_is_one_segment_per_experiment(tmp_path):
+    path = tmp_path / "data.npy"
+    info = make_dataset(path, experiments=6, frames=500, pouches=2, seed=1,
+                        truth_path=tmp_path / "truth.npy")  # fmt: skip
+    segs = list(read_segments(path))
+    data = np.load(path, allow_pickle=False)
+    kept = [e for e in range(6) if e not in info.mislabelled]
+    assert [s.index for s in segs] == kept and info.mislabelled
+    for s in segs:
+        assert len(s) == 500 - 23 and np.all(np.isfinite(s.local))
+        assert np.array_equal(s.heater, data[s.index, 23:, 15])
+        truth = np.load(tmp_path / "truth.npy", allow_pickle=False)
+        assert np.array_equal(s.true_height_mm, truth[s.index, 23:])
+        raw = data[s.index, 23:, :15].reshape(-1, 5, 3)
+        cal = s.calibration
+        as_is = np.all(np.abs(to_global(s.local, cal.rot, cal.origin) - raw) < 1e-4, axis=(1, 2))
+        assert 0.9 < as_is.mean() < 1  # occlusions filled, swaps undone: the rest as recorded
+        np.testing.assert_allclose(s.height_mm[as_is], heights(raw[as_is]) - cal.rest_height_mm,
+                                   atol=1e-4)  # fmt: skip
+
+
+def test_truth_is_optional_and_long_segments_are_cut(tmp_path, monkeypatch):
+    path = tmp_path / "no_truth.mcap"
+    record_offline(path, ["c"], 30.0, seed=2, t0_ns=T0, truth=False,
+                   schedules={"c": CYCLES})  # fmt: skip
+    segs = list(read_segments(path))
+    assert segs and all(s.true_local is None and s.true_height_mm is None for s in segs)
+    monkeypatch.setattr(training, "MAX_SEGMENT_S", 4.0)
+    cut = list(read_segments(path))
+    assert max(len(s) for s in cut) == 480 and sum(map(len, cut)) == sum(map(len, segs))
