@@ -15,20 +15,27 @@ per frame, and how far each reduced precision moves the predictions from float64
 The readout is trained on twin data (``--data twin``, the default) or on random
 walks, with β chosen on validation frames, so that W_out and its float32 error
 are realistic. Writes ``bench/results/step.json`` and ``step.md``.
+
+**Per variant** (``--variants``, default all): the same per-frame call for every
+reservoir variant at N = 1000, float32 and float64 readout, interleaved round by
+round, beside the variant's accuracy where ``bench/results/variants.json`` has it
+(``bench/bench_variants.py``), whose chosen hyper-parameters it then times.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
+import msgspec
 import numba as nb
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import percentiles, table, time_calls, write
+from common import RESULTS, percentiles, table, time_calls, write
 
 from rt_estimator.geometry import pouch_frame, to_local
 from rt_estimator.metrics import nrmse
@@ -38,6 +45,9 @@ from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
 
 FPS = 120
 PRECISIONS = ("float32", "mixed", "float64")
+VARIANTS = ("physres", "esn", "leaky-physres")
+VARIANT_PRECISIONS = ("float32", "float64")
+HORIZON_NAMES = ("8 ms", "0.25 s", "0.5 s", "1 s")
 
 
 def heater_schedule(frames: int, rng: np.random.Generator) -> np.ndarray:
@@ -78,14 +88,17 @@ def pouch_run(data: str, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray
     return local @ (q * np.sign(np.linalg.det(q))) + rng.uniform(-200, 200, 3), heater
 
 
-def train_model(data: str, seed: int) -> tuple[Model, dict]:
-    """PhysRes N = 1000 (paper defaults), 15 coordinates + heater, β chosen on validation."""
-    markers, heater = pouch_run(data, 8 * 60 * FPS, seed)
+def train_model(
+    data: str, seed: int, spec: ReservoirSpec | None = None, minutes: float = 8.0
+) -> tuple[Model, dict]:
+    """``spec`` (default PhysRes N = 1000, paper defaults), 15 coordinates + heater, β chosen
+    on validation."""
+    markers, heater = pouch_run(data, round(minutes * 60 * FPS), seed)
     rot, origin = pouch_frame(markers[:FPS])
     local = to_local(markers, rot, origin)
     enc = InputEncoding.from_rest(local[:FPS], scale_mm=1.0, heater=True)
     u = enc.encode(local, heater)
-    spec = ReservoirSpec(n_units=1000, seed=seed)
+    spec = spec or ReservoirSpec(n_units=1000, seed=seed)
     res = Reservoir(spec, input_weights(spec, enc.n_inputs))
     split = int(0.8 * len(u))
     acc = accumulate(res, [(u[:split], u[:split, :15])], DEFAULT_HORIZONS, progress=False)
@@ -104,6 +117,110 @@ def train_model(data: str, seed: int) -> tuple[Model, dict]:
     return model, {"data": data, "train_frames": split, "beta": beta, "val_nrmse": min(scores)}
 
 
+def variant_specs(accuracy: dict | None) -> dict[str, ReservoirSpec]:
+    """The spec to time per variant: the one evaluated in ``variants.json``, else the defaults."""
+    specs = {v: ReservoirSpec(variant=v, n_units=1000) for v in VARIANTS}
+    for name, desc in ((accuracy or {}).get("models") or {}).items():
+        fields = {k: v for k, v in desc.items() if k in ReservoirSpec.__struct_fields__}
+        specs[name] = ReservoirSpec(**fields)
+    return specs
+
+
+def load_accuracy(path: Path = RESULTS / "variants.json") -> dict | None:
+    """Held-out accuracy per variant from ``bench_variants.py``'s JSON, if it was written."""
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text()).get("held-out")
+    if not report:
+        return None
+    truth = [h["scores"].get("truth", {}) for h in report["horizons"]]
+    return {
+        "source": str(path.relative_to(RESULTS.parent.parent)),
+        "models": report["models"],
+        "nrmse_truth": {n: [t[n]["nrmse_height"] if n in t else None for t in truth]
+                        for n in [*report["models"], "persistence"]},
+    }  # fmt: skip
+
+
+def variant_costs(
+    data: str = "twin",
+    seed: int = 0,
+    frames: int = 2000,
+    rounds: int = 5,
+    accuracy: dict | None = None,
+    names: tuple[str, ...] = VARIANTS,
+) -> dict:
+    """Per-frame cost of each variant's ``StreamingEstimator.update`` (µs), interleaved."""
+    specs = variant_specs(accuracy)
+    total = frames * rounds
+    markers, heater = pouch_run(data, total + FPS, seed + 1)
+    rot, origin = pouch_frame(markers[:FPS])
+    markers, heater = np.ascontiguousarray(markers[FPS:]), heater[FPS:]
+    runners, info, ests = {}, {}, {}
+    for name in names:
+        spec = specs.get(name, ReservoirSpec(variant=name, n_units=1000))
+        model, trained = train_model(data, seed, spec, minutes=4.0)
+        info[name] = {"spec": {"variant": spec.variant, **msgspec.to_builtins(spec)},
+                      "val_nrmse": trained["val_nrmse"]}  # fmt: skip
+        for prec in VARIANT_PRECISIONS:
+            est = model.streaming(1, precision=prec)
+            est.warm()
+            est.reset(0, rot, origin)
+            ests[name, prec] = est
+            runners[name, prec] = lambda i, est=est: est.update(0, markers[i], heater[i])
+    samples: dict = {k: [] for k in runners}
+    for r in range(rounds):
+        for key, fn in runners.items():
+            samples[key].append(time_calls(lambda i, fn=fn, b=r * frames: fn(b + i), frames))
+    out = {}
+    for name in names:
+        row = {**info[name]}
+        for prec in VARIANT_PRECISIONS:
+            row[prec] = percentiles(np.concatenate(samples[name, prec]))
+            est = ests[name, prec]
+            est.reset(0, rot, origin)
+            _kernel_loop(est._step.args, markers[:10], heater[:10])
+            t0 = time.perf_counter_ns()
+            _kernel_loop(est._step.args, markers, heater)
+            row[prec]["kernel_only_us"] = (time.perf_counter_ns() - t0) / total / 1e3
+        if accuracy and name in accuracy["nrmse_truth"]:
+            row["nrmse_truth"] = accuracy["nrmse_truth"][name]
+        out[name] = row
+    return {"frames": frames, "rounds": rounds, "accuracy_from": (accuracy or {}).get("source"),
+            "persistence_nrmse_truth": (accuracy or {}).get("nrmse_truth", {}).get("persistence"),
+            "variants": out}  # fmt: skip
+
+
+def variants_markdown(v: dict) -> str:
+    """The per-variant table: cost per frame beside held-out accuracy (vs the twin's truth)."""
+    rows = []
+    for name, r in v["variants"].items():
+        acc = r.get("nrmse_truth") or [None] * len(HORIZON_NAMES)
+        rows.append([name, r["float32"]["median_us"], r["float32"]["p99_us"],
+                     r["float32"].get("kernel_only_us", "–"),
+                     r["float64"]["median_us"], r["float64"]["p99_us"],
+                     *(f"{a:.4f}" if a is not None else "–" for a in acc)])  # fmt: skip
+    if v.get("persistence_nrmse_truth"):
+        rows.append(["persistence", "–", "–", "–", "–", "–",
+                     *(f"{a:.4f}" for a in v["persistence_nrmse_truth"])])  # fmt: skip
+    head = ["variant", "f32 median µs", "f32 p99 µs", "f32 kernel alone µs", "f64 median µs",
+            "f64 p99 µs",
+            *(f"NRMSE {h}" for h in HORIZON_NAMES)]  # fmt: skip
+    src = v.get("accuracy_from")
+    note = (f"NRMSE: centre height vs the twin's truth on held-out pouches, from `{src}`."
+            if src else "No accuracy: run `bench/bench_variants.py` first.")  # fmt: skip
+    return f"""
+## Per variant (N = 1000, {v["rounds"]} interleaved rounds of {v["frames"]} frames)
+
+The whole per-frame call, as above, for each reservoir variant (float32 and float64
+readout), and the float32 kernel alone (a Numba loop over the frames). The variants run
+in interleaved rounds, so on a shared machine compare them with each other rather than
+with numbers from another run. {note}
+
+{table(head, rows)}
+"""
+
+
 @nb.njit
 def _kernel_loop(args, markers, heater):
     """The estimator's kernel over many frames, called from Numba: its cost without dispatch."""
@@ -117,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--data", choices=("twin", "walk"), default="twin")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help="variants to time per frame, comma-separated, or none")  # fmt: skip
     a = p.parse_args(argv)
 
     model, trained = train_model(a.data, a.seed)
@@ -210,8 +329,14 @@ def main(argv: list[str] | None = None) -> int:
             if base in stats
         },
     }
-    write("step", "Per-frame compute", result, markdown(result))
-    print(markdown(result))
+    names = tuple(v for v in a.variants.split(",") if v and v != "none")
+    body = markdown(result)
+    if names:
+        result["per_variant"] = variant_costs(a.data, a.seed, a.frames, max(a.rounds // 2, 1),
+                                              load_accuracy(), names)  # fmt: skip
+        body += variants_markdown(result["per_variant"])
+    write("step", "Per-frame compute", result, body)
+    print(body)
     return 0
 
 

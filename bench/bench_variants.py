@@ -1,6 +1,6 @@
 """Reservoir variants side by side: accuracy (held-out twin pouches, the sample) and cost.
 
-    python bench/bench_variants.py [--work out/variants] [--minutes 10] [--budget 900]
+    python bench/bench_variants.py [--work out/variants] [--minutes 10] [--budget 600]
                                    [--reuse] [--frames 2000] [--rounds 5]
 
 1. Twin recordings in ``--work`` (not committed): 4 training pouches of the world of
@@ -49,12 +49,13 @@ MODELS = {
     "physres-published": ["--variant", "physres", "--scale", "1", "--heater-scale", "1"],
     "esn": ["--variant", "esn", "--leak", "0.02,0.03", "--spectral-radius", "0.9",
             "--input-scaling", "0.1", "--scale", "1"],
-    "leaky-physres": ["--variant", "leaky-physres", "--leak", "0.02,0.05", "--scale", "10,30",
+    "leaky-physres": ["--variant", "leaky-physres", "--leak", "0.03,0.05", "--scale", "10,30",
                       "--heater-scale", "30"],
 }  # fmt: skip
-SEARCH = ["--variant", "all", "--leak", "esn:0.02,0.03/0.02,0.05", "--scale",
+SEARCH = ["--variant", "all", "--leak", "esn:0.02,0.03/0.03,0.05", "--scale",
           "esn:1/physres:300/10,30", "--heater-scale", "esn:1/30"]  # fmt: skip
 """The cross-variant search: every variant's grid above (but the published encoding) at once."""
+TITLE = "Reservoir variants: accuracy and per-frame cost"
 
 
 def recordings(work: Path, minutes: float) -> tuple[list[Path], list[Path]]:
@@ -110,12 +111,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=ROOT / "out" / "variants")
     p.add_argument("--minutes", type=float, default=10.0, help="per recorded pouch (10)")
-    p.add_argument("--budget", type=float, default=900.0, help="of the all-variant search, s")
+    p.add_argument("--budget", type=float, default=600.0, help="of the all-variant search, s")
     p.add_argument("--reuse", action="store_true", help="keep models already trained")
     p.add_argument("--frames", type=int, default=2000, help="per variant per timing round")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--costs-only", action="store_true",
+                   help="keep the accuracy in variants.json; time the variants again")  # fmt: skip
     a = p.parse_args(argv)
     started = time.perf_counter()
+    if a.costs_only:
+        result = json.loads((RESULTS / "variants.json").read_text())
+        result.pop("machine", None)
+        result["per_frame"] = variant_costs(frames=a.frames, rounds=a.rounds,
+                                            accuracy=load_accuracy())  # fmt: skip
+        write("variants", TITLE, result, markdown(result))
+        print(f"{rel(RESULTS / 'variants.md')}: written")
+        return 0
     work = a.work.resolve()
     train, held_out = recordings(work, a.minutes)
     files = [rel(f) for f in train]
@@ -141,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
             args += ["--arx-train", rel(f)]
         tables[name] = run(args, commands)
         reports[name] = json.loads(out.read_text())
-    result = {"commands": commands, **reports}
+    result = {"commands": commands, **reports, "tables": tables, "search_text": search_text}
     if best.exists():
         from rt_estimator.model import load_model
 
@@ -153,13 +164,33 @@ def main(argv: list[str] | None = None) -> int:
     costs = variant_costs(frames=a.frames, rounds=a.rounds, accuracy=load_accuracy())
     result["per_frame"] = costs
     result["seconds"] = round(time.perf_counter() - started, 1)
-    write("variants", "Reservoir variants: accuracy and per-frame cost", result,
-          markdown(result, tables, search_text))  # fmt: skip
+    write("variants", TITLE, result, markdown(result))
     print(f"{rel(RESULTS / 'variants.md')}: written")
     return 0
 
 
-def markdown(r: dict, tables: dict[str, str], search_text: str) -> str:
+def verdict(report: dict, costs: dict) -> str:
+    """The issue's target, checked: ≥ 30 % below persistence vs truth at every horizon ≥ 0.25 s
+    on the held-out pouches, median per-frame cost (float32 readout) ≤ 10 µs."""
+    lines = ["Target (≤ ×0.70 of persistence vs truth at every horizon ≥ 0.25 s; median "
+             "float32 per-frame cost ≤ 10 µs at N = 1000):"]  # fmt: skip
+    for name in report["models"]:
+        ratios = []
+        for h in report["horizons"]:
+            s = h["scores"].get("truth", {})
+            if h["seconds"] >= 0.25 - 1e-9 and name in s:
+                ratios.append(s[name]["nrmse_height"] / s["persistence"]["nrmse_height"])
+        cost = costs["variants"].get(name, {}).get("float32", {}).get("median_us")
+        acc_ok = bool(ratios) and max(ratios) <= 0.70
+        cost_txt = "not timed" if cost is None else f"{cost:.1f} µs " + (
+            "(met)" if cost <= 10 else "(not met)")  # fmt: skip
+        lines.append(f"- {name}: worst ratio ×{max(ratios):.2f} "
+                     f"({'met' if acc_ok else 'not met'}); cost {cost_txt}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def markdown(r: dict) -> str:
+    tables, search_text = r.get("tables", {}), r.get("search_text", "")
     head = ["predictor", *HORIZON_NAMES]
     held, sample = r["held-out"], r["sample"]
     arx = held.get("baselines", {}).get("ARX", {})
@@ -182,6 +213,8 @@ def markdown(r: dict, tables: dict[str, str], search_text: str) -> str:
         "centre-height NRMSE vs the twin's truth",
         "",
         table(head, summary(held, "truth")),
+        "",
+        verdict(held, r["per_frame"]),
         "",
         "### … vs the measured (noisy) heights",
         "",

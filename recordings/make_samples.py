@@ -6,14 +6,15 @@
    work directory that is not committed: 8 training pouches (seed 101) and 4
    held-out pouches (seed 202), 30 min each on the paper's random schedule.
 2. ``rt-estimator train`` on the training pouches only: ``recordings/model.npz``
-   (PhysRes, N = 1000) and ``recordings/esn.npz`` (the ESN baseline of the same
-   size), each choosing its candidates and β on validation segments; and, for the
-   tables only, PhysRes with the published encoding.
+   (PhysRes, N = 1000), ``recordings/esn.npz`` (the ESN baseline of the same size)
+   and ``recordings/hybrid.npz`` (the leaky-PhysRes hybrid), each choosing its
+   candidates and β on validation segments; and, for the tables only, PhysRes with
+   the published encoding.
 3. ``recordings/sample.mcap``: the first 150 s of what ``make demo`` runs — its two
    pouches (``gripper-L``, ``gripper-R``) in its world and on its random schedule
    (seed 14) — with truth, coordinates rounded to 1 µm so it stays a few MB. Neither
    model has seen these pouches.
-4. ``rt-estimator evaluate`` of both models on the held-out pouches and on the
+4. ``rt-estimator evaluate`` of the models on the held-out pouches and on the
    sample: ``bench/results/eval.json`` and ``eval.md``, figures in ``docs/eval/``.
    ``--paper`` adds ``rt-estimator paper-eval`` on a full-size data set;
    ``--reuse-models`` keeps the models (and a paper-eval) already made and only
@@ -58,6 +59,9 @@ PHYSRES = ["--units", "1000", "--scale", "300", "--heater-scale", "10,30", "--he
            "--direct-input", "off"]  # fmt: skip
 ESN = ["--variant", "esn", "--units", "1000", "--leak", "0.02,0.03", "--spectral-radius", "0.9",
        "--input-scaling", "0.1", "--scale", "1"]  # fmt: skip
+HYBRID = ["--variant", "leaky-physres", "--units", "1000", "--leak", "0.03,0.05", "--scale",
+          "10,30", "--heater-scale", "30"]  # fmt: skip
+"""The hybrid: its grid from bench/bench_variants.py (validation segments only)."""
 PUBLISHED = ["--units", "1000", "--scale", "1", "--heater-scale", "1"]
 """PhysRes with the published encoding (mm as is, the heater 0/1): evaluated, not shipped."""
 
@@ -122,7 +126,7 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "samples")
     ap.add_argument("--paper", action="store_true", help="also paper-eval a full-size data set")
     ap.add_argument("--reuse-models", action="store_true",
-                    help="keep recordings/model.npz and esn.npz; only evaluate again")  # fmt: skip
+                    help="keep the models in recordings/; only evaluate again")  # fmt: skip
     a = ap.parse_args()
     os.chdir(ROOT)  # paths in the model files and tables are relative to the repository
     a.work = a.work.resolve()
@@ -132,10 +136,11 @@ def main() -> int:
     sample = rec / "sample.mcap"
     if not (a.reuse_models and sample.exists()):
         sample_recording(sample, a.work)
-    model, esn, published = rec / "model.npz", rec / "esn.npz", a.work / "physres-published.npz"
+    model, esn, hybrid = rec / "model.npz", rec / "esn.npz", rec / "hybrid.npz"
+    published = a.work / "physres-published.npz"
     files = [rel(p) for p in train]
     log = {}
-    for path, flags in ((model, PHYSRES), (esn, ESN), (published, PUBLISHED)):
+    for path, flags in ((model, PHYSRES), (esn, ESN), (hybrid, HYBRID), (published, PUBLISHED)):
         if not (a.reuse_models and path.exists()):
             log[f"train {path.name}"] = run(["train", *files, "-o", rel(path), *flags, "-q"])
     tables = {}
@@ -143,7 +148,8 @@ def main() -> int:
                               ("sample", [sample], None)):  # fmt: skip
         out = a.work / f"eval-{name.split()[0]}.json"
         args = ["evaluate", rel(model), *map(rel, data), "--json", rel(out),
-                "--baseline", rel(esn), "--baseline", rel(published)]  # fmt: skip
+                "--baseline", rel(esn), "--baseline", rel(hybrid),
+                "--baseline", rel(published)]  # fmt: skip
         tables[name] = run([*args, *(["--plots", rel(plots)] if plots else []), "-q"])
         log[name] = json.loads(out.read_text())
     if a.paper:

@@ -72,16 +72,11 @@ def _run(sub: argparse._SubParsersAction) -> None:
         import msgspec
 
         from .bus import options_from_args
-        from .config import ConfigError, load_config
+        from .config import load_config
         from .daemon import run_daemon
-        from .model import ModelError
 
         _logging(args.verbose)
-        try:
-            cfg = load_config(args.config)
-        except ConfigError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        cfg = load_config(args.config)
         over = {
             k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v
         }
@@ -90,11 +85,7 @@ def _run(sub: argparse._SubParsersAction) -> None:
         cfg = msgspec.structs.replace(cfg, **over)
         cli_bus = options_from_args(args)
         bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
-        try:
-            return run_daemon(cfg, bus)
-        except (ModelError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return run_daemon(cfg, bus)
 
     p.set_defaults(handler=run)
 
@@ -172,22 +163,18 @@ def _record(sub: argparse._SubParsersAction) -> None:
         if bad:
             print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
             return 2
-        try:
-            record(
-                args.dir,
-                args.key,
-                options_from_args(args),
-                name=args.name,
-                prefix=args.prefix,
-                max_mb=args.max_mb,
-                max_minutes=args.max_minutes,
-                metadata=dict(m.split("=", 1) for m in args.meta),
-                parent_pid=args.parent,
-                stop=_stop_on_signals(),
-            )
-        except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        record(
+            args.dir,
+            args.key,
+            options_from_args(args),
+            name=args.name,
+            prefix=args.prefix,
+            max_mb=args.max_mb,
+            max_minutes=args.max_minutes,
+            metadata=dict(m.split("=", 1) for m in args.meta),
+            parent_pid=args.parent,
+            stop=_stop_on_signals(),
+        )
         return 0
 
     p.set_defaults(handler=run)
@@ -375,11 +362,7 @@ def _actuate(sub: argparse._SubParsersAction) -> None:
         from . import actuator
 
         _logging(args.verbose)
-        try:
-            return actuator.main(args, _stop_on_signals())
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return actuator.main(args, _stop_on_signals())
 
     p.set_defaults(handler=run)
 
@@ -420,17 +403,13 @@ def _simulate(sub: argparse._SubParsersAction) -> None:
         if args.offline and not (args.output and args.duration):
             print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
             return 2
-        try:
-            if args.offline:
-                from .twin import main_offline
+        if args.offline:
+            from .twin import main_offline
 
-                return main_offline(args)
-            from . import twin_live
+            return main_offline(args)
+        from . import twin_live
 
-            return twin_live.main(args, _stop_on_signals())
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return twin_live.main(args, _stop_on_signals())
 
     p.set_defaults(handler=run)
 
@@ -455,11 +434,7 @@ def _dataset(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from . import twin
 
-        try:
-            return twin.main_dataset(args)
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return twin.main_dataset(args)
 
     p.set_defaults(handler=run)
 
@@ -473,11 +448,7 @@ def _plot(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from .plots import plot_run
 
-        try:
-            print(plot_run(args.run, args.output, args.pouch))
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        print(plot_run(args.run, args.output, args.pouch))
         return 0
 
     p.set_defaults(handler=run)
@@ -511,14 +482,9 @@ def _train(sub: argparse._SubParsersAction) -> None:
     )
 
     def run(args: argparse.Namespace) -> int:
-        from .model import ModelError
         from .training import main
 
-        try:
-            return main(args)
-        except (OSError, ValueError, ModelError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return main(args)
 
     from .training import add_arguments
 
@@ -549,13 +515,8 @@ def _evaluate(sub: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from .evaluation import main_evaluate
-        from .model import ModelError
 
-        try:
-            return main_evaluate(args)
-        except (OSError, ValueError, ModelError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return main_evaluate(args)
 
     p.set_defaults(handler=run)
 
@@ -581,11 +542,7 @@ def _paper_eval(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from .evaluation import main_paper
 
-        try:
-            return main_paper(args)
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return main_paper(args)
 
     p.set_defaults(handler=run)
 
@@ -683,11 +640,7 @@ def _grasp(sub: argparse._SubParsersAction) -> None:
 
         _logging(args.verbose)
         args.pouch = args.pouch or ["gripper-L", "gripper-R"]
-        try:
-            return control.main_grasp(args, _stop_on_signals())
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return control.main_grasp(args, _stop_on_signals())
 
     p.set_defaults(handler=run)
 
@@ -709,11 +662,7 @@ def _target(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from . import control
 
-        try:
-            return control.main_target(args)
-        except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        return control.main_target(args)
 
     p.set_defaults(handler=run)
 
@@ -744,6 +693,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(handler(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except (OSError, ValueError) as exc:  # bad input or a file that does not load, said plainly
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

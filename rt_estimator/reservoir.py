@@ -7,11 +7,40 @@ One step of the published hysteretic reservoir, for input u(t) ∈ R^D and state
     x(t) = [0]*λ ++ sigmoid(α z)[0 : N − λ]
 
 with x(t) = x0 for t < τ, exactly as the reference ``PhysRes.Run`` (which never
-reads u(t) for t < τ). Other variants (an ESN, a hybrid) plug in as one more step
-kernel behind the same interface: :class:`ReservoirSpec` names the variant and
-carries its fields, :data:`_VARIANTS` packs them for the kernels, and ``_step``
-dispatches. Nothing downstream (training, the estimator, the model file) knows
-which variant it runs.
+reads u(t) for t < τ). Other variants plug in as one more step kernel behind the
+same interface: :class:`ReservoirSpec` names the variant and carries its fields,
+:data:`_VARIANTS` packs them for the kernels, and ``_step`` dispatches. Nothing
+downstream (training, the estimator, the model file) knows which variant it runs.
+
+The ``"esn"`` variant is a standard leaky echo state network, the baseline the
+evaluation sets PhysRes beside::
+
+    x(t) = (1 − a) x(t − τ) + a tanh(u(t) · W_in + W x(t − τ) + b)
+
+W_in ~ Uniform(−s, s) (``input_scaling``), b ~ Uniform(−``bias``, ``bias``), and W
+sparse with ``degree`` random inputs per unit, Uniform(−1, 1) scaled to spectral
+radius ρ by the circular law (ρ ≈ σ_w √degree). Scaling by the law rather than by
+computed eigenvalues keeps W a function of the spec alone, the same on every
+machine, and a sparse W keeps the step at O(N · degree); ``degree = n_units`` gives a
+dense W (O(N²) per step: a reference point, too slow to serve).
+
+The ``"leaky-physres"`` variant is the hybrid: PhysRes's step, min-max and hysteretic
+shift unchanged, then a leak::
+
+    f    = [0]*λ ++ sigmoid(α minmax(u(t) · W_in + x(t − τ)))[0 : N − λ]
+    x(t) = (1 − a) x(t − τ) + a f
+
+Why: as published, PhysRes's only memory is the delay line — unit j holds what
+unit j − λ computed one step earlier, so an input leaves the state after N / λ
+steps, and with the min-max renormalising every step the trace of an old input
+fades much sooner. A pouch heats and cools over seconds (hundreds of frames at
+120 Hz), and the heights 0.25–1 s ahead depend on that slow thermal state. The
+leak gives every unit a low-pass memory of ≈ 1 / a steps (a = 0.02: 50 frames,
+0.4 s; a = 0.005: 1.7 s) on top of the delay line, the same mechanism that lets the
+leaky ESN track the plant, at the cost of one multiply-add per unit: the step stays
+O(N · D), without the ESN's gather through W. With a = 1 it is PhysRes again (to
+rounding). Its W_in, α, λ, τ and modes are PhysRes's: it adds the one field ``leak``
+(shared with the ESN). Its states stay in [0, 1], as the readout's error bound needs.
 
 State lives in preallocated arrays (:class:`States`), one slot per pouch, each a
 τ-deep ring of past states, so one process holds hundreds of pouches. The
@@ -38,10 +67,17 @@ import numpy as np
 __all__ = ["Reservoir", "ReservoirSpec", "States", "input_weights"]
 
 
-class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
-    """Hyper-parameters of a reservoir (defaults: paper Table II, reference W_in range)."""
+class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True, omit_defaults=True):
+    """Hyper-parameters of a reservoir (defaults: paper Table II, reference W_in range).
 
-    variant: Literal["physres"] = "physres"
+    Encoded without the fields left at their defaults (``omit_defaults``; msgspec
+    tells them by identity, so a value given explicitly is written even when it
+    equals the default), so adding a field (with a default) to a variant leaves the
+    files, and the model ids, of every existing model as they were. The defaults are
+    therefore part of the file format: never change one.
+    """
+
+    variant: Literal["physres", "esn", "leaky-physres"] = "physres"
     n_units: int = 1000
     alpha: float = 1.0
     lam: int = 1
@@ -51,7 +87,18 @@ class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
     x0: float = 0.0
     normalization: Literal["minmax", "sinewave"] = "minmax"
     seed: int = 0
-    """Seed of W_in (:func:`input_weights`)."""
+    """Seed of W_in (:func:`input_weights`) and of the ESN's W and b."""
+    # --- "esn" and "leaky-physres"
+    leak: float = 0.02
+    """Leak rate a ∈ (0, 1]: the fraction of the state renewed per step."""
+    # --- "esn" only
+    spectral_radius: float = 0.9
+    input_scaling: float = 0.1
+    """W_in ~ Uniform(−s, s)."""
+    degree: int = 10
+    """Recurrent inputs per unit (sparse W)."""
+    bias: float = 0.2
+    """b ~ Uniform(−bias, bias)."""
 
     def __post_init__(self) -> None:
         if self.n_units < 1:
@@ -62,16 +109,25 @@ class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
             raise ValueError(f"tau must be ≥ 1, got {self.tau}")
         if not (np.isfinite(self.alpha) and np.isfinite(self.x0)):
             raise ValueError("alpha and x0 must be finite")
+        if not 0 < self.leak <= 1:
+            raise ValueError(f"leak must be in (0, 1], got {self.leak}")
+        if not 1 <= self.degree <= self.n_units:
+            raise ValueError(f"degree must be in [1, n_units], got {self.degree}")
+        if not (0 <= self.spectral_radius < np.inf and 0 < self.input_scaling < np.inf
+                and 0 <= self.bias < np.inf):  # fmt: skip
+            raise ValueError("spectral_radius and bias must be ≥ 0, input_scaling > 0, finite")
 
 
 def input_weights(spec: ReservoirSpec, n_inputs: int) -> np.ndarray:
-    """W_in of shape (D, N), Uniform(0, 0.5) as in the reference, seeded by ``spec.seed``.
+    """W_in of shape (D, N), seeded by ``spec.seed``: Uniform(0, 0.5) as in the reference
+    for PhysRes, the variant's own range otherwise.
 
     The draws are rounded to float32 (and returned as float64): the step then
     streams W_in at half the bytes with exactly the same values.
     """
     rng = np.random.default_rng(spec.seed)
-    w = rng.uniform(0.0, 0.5, size=(n_inputs, spec.n_units))
+    lo, hi = _VARIANTS[spec.variant].input_range(spec)
+    w = rng.uniform(lo, hi, size=(n_inputs, spec.n_units))
     return w.astype(np.float32).astype(np.float64)
 
 
@@ -84,7 +140,7 @@ class States(NamedTuple):
 
 # --- kernels -------------------------------------------------------------------------------
 
-_PHYSRES = 0
+_PHYSRES, _ESN, _LEAKY_PHYSRES = 0, 1, 2
 _SINE = 1.0
 _MAGNITUDE = np.int64(0x7FFFFFFFFFFFFFFF)
 _EXP_REDUCED = 0.25  # |y| bound of the Taylor polynomial: 0.25¹²/12! < 2⁻⁵²
@@ -158,8 +214,8 @@ def _drive(w_in, u, x, z):
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath={"contract"})
-def _sigmoid_shifted(z, lo, gain, offset, alpha, bound, lam, x):
-    """x[λ:] ← sigmoid(α v)[: N − λ], x[:λ] ← 0, for v = (z − lo)·gain + offset, |α v| ≤ bound.
+def _exp_neg(z, lo, gain, offset, alpha, bound):
+    """z ← exp(−α v) for v = (z − lo)·gain + offset, |α v| ≤ bound.
 
     exp(−α v) = p(y)^(2^m) with y = −α v / 2^m, |y| ≤ 0.25, p the degree-11 Taylor
     polynomial: plain arithmetic, so every loop here vectorises.
@@ -187,6 +243,13 @@ def _sigmoid_shifted(z, lo, gain, offset, alpha, bound, lam, x):
     for _ in range(m):
         for j in range(n):
             z[j] *= z[j]
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _sigmoid_shifted(z, lo, gain, offset, alpha, bound, lam, x):
+    """x[λ:] ← sigmoid(α v)[: N − λ], x[:λ] ← 0, for v = (z − lo)·gain + offset, |α v| ≤ bound."""
+    _exp_neg(z, lo, gain, offset, alpha, bound)
+    n = z.shape[0]
     for j in range(n - lam):
         x[j + lam] = 1.0 / (1.0 + z[j])
     for j in range(lam):
@@ -214,10 +277,63 @@ def _physres_step(w_in, aux, params, u, x, z):
 
 
 @nb.njit(cache=True, error_model="numpy")
+def _leaky_physres_step(w_in, aux, params, u, x, z):
+    """x ← (1 − a) x + a · PhysRes(x), in place; params = (α, λ, mode, a).
+
+    The sigmoid is the one of :func:`_physres_step`; it is blended into x, shifted by
+    λ, instead of overwriting it (units below λ only decay: they get a zero).
+    """
+    alpha, lam, leak = params[0], int(params[1]), params[3]
+    _drive(w_in, u, x, z)
+    if params[2] == _SINE:
+        s = aux[0]
+        for j in range(z.shape[0]):
+            z[j] += s[j]
+        lo, hi = _min_max(z)
+        _exp_neg(z, 0.0, 1.0, 0.0, alpha, abs(alpha) * max(-lo, hi))
+    else:
+        lo, hi = _min_max(z)
+        span = hi - lo
+        gain = 2.0 / span if span > 0.0 else 0.0
+        _exp_neg(z, lo, gain, -1.0 if span > 0.0 else 0.0, alpha, abs(alpha))
+    n = z.shape[0]
+    for j in range(n - lam):
+        x[j + lam] += leak * (1.0 / (1.0 + z[j]) - x[j + lam])
+    for j in range(lam):
+        x[j] -= leak * x[j]
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _esn_step(w_in, aux, params, u, x, z):
+    """x ← (1 − a) x + a tanh(u · W_in + W x + b), in place; params = (a,).
+
+    aux rows: b, then the k weights of W into each unit, then their source units
+    (int64 bit patterns: no conversion in the gather, 30 % faster). tanh(v) =
+    2 / (1 + exp(−2v)) − 1, with the vectorising exp of PhysRes.
+    """
+    k = (aux.shape[0] - 1) // 2
+    _copy(aux[0], z)
+    for c in range(k):
+        w, src = aux[1 + c], aux[1 + k + c].view(np.int64)
+        for i in range(z.shape[0]):
+            z[i] += w[i] * x[src[i]]
+    _drive(w_in, u, z, z)
+    lo, hi = _min_max(z)
+    _exp_neg(z, 0.0, 1.0, 0.0, 2.0, 2.0 * max(-lo, hi))
+    leak = params[0]
+    for i in range(z.shape[0]):
+        x[i] += leak * ((2.0 / (1.0 + z[i]) - 1.0) - x[i])
+
+
+@nb.njit(cache=True, error_model="numpy")
 def _step(kind, w_in, aux, params, u, x, z):
     """One step of the variant ``kind`` on x = x(t − τ), in place. New variants go here."""
     if kind == _PHYSRES:
         _physres_step(w_in, aux, params, u, x, z)
+    elif kind == _ESN:
+        _esn_step(w_in, aux, params, u, x, z)
+    elif kind == _LEAKY_PHYSRES:
+        _leaky_physres_step(w_in, aux, params, u, x, z)
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -257,6 +373,7 @@ class _Variant(NamedTuple):
     kind: int
     params: Callable[[ReservoirSpec], np.ndarray]
     aux: Callable[[ReservoirSpec], np.ndarray]
+    input_range: Callable[[ReservoirSpec], tuple[float, float]]
 
 
 def _physres_params(spec: ReservoirSpec) -> np.ndarray:
@@ -269,7 +386,32 @@ def _physres_aux(spec: ReservoirSpec) -> np.ndarray:
     return np.zeros((0, spec.n_units))
 
 
-_VARIANTS = {"physres": _Variant(_PHYSRES, _physres_params, _physres_aux)}
+def _esn_aux(spec: ReservoirSpec) -> np.ndarray:
+    """Rows: b (1), W's weights into each unit (k), their source units (k, as int64 bits)."""
+    n, k = spec.n_units, spec.degree
+    rng = np.random.default_rng([spec.seed, 1])  # another stream than W_in's
+    bias = rng.uniform(-spec.bias, spec.bias, n)
+    src = np.stack([rng.choice(n, k, replace=False) for _ in range(n)], axis=1)
+    # Uniform(−1, 1) has variance 1/3: ρ ≈ √(k/3) · gain by the circular law.
+    w = rng.uniform(-1.0, 1.0, (k, n)) * (spec.spectral_radius * np.sqrt(3.0 / k))
+    return np.vstack([bias[None], w, src.astype(np.int64).view(np.float64)])
+
+
+_VARIANTS = {
+    "physres": _Variant(_PHYSRES, _physres_params, _physres_aux, lambda spec: (0.0, 0.5)),
+    "esn": _Variant(
+        _ESN,
+        lambda spec: np.array([spec.leak]),
+        _esn_aux,
+        lambda spec: (-spec.input_scaling, spec.input_scaling),
+    ),
+    "leaky-physres": _Variant(
+        _LEAKY_PHYSRES,
+        lambda spec: np.append(_physres_params(spec), spec.leak),
+        _physres_aux,
+        lambda spec: (0.0, 0.5),
+    ),
+}
 
 
 class Reservoir:
