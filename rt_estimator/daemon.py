@@ -88,6 +88,7 @@ class Daemon:
         self.bus = bus
         self.model_path = Path(config.model)
         self.estimator = Estimator(load_model(self.model_path), config)
+        self.estimator.warm()  # before anything subscribes: the first frame is not the slow one
         self.started = time.monotonic()
         self.frames_in = 0
         self.estimates_out = 0

@@ -23,12 +23,13 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from .config import EstimatorConfig
 from .geometry import Calibration, calibrate, to_global, volume_per_mm
 from .intake import Accepted, Intake, IntakeOptions, Rejected
-from .messages import CORNERS, Estimate, Flags, Prediction
+from .messages import CORNERS, Estimate, Flags, MarkerFrame, Prediction, encode
 from .model import Model, StreamingEstimator
 
 __all__ = ["HEATER_LAG_NS", "Estimator", "HeaterTrack", "heater_at"]
@@ -94,6 +95,11 @@ class _Slot:
         return self.rest_sum is None
 
 
+_WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
+               (-10.0, -10.0, 0.0))  # fmt: skip
+"""A 20 mm pouch at rest, 1 mm high: the synthetic frames of :meth:`Estimator.warm`."""
+
+
 class Estimator:
     """Frames in, Estimates out; one reservoir state per pouch."""
 
@@ -130,6 +136,26 @@ class Estimator:
         self._slots.clear()
         self._per_pouch.clear()
         self.intake.forget()
+
+    def warm(self) -> None:
+        """Send synthetic frames down the whole path once, on scratch state.
+
+        ``prepare`` compiles the reservoir's kernels; this also loads (or, on a fresh
+        machine, compiles) the intake's, the calibration's and the encoder's, so the
+        first real frame is not the slow one. Nothing of this estimator changes.
+        """
+        scratch = Estimator(
+            self.model, msgspec.structs.replace(self.config, pouches=[], max_pouches=1)
+        )
+        for k in range(self.config.pose_frames + self.model.reservoir.spec.tau + 2):
+            markers: list = [list(m) for m in _WARM_POUCH]
+            if k == self.config.pose_frames:
+                markers[CORNERS[0]] = None  # the occlusion repair, too
+            frame = MarkerFrame(pouch="warm-up", seq=k, t_ns=(k + 1) * 8_333_333, markers=markers)
+            out = scratch.process("lpm/warm-up/markers", encode(frame))
+            if isinstance(out, Rejected):
+                raise RuntimeError(f"warm-up frame {k} rejected: {out.reason}: {out.detail}")
+            encode(out)
 
     def process(self, key_expr: str, payload: bytes) -> Estimate | Rejected:
         """Judge one frame and, if it is accepted, estimate it."""

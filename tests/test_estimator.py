@@ -160,3 +160,33 @@ def test_decode_and_step_never_crash(model, frames):
         if isinstance(out, Estimate):
             assert np.isfinite(out.height_mm)
             assert all(np.isfinite(p.height_mm) for p in out.predictions)
+
+
+def test_warm_compiles_every_kernel_of_the_frame_path_and_changes_nothing(tmp_path):
+    """In a fresh interpreter, ``warm`` leaves nothing for the first real frame to compile."""
+    import subprocess
+    import sys
+
+    from rt_estimator.model import save_model
+
+    save_model(tmp_path / "m.npz", make_model(heater=True))
+    script = """
+import sys
+from rt_estimator import geometry, intake, model
+from rt_estimator.estimator import Estimator
+from rt_estimator.config import EstimatorConfig
+kernels = {"intake._clean": intake._clean, "geometry.height": geometry.height,
+           "model._update": model._update}
+est = Estimator(model.load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
+before = {k: len(f.signatures) for k, f in kernels.items()}
+est.warm()
+after = {k: len(f.signatures) for k, f in kernels.items()}
+counted = sum(est.intake.counts.values())
+print(before["intake._clean"], min(after.values()), len(est.pouches), counted)
+"""
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "m.npz")],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    before_clean, compiled_min, pouches, counted = map(int, out.stdout.split())
+    assert before_clean == 0  # the intake kernel is not compiled by loading the model
+    assert compiled_min >= 1  # after warm, every kernel of the path has its signature
+    assert pouches == 0 and counted == 0  # scratch state only: the estimator is untouched
