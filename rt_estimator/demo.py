@@ -292,7 +292,7 @@ def report(s: dict, out: Path) -> str:
     if lat:
         lines.append(
             f"latency, capture → estimate received by this process: p50 {lat['p50']:.2f} ms, "
-            f"p90 {lat['p90']:.2f}, p99 {lat['p99']:.2f}, max {lat['max']:.2f} ms "
+            f"p90 {lat['p90']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms "
             f"({s['latency_us']['n']:.0f} estimates)"
         )
     if h := s["estimator"]:
