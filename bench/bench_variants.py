@@ -24,22 +24,18 @@ Writes ``bench/results/variants.json`` and ``variants.md``.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recordings"))
 from bench_step import HORIZON_NAMES, load_accuracy, variant_costs, variants_markdown
 from common import RESULTS, table, write
-
-from rt_estimator.cli import main as cli
-from rt_estimator.twin import record_offline
+from make_samples import rel, run, twin_recordings
 
 ROOT = Path(__file__).resolve().parent.parent
-T0_NS = 1_700_000_000_000_000_000
 TRAIN = [["train-0", "train-1"], ["train-2", "train-3"]]
 HELD_OUT = [["heldout-0", "heldout-1"], ["heldout-2", "heldout-3"]]
 
@@ -56,38 +52,6 @@ SEARCH = ["--variant", "all", "--leak", "esn:0.02,0.03/0.03,0.05", "--scale",
           "esn:1/physres:300/10,30", "--heater-scale", "esn:1/30"]  # fmt: skip
 """The cross-variant search: every variant's grid above (but the published encoding) at once."""
 TITLE = "Reservoir variants: accuracy and per-frame cost"
-
-
-def recordings(work: Path, minutes: float) -> tuple[list[Path], list[Path]]:
-    work.mkdir(parents=True, exist_ok=True)
-    out = []
-    for seed, groups, name in ((101, TRAIN, "train"), (202, HELD_OUT, "heldout")):
-        paths = []
-        for k, pouches in enumerate(groups):
-            path = work / f"{name}-{k}.mcap"
-            if not path.exists():
-                record_offline(path, pouches, minutes * 60.0, seed=seed, t0_ns=T0_NS)
-            paths.append(path)
-        out.append(paths)
-    return out[0], out[1]
-
-
-def run(args: list[str], log: list[str]) -> str:
-    """One ``rt-estimator`` command; its line goes to ``log``, its output is returned."""
-    line = "rt-estimator " + " ".join(args)
-    print("$ " + line, flush=True)
-    log.append(line)
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        status = cli(args)
-    print(buf.getvalue(), flush=True)
-    if status:
-        sys.exit(f"rt-estimator {args[0]} failed ({status})")
-    return buf.getvalue()
-
-
-def rel(p: Path) -> str:
-    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
 
 
 def summary(report: dict, ref: str) -> list[list]:
@@ -128,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{rel(RESULTS / 'variants.md')}: written")
         return 0
     work = a.work.resolve()
-    train, held_out = recordings(work, a.minutes)
+    train, held_out = twin_recordings(work, TRAIN, HELD_OUT, a.minutes)
     files = [rel(f) for f in train]
     commands: list[str] = []
     paths = {name: work / f"{name}.npz" for name in MODELS}

@@ -66,15 +66,18 @@ PUBLISHED = ["--units", "1000", "--scale", "1", "--heater-scale", "1"]
 """PhysRes with the published encoding (mm as is, the heater 0/1): evaluated, not shipped."""
 
 
-def twin_recordings(work: Path) -> tuple[list[Path], list[Path]]:
+def twin_recordings(
+    work: Path, train=TRAIN, held_out=HELD_OUT, minutes: float = MINUTES
+) -> tuple[list[Path], list[Path]]:
+    """Training pouches of the world of seed 101, held-out ones of seed 202 (kept if present)."""
     work.mkdir(parents=True, exist_ok=True)
     out = []
-    for seed, groups, name in ((101, TRAIN, "train"), (202, HELD_OUT, "heldout")):
+    for seed, groups, name in ((101, train, "train"), (202, held_out, "heldout")):
         paths = []
         for k, pouches in enumerate(groups):
             path = work / f"{name}-{k}.mcap"
             if not path.exists():
-                record_offline(path, pouches, MINUTES * 60.0, seed=seed, t0_ns=T0_NS)
+                record_offline(path, pouches, minutes * 60.0, seed=seed, t0_ns=T0_NS)
             paths.append(path)
         out.append(paths)
     return out[0], out[1]
@@ -105,9 +108,12 @@ def sample_recording(path: Path, work: Path) -> None:
             w.write(topic, payload, log_ns, pub_ns)
 
 
-def run(args: list[str]) -> str:
-    """One ``rt-estimator`` command, its output echoed and returned."""
-    print("$ rt-estimator " + " ".join(args), flush=True)
+def run(args: list[str], log: list[str] | None = None) -> str:
+    """One ``rt-estimator`` command, its output echoed and returned (its line kept in ``log``)."""
+    line = "rt-estimator " + " ".join(args)
+    print("$ " + line, flush=True)
+    if log is not None:
+        log.append(line)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         status = cli(args)
