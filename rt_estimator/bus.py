@@ -35,6 +35,7 @@ from .messages import (
     HeaterCommand,
     MarkerFrame,
     RecorderStatus,
+    RigFrame,
     Target,
     Truth,
 )
@@ -50,7 +51,9 @@ __all__ = [
     "open_session",
     "options_from_args",
     "parse_key",
+    "parse_rig_key",
     "recorder_key",
+    "rig_key",
     "zenoh_config",
 ]
 
@@ -72,7 +75,10 @@ RECONNECT = '{"period_init_ms": 250, "period_max_ms": 1000, "period_increase_fac
 Zenoh's default backs off to every 4 s: after a long router outage, clients came back
 up to 2.7 s after the router did (bench/bench_faults.py); with at most 1 s, within 1 s.
 """
+RIG_TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {"markers": RigFrame}
+"""Topics of a whole rig, ``lpm/rig/<rig>/<topic>``: one message per capture tick."""
 _KEY_RE = re.compile(r"^lpm/([A-Za-z0-9_-]+)/([a-z]+)$")
+_RIG_KEY_RE = re.compile(r"^lpm/rig/([A-Za-z0-9_-]+)/([a-z]+)$")
 _HEALTH_RE = re.compile(r"^lpm/@estimator/[A-Za-z0-9_-]+/health$")
 _RECORDER_RE = re.compile(r"^lpm/@recorder/[A-Za-z0-9_-]+/status$")
 
@@ -94,11 +100,31 @@ def parse_key(key_expr: str) -> tuple[str, str] | None:
     return m.group(1), m.group(2)
 
 
+def rig_key(rig: str, topic: str = "markers") -> str:
+    """``lpm/rig/<rig>/<topic>``: one message per capture tick for the whole rig."""
+    if not POUCH_RE.match(rig):
+        raise ValueError(f"invalid rig name {rig!r}: expected [A-Za-z0-9_-]+")
+    if topic not in RIG_TOPIC_TYPES:
+        raise ValueError(f"unknown rig topic {topic!r}: expected {sorted(RIG_TOPIC_TYPES)}")
+    return f"{ROOT}/rig/{rig}/{topic}"
+
+
+def parse_rig_key(key_expr: str) -> tuple[str, str] | None:
+    """``(rig, topic)`` of a rig key, or None for anything else."""
+    m = _RIG_KEY_RE.match(key_expr)
+    if m is None or m.group(2) not in RIG_TOPIC_TYPES:
+        return None
+    return m.group(1), m.group(2)
+
+
 def message_type(key_expr: str) -> type[msgspec.Struct] | None:
     """The message type carried on ``key_expr`` (the MCAP topic name), or None if unknown."""
     parsed = parse_key(key_expr)
     if parsed is not None:
         return TOPIC_TYPES[parsed[1]]
+    parsed = parse_rig_key(key_expr)
+    if parsed is not None:
+        return RIG_TOPIC_TYPES[parsed[1]]
     if _HEALTH_RE.match(key_expr):
         return Health
     return RecorderStatus if _RECORDER_RE.match(key_expr) else None

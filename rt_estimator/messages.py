@@ -33,6 +33,8 @@ __all__ = [
     "MessageError",
     "Prediction",
     "RecorderStatus",
+    "RigFrame",
+    "RigPouch",
     "Status",
     "Target",
     "Truth",
@@ -74,6 +76,31 @@ class MarkerFrame(_Message):
     seq: Seq
     t_ns: TimeNs
     markers: Annotated[list[Marker | None], msgspec.Meta(min_length=5, max_length=5)]
+
+
+class RigPouch(_Message):
+    """One pouch within a :class:`RigFrame`: its id and its 5 markers (``null`` = occluded)."""
+
+    pouch: PouchId
+    markers: Annotated[list[Marker | None], msgspec.Meta(min_length=5, max_length=5)]
+
+
+MAX_RIG_POUCHES = 4096
+
+
+class RigFrame(_Message):
+    """One capture tick of a whole rig (``lpm/rig/<rig>/markers``).
+
+    Motion-capture systems deliver one frame per tick for the whole scene; so does
+    this message. ``seq`` counts the rig's ticks and ``t_ns`` is the tick's capture
+    time: both hold for every pouch in it. A pouch may be missing from a tick (it is
+    then a missing frame of that pouch), never listed twice.
+    """
+
+    rig: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    pouches: Annotated[list[RigPouch], msgspec.Meta(max_length=MAX_RIG_POUCHES)]
 
 
 class HeaterCommand(_Message):
@@ -266,6 +293,7 @@ class Status(_Message):
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
     MarkerFrame,
+    RigFrame,
     HeaterCommand,
     Estimate,
     Truth,
@@ -285,6 +313,8 @@ MAX_INPUT_BYTES = 1 << 14
 a whole array before checking its length, ≈ 50 ms for 3 MB of markers: a flood of such
 garbage would starve the estimator of the good frames queued behind it."""
 _SMALL = (MarkerFrame, HeaterCommand, Target)
+MAX_RIG_BYTES = 1 << 22
+"""A rig frame of 4096 pouches is ≈ 1.3 MB of JSON: larger ones are refused unread."""
 
 
 def encode(msg: msgspec.Struct) -> bytes:
@@ -296,6 +326,8 @@ def decode(kind: type[T], payload: bytes | bytearray | memoryview) -> T:
     """Parse and validate ``payload`` as a ``kind``; raise :class:`MessageError` if it is not."""
     if len(payload) > MAX_INPUT_BYTES and kind in _SMALL:
         raise MessageError(f"invalid {kind.__name__}: {len(payload)} bytes, over {MAX_INPUT_BYTES}")
+    if kind is RigFrame and len(payload) > MAX_RIG_BYTES:
+        raise MessageError(f"invalid RigFrame: {len(payload)} bytes, over {MAX_RIG_BYTES}")
     try:
         return _decoders[kind].decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError) as exc:
