@@ -65,8 +65,8 @@ SAMPLED = f"lpm/{PREFIX}$*0/estimate"
 
 def twin_frames(seed: int = 0) -> list[list[bytes]]:
     """``RUNS`` twin runs as JSON marker lists, frame by frame (the payload's costly part)."""
-    from rt_estimator.capture import marker_frame
-    from rt_estimator.twin import draw_pouch, simulate_offline
+    from rt_estimator.plant.capture_model import marker_frame
+    from rt_estimator.plant.twin import draw_pouch, simulate_offline
 
     heater = np.r_[np.ones(round(PULSE_S * RATE)), np.zeros(round((RUN_S - PULSE_S) * RATE))]
     enc = msgspec.json.Encoder()
@@ -175,7 +175,7 @@ def role_count(args: argparse.Namespace) -> None:
 
 def role_echo(args: argparse.Namespace) -> None:
     """The estimator's bus work without the estimate: decode a frame, publish a reply."""
-    from rt_estimator.messages import MarkerFrame, decode
+    from rt_estimator.bus.messages import MarkerFrame, decode
 
     pad = "x" * 1800  # an Estimate with 4 horizons is ≈ 1.9 kB of JSON
 
@@ -206,8 +206,8 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
     """One count: a fresh estimator (or the echo), the counter, the publisher; then the verdict."""
     import zenoh
 
-    from rt_estimator.launch import Launcher
-    from rt_estimator.messages import Health, decode
+    from rt_estimator.bus.messages import Health, decode
+    from rt_estimator.services.launch import Launcher
 
     d = workdir / f"{'echo' if echo else 'est'}-{count}"
     me = str(Path(__file__).resolve())
@@ -273,9 +273,9 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
 
 def in_process(model: Path, count: int, frames: int = 60) -> dict:
     """``Estimator.process`` + ``encode`` per frame over ``count`` pouches, no bus (µs)."""
-    from rt_estimator.estimator import Estimator
-    from rt_estimator.messages import encode
-    from rt_estimator.model import load_model
+    from rt_estimator.bus.messages import encode
+    from rt_estimator.core.model import load_model
+    from rt_estimator.estimation.estimator import Estimator
 
     runs = twin_frames()
     est = Estimator(load_model(model))
@@ -366,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         help="pouch frames spread over the period (independent rigs) or all at once",
     )
     ap.add_argument("--no-echo", action="store_true", help="skip the bare bus loop baseline")
-    from rt_estimator.bus import add_bus_arguments  # fmt: skip
+    from rt_estimator.cli.common import add_bus_arguments
 
     add_bus_arguments(ap)
     args = ap.parse_args(argv)

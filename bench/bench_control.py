@@ -73,8 +73,8 @@ def free_port_endpoint() -> str:
 
 def make_model() -> None:
     """Record random-duty twin runs and train the control model on them."""
-    from rt_estimator.control import RandomDuty
-    from rt_estimator.twin import record_offline
+    from rt_estimator.offline.simulate import record_offline
+    from rt_estimator.plant.control import RandomDuty
 
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "duty.mcap"
@@ -91,7 +91,7 @@ def make_model() -> None:
             [
                 sys.executable,
                 "-m",
-                "rt_estimator.cli",
+                "rt_estimator",
                 "train",
                 str(rec),
                 "-o",
@@ -109,7 +109,7 @@ def make_model() -> None:
 
 def score(t_s: np.ndarray, true_ul: np.ndarray) -> list[dict]:
     """One row per step of STEPS: overshoot, settling and band, on the true volume."""
-    from rt_estimator.control import step_response
+    from rt_estimator.plant.control import step_response
 
     ends = [s for s, _ in STEPS[1:]] + [END_S]
     rows = []
@@ -128,9 +128,10 @@ def score(t_s: np.ndarray, true_ul: np.ndarray) -> list[dict]:
 
 
 def offline() -> dict:
-    from rt_estimator.control import CONTROLLERS, ControlConfig, simulate_closed_loop
-    from rt_estimator.model import load_model
-    from rt_estimator.twin import draw_pouch
+    from rt_estimator.core.model import load_model
+    from rt_estimator.offline.closed_loop import simulate_closed_loop
+    from rt_estimator.plant.control import CONTROLLERS, ControlConfig
+    from rt_estimator.plant.twin import draw_pouch
 
     model = load_model(MODEL)
     lead = 3.0  # the estimator's calibration and washout come first
@@ -155,7 +156,7 @@ def offline() -> dict:
 def _start(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "rt_estimator.cli", *args],
+        [sys.executable, "-m", "rt_estimator", *args],
         cwd=ROOT,
         env=env,
         stdout=subprocess.DEVNULL,
@@ -178,8 +179,9 @@ def live_run(controller: str) -> dict:
     """The step sequence with real processes; times from the first tracking ControlState."""
     import zenoh
 
-    from rt_estimator.bus import BusOptions, key, open_session
-    from rt_estimator.messages import ControlState, Target, Truth, decode, encode
+    from rt_estimator.bus.keys import key
+    from rt_estimator.bus.messages import ControlState, Target, Truth, decode, encode
+    from rt_estimator.bus.session import BusOptions, open_session
 
     hub = free_port_endpoint()
     bus = ["--connect", hub]
@@ -242,7 +244,7 @@ def live_run(controller: str) -> dict:
 def grasp_demo() -> None:
     hub = free_port_endpoint()
     bus = ["--connect", hub]
-    from rt_estimator.bus import BusOptions, open_session
+    from rt_estimator.bus.session import BusOptions, open_session
 
     with open_session(BusOptions(listen=(hub,), explicit=frozenset({"listen"}))):
         procs = [
@@ -254,7 +256,7 @@ def grasp_demo() -> None:
                 [
                     sys.executable,
                     "-m",
-                    "rt_estimator.cli",
+                    "rt_estimator",
                     "grasp",
                     "--target-volume",
                     "1200",

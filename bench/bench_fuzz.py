@@ -100,8 +100,8 @@ def live_garbage(n: int, rng) -> dict:
 
     import zenoh
 
-    from rt_estimator.bus import BusOptions, open_session
-    from rt_estimator.model import save_model
+    from rt_estimator.bus.session import BusOptions, open_session
+    from rt_estimator.core.model import save_model
     from tests import test_reliability as rel
     from tests.conftest import Pouch, Procs, drain, free_port, make_model, start_daemon, wait_alive
     from tests.conftest import wait_for as wait

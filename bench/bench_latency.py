@@ -159,9 +159,9 @@ def measure(transport: str, recording: bool, seconds: float, pouches: int, model
     """One configuration: start everything, run, stop everything, read the stamps."""
     import zenoh
 
-    from rt_estimator.launch import Launcher
-    from rt_estimator.messages import Health, decode
-    from rt_estimator.replay import summary
+    from rt_estimator.bus.messages import Health, decode
+    from rt_estimator.recording.reader import summary
+    from rt_estimator.services.launch import Launcher
 
     tag = f"{transport}, recording {'on' if recording else 'off'}"
     d = workdir / f"{transport}-{'rec' if recording else 'norec'}"
@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--recording", default="on,off", help="comma-separated: on, off (both)")
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep logs and stamps in DIR")
-    from rt_estimator.bus import add_bus_arguments  # fmt: skip
+    from rt_estimator.cli.common import add_bus_arguments
 
     add_bus_arguments(ap)
     args = ap.parse_args(argv)

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from rt_estimator.messages import Estimate, MarkerFrame, Prediction, encode
-from rt_estimator.recorder import RecordingWriter
-from rt_estimator.replay import read_messages, read_raw
+from rt_estimator.bus.messages import Estimate, MarkerFrame, Prediction, encode
+from rt_estimator.recording.reader import read_messages, read_raw
+from rt_estimator.recording.writer import RecordingWriter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write

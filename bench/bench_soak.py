@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from common import table, write  # noqa: E402
 
-from rt_estimator.model import save_model  # noqa: E402
+from rt_estimator.core.model import save_model  # noqa: E402
 from tests import test_reliability as rel  # noqa: E402
 from tests.conftest import Procs, make_model  # noqa: E402
 

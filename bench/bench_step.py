@@ -37,11 +37,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, percentiles, table, time_calls, write
 
-from rt_estimator.geometry import pouch_frame, to_local
-from rt_estimator.metrics import nrmse
-from rt_estimator.model import DEFAULT_TOLERANCE_MM, Model, _update
-from rt_estimator.readout import DEFAULT_HORIZONS, InputEncoding, accumulate, predict
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.geometry import pouch_frame, to_local
+from rt_estimator.core.metrics import nrmse
+from rt_estimator.core.model import Model
+from rt_estimator.core.readout import DEFAULT_HORIZONS, InputEncoding, accumulate, predict
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM
+from rt_estimator.core.streaming import update_frame as _update
 
 FPS = 120
 PRECISIONS = ("float32", "mixed", "float64")
@@ -75,7 +77,7 @@ def pouch_run(data: str, frames: int, seed: int) -> tuple[np.ndarray, np.ndarray
     rng = np.random.default_rng(seed)
     heater = heater_schedule(frames, rng)
     if data == "twin":
-        from rt_estimator.twin import PouchParams, simulate_offline
+        from rt_estimator.plant.twin import PouchParams, simulate_offline
 
         run = simulate_offline(PouchParams(), heater, seed=seed, pouch=f"bench-{seed}")
         return forward_fill(run.markers), heater

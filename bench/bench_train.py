@@ -27,8 +27,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import peak_rss_mb, table, write
 
-from rt_estimator.readout import DEFAULT_HORIZONS, accumulate, predict, targets
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.readout import DEFAULT_HORIZONS, accumulate, predict, targets
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
 
 FPS = 120
 WASHOUT = 100
@@ -45,8 +45,8 @@ def walk_sequence(frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np
 
 def twin_sequence(frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """One twin run (a random pouch and schedule), in its local frame, 1 mm per unit."""
-    from rt_estimator.geometry import pouch_frame, to_local
-    from rt_estimator.twin import draw_pouch, simulate_offline
+    from rt_estimator.core.geometry import pouch_frame, to_local
+    from rt_estimator.plant.twin import draw_pouch, simulate_offline
 
     seed = int(rng.integers(2**31))
     heater = np.zeros(frames)

@@ -46,8 +46,8 @@ def free_hub() -> str:
 
 
 def bench_live(seconds: float, pouches: int) -> dict:
-    from rt_estimator.bus import BusOptions, open_session
-    from rt_estimator.messages import MarkerFrame, decode
+    from rt_estimator.bus.messages import MarkerFrame, decode
+    from rt_estimator.bus.session import BusOptions, open_session
 
     hub = free_hub()
     names = [f"bench-{i}" for i in range(pouches)]
@@ -58,7 +58,7 @@ def bench_live(seconds: float, pouches: int) -> dict:
             got.append((time.time_ns(), sample.payload.to_bytes()))
 
         sub = s.declare_subscriber("lpm/*/markers", arrived)
-        cmd = [sys.executable, "-m", "rt_estimator.cli", "simulate", "--jitter-ms", "0",
+        cmd = [sys.executable, "-m", "rt_estimator", "simulate", "--jitter-ms", "0",
                "--connect", hub, "-v"] + [a for n in names for a in ("--pouch", n)]  # fmt: skip
         twin = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
@@ -107,7 +107,8 @@ def percentiles(x: np.ndarray) -> dict:
 
 
 def bench_offline(skip_dataset: bool) -> dict:
-    from rt_estimator.twin import PouchParams, make_dataset, simulate_offline
+    from rt_estimator.plant.dataset import make_dataset
+    from rt_estimator.plant.twin import PouchParams, simulate_offline
 
     heater = np.r_[np.ones(20 * RATE), np.zeros(20 * RATE)]
     simulate_offline(PouchParams(), heater)  # compile / load the cache
@@ -131,8 +132,8 @@ def bench_offline(skip_dataset: bool) -> dict:
 
 
 def bench_behaviour() -> list[dict]:
-    from rt_estimator.capture import CLEAN
-    from rt_estimator.twin import PouchParams, simulate_offline
+    from rt_estimator.plant.capture_model import CLEAN
+    from rt_estimator.plant.twin import PouchParams, simulate_offline
 
     rows = []
     for on in (1, 3, 5, 8, 10, 12, 15, 20, 25, 30, 40):

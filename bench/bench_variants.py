@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         reports[name] = json.loads(out.read_text())
     result = {"commands": commands, **reports, "tables": tables, "search_text": search_text}
     if best.exists():
-        from rt_estimator.model import load_model
+        from rt_estimator.core.model import load_model
 
         prov = load_model(best).provenance
         result["search"] = {"model": rel(best), "info": prov.get("search_info"),

@@ -94,9 +94,9 @@ def bench_model(workdir: Path) -> tuple[Path, str]:
     horizons 1/30/60/120, random readout). The cost per frame depends on the
     readout's precision (the weights' magnitudes decide it), so it is named too.
     """
-    from rt_estimator.model import Model, load_model, save_model
-    from rt_estimator.readout import DEFAULT_HORIZONS, InputEncoding, readout_rows
-    from rt_estimator.reservoir import ReservoirSpec, input_weights
+    from rt_estimator.core.model import Model, load_model, save_model
+    from rt_estimator.core.readout import DEFAULT_HORIZONS, InputEncoding, readout_rows
+    from rt_estimator.core.reservoir import ReservoirSpec, input_weights
 
     def about(path: Path, what: str) -> tuple[Path, str]:
         stream = load_model(path).streaming(1)
@@ -127,7 +127,8 @@ def serve(args: argparse.Namespace, work: Callable) -> None:
     """
     import zenoh
 
-    from rt_estimator.bus import open_session, options_from_args
+    from rt_estimator.bus.session import open_session
+    from rt_estimator.cli.common import bus_options as options_from_args
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

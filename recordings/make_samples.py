@@ -37,13 +37,13 @@ from pathlib import Path
 
 import msgspec
 
-from rt_estimator.bus import message_type
-from rt_estimator.cli import main as cli
-from rt_estimator.demo import SEED as DEMO_SEED
-from rt_estimator.messages import decode
-from rt_estimator.recorder import RecordingWriter
-from rt_estimator.replay import read_raw, summary
-from rt_estimator.twin import record_offline
+from rt_estimator.bus.keys import message_type
+from rt_estimator.bus.messages import decode
+from rt_estimator.cli.main import main as cli
+from rt_estimator.offline.simulate import record_offline
+from rt_estimator.recording.reader import read_raw, summary
+from rt_estimator.recording.writer import RecordingWriter
+from rt_estimator.services.demo import SEED as DEMO_SEED
 
 ROOT = Path(__file__).resolve().parent.parent
 T0_NS = 1_700_000_000_000_000_000

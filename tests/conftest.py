@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rt_estimator.bus import BusOptions, open_session
+from rt_estimator.bus.session import BusOptions, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -63,7 +63,7 @@ class Procs:
     def start(self, *args: str, **kw) -> subprocess.Popen:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}
         p = subprocess.Popen(
-            [sys.executable, "-m", "rt_estimator.cli", *args],
+            [sys.executable, "-m", "rt_estimator", *args],
             cwd=kw.pop("cwd", ROOT),
             env=env,
             stdout=kw.pop("stdout", subprocess.PIPE),
@@ -146,9 +146,9 @@ def make_model(n_units: int = 64, horizons=(1, 30), seed: int = 0, heater: bool 
     """A small valid model with a random readout: for testing the machinery, not accuracy."""
     import numpy as np
 
-    from rt_estimator.model import Model
-    from rt_estimator.readout import InputEncoding, readout_rows
-    from rt_estimator.reservoir import ReservoirSpec, input_weights
+    from rt_estimator.core.model import Model
+    from rt_estimator.core.readout import InputEncoding, readout_rows
+    from rt_estimator.core.reservoir import ReservoirSpec, input_weights
 
     spec = ReservoirSpec(n_units=n_units, seed=seed)
     enc = InputEncoding(rest=(0.0,) * 15, scale=(1.0,) * 15, heater=heater)
@@ -167,7 +167,7 @@ def make_model(n_units: int = 64, horizons=(1, 30), seed: int = 0, heater: bool 
 
 @pytest.fixture(scope="session")
 def model_file(tmp_path_factory) -> Path:
-    from rt_estimator.model import save_model
+    from rt_estimator.core.model import save_model
 
     path = tmp_path_factory.mktemp("models") / "tiny.npz"
     save_model(path, make_model())
@@ -232,7 +232,7 @@ class Pouch:
     def __init__(self, session, pouch="p1", seed=1):
         import zenoh
 
-        from rt_estimator.twin import Twin, draw_pouch
+        from rt_estimator.plant.twin import Twin, draw_pouch
 
         self.twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
         self.pouch = pouch
@@ -246,8 +246,8 @@ class Pouch:
     def send(self, n: int, pace_s: float = 0.0005) -> None:
         import time
 
-        from rt_estimator.capture import marker_frame
-        from rt_estimator.messages import encode
+        from rt_estimator.bus.messages import encode
+        from rt_estimator.plant.capture_model import marker_frame
 
         for _ in range(n):
             m = self.twin.step(0.0)
@@ -259,6 +259,6 @@ class Pouch:
 
 
 def estimates(samples) -> list:
-    from rt_estimator.messages import Estimate, decode
+    from rt_estimator.bus.messages import Estimate, decode
 
     return [decode(Estimate, s.payload.to_bytes()) for s in samples]

@@ -8,14 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from rt_estimator.actuator import (
-    Actuator,
-    Decision,
-    Schedule,
-    ScheduleSource,
-    run_actuators,
-)
-from rt_estimator.messages import HeaterCommand, decode
+from rt_estimator.bus.messages import HeaterCommand, decode
+from rt_estimator.plant.actuator import Actuator
+from rt_estimator.plant.schedule import Decision, Schedule, ScheduleSource
+from rt_estimator.services.actuator import run_actuators
 
 
 def drive(actuator: Actuator, until_s: float) -> list[HeaterCommand]:
@@ -56,7 +52,7 @@ def test_random_schedule_is_the_papers():
 def test_each_pair_is_repeated_then_paused():
     s = Schedule.parse("2:1, 3:2", repeats=2, pause_s=1.5)
     assert s.pairs == ((2.0, 1.0), (3.0, 2.0)) and s.source == "explicit"
-    segs = [(g.start_s, g.end_s, g.on, g.cycle, g.repeat) for g in s.segments()]
+    segs = [(g.start_s, g.end_s, g.on, g.cycle, g.repeat) for g in s.steps()]
     assert segs == [
         (0.0, 2.0, True, 0, 0), (2.0, 3.0, False, 0, 0),
         (3.0, 5.0, True, 0, 1), (5.0, 7.5, False, 0, 1),  # the pause lengthens the last off

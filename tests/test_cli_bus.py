@@ -4,24 +4,18 @@ import sys
 import pytest
 
 from rt_estimator import __version__
-from rt_estimator.bus import (
-    BusOptions,
-    estimator_key,
-    key,
-    message_type,
-    parse_key,
-    zenoh_config,
-)
-from rt_estimator.messages import Estimate, Health, MarkerFrame
+from rt_estimator.bus.keys import estimator_key, key, message_type, parse_key
+from rt_estimator.bus.messages import Estimate, Health, MarkerFrame
+from rt_estimator.bus.session import BusOptions, zenoh_config
 
 
 def test_version_and_help():
     out = subprocess.run(
-        [sys.executable, "-m", "rt_estimator.cli", "--version"], capture_output=True, text=True
+        [sys.executable, "-m", "rt_estimator", "--version"], capture_output=True, text=True
     )
     assert out.returncode == 0 and __version__ in out.stdout
     out = subprocess.run(
-        [sys.executable, "-m", "rt_estimator.cli", "--help"], capture_output=True, text=True
+        [sys.executable, "-m", "rt_estimator", "--help"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "schemas" in out.stdout
 

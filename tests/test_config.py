@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from rt_estimator.config import ConfigError, EstimatorConfig, load_config
+from rt_estimator.estimation.config import ConfigError, EstimatorConfig, load_config
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "estimator.toml"
 

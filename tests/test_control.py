@@ -11,18 +11,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from rt_estimator.bus import key
-from rt_estimator.control import (
-    ControlConfig,
-    ControlTrace,
-    Predictive,
-    RandomDuty,
-    Thermostat,
-    grasp_sequence,
-    simulate_closed_loop,
-    step_response,
-)
-from rt_estimator.messages import (
+from rt_estimator.bus.keys import key
+from rt_estimator.bus.messages import (
     ControlState,
     Estimate,
     Flags,
@@ -31,6 +21,15 @@ from rt_estimator.messages import (
     Truth,
     decode,
 )
+from rt_estimator.offline.closed_loop import simulate_closed_loop
+from rt_estimator.plant.control import (
+    ControlConfig,
+    Predictive,
+    RandomDuty,
+    Thermostat,
+    step_response,
+)
+from rt_estimator.services.controller import ControlTrace, grasp_sequence
 
 from .conftest import ROOT, wait_for
 
@@ -175,8 +174,8 @@ def test_random_duty_for_training_holds_levels_and_numbers_cycles():
 
 @needs_model
 def test_offline_the_predictive_controller_overshoots_far_less_than_the_thermostat():
-    from rt_estimator.model import load_model
-    from rt_estimator.twin import draw_pouch
+    from rt_estimator.core.model import load_model
+    from rt_estimator.plant.twin import draw_pouch
 
     model = load_model(CONTROL_MODEL)
     steps = [(3.0, 1000.0), (78.0, 500.0)]
@@ -196,7 +195,7 @@ def test_offline_the_predictive_controller_overshoots_far_less_than_the_thermost
 
 
 def test_grasp_closes_holds_then_releases(tmp_path):
-    from rt_estimator.plots import plot_control
+    from rt_estimator.viz.plots import plot_control
 
     fingers = [Thermostat(p) for p in ("L", "R")]
     stop, trace = threading.Event(), {p.pouch: ControlTrace() for p in fingers}

@@ -7,10 +7,10 @@ import time
 import msgspec
 import zenoh
 
-from rt_estimator.messages import Estimate, Health, Status, decode
-from rt_estimator.model import save_model
-from rt_estimator.recorder import is_complete
-from rt_estimator.replay import read_messages, summary
+from rt_estimator.bus.messages import Estimate, Health, Status, decode
+from rt_estimator.core.model import save_model
+from rt_estimator.recording.reader import read_messages, summary
+from rt_estimator.recording.recover import is_complete
 
 from .conftest import (
     Pouch,
@@ -157,7 +157,7 @@ def test_scale_out_through_a_router_each_pouch_served_once(sessions, procs, tmp_
     sim = procs.start("simulate", "--pouch", "L-1", "--pouch", "L-2", "--pouch", "R-1",
                       "--pouch", "R-2", *client)  # fmt: skip
 
-    from rt_estimator.bus import BusOptions, open_session
+    from rt_estimator.bus.session import BusOptions, open_session
 
     with open_session(BusOptions(mode="client", connect=(router,))) as s:
         sub = s.declare_subscriber("lpm/*/estimate", zenoh.handlers.RingChannel(20_000))

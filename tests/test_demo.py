@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from rt_estimator.demo import POUCHES, run_demo
-from rt_estimator.recorder import is_complete
-from rt_estimator.replay import summary
+from rt_estimator.recording.reader import summary
+from rt_estimator.recording.recover import is_complete
+from rt_estimator.services.demo import POUCHES, run_demo
 
 from .conftest import ROOT, wait_for
 
@@ -57,7 +57,7 @@ def test_demo_runs_everything_summarises_and_leaves_nothing_behind(model_file, t
 def start_demo(model: Path, out: Path) -> tuple[subprocess.Popen, str]:
     """``rt-estimator demo`` as a user runs it; returns it and its bus once it is up."""
     p = subprocess.Popen(
-        [sys.executable, "-m", "rt_estimator.cli", "demo", "--model", str(model),
+        [sys.executable, "-m", "rt_estimator", "demo", "--model", str(model),
          "--seconds", "120", "--out", str(out), "--no-plot"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,

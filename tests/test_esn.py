@@ -6,9 +6,10 @@ import msgspec
 import numpy as np
 import pytest
 
-from rt_estimator.model import Model, load_model, save_model
-from rt_estimator.readout import InputEncoding, accumulate, predict
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, _esn_aux, input_weights
+from rt_estimator.core.model import Model, load_model, save_model
+from rt_estimator.core.readout import InputEncoding, accumulate, predict
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, _esn_aux, input_weights
+from rt_estimator.core.streaming import StreamingEstimator
 
 
 def esn(n=200, d=4, **kw) -> Reservoir:
@@ -93,13 +94,33 @@ def test_invalid_esn_specs_are_refused(kw):
 
 
 def test_physres_files_do_not_carry_the_esn_fields():
-    # Defaults are not encoded: adding a variant's fields leaves older model ids as they were,
-    # and a decoded spec encodes back to the same bytes (what model_id hashes).
-    assert msgspec.json.encode(ReservoirSpec()) == b"{}"
+    # Defaults are not stored: adding a variant's fields leaves older model ids as they were,
+    # and a decoded spec stores back to the same fields (what model_id hashes).
+    assert ReservoirSpec().to_dict() == {}
     spec = ReservoirSpec(variant="esn", leak=0.2, n_units=int("1000"))
-    text = msgspec.json.encode(spec)
-    assert b"spectral_radius" not in text
-    assert msgspec.json.encode(msgspec.json.decode(text, type=ReservoirSpec)) == text
+    stored = spec.to_dict()
+    assert stored == {"variant": "esn", "leak": 0.2}
+    assert msgspec.convert(stored, ReservoirSpec).to_dict() == stored
+
+
+def test_the_model_id_depends_on_values_only(tmp_path):
+    # A default spelled out (a string built at run time is equal to, not the same object as,
+    # the default) must give the same model: same id, same file, and it loads.
+    rng = np.random.default_rng(0)
+    base = make_model_for(ReservoirSpec(n_units=20), rng)
+    spelled = ReservoirSpec(variant="".join(["phys", "res"]), n_units=int("20"), alpha=float("1"))
+    again = make_model_for(spelled, np.random.default_rng(0))
+    assert again.model_id == base.model_id
+    loaded = load_model(save_model(tmp_path / "spelled.npz", again))
+    assert loaded.model_id == base.model_id
+    assert loaded.model_id != make_model_for(ReservoirSpec(n_units=20, alpha=2.0),
+                                             np.random.default_rng(0)).model_id  # fmt: skip
+
+
+def make_model_for(spec: ReservoirSpec, rng: np.random.Generator) -> Model:
+    enc = InputEncoding(rest=(0.0,) * 15, scale=(1.0,) * 15)
+    w_out = rng.normal(0, 0.01, (spec.n_units + 1, 15))
+    return Model(spec=spec, w_in=input_weights(spec, 16), encoding=enc, horizons=(1,), w_out=w_out)
 
 
 def test_an_esn_model_round_trips_and_serves_frames(tmp_path):
@@ -117,7 +138,7 @@ def test_an_esn_model_round_trips_and_serves_frames(tmp_path):
     model = Model(spec=spec, w_in=res.w_in, encoding=enc, horizons=(1, 10), w_out=w_out)
     loaded = load_model(save_model(tmp_path / "esn.npz", model))
     assert loaded.spec == spec and loaded.model_id == model.model_id
-    est = loaded.streaming(2, precision="float64")
+    est = StreamingEstimator(loaded, 2, precision="float64")
     est.reset(1, rest_local=rest)
     batch = predict(res.run(u), w_out)
     for t in range(60):

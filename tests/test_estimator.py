@@ -6,13 +6,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_estimator.capture import CLEAN, marker_frame
-from rt_estimator.config import EstimatorConfig
-from rt_estimator.estimator import HEATER_LAG_NS, Estimator, HeaterTrack, heater_at
-from rt_estimator.geometry import volume_per_mm
-from rt_estimator.intake import Rejected
-from rt_estimator.messages import Estimate, encode
-from rt_estimator.twin import Twin, draw_pouch
+from rt_estimator.bus.messages import Estimate, encode
+from rt_estimator.core.geometry import volume_per_mm
+from rt_estimator.estimation.config import EstimatorConfig
+from rt_estimator.estimation.estimator import Estimator
+from rt_estimator.estimation.heater import HEATER_LAG_NS, HeaterTrack
+from rt_estimator.estimation.intake import Rejected
+from rt_estimator.plant.capture_model import CLEAN, marker_frame
+from rt_estimator.plant.twin import Twin, draw_pouch
 
 from .conftest import make_model
 
@@ -117,8 +118,7 @@ def test_heater_lookup_is_lagged_the_same_live_and_offline():
     frames = np.array([0, 1_000_000_000, 1_000_000_000 + HEATER_LAG_NS, 3_400_000_000, 4e9])
     live = [track.at("p", int(t)) for t in frames]
     assert live == [0.0, 0.0, 1.0, 0.0, 0.5]
-    offline = heater_at([c[0] for c in cmds], [c[1] for c in cmds], frames.astype(np.int64))
-    assert list(offline) == live
+    assert [track.command_at("p", int(t)) for t in frames][-1] == (3_500_000_000, 0.5, None)
     assert track.at("unknown", 10**18) == 0.0
 
 
@@ -167,17 +167,19 @@ def test_warm_compiles_every_kernel_of_the_frame_path_and_changes_nothing(tmp_pa
     import subprocess
     import sys
 
-    from rt_estimator.model import save_model
+    from rt_estimator.core.model import save_model
 
     save_model(tmp_path / "m.npz", make_model(heater=True))
     script = """
 import sys
-from rt_estimator import geometry, intake, model
-from rt_estimator.estimator import Estimator
-from rt_estimator.config import EstimatorConfig
+from rt_estimator.core import geometry, streaming
+from rt_estimator.core.model import load_model
+from rt_estimator.estimation import intake
+from rt_estimator.estimation.config import EstimatorConfig
+from rt_estimator.estimation.estimator import Estimator
 kernels = {"intake._clean": intake._clean, "geometry.height": geometry.height,
-           "model._update": model._update}
-est = Estimator(model.load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
+           "streaming.update_frame": streaming.update_frame}
+est = Estimator(load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
 before = {k: len(f.signatures) for k, f in kernels.items()}
 est.warm()
 after = {k: len(f.signatures) for k, f in kernels.items()}

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_estimator.geometry import PouchGeometry, height, heights, volume, volume_per_mm
+from rt_estimator.core.geometry import PouchGeometry, height, heights, volume, volume_per_mm
 
 
 def flat_pouch(side: float = 20.0) -> np.ndarray:
@@ -92,7 +92,7 @@ def test_eq7_with_other_dimensions():
 
 
 def test_pouch_frame_undoes_any_rigid_pose():
-    from rt_estimator.geometry import pouch_frame, to_global, to_local
+    from rt_estimator.core.geometry import pouch_frame, to_global, to_local
 
     m = flat_pouch()
     m[2, 2] = 1.0
@@ -107,7 +107,7 @@ def test_pouch_frame_undoes_any_rigid_pose():
 
 
 def test_pouch_frame_refuses_degenerate_corners():
-    from rt_estimator.geometry import pouch_frame
+    from rt_estimator.core.geometry import pouch_frame
 
     with pytest.raises(ValueError, match="degenerate"):
         pouch_frame(np.zeros((5, 3)))

@@ -6,7 +6,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_estimator.intake import REJECTIONS, REPAIRS, Accepted, Intake, IntakeOptions, Rejected
+from rt_estimator.estimation.intake import (
+    REJECTIONS,
+    REPAIRS,
+    Accepted,
+    Intake,
+    IntakeOptions,
+    Rejected,
+)
 
 REST = np.array([[10, 10, 0], [-10, 10, 0], [0, 0, 0.3], [10, -10, 0], [-10, -10, 0]], float)
 T0 = 1_700_000_000_000_000_000
@@ -29,10 +36,10 @@ def feed(intake, seq, **kw):
 def test_first_frame_starts_the_pouch():
     it = Intake()
     a = feed(it, 5)
-    assert isinstance(a, Accepted) and a.restart and not a.gap
+    assert isinstance(a, Accepted) and a.reset and not a.gap
     assert a.height_mm == pytest.approx(0.3)
     b = feed(it, 6)
-    assert isinstance(b, Accepted) and not b.restart
+    assert isinstance(b, Accepted) and not b.reset
     assert it.pouches == ["p1"]
 
 
@@ -67,9 +74,9 @@ def test_a_long_gap_restarts_and_flags_a_short_one_does_not():
     it = Intake(IntakeOptions(gap_frames=12))
     feed(it, 1)
     short = feed(it, 1 + 12 + 1)  # 12 frames missing: within tolerance
-    assert isinstance(short, Accepted) and not short.gap and not short.restart
+    assert isinstance(short, Accepted) and not short.gap and not short.reset
     long = feed(it, 14 + 14)  # 13 missing
-    assert long.gap and long.restart
+    assert long.gap and long.reset
     assert it.counts["missing"] == 12 + 13 and it.counts["gap"] == 1
 
 
@@ -77,7 +84,7 @@ def test_source_restart_is_not_out_of_order():
     it = Intake()
     feed(it, 1000)
     again = feed(it, 0, t_ns=T0 + 1000 * DT + 5_000_000_000)  # seq reset, 5 s later
-    assert isinstance(again, Accepted) and again.restart and not again.gap
+    assert isinstance(again, Accepted) and again.reset and not again.gap
     assert it.counts["restart"] == 1
 
 
@@ -85,7 +92,7 @@ def test_clock_jump_is_counted_but_frames_flow():
     it = Intake()
     feed(it, 1)
     a = feed(it, 2, t_ns=T0 - 50_000_000_000)
-    assert isinstance(a, Accepted) and not a.restart
+    assert isinstance(a, Accepted) and not a.reset
     assert it.counts["clock_jump"] == 1
 
 

@@ -3,7 +3,7 @@ import math
 import msgspec
 import pytest
 
-from rt_estimator.messages import (
+from rt_estimator.bus.messages import (
     MESSAGE_TYPES,
     Estimate,
     Flags,
@@ -125,7 +125,7 @@ def test_every_type_decodes_what_it_encodes():
 
 
 def test_decoders_are_built_once():
-    from rt_estimator import messages
+    from rt_estimator.bus import messages as messages
 
     before = dict(messages._decoders)
     for _ in range(3):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rt_estimator.metrics import abs_volume_error, nrmse, summary, volume_ape
+from rt_estimator.core.metrics import abs_volume_error, nrmse, summary, volume_ape
 
 
 def test_nrmse_known_values():

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rt_estimator.cli import main
-from rt_estimator.evaluation import paper_protocol
-from rt_estimator.twin import PAPER_DROPPED, make_dataset
+from rt_estimator.cli.main import main
+from rt_estimator.offline.paper import paper_protocol
+from rt_estimator.plant.dataset import PAPER_DROPPED, make_dataset
 
 # --- the oracle: tatung/liquidpouch_reservoir README with KawaharaLab/PhysRes prc/model.py
 # (PhysRes.__init__, Run, TrainTest, sigma, fun) and scripts/utils.py (normalize, computeEr).

@@ -7,7 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from rt_estimator.readout import (
+from rt_estimator.core.readout import (
     InputEncoding,
     RidgeAccumulator,
     accumulate,
@@ -16,7 +16,7 @@ from rt_estimator.readout import (
     readout_rows,
     targets,
 )
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
 
 
 def reservoir(n=40, d=3, **kw) -> Reservoir:

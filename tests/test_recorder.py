@@ -21,9 +21,8 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from rt_estimator.bus import BusOptions, recorder_key
-from rt_estimator.cli import main
-from rt_estimator.messages import (
+from rt_estimator.bus.keys import recorder_key, subscription_keys
+from rt_estimator.bus.messages import (
     Estimate,
     MarkerFrame,
     Prediction,
@@ -32,17 +31,12 @@ from rt_estimator.messages import (
     encode,
     schema_text,
 )
-from rt_estimator.recorder import (
-    RecordingWriter,
-    RecoverReport,
-    RotatingRecorder,
-    is_complete,
-    recover,
-    salvage,
-    start_recorder,
-    subscription_keys,
-)
-from rt_estimator.replay import read_messages
+from rt_estimator.bus.session import BusOptions
+from rt_estimator.cli.main import main
+from rt_estimator.recording.reader import read_messages
+from rt_estimator.recording.recover import RecoverReport, is_complete, recover, salvage
+from rt_estimator.recording.writer import RecordingWriter, RotatingRecorder
+from rt_estimator.services.recorder import start_recorder
 
 from .conftest import fill
 
@@ -365,7 +359,10 @@ def test_node_reader_sees_what_python_wrote(tmp_path):
 def test_bus_helpers_for_the_recorder():
     import argparse
 
-    from rt_estimator.bus import add_bus_arguments, child_argv, message_type, options_from_args
+    from rt_estimator.bus.keys import message_type
+    from rt_estimator.bus.session import child_argv
+    from rt_estimator.cli.common import add_bus_arguments
+    from rt_estimator.cli.common import bus_options as options_from_args
 
     assert recorder_key("r1") == "lpm/@recorder/r1/status"
     assert message_type("lpm/@recorder/r1/status") is RecorderStatus
@@ -480,8 +477,8 @@ def test_recorder_stops_and_finishes_its_file_when_its_parent_dies(sessions, hub
     sessions(listen=True)
     script = (
         "import sys, time\n"
-        "from rt_estimator.bus import BusOptions\n"
-        "from rt_estimator.recorder import start_recorder\n"
+        "from rt_estimator.bus.session import BusOptions\n"
+        "from rt_estimator.services.recorder import start_recorder\n"
         "p = start_recorder(sys.argv[1], bus=BusOptions(connect=(sys.argv[2],)), prefix='o')\n"
         "print(p.pid, flush=True)\n"
         "time.sleep(60)\n"

@@ -30,11 +30,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from zenoh import SampleKind
 
-from rt_estimator.capture import marker_frame
-from rt_estimator.config import EstimatorConfig
-from rt_estimator.estimator import Estimator
-from rt_estimator.intake import REJECTIONS, Rejected
-from rt_estimator.messages import (
+from rt_estimator.bus.messages import (
     MESSAGE_TYPES,
     ControlState,
     Estimate,
@@ -46,13 +42,19 @@ from rt_estimator.messages import (
     MessageError,
     Prediction,
     RecorderStatus,
+    RigFrame,
+    RigPouch,
     Status,
     Target,
     Truth,
     decode,
     encode,
 )
-from rt_estimator.twin import Twin, draw_pouch
+from rt_estimator.estimation.config import EstimatorConfig
+from rt_estimator.estimation.estimator import Estimator
+from rt_estimator.estimation.intake import REJECTIONS, Rejected
+from rt_estimator.plant.capture_model import marker_frame
+from rt_estimator.plant.twin import Twin, draw_pouch
 
 from .conftest import (
     Pouch,
@@ -96,6 +98,7 @@ def sample_messages() -> dict[type, msgspec.Struct]:
     twin.step(1.0)
     xyz = [(1.5, -2.0, 30.25)] * 5
     rec = RecorderStatus(ok=False, file="rec_3.mcap", messages=9, lost=2, error="disk full")
+    frame = decode(MarkerFrame, twin_payloads()[7])
     return {
         MarkerFrame: decode(MarkerFrame, twin_payloads()[7]),
         HeaterCommand: HeaterCommand(
@@ -125,6 +128,15 @@ def sample_messages() -> dict[type, msgspec.Struct]:
             flags=Flags(filled=[1], gap=True),
         ),
         Truth: twin.truth("p1", 1, T0, 1.0),
+        RigFrame: RigFrame(
+            rig="rig-1",
+            seq=4,
+            t_ns=T0,
+            pouches=[
+                RigPouch(pouch="p1", markers=frame.markers),
+                RigPouch(pouch="p2", markers=[None, *frame.markers[1:]]),
+            ],
+        ),
         Target: Target(pouch="p1", t_ns=T0, volume_ul=20.0),
         ControlState: ControlState(
             pouch="p1",
@@ -301,7 +313,7 @@ def test_every_decoder_returns_a_message_or_raises_message_error(kind, data):
 
 
 def test_a_model_file_nested_too_deeply_is_refused(tmp_path):
-    from rt_estimator.model import ModelError, load_model
+    from rt_estimator.core.model import ModelError, load_model
 
     path = tmp_path / "deep.npz"
     np.savez(path, header=np.array('{"a": ' + "[" * 100_000), w_in=np.zeros(1), w_out=np.zeros(1))
@@ -611,8 +623,8 @@ def recorder_kills(bus, procs, hub, model_file, directory: Path, rounds: int, se
     """
     import zenoh
 
-    from rt_estimator.recorder import is_complete, recover
-    from rt_estimator.replay import read_messages
+    from rt_estimator.recording.reader import read_messages
+    from rt_estimator.recording.recover import is_complete, recover
 
     rng = np.random.default_rng(seed)
     est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(100_000))
@@ -724,7 +736,7 @@ class Rig:
     POUCHES = ("r1", "r2")
 
     def __init__(self, procs, model_file, mode: str = "peer", lowlatency: bool = False) -> None:
-        from rt_estimator.bus import BusOptions, open_session
+        from rt_estimator.bus.session import BusOptions, open_session
 
         self.procs, self.mode = procs, mode
         port = free_port()
@@ -863,8 +875,8 @@ def disk_full(bus, procs, hub, model_file, disk: Path, out_dir: Path) -> dict:
     """
     import zenoh
 
-    from rt_estimator.recorder import is_complete, recover
-    from rt_estimator.replay import read_messages
+    from rt_estimator.recording.reader import read_messages
+    from rt_estimator.recording.recover import is_complete, recover
 
     est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(100_000))
     health = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(1))
@@ -939,7 +951,7 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
     """
     import zenoh
 
-    from rt_estimator.bus import BusOptions, open_session
+    from rt_estimator.bus.session import BusOptions, open_session
 
     hub = f"tcp/127.0.0.1:{free_port()}"
     seen = [0]
@@ -1123,7 +1135,7 @@ def make_certificates(directory: Path) -> Path:
 
 
 def client_session(endpoint: str, config_file: Path | None = None):
-    from rt_estimator.bus import BusOptions, open_session
+    from rt_estimator.bus.session import BusOptions, open_session
 
     explicit = frozenset({"mode", "connect"})
     return open_session(BusOptions(mode="client", connect=(endpoint,),

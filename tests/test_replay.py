@@ -12,9 +12,9 @@ from collections import Counter
 import pytest
 import zenoh
 
-from rt_estimator.messages import HeaterCommand, MarkerFrame, encode
-from rt_estimator.recorder import RecordingWriter, RotatingRecorder
-from rt_estimator.replay import read_messages, read_raw, summary
+from rt_estimator.bus.messages import HeaterCommand, MarkerFrame, encode
+from rt_estimator.recording.reader import read_messages, read_raw, summary
+from rt_estimator.recording.writer import RecordingWriter, RotatingRecorder
 from tests.test_recorder import estimate, frame
 
 T0 = 1_800_000_000_000_000_000
@@ -162,6 +162,6 @@ def test_bad_key_expressions_are_clear_errors(tmp_path):
         (["record", str(tmp_path), "--key", "a//b"], 2),
     ):
         out = subprocess.run(
-            [sys.executable, "-m", "rt_estimator.cli", *args], capture_output=True, text=True
+            [sys.executable, "-m", "rt_estimator", *args], capture_output=True, text=True
         )
         assert out.returncode == code and "invalid key expression" in out.stderr

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rt_estimator.metrics import nrmse
-from rt_estimator.readout import accumulate, predict
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.metrics import nrmse
+from rt_estimator.core.readout import accumulate, predict
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
 
 # --- the oracle: KawaharaLab/PhysRes prc/model.py (Run, sigma, fun) and scripts/utils.normalize
 

@@ -3,8 +3,8 @@ from pathlib import Path
 
 import pytest
 
-from rt_estimator.cli import main
-from rt_estimator.messages import MESSAGE_TYPES, json_schema, schema_text
+from rt_estimator.bus.messages import MESSAGE_TYPES, json_schema, schema_text
+from rt_estimator.cli.main import main
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
 

@@ -7,20 +7,23 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from rt_estimator import training
-from rt_estimator.actuator import Schedule
-from rt_estimator.capture import CaptureParams, marker_frame
-from rt_estimator.cli import main
-from rt_estimator.estimator import heater_at
-from rt_estimator.geometry import heights, to_global
-from rt_estimator.messages import HeaterCommand, encode
-from rt_estimator.model import load_model
-from rt_estimator.readout import RidgeAccumulator
-from rt_estimator.recorder import RecordingWriter
-from rt_estimator.replay import read_messages
-from rt_estimator.reservoir import ReservoirSpec
-from rt_estimator.training import Candidate, Segment, Split, read_segments, train
-from rt_estimator.twin import draw_pouch, make_dataset, record_offline, simulate_offline
+from rt_estimator.bus.messages import HeaterCommand, encode
+from rt_estimator.cli.main import main
+from rt_estimator.core.geometry import heights, to_global
+from rt_estimator.core.model import load_model
+from rt_estimator.core.readout import RidgeAccumulator
+from rt_estimator.core.reservoir import ReservoirSpec
+from rt_estimator.estimation.heater import HEATER_LAG_NS
+from rt_estimator.offline import segments
+from rt_estimator.offline.segments import Segment, read_segments
+from rt_estimator.offline.simulate import record_offline
+from rt_estimator.offline.training import Candidate, Split, train
+from rt_estimator.plant.capture_model import CaptureParams, marker_frame
+from rt_estimator.plant.dataset import make_dataset
+from rt_estimator.plant.schedule import Schedule
+from rt_estimator.plant.twin import draw_pouch, simulate_offline
+from rt_estimator.recording.reader import read_messages
+from rt_estimator.recording.writer import RecordingWriter
 
 T0 = 1_700_000_000_000_000_000
 CYCLES = Schedule(pairs=((14, 4), (18, 5), (9, 3), (16, 4)), repeats=1, pause_s=2.0)
@@ -53,7 +56,9 @@ def test_segments_are_what_the_daemon_sees(recording):
         assert np.array_equal(seq, np.arange(23, len(runs[pouch].t_ns)))  # from calibration on
         for s in mine:
             c = cmds[pouch]
-            want = heater_at([m.t_ns for m in c], [m.level for m in c], s.t_ns)
+            # The command in force HEATER_LAG_NS before each frame (0 before the first).
+            i = np.searchsorted([m.t_ns for m in c], s.t_ns - HEATER_LAG_NS, "right")
+            want = np.array([0.0, *(m.level for m in c)])[i]
             assert np.array_equal(s.heater, want)
             assert np.all(np.isfinite(s.local))  # occlusions filled
             true = runs[pouch].height_mm[s.seq]
@@ -196,6 +201,6 @@ def test_truth_is_optional_and_long_segments_are_cut(tmp_path, monkeypatch):
                    schedules={"c": CYCLES})  # fmt: skip
     segs = list(read_segments(path))
     assert segs and all(s.true_local is None and s.true_height_mm is None for s in segs)
-    monkeypatch.setattr(training, "MAX_SEGMENT_S", 4.0)
+    monkeypatch.setattr(segments, "MAX_SEGMENT_S", 4.0)
     cut = list(read_segments(path))
     assert max(len(s) for s in cut) == 480 and sum(map(len, cut)) == sum(map(len, segs))

@@ -9,21 +9,23 @@ import msgspec
 import numpy as np
 import pytest
 
-from rt_estimator.actuator import Schedule
-from rt_estimator.capture import CLEAN, CaptureParams, marker_frame
-from rt_estimator.geometry import heights, pouch_frame, to_local, volume
-from rt_estimator.messages import CENTRE, CORNERS, HeaterCommand, MarkerFrame, Truth
-from rt_estimator.twin import (
+from rt_estimator.bus.messages import CENTRE, CORNERS, HeaterCommand, MarkerFrame, Truth
+from rt_estimator.core.geometry import heights, pouch_frame, to_local, volume
+from rt_estimator.offline.simulate import record_offline
+from rt_estimator.plant.capture_model import CLEAN, CaptureParams, marker_frame
+from rt_estimator.plant.dataset import (
     PAPER_DROPPED,
-    RANGES,
     DatasetInfo,
+    make_dataset,
+    mislabelled_experiments,
+)
+from rt_estimator.plant.schedule import Schedule
+from rt_estimator.plant.twin import (
+    RANGES,
     PouchParams,
     Twin,
     draw_pouch,
     load_runs,
-    make_dataset,
-    mislabelled_experiments,
-    record_offline,
     save_runs,
     simulate_offline,
 )
@@ -266,7 +268,7 @@ def test_a_paper_sized_data_set_mislabels_exactly_the_experiments_the_paper_drop
 
 def test_dataset_command(tmp_path):
     out = tmp_path / "d.npy"
-    cmd = [sys.executable, "-m", "rt_estimator.cli", "dataset", "-o", str(out),
+    cmd = [sys.executable, "-m", "rt_estimator", "dataset", "-o", str(out),
            "--experiments", "3", "--frames", "200", "--pouches", "1", "--clean"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
@@ -286,7 +288,7 @@ def test_runs_round_trip_through_npz(tmp_path):
 
 
 def test_offline_recording_in_the_message_format(tmp_path):
-    from rt_estimator.replay import read_messages
+    from rt_estimator.recording.reader import read_messages
 
     path = tmp_path / "run.mcap"
     t0 = 1_700_000_000_000_000_000
@@ -316,7 +318,7 @@ def test_offline_recording_in_the_message_format(tmp_path):
 
 
 def test_simulate_offline_then_plot_commands(tmp_path):
-    run = [sys.executable, "-m", "rt_estimator.cli"]
+    run = [sys.executable, "-m", "rt_estimator"]
     out, png = tmp_path / "run.mcap", tmp_path / "run.png"
     done = subprocess.run([*run, "simulate", "--offline", "--duration", "20", "--pouch", "g-L",
                            "--schedule", "8:4", "-o", str(out), "--start-ns", "10"],
@@ -329,7 +331,7 @@ def test_simulate_offline_then_plot_commands(tmp_path):
 
 
 def test_plot_a_twin_run_file(tmp_path):
-    from rt_estimator.plots import load_trace, plot_run
+    from rt_estimator.viz.plots import load_trace, plot_run
 
     record_offline(tmp_path / "run.npz", ["a", "b"], 12.0, t0_ns=0)
     assert load_trace(tmp_path / "run.npz", "b").pouch == "b"

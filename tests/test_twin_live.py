@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from rt_estimator.messages import MarkerFrame, Truth, decode
+from rt_estimator.bus.messages import MarkerFrame, Truth, decode
 
 
 class Listen:

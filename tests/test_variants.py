@@ -2,28 +2,21 @@
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 
-from rt_estimator.actuator import Schedule
-from rt_estimator.evaluation import ArxFit, evaluate
-from rt_estimator.geometry import calibrate, heights
-from rt_estimator.metrics import nrmse
-from rt_estimator.model import Model, load_model, save_model
-from rt_estimator.readout import InputEncoding, accumulate, predict
-from rt_estimator.reservoir import Reservoir, ReservoirSpec, input_weights
-from rt_estimator.training import (
-    VARIANT_FIELDS,
-    VARIANTS,
-    Candidate,
-    Segment,
-    add_arguments,
-    candidates_from_args,
-    train,
-)
-from rt_estimator.twin import record_offline
+from rt_estimator.core.geometry import calibrate, heights
+from rt_estimator.core.metrics import nrmse
+from rt_estimator.core.model import Model, load_model, save_model
+from rt_estimator.core.readout import InputEncoding, accumulate, predict
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.core.streaming import StreamingEstimator
+from rt_estimator.offline.evaluation import ArxFit, evaluate
+from rt_estimator.offline.grid import Grid
+from rt_estimator.offline.segments import Segment
+from rt_estimator.offline.simulate import record_offline
+from rt_estimator.offline.training import VARIANT_FIELDS, VARIANTS, Candidate, candidate_grid, train
+from rt_estimator.plant.schedule import Schedule
 
 T0 = 1_700_000_000_000_000_000
 CYCLES = Schedule(pairs=((14, 4), (18, 5), (9, 3), (16, 4)), repeats=1, pause_s=2.0)
@@ -119,7 +112,7 @@ def test_model_file_records_the_variant_and_the_estimator_serves_it(spec, tmp_pa
     assert loaded.model_id == model.model_id
     for field in VARIANT_FIELDS[spec.variant]:
         assert getattr(loaded.spec, field) == getattr(spec, field)
-    est = loaded.streaming(2, precision="float64")
+    est = StreamingEstimator(loaded, 2, precision="float64")
     est.warm()
     est.reset(1, rest_local=rest)
     batch = predict(res.run(u), w_out)
@@ -175,11 +168,7 @@ def test_a_time_budget_bounds_the_search_and_records_what_it_skipped(recording):
 
 
 def test_variant_all_gives_each_variant_its_own_grid_in_turns():
-    p = argparse.ArgumentParser()
-    add_arguments(p)
-    args = p.parse_args(["x.mcap", "-o", "m.npz", "--variant", "all", "--leak", "0.01,0.05",
-                         "--alpha", "1,2", "--scale", "esn:1/30,300"])  # fmt: skip
-    cands = candidates_from_args(args)
+    cands = candidate_grid(Grid(variant="all", leak="0.01,0.05", alpha="1,2", scale="esn:1/30,300"))
     by = {v: [c for c in cands if c.spec.variant == v] for v in VARIANTS}
     assert [len(by[v]) for v in VARIANTS] == [2 * 2, 2, 2 * 2 * 2]  # only its own fields multiply
     assert [c.spec.variant for c in cands[:3]] == list(VARIANTS)  # each variant's first first
@@ -187,7 +176,15 @@ def test_variant_all_gives_each_variant_its_own_grid_in_turns():
     assert {c.scale_mm for c in by["leaky-physres"]} == {30.0, 300.0}
     assert {c.spec.leak for c in by["physres"]} == {ReservoirSpec().leak}
     with pytest.raises(ValueError, match="unknown variant"):
-        candidates_from_args(p.parse_args(["x", "-o", "m", "--variant", "lstm"]))
+        candidate_grid(Grid(variant="lstm"))
+
+
+def test_the_grid_defaults_are_the_reservoir_spec_defaults():
+    spec, grid = ReservoirSpec(), Grid()
+    for name in ("leak", "spectral_radius", "input_scaling", "degree", "bias", "alpha", "lam",
+                 "tau"):  # fmt: skip
+        assert type(getattr(spec, name))(getattr(grid, name)) == getattr(spec, name), name
+    assert int(grid.units) == spec.n_units
 
 
 def synthetic_segment(index: int, n: int = 3000) -> Segment:

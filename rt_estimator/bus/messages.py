@@ -1,18 +1,10 @@
 """The messages on the bus, as msgspec Structs: the single source of truth.
 
-Every message travels as JSON, on Zenoh and in MCAP alike, so a plain
-subscriber in any language (or Foxglove) can read it. The JSON Schemas under
-``schemas/`` are generated from these Structs (``rt-estimator schemas``) and a
-test fails when they drift.
-
-Validation lives in the types (``Meta`` constraints), so one ``decode`` call
-both parses and checks a payload: a coordinate outside ±1e6 mm (which is also
-how an ``inf`` from ``1e999`` shows up), a wrong number of markers, or a pouch
-id that is not ``[A-Za-z0-9_-]+`` all raise :class:`MessageError`.
-
-Units are in the field names: ``_mm``, ``_ul`` (µL = mm³), ``_s``, ``_ns``.
-Timestamps are integer nanoseconds of the wall clock (``time.time_ns()``), so
-processes on one machine can compare them.
+Every message travels as JSON, on Zenoh and in MCAP alike, and one ``decode`` call
+both parses and validates it (the ``Meta`` constraints): a bad payload raises
+:class:`MessageError`. Units are in the field names (``_mm``, ``_ul`` = mm³, ``_s``,
+``_ns``); timestamps are integer nanoseconds of the wall clock. The JSON Schemas under
+``schemas/`` are generated from these Structs (``rt-estimator schemas``).
 """
 
 from __future__ import annotations
@@ -48,7 +40,9 @@ CENTRE = 2
 """Index of the centre marker. Markers 1, 0, 3, 4 are the corners, clockwise seen from above."""
 CORNERS = (1, 0, 3, 4)
 
-PouchId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]+$", min_length=1, max_length=64)]
+NAME_PATTERN = r"^[A-Za-z0-9_-]+$"
+"""Pouch ids, rig, estimator, recorder and bridge names: one chunk of a key expression."""
+PouchId = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN, min_length=1, max_length=64)]
 Coord = Annotated[float, msgspec.Meta(ge=-1e6, le=1e6, description="mm")]
 Marker = tuple[Coord, Coord, Coord]
 Seq = Annotated[int, msgspec.Meta(ge=0)]

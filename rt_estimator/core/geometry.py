@@ -1,26 +1,10 @@
 """Centre height and inflated volume of a pouch from its five markers (paper Eq. 6–8).
 
-The height is the signed distance of the centre marker (index 2) from the
-least-squares plane through the four corner markers (1, 0, 3, 4, clockwise seen
-from above), minus its value at rest. "Up" is fixed by the corners' clockwise
-order, so the sign does not depend on how the pouch sits in the capture volume.
-
-The volume is twice a rounded-square frustum of base b, top t and corner radius r:
-
-    ΔV = (2h/3) · (b² + b·t + t² + 6·r·b + 6·r·t + 3·π·r²)
-
-which for b = 20, t = 15, r = 2 mm is (2690 + 24π)/3 · h  (mm³ = µL). The volume is
-kept signed (a noisy rest state gives small negative values): clipping would bias
-every average and break the linearity between predicted heights and volumes.
-
-A pouch can sit anywhere in the capture volume, so models work in the pouch's
-own *local frame* (:func:`pouch_frame`): origin at the corners' centroid, z up
-through the least-squares plane of the corners, x from the left edge (markers
-1, 4) to the right edge (0, 3). A model trained on one pouch then serves another
-at a different pose.
-
-One Numba implementation serves both the per-frame path and whole arrays, so
-the two can never disagree.
+The height is the signed distance of the centre marker from the least-squares plane
+of the four corners, minus its rest value; the volume is twice a rounded-square
+frustum, ΔV = (2h/3)(b² + bt + t² + 6rb + 6rt + 3πr²). Models work in each pouch's own
+local frame (:func:`pouch_frame`), so they do not depend on where it sits. One Numba
+implementation serves single frames and whole arrays alike.
 """
 
 from __future__ import annotations
@@ -32,7 +16,7 @@ import msgspec
 import numba as nb
 import numpy as np
 
-from .messages import CENTRE, CORNERS
+from ..bus.messages import CENTRE, CORNERS
 
 __all__ = [
     "PAPER_POUCH",

@@ -22,7 +22,6 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import msgspec
-import numba as nb
 import numpy as np
 from tqdm import tqdm
 
@@ -138,35 +137,6 @@ def predict(states: np.ndarray, w_out: np.ndarray, u: np.ndarray | None = None) 
     elif w_out.shape[0] != n + 1:
         raise ValueError(f"W_out has {w_out.shape[0]} rows: a direct-input readout needs u")
     return y
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=True)
-def _readout(x, u, w_t, y):
-    """y ← [x, u, 1] · W_out, W_out given transposed (K, F); u may be empty.
-
-    Sums are in the dtype of x (pass float32 x and W for the fast path); four outputs
-    per pass over x, so x is read K/4 times from L1 and W_out once.
-    """
-    n, nu, k = x.shape[0], w_t.shape[1] - x.shape[0] - 1, w_t.shape[0]
-    for c in range(0, k, 4):
-        last = k - 1
-        r0, r1, r2, r3 = w_t[c], w_t[min(c + 1, last)], w_t[min(c + 2, last)], w_t[min(c + 3, last)]
-        s0 = s1 = s2 = s3 = x.dtype.type(0)
-        for j in range(n):
-            xj = x[j]
-            s0 += xj * r0[j]
-            s1 += xj * r1[j]
-            s2 += xj * r2[j]
-            s3 += xj * r3[j]
-        for d in range(nu):
-            ud = u[d]
-            s0 += ud * r0[n + d]
-            s1 += ud * r1[n + d]
-            s2 += ud * r2[n + d]
-            s3 += ud * r3[n + d]
-        for i, s in enumerate((s0 + r0[-1], s1 + r1[-1], s2 + r2[-1], s3 + r3[-1])):
-            if c + i < k:
-                y[c + i] = s
 
 
 class RidgeAccumulator:

@@ -1,58 +1,15 @@
-"""The reservoir: PhysRes (Caremel, Kawahara, Nakajima 2024), one frame at a time.
+"""The reservoir: PhysRes (Caremel, Kawahara, Nakajima 2024) and its variants, one frame at a time.
 
-One step of the published hysteretic reservoir, for input u(t) ∈ R^D and state x ∈ R^N::
+One step of the published hysteretic reservoir, for input u(t) and state x::
 
     z    = u(t) · W_in + x(t − τ)                 (+ sin φ in "sinewave" mode)
     z    = 2 (z − min z) / (max z − min z) − 1    ("minmax" mode only)
     x(t) = [0]*λ ++ sigmoid(α z)[0 : N − λ]
 
-with x(t) = x0 for t < τ, exactly as the reference ``PhysRes.Run`` (which never
-reads u(t) for t < τ). Other variants plug in as one more step kernel behind the
-same interface: :class:`ReservoirSpec` names the variant and carries its fields,
-:data:`_VARIANTS` packs them for the kernels, and ``_step`` dispatches. Nothing
-downstream (training, the estimator, the model file) knows which variant it runs.
-
-The ``"esn"`` variant is a standard leaky echo state network, the baseline the
-evaluation sets PhysRes beside::
-
-    x(t) = (1 − a) x(t − τ) + a tanh(u(t) · W_in + W x(t − τ) + b)
-
-W_in ~ Uniform(−s, s) (``input_scaling``), b ~ Uniform(−``bias``, ``bias``), and W
-sparse with ``degree`` random inputs per unit, Uniform(−1, 1) scaled to spectral
-radius ρ by the circular law (ρ ≈ σ_w √degree). Scaling by the law rather than by
-computed eigenvalues keeps W a function of the spec alone, the same on every
-machine, and a sparse W keeps the step at O(N · degree); ``degree = n_units`` gives a
-dense W (O(N²) per step: a reference point, too slow to serve).
-
-The ``"leaky-physres"`` variant is the hybrid: PhysRes's step, min-max and hysteretic
-shift unchanged, then a leak::
-
-    f    = [0]*λ ++ sigmoid(α minmax(u(t) · W_in + x(t − τ)))[0 : N − λ]
-    x(t) = (1 − a) x(t − τ) + a f
-
-Why: as published, PhysRes's only memory is the delay line — unit j holds what
-unit j − λ computed one step earlier, so an input leaves the state after N / λ
-steps, and with the min-max renormalising every step the trace of an old input
-fades much sooner. A pouch heats and cools over seconds (hundreds of frames at
-120 Hz), and the heights 0.25–1 s ahead depend on that slow thermal state. The
-leak gives every unit a low-pass memory of ≈ 1 / a steps (a = 0.02: 50 frames,
-0.4 s; a = 0.005: 1.7 s) on top of the delay line, the same mechanism that lets the
-leaky ESN track the plant, at the cost of one multiply-add per unit: the step stays
-O(N · D), without the ESN's gather through W. With a = 1 it is PhysRes again (to
-rounding). Its W_in, α, λ, τ and modes are PhysRes's: it adds the one field ``leak``
-(shared with the ESN). Its states stay in [0, 1], as the readout's error bound needs.
-
-State lives in preallocated arrays (:class:`States`), one slot per pouch, each a
-τ-deep ring of past states, so one process holds hundreds of pouches. The
-streaming step, the batch ``run`` and the parallel ``run_many`` all call the same
-inner kernel, so they give bit-for-bit the same states.
-
-The sigmoid is the hot spot: 1000 scalar ``exp`` calls (libm, ≈ 4 µs here) would
-cost more than the rest of the step. ``exp`` is computed instead as ``p(y)^(2^m)``
-with ``y = x / 2^m``, ``|y| ≤ 0.25`` and ``p`` the degree-11 Taylor polynomial: pure
-arithmetic, so the loops vectorise, and accurate to a few ulps (the oracle tests
-hold it to 1e-12 of the reference). After min-max the argument is bounded by α, so
-m is known; in "sinewave" mode it comes from the operand's range.
+plus a leaky ESN (the baseline) and leaky-physres (PhysRes with a leak), all behind one
+step kernel. The streaming step, the batch ``run`` and the parallel ``run_many`` call
+the same inner kernel, so they give bit-for-bit the same states. Why the variants and
+the vectorising sigmoid: ``docs/model.md``.
 """
 
 from __future__ import annotations
@@ -64,17 +21,15 @@ import msgspec
 import numba as nb
 import numpy as np
 
-__all__ = ["Reservoir", "ReservoirSpec", "States", "input_weights"]
+__all__ = ["Reservoir", "ReservoirSpec", "States", "advance", "copy_into", "input_weights"]
 
 
-class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True, omit_defaults=True):
+class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
     """Hyper-parameters of a reservoir (defaults: paper Table II, reference W_in range).
 
-    Encoded without the fields left at their defaults (``omit_defaults``; msgspec
-    tells them by identity, so a value given explicitly is written even when it
-    equals the default), so adding a field (with a default) to a variant leaves the
-    files, and the model ids, of every existing model as they were. The defaults are
-    therefore part of the file format: never change one.
+    Stored (:meth:`to_dict`) without the fields left at their defaults, so adding a
+    field with a default leaves existing files, and model ids, as they were: the
+    defaults are part of the file format, never change one.
     """
 
     variant: Literal["physres", "esn", "leaky-physres"] = "physres"
@@ -100,6 +55,11 @@ class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True, omit_defaults=Tru
     bias: float = 0.2
     """b ~ Uniform(−bias, bias)."""
 
+    def to_dict(self) -> dict[str, object]:
+        """The fields that differ from their defaults, by value (the stored form)."""
+        return {f: getattr(self, f) for f in self.__struct_fields__
+                if getattr(self, f) != getattr(_DEFAULT_SPEC, f)}  # fmt: skip
+
     def __post_init__(self) -> None:
         if self.n_units < 1:
             raise ValueError(f"n_units must be ≥ 1, got {self.n_units}")
@@ -116,6 +76,9 @@ class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True, omit_defaults=Tru
         if not (0 <= self.spectral_radius < np.inf and 0 < self.input_scaling < np.inf
                 and 0 <= self.bias < np.inf):  # fmt: skip
             raise ValueError("spectral_radius and bias must be ≥ 0, input_scaling > 0, finite")
+
+
+_DEFAULT_SPEC = ReservoirSpec()
 
 
 def input_weights(spec: ReservoirSpec, n_inputs: int) -> np.ndarray:
@@ -169,7 +132,7 @@ def _min_max(z):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _copy(src, dst):
+def copy_into(src, dst):
     """dst ← src as a plain loop (it vectorises; Numba's slice assignment does not)."""
     for j in range(src.shape[0]):
         dst[j] = src[j]
@@ -184,7 +147,7 @@ def _drive(w_in, u, x, z):
     """
     n, dim = x.shape[0], w_in.shape[0]
     if dim < 16:
-        _copy(x, z)
+        copy_into(x, z)
     b = 0
     while b + 16 <= dim:
         a0, a1, a2, a3, a4, a5, a6, a7 = u[b : b + 8]
@@ -312,7 +275,7 @@ def _esn_step(w_in, aux, params, u, x, z):
     2 / (1 + exp(−2v)) − 1, with the vectorising exp of PhysRes.
     """
     k = (aux.shape[0] - 1) // 2
-    _copy(aux[0], z)
+    copy_into(aux[0], z)
     for c in range(k):
         w, src = aux[1 + c], aux[1 + k + c].view(np.int64)
         for i in range(z.shape[0]):
@@ -337,7 +300,7 @@ def _step(kind, w_in, aux, params, u, x, z):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _advance(kind, w_in, aux, params, u, ring, t, slot, z):
+def advance(kind, w_in, aux, params, u, ring, t, slot, z):
     """Step ``slot`` once (z: scratch (N,)); return the ring row that now holds x(t)."""
     tau = ring.shape[1]
     r = t[slot] % tau
@@ -352,8 +315,8 @@ def _run(kind, w_in, aux, params, ring, t, slot, u, out):
     n = ring.shape[2]
     z = np.empty(n)
     for i in range(u.shape[0]):
-        r = _advance(kind, w_in, aux, params, u[i], ring, t, slot, z)
-        _copy(ring[slot, r], out[i, :n])
+        r = advance(kind, w_in, aux, params, u[i], ring, t, slot, z)
+        copy_into(ring[slot, r], out[i, :n])
 
 
 @nb.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
@@ -362,8 +325,8 @@ def _run_many(kind, w_in, aux, params, ring, t, u, offsets, out):
     for s in nb.prange(offsets.shape[0] - 1):
         z = np.empty(n)
         for i in range(offsets[s], offsets[s + 1]):
-            r = _advance(kind, w_in, aux, params, u[i], ring, t, s, z)
-            _copy(ring[s, r], out[i, :n])
+            r = advance(kind, w_in, aux, params, u[i], ring, t, s, z)
+            copy_into(ring[s, r], out[i, :n])
 
 
 # --- variants: how a spec becomes kernel arguments ------------------------------------------
@@ -465,7 +428,7 @@ class Reservoir:
         """Advance ``slot`` by one input u (D,); return x(t), a view valid until its next step."""
         u = self._inputs(u, 1)
         self._check(states, slot)
-        r = _advance(*self.kernel_args, u, states.ring, states.t, slot, np.empty(self.n_units))
+        r = advance(*self.kernel_args, u, states.ring, states.t, slot, np.empty(self.n_units))
         return states.ring[slot, r]
 
     def run(

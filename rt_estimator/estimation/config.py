@@ -13,8 +13,9 @@ from pathlib import Path
 
 import msgspec
 
-from .bus import DEFAULT_HUB, BusOptions
-from .geometry import PouchGeometry
+from ..bus.session import DEFAULT_HUB, BusOptions
+from ..core.geometry import PouchGeometry
+from .intake import IntakeOptions
 
 __all__ = ["BusConfig", "ConfigError", "EstimatorConfig", "RecordingConfig", "load_config"]
 
@@ -83,6 +84,18 @@ class EstimatorConfig(_Section):
 
     def geometry_of(self, pouch: str) -> PouchGeometry:
         return self.geometry_by_pouch.get(pouch, self.geometry)
+
+    def intake_options(self, fps: float) -> IntakeOptions:
+        """How frames are judged and pouches calibrated, live and offline alike."""
+        return IntakeOptions(
+            gap_frames=self.gap_frames,
+            fps=fps,
+            max_pouches=self.max_pouches,
+            allow=frozenset(self.pouches),
+            pose_frames=self.pose_frames,
+            moved_mm=self.moved_mm,
+            rest_height_mm=dict(self.rest_height_mm),
+        )
 
 
 def load_config(path: str | Path | None) -> EstimatorConfig:

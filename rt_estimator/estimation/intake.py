@@ -1,43 +1,38 @@
-"""Frame hygiene: turn whatever arrives on ``lpm/<pouch>/markers`` into clean frames, or a reason.
+"""Frame hygiene and calibration: what arrives on ``lpm/<pouch>/markers``, made clean, or a reason.
 
-A capture system misbehaves in known ways, and each has one defined answer:
-
-| what arrives | answer | reason counted |
-|---|---|---|
-| not JSON, wrong shape/type, NaN/inf, coordinate beyond ±1e6 mm | rejected | ``malformed`` |
-| key and payload disagree on the pouch, or an invalid key | rejected | ``bad_key`` |
-| a pouch not in the allow-list, or beyond capacity | rejected | ``unknown_pouch`` / ``capacity`` |
-| the same sequence number again | dropped | ``duplicate`` |
-| an older sequence number | dropped | ``out_of_order`` |
-| a first frame with occluded markers (nothing to fill from) | rejected | ``occluded_start`` |
-| corners that span no plane | rejected | ``degenerate`` |
-| frames missing, more than ``gap_frames`` in a row | accepted; state restarts | ``gap`` (flag) |
-| seq going back on a much newer frame (source restarted) | accepted; state restarts | ``restart`` |
-| occluded markers | filled from their last good value | ``filled`` (flag) |
-| two corner labels swapped | put back in order | ``relabelled`` (flag) |
-| a timestamp that goes back or leaps ahead | accepted (order is by sequence) | ``clock_jump`` |
-
-Ordering and gaps are judged by the sequence number, which the capture side
-controls, never by the clock, which can jump. Nothing here does I/O: the daemon
-owns the bus and the logging; this module owns the decisions, so they can be
-tested frame by frame.
+A capture system misbehaves in known ways (malformed, duplicated, reordered or
+missing frames, occlusions, swapped corner labels, a restarted source): each has one
+defined answer, counted by reason (the table is in ``docs/intake.md``). Each pouch is
+also calibrated here — its local frame, rest pose and rest height, from its first
+``pose_frames`` frames, taken again when a restart finds its corners moved — so the
+live estimator and the offline reader share one definition of both. Nothing here
+does I/O.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from itertools import chain
 
 import numba as nb
 import numpy as np
 
-from .bus import POUCH_RE
-from .geometry import height
-from .messages import CORNERS, MarkerFrame, MessageError, decode
+from ..bus.keys import NAME_RE
+from ..bus.messages import CORNERS, MarkerFrame, MessageError, decode
+from ..core.geometry import Calibration, calibrate, height, to_global
 
-__all__ = ["REJECTIONS", "REPAIRS", "Accepted", "Intake", "IntakeOptions", "Rejected"]
+__all__ = [
+    "REJECTIONS",
+    "REPAIRS",
+    "Accepted",
+    "Intake",
+    "IntakeOptions",
+    "Rejected",
+    "repair_markers",
+]
 
 REJECTIONS = (
     "malformed",
@@ -71,6 +66,12 @@ class IntakeOptions:
     """Pouches to serve; empty means any valid id (up to ``max_pouches``)."""
     swap_margin_mm: float = 1.0
     """A relabelling must explain the frame better than the labels by this much (summed)."""
+    pose_frames: int = 24
+    """Frames averaged to calibrate a pouch (local frame, rest pose) when it first appears."""
+    moved_mm: float = 3.0
+    """After a restart, corners this far from their calibrated places mean: calibrate again."""
+    rest_height_mm: Mapping[str, float] = field(default_factory=dict)
+    """Per-pouch rest height of the centre marker, instead of the calibrated one."""
 
 
 @dataclass(slots=True)
@@ -81,8 +82,13 @@ class Accepted:
     frame: MarkerFrame
     markers: np.ndarray
     """(5, 3) float64 capture coordinates, occlusions filled and labels repaired."""
-    restart: bool
-    """The pouch's state must start again (first frame, gap or source restart)."""
+    reset: bool
+    """The pouch's reservoir must start again on this frame: its first frame, a new
+    calibration, a gap or a source restart."""
+    calibration: Calibration
+    """The pouch's calibration as of this frame (provisional until ``settled``)."""
+    settled: bool
+    """The calibration has its ``pose_frames``: estimates before that are warming up."""
     gap: bool
     filled: list[int]
     relabelled: bool
@@ -102,6 +108,42 @@ class _Track:
     seq: int
     t_ns: int
     last: np.ndarray
+    pose: _Pose
+
+
+class _Pose:
+    """One pouch's calibration: the mean of its first frames, taken again if it was moved."""
+
+    def __init__(self, options: IntakeOptions, pouch: str) -> None:
+        self.options, self.pouch = options, pouch
+        self.calibration: Calibration | None = None
+        self._sum, self._n = np.zeros((5, 3)), 0
+
+    @property
+    def settled(self) -> bool:
+        return self._n >= self.options.pose_frames
+
+    def observe(self, markers: np.ndarray, restart: bool) -> bool:
+        """Take one clean frame; True if the reservoir must start again on it."""
+        reset = restart
+        if self.calibration is None or (restart and self._moved(markers)):
+            self._sum[:], self._n = 0.0, 0
+        if not self.settled:
+            self._sum += markers
+            self._n += 1
+            if self._n == 1 or self.settled:
+                cal = calibrate(self._sum / self._n)
+                rest = self.options.rest_height_mm.get(self.pouch)
+                self.calibration = cal if rest is None else cal._replace(rest_height_mm=rest)
+                reset = True
+        return reset
+
+    def _moved(self, markers: np.ndarray) -> bool:
+        """Have the corners left their calibrated places (by more than the corners' play)?"""
+        cal = self.calibration
+        rest = to_global(cal.rest_local, cal.rot, cal.origin)
+        corners = list(CORNERS)
+        return bool(np.max(np.abs(markers[corners] - rest[corners])) > self.options.moved_mm)
 
 
 @dataclass
@@ -127,7 +169,7 @@ class Intake:
         except MessageError as exc:
             return self._reject("malformed", str(exc))
         parts = key_expr.split("/")
-        if len(parts) != 3 or parts[1] != frame.pouch or not POUCH_RE.match(parts[1]):
+        if len(parts) != 3 or parts[1] != frame.pouch or not NAME_RE.match(parts[1]):
             return self._reject("bad_key", f"frame of {frame.pouch!r} on {key_expr!r}", frame.pouch)
         return self._judge_frame(frame)
 
@@ -178,11 +220,14 @@ class Intake:
             return self._reject("degenerate", "corners span no plane", f.pouch)
 
         if track is None:
-            self._tracks[f.pouch] = _Track(f.seq, f.t_ns, m)
+            track = self._tracks[f.pouch] = _Track(f.seq, f.t_ns, m, _Pose(opts, f.pouch))
         else:
             track.seq, track.t_ns, track.last = f.seq, f.t_ns, m
+        reset = track.pose.observe(m, restart)
         self.counts["accepted"] += 1
-        return Accepted(f.pouch, f, m, restart, gap, filled, relabelled, h)
+        pose = track.pose
+        return Accepted(f.pouch, f, m, reset, pose.calibration, pose.settled, gap, filled,
+                        relabelled, h)  # fmt: skip
 
     def _reject(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
         self.counts[reason] += 1
@@ -191,16 +236,16 @@ class Intake:
 
 @nb.njit(cache=True)
 def _clean(m: np.ndarray, last: np.ndarray, margin: float, repair: bool) -> tuple[int, bool, float]:
-    """:func:`_repair` (unless ``repair`` is False: a first frame), then the centre height.
+    """:func:`repair_markers` (unless ``repair`` is False: a first frame), then the height.
 
     One kernel call per frame: the call, not the arithmetic, is what costs here.
     """
-    filled, relabelled = _repair(m, last, margin) if repair else (0, False)
+    filled, relabelled = repair_markers(m, last, margin) if repair else (0, False)
     return filled, relabelled, height(m, 0.0)
 
 
 @nb.njit(cache=True)
-def _repair(m: np.ndarray, last: np.ndarray, margin: float) -> tuple[int, bool]:
+def repair_markers(m: np.ndarray, last: np.ndarray, margin: float) -> tuple[int, bool]:
     """Fill occluded markers from ``last`` and undo one swap of two corner labels, in place.
 
     A swap is undone only when it explains the frame better than the labels do by

@@ -1,38 +1,15 @@
-"""Honest evaluation: the causal protocol with its baselines, and the paper's protocol.
+"""Honest evaluation: the causal protocol (DESIGN §6) with its baselines on the same frames.
 
-**Causal protocol** (DESIGN §6, the project's own). Over each segment the
-reservoir runs forward in time; at frame t every model predicts frame t + H from
-frames ≤ t. The segments are read as the daemon reads the bus
-(:func:`.training.read_segments`: the same intake, calibration and heater
-lookup; cut only at gaps, so the reservoir runs as long as the daemon's does),
-and the first ``washout`` frames after each restart are left out, as the daemon
-flags them ``warming_up``. On the same frames, per horizon:
-
-- every model given (e.g. PhysRes and the ESN baseline), persistence
-  (ŷ(t + H) = y(t)) and, when one is fitted, the **ARX** baseline (:class:`Arx`: a
-  ridge regression of the coordinates H ahead on the last frames of coordinates and
-  heater, causal, fitted on the training and validation segments of the models'
-  own training recordings);
-- against the measured frames and, on twin data, against the twin's truth; there
-  the *noise floor* is each of the two scored against the other (the truth itself
-  as a prediction of the measured frames: no predictor can foresee the capture
-  noise, so none does much better);
-- NRMSE per coordinate (displacements from the pouch's rest pose in its own
-  frame, pooled over all scored frames) and of the centre height (Eq. 9, as the
-  reference computes it), the median absolute percentage volume error over
-  frames whose reference volume is above a stated floor (Eq. 10), and the
-  absolute volume error in µL.
-
-**Paper protocol** (:func:`paper_protocol`): the published offline script,
-transcribed step by step — see its docstring for what it measures (not real-time
-prediction) and how it fits in memory.
+Over each segment every model runs forward in time and predicts frame t + H from frames
+≤ t; the first ``washout`` frames after each restart are left out, as the daemon flags
+them. Beside every model: persistence, the ARX baseline (a ridge regression on the
+recent past: a reservoir must beat it to earn its cost), and on twin data the noise
+floor (truth and measurement scored against each other). Scores: NRMSE of the centre
+height and of every coordinate (Eq. 9), volume errors (Eq. 10) over frames above a floor.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
-import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,46 +19,35 @@ import msgspec
 import numpy as np
 from tqdm import tqdm
 
-from .geometry import PouchGeometry, heights, volume
-from .metrics import (
-    DEFAULT_VOLUME_FLOOR_UL,
-    abs_volume_error,
-    nrmse,
-    summary,
-    volume_ape,
-)
-from .model import Model, load_model
-from .readout import DEFAULT_HORIZONS, N_COORDS, RidgeAccumulator, targets
-from .readout import predict as readout_predict
-from .reservoir import Reservoir, ReservoirSpec
-from .training import (
-    DEFAULT_BETAS,
-    Candidate,
-    Segment,
-    Split,
-    _choose_beta,
-    encode_segment,
-    load_paper_data,
-    read_segments,
-    train,
-)
+from ..core.geometry import PouchGeometry, heights, volume
+from ..core.metrics import DEFAULT_VOLUME_FLOOR_UL, abs_volume_error, nrmse, summary, volume_ape
+from ..core.model import Model
+from ..core.readout import DEFAULT_HORIZONS, N_COORDS, RidgeAccumulator, targets
+from ..core.readout import predict as readout_predict
+from .segments import Segment, encode_segment, read_segments
+from .training import DEFAULT_BETAS, Split, choose_beta
 
 __all__ = [
     "Arx",
     "ArxFit",
-    "PaperResult",
     "Report",
     "Score",
     "SegmentTrace",
     "evaluate",
+    "fit_arx",
     "format_table",
-    "paper_protocol",
     "predict",
 ]
 
 PERSISTENCE = "persistence"
+
+
 ARX = "ARX"
+
+
 NOISE_FLOOR = "noise floor"
+
+
 REFERENCES = ("measured", "truth")
 
 
@@ -107,8 +73,6 @@ def predict(
     h = heights(local.reshape(t, n_h, 5, 3)) - segment.calibration.rest_height_mm
     return disp, h
 
-
-# --- the ARX baseline ---------------------------------------------------------------------
 
 ARX_LAGS = ((10, 1), (10, 6), (10, 12))
 """(lags k, stride s) tried: the last 10 frames (83 ms), or 10 frames over 0.5 s or 1 s."""
@@ -206,7 +170,7 @@ class ArxFit:
             raise ValueError(f"ARX needs training and validation frames, got {self.frames}")
         best = None
         for i, (k, s) in enumerate(self.options):
-            w, beta, score = _choose_beta(self.acc["train", i], self.acc["val", i], self.betas,
+            w, beta, score = choose_beta(self.acc["train", i], self.acc["val", i], self.betas,
                                           len(self.horizons))  # fmt: skip
             if best is None or score.mean() < best[0]:
                 best = (score.mean(), k, s, w, beta)
@@ -231,9 +195,6 @@ def fit_arx(
         for seg in read_segments(src, config=config, fps=fps):
             fit.add(seg, split.role(seg))
     return fit.result(recordings=[str(s) for s in sources], split=msgspec.to_builtins(split))
-
-
-# --- results ------------------------------------------------------------------------------
 
 
 class Score(msgspec.Struct, kw_only=True):
@@ -513,245 +474,3 @@ def format_table(report: Report, title: str = "") -> str:
         ]
         lines.append(f"  {h.frames:>4} {h.seconds:6.3f} s  " + "".join(f"{c:>20}" for c in cells))
     return "\n".join(lines)
-
-
-# --- the paper's protocol -----------------------------------------------------------------
-
-
-class PaperResult(msgspec.Struct, kw_only=True):
-    """The numbers of the published script (DESIGN §6), and what it took."""
-
-    experiments: int
-    train: int
-    test: int
-    frames: int
-    inputs: int
-    """Columns of the flattened input, the rows of W_in: 15T − T/2."""
-    n_units: int
-    nrmse: dict[str, float]
-    """mean, std, median (and n) over (test experiment, coordinate)."""
-    volume_ape: dict[str, float]
-    """Eq. 10 over the un-flattened test frames whose true volume is above the floor."""
-    seconds: float
-    w_in_bytes: int
-    """What W_in would take in memory at once (it is drawn in row blocks instead)."""
-
-
-def paper_protocol(
-    data: np.ndarray,
-    *,
-    n_units: int = 1000,
-    alpha: float = 1.0,
-    lam: int = 1,
-    tau: int = 1,
-    x0: float = 0.0,
-    seed: int = 42,
-    train_ratio: float = 0.7,
-    dropped: Sequence[int] | None = None,
-    floor_ul: float = DEFAULT_VOLUME_FLOOR_UL,
-    block_rows: int = 8192,
-) -> PaperResult:
-    """tatung/liquidpouch_reservoir's protocol on a paper-shaped array (E, T, 16).
-
-    Step by step as published: drop the mislabelled experiments; NaN → 0;
-    ``np.random.seed(42)``; permute the experiments; flatten each to one row in
-    Fortran order (coordinate by coordinate, time within each); input =
-    row[: −T/2], target = row[T/2 :]; run PhysRes with the *experiment index* as
-    its time axis (W_in ~ Uniform(0, 0.5) of shape (15T − T/2) × N, drawn after
-    the permutation from the same stream); a pinv readout (no bias) on the first
-    70 % of the experiments; un-flatten the test targets and predictions
-    (zero-padded to 15T) and take the NRMSE per (experiment, coordinate).
-
-    Memory: at full size W_in is 284 026 × 1000 float64 (2.3 GB). The reservoir
-    only needs the drive U · W_in (E × N), so W_in is drawn in blocks of
-    ``block_rows`` rows — the legacy MT19937 stream is sequential, so the blocks
-    are exactly the rows of one big draw — and U · W_in accumulates block by
-    block. The recurrence then runs on the drive through our own kernel (an
-    identity input matrix adds it exactly). The readout is applied as
-    (X_test · pinv(X_train)) · Y_train instead of X_test · (pinv(X_train) · Y_train),
-    which would hold a 1000 × 284 026 W_out: the same product, associated the
-    other way.
-
-    What it measures: the target overlaps the input (each row is the same
-    experiment shifted by half its flattened length), and each un-flattened
-    "coordinate" spans the second half of one coordinate and the first half of the
-    next, with the experiment index as the reservoir's time; it says how well a
-    readout maps one flattened half-series to the other across experiments, not
-    how well anything is predicted in real time.
-    """
-    start = time.perf_counter()
-    e_all, t, width = data.shape
-    if width != N_COORDS + 1:
-        raise ValueError(f"expected (experiments, frames, 16), got {data.shape}")
-    rng = np.random.RandomState(seed)  # the state np.random.seed(42) gives the global one
-    order = _paper_order(e_all, dropped, rng)
-    n_exp, m = len(order), N_COORDS
-    # Y[l] = experiment order[l] flattened in Fortran order: column c·T + t is coordinate c at t.
-    y = np.empty((n_exp, m * t), dtype=data.dtype)
-    for i, e in enumerate(order):
-        y[i] = np.nan_to_num(np.asarray(data[e, :, :m]), nan=0).T.ravel()
-    steps = t // 2
-    n_in = m * t - steps
-    drive = np.zeros((n_exp, n_units))
-    for r in range(0, n_in, block_rows):
-        rows = min(block_rows, n_in - r)
-        drive += y[:, r : r + rows].astype(np.float64) @ rng.uniform(0, 0.5, size=(rows, n_units))
-    spec = ReservoirSpec(n_units=n_units, alpha=alpha, lam=lam, tau=tau, x0=x0)
-    states = Reservoir(spec, np.eye(n_units)).run(drive)
-    split = int(n_exp * train_ratio)
-    x_train, x_test = states[:split], states[split:]
-    proj = x_test @ np.linalg.pinv(x_train)  # (test, train): X_test · pinv(X_train)
-    n_test, points = n_exp - split, m * t
-    truth = np.zeros((n_test, points))
-    pred = np.zeros((n_test, points))
-    for c in range(0, n_in, block_rows):  # the target is y[:, steps:], in column blocks
-        cols = slice(c, min(c + block_rows, n_in))
-        block = y[:, steps + cols.start : steps + cols.stop].astype(np.float64)
-        truth[:, cols] = block[split:]
-        pred[:, cols] = proj @ block[:split]
-    truth = truth.reshape(n_test, -1, m, order="F")
-    pred = pred.reshape(n_test, -1, m, order="F")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        errors = np.sqrt(np.mean(np.square(truth - pred), axis=1) / np.var(truth, axis=1))
-    # Eq. 8 of each un-flattened frame read as 5 markers, its height above the corners' plane
-    # (the script computes no volume; the paper says only "for the target and the estimate").
-    v_true = volume(heights(truth.reshape(-1, 5, 3)))
-    v_pred = volume(heights(pred.reshape(-1, 5, 3)))
-    return PaperResult(
-        experiments=n_exp,
-        train=split,
-        test=n_test,
-        frames=t,
-        inputs=n_in,
-        n_units=n_units,
-        nrmse=_paper_summary(errors),
-        volume_ape=summary(volume_ape(v_true, v_pred, floor_ul)),
-        seconds=time.perf_counter() - start,
-        w_in_bytes=n_in * n_units * 8,
-    )
-
-
-def _paper_order(n: int, dropped: Sequence[int] | None, rng: np.random.RandomState) -> np.ndarray:
-    """The experiments the script keeps, in its permuted order (one draw from ``rng``)."""
-    from .twin import PAPER_DROPPED
-
-    if dropped is None:
-        dropped = PAPER_DROPPED if n == len(PAPER_DROPPED) + 399 else ()
-    keep = np.delete(np.arange(n), list(dropped))
-    return keep[rng.permutation(len(keep))]
-
-
-def _paper_summary(errors: np.ndarray) -> dict[str, float]:
-    """mean, std, median as the script prints them (NaN propagates, as in numpy)."""
-    return {
-        "mean": float(np.mean(errors)),
-        "std": float(np.std(errors)),
-        "median": float(np.median(errors)),
-        "n": int(errors.size),
-    }
-
-
-# --- the commands -------------------------------------------------------------------------
-
-
-def main_evaluate(args: argparse.Namespace) -> int:
-    """``rt-estimator evaluate``."""
-    from .config import load_config
-
-    main = load_model(args.model)
-    models = {main.spec.variant: main}
-    for path in args.baseline or []:
-        m = load_model(path)
-        models[m.spec.variant if m.spec.variant not in models else Path(path).stem] = m
-    config = load_config(args.config)
-    arx = None
-    if getattr(args, "arx_train", None):
-        recorded = main.provenance.get("split", {})
-        split = Split(**{k: recorded[k] for k in ("seed", "test", "val") if k in recorded})
-        arx = fit_arx(args.arx_train, split=split, horizons=main.horizons,
-                      washout=main.washout, config=config, fps=main.fps)  # fmt: skip
-    segments = (
-        seg
-        for src in args.files
-        for seg in read_segments(src, config=config, fps=main.fps, split_cycles=False)
-    )
-    report, tr = evaluate(
-        models, segments, floor_ul=args.floor, progress=not args.quiet, trace=True, arx=arx
-    )
-    if not report.frames:
-        print("error: no frames to evaluate", file=sys.stderr)
-        return 1
-    print(format_table(report, title=f"causal protocol: {', '.join(map(str, args.files))}"))
-    if args.json:
-        Path(args.json).write_bytes(msgspec.json.format(msgspec.json.encode(report)))
-        print(f"{args.json}: written")
-    if args.plots:
-        from .plots import plot_evaluation
-
-        for path in plot_evaluation(report, tr, args.plots):
-            print(f"{path}: written")
-    return 0
-
-
-def causal_on_paper_data(
-    path: str | Path,
-    candidate: Candidate,
-    *,
-    seed: int = 42,
-    train_ratio: float = 0.7,
-    val_ratio: float = 0.1,
-    progress: bool = True,
-) -> Report:
-    """The causal protocol on a paper-shaped data set, with the paper's own test experiments.
-
-    The model trains on the paper's training experiments but for the last
-    ``val_ratio`` of all experiments (in the permuted order), on which β is
-    chosen; every experiment is one segment. Horizons are in the data set's
-    frames, which are resampled (each experiment to the same length).
-    """
-    data, dropped, _ = load_paper_data(path)
-    order = _paper_order(len(data), dropped, np.random.RandomState(seed))
-    split = int(len(order) * train_ratio)
-    n_val = max(1, round(len(order) * val_ratio))
-    role = {int(e): "train" for e in order[: split - n_val]}
-    role |= {int(e): "val" for e in order[split - n_val : split]}
-    role |= {int(e): "test" for e in order[split:]}
-    result = train([path], [candidate], role=lambda seg: role[seg.index], progress=progress)
-    tests = (seg for seg in read_segments(path) if role[seg.index] == "test")
-    return evaluate({result.model.spec.variant: result.model}, tests, progress=progress)
-
-
-def main_paper(args: argparse.Namespace) -> int:
-    """``rt-estimator paper-eval``: the paper's numbers, then the causal ones for the same data."""
-    import resource
-
-    data, dropped, _ = load_paper_data(args.data)
-    result = paper_protocol(data, n_units=args.units, dropped=dropped, block_rows=args.block_rows)
-    n = result.nrmse
-    print(
-        f"paper protocol ({result.experiments} experiments: {result.train} train, "
-        f"{result.test} test; N = {result.n_units}; W_in {result.inputs} × {result.n_units}, "
-        f"drawn in blocks, {result.w_in_bytes / 2**30:.1f} GiB at once):"
-    )
-    print(f"  NRMSE mean {n['mean']:.5f}  std {n['std']:.5f}  median {n['median']:.6f}   "
-          f"(paper: 0.00413, median 0.000159)")  # fmt: skip
-    print(f"  median volume error {result.volume_ape['median']:.4f} %   (paper: 0.016 %)")
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"  {result.seconds:.1f} s, peak RSS {rss:.0f} MiB")
-    out = {"paper": msgspec.to_builtins(result)}
-    if not args.no_causal:
-        spec = ReservoirSpec(n_units=args.causal_units)
-        cand = Candidate(spec, scale_mm=args.causal_scale, heater_scale=args.causal_heater_scale)
-        report = causal_on_paper_data(args.data, cand, progress=not args.quiet)
-        title = ("causal protocol on the same data (the paper's test experiments; horizons in its "
-                 "frames, which are resampled: the seconds are nominal):")  # fmt: skip
-        print(format_table(report, title=title))
-        print(
-            "They differ because the paper's target overlaps its input and the reservoir's time "
-            "is the experiment index, while the causal protocol predicts each frame H ahead "
-            "from past frames only."
-        )
-        out["causal"] = msgspec.to_builtins(report)
-    if args.json:
-        Path(args.json).write_bytes(msgspec.json.format(msgspec.json.encode(out)))
-    return 0

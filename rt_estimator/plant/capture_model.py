@@ -1,22 +1,10 @@
 """The twin's motion-capture model: what an OptiTrack-like system does to true markers.
 
-Per frame (120 Hz), in this order:
-
-- **label swaps**: now and then the system swaps the labels of two corner markers
-  for a few frames (``swap_rate_hz`` events per second per pouch, each lasting
-  ``swap_frames`` frames);
-- **noise**: independent Gaussian noise of ``noise_mm`` on every axis of every
-  marker, in capture coordinates (OptiTrack reports ≈ 0.2 mm);
-- **occlusions**: a marker goes missing for a few frames (``occlusion_rate_hz``
-  events per second per marker, each lasting ``occlusion_frames`` frames); it is
-  NaN in arrays and ``null`` in a :class:`~rt_estimator.messages.MarkerFrame`;
-- **timestamp jitter**: the capture time is the nominal frame time plus Gaussian
-  jitter of ``jitter_ms``, clipped to a quarter period so frames never reorder.
-
-All rates at 0 give a clean capture (tests). Randomness comes from a small
-counter-based generator (SplitMix64) whose state is a one-element array, so a
-kernel running many experiments in parallel is deterministic under a seed, and
-the live twin and the offline fast path share the one implementation below.
+Per frame, in this order: occasional label swaps of two corners, Gaussian noise on
+every axis, occlusions (NaN in arrays, ``null`` in a MarkerFrame), timestamp jitter.
+Randomness is a small counter-based generator (SplitMix64) whose state is one array
+element, so parallel kernels are deterministic under a seed and the live twin and the
+offline fast path share one implementation.
 """
 
 from __future__ import annotations
@@ -27,12 +15,11 @@ import msgspec
 import numba as nb
 import numpy as np
 
-from .messages import CORNERS, MarkerFrame
+from ..bus.messages import CORNERS, MarkerFrame
 
 __all__ = [
     "CLEAN",
     "CaptureParams",
-    "capture_from_args",
     "marker_frame",
     "new_rng",
 ]
@@ -169,16 +156,3 @@ def marker_frame(pouch: str, seq: int, t_ns: int, markers: np.ndarray) -> Marker
         t_ns=t_ns,
         markers=[None if math.isnan(r[0]) else tuple(r) for r in rows],
     )
-
-
-def capture_from_args(args) -> CaptureParams:
-    """The capture model of the ``simulate`` / ``dataset`` flags (None = the default)."""
-    given = {
-        "rate_hz": args.rate,
-        "noise_mm": args.noise,
-        "jitter_ms": args.jitter_ms,
-        "occlusion_rate_hz": args.occlusion_rate,
-        "swap_rate_hz": args.swap_rate,
-    }
-    base = CLEAN if args.clean else CaptureParams()
-    return msgspec.structs.replace(base, **{k: v for k, v in given.items() if v is not None})

@@ -1,83 +1,36 @@
 """Closed-loop volume control: hold a pouch at a target volume from the estimator's predictions.
 
-The plant is slow, delayed and hysteretic: from rest a pouch starts to inflate 5–9 s
-after its heater comes on, keeps inflating for up to a second after it goes off, and
-the Peltier plate stores enough heat to inflate it fully, so by the time the measured
-volume reaches a target the heat that will overshoot it is already in the plate. A
-thermostat on the measured volume (:class:`Thermostat`, the baseline) therefore
-overshoots on the way up and, having let the liquid cool, undershoots on the way down.
-
-:class:`Predictive` acts on what the estimator says the volume *will* be. It is a
-predictive PI controller, in the spirit of a Smith predictor:
-
-- the proportional term acts on the model's prediction ``horizon_s`` ahead (the longest
-  horizon by default), filtered over ``filter_s`` because a single frame's prediction
-  carries the capture noise;
-- the integral term learns the pouch's *holding duty* (the heater power at which
-  evaporation balances the losses, ≈ 0.7–0.85 on the twin, different for every pouch)
-  from the *measured* volume, which is unbiased where the prediction may not be (the
-  integral averages its noise away);
-- the reference moves towards a new target at ``ramp_ul_s`` at most, about as fast as
-  a pouch inflates without storing heat it cannot take back; this, not a higher gain,
-  is what removes the overshoot (a 3 s prediction cannot see the whole 6–9 s lag);
-- the duty is continuous in [0, 1] and changes every ``period_s``, so the heater input
-  the model sees stays like the random duty levels it was trained on (:class:`RandomDuty`;
-  a model trained only on the paper's on/off schedule predicts a large inflation every
-  time the heater comes on, and a controller that follows it oscillates).
-
-Both controllers are :class:`~rt_estimator.actuator.DecisionSource`\\ s: the
-:class:`~rt_estimator.actuator.Actuator` keeps all the heater safety (heartbeat,
-maximum on-time, OFF on every exit). What only a controller can know is here, in
-:class:`Controller`: the heater is OFF while there is no target, while estimates are
-flagged invalid (warming up, gap), when none has arrived for ``timeout_s`` (an estimator
-that died or restarted), and whenever the volume is above ``cutoff_ul``. A target outside
-the reachable range ``[min_ul, max_ul]`` is refused with a message saying why.
-
-:func:`simulate_closed_loop` runs twin → estimator → controller → actuator frame by frame
-without a bus, much faster than real time, with the same classes as the live system;
-:func:`run_control` runs the controllers live on Zenoh (``rt-estimator actuate
---target-volume``, ``rt-estimator grasp``).
+The plant is slow, delayed and hysteretic, so a thermostat on the measured volume
+(:class:`Thermostat`, the baseline) overshoots. :class:`Predictive` is a predictive PI
+controller in the spirit of a Smith predictor: proportional on the filtered prediction
+``horizon_s`` ahead, integral on the measured volume (it learns each pouch's holding
+duty), a reference ramped towards a new target. Both are decision sources for the
+:class:`.actuator.Actuator`, which keeps all the heater safety. ``docs/control.md``
+explains the design and the numbers.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
-import sys
 import threading
-import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import ClassVar, NamedTuple
 
 import msgspec
 import numpy as np
-import zenoh
 
-from .actuator import Actuator, Decision, derive_rng, run_actuators
-from .bus import key
-from .capture import CaptureParams, marker_frame
-from .config import EstimatorConfig
-from .estimator import Estimator
-from .messages import ControlState, Estimate, MessageError, Target, Truth, decode, encode
-from .model import Model
-from .twin import PouchParams, Twin
+from ..bus.messages import ControlState, Estimate
+from ..core.seeds import derive_rng
+from .schedule import Decision
 
 __all__ = [
     "CONTROLLERS",
-    "ClosedLoopRun",
     "ControlConfig",
-    "ControlTrace",
     "Controller",
-    "Phase",
     "Predictive",
     "RandomDuty",
     "StepResponse",
     "Thermostat",
-    "grasp_sequence",
-    "run_control",
-    "simulate_closed_loop",
     "step_response",
 ]
 
@@ -332,9 +285,6 @@ class Predictive(Controller):
 CONTROLLERS: dict[str, type[Controller]] = {"predictive": Predictive, "thermostat": Thermostat}
 
 
-# ---- training data for a control model ---------------------------------------------------------
-
-
 class RandomDuty:
     """Random duty levels held for random times (seeded): training data for a control model.
 
@@ -377,9 +327,6 @@ class RandomDuty:
     def next_change(self, t_s: float) -> float:
         i = self._index(t_s)
         return float(self._ends[i]) if i < len(self._ends) else math.inf
-
-
-# ---- measuring a step response ---------------------------------------------------------------
 
 
 class StepResponse(NamedTuple):
@@ -428,368 +375,3 @@ def step_response(
         100.0 * (last.max() - target_ul) / target_ul,
     )
     return StepResponse(target_ul, overshoot, settling, band)
-
-
-# ---- the offline closed loop -------------------------------------------------------------------
-
-
-@dataclass
-class ClosedLoopRun:
-    """One pouch under closed-loop control, frame by frame."""
-
-    t_s: np.ndarray
-    target_ul: np.ndarray
-    """NaN while released."""
-    true_ul: np.ndarray
-    measured_ul: np.ndarray
-    predicted_ul: np.ndarray
-    """NaN before the first estimate."""
-    duty: np.ndarray
-    """Heater duty applied from each frame to the next (after the actuator's safety)."""
-    states: list[ControlState] = field(default_factory=list, repr=False)
-
-
-def simulate_closed_loop(
-    model: Model,
-    params: PouchParams,
-    controller: Controller,
-    targets: Sequence[tuple[float, float | None]],
-    duration_s: float,
-    *,
-    capture: CaptureParams | None = None,
-    seed: int = 0,
-    config: EstimatorConfig | None = None,
-    t0_ns: int = 1_000_000_000_000,
-    actuator: dict | None = None,
-) -> ClosedLoopRun:
-    """Twin → estimator → controller → actuator, frame by frame, without a bus.
-
-    ``targets`` are (time s, volume µL or None) in time order. The frames and heater
-    commands carry the same timestamps a live run would (capture and command times on
-    one clock, the estimator's heater lookup included), so this is the live loop minus
-    the transport, and runs ≈ 100× faster than real time.
-    """
-    pouch = controller.pouch
-    twin = Twin(params, capture, seed=seed, pouch=pouch)
-    est = Estimator(model, config)
-    act = Actuator(pouch, controller, t0_ns=t0_ns, **(actuator or {}))
-    rate = twin.capture.rate_hz
-    n = round(duration_s * rate)
-    frames_key = key(pouch, "markers")
-    cols = {k: np.full(n, np.nan) for k in ("target", "true", "measured", "predicted", "duty")}
-    states = []
-    duty, ti = 0.0, 0
-    for i in range(n):
-        t = i / rate
-        while ti < len(targets) and targets[ti][0] <= t:
-            controller.set_target(targets[ti][1])
-            ti += 1
-        markers = twin.step(duty)
-        cols["true"][i], cols["duty"][i] = twin.volume_ul, duty
-        t_ns = t0_ns + round(t * 1e9) + twin.jitter_ns
-        out = est.process(frames_key, encode(marker_frame(pouch, i, t_ns, markers)))
-        if isinstance(out, Estimate):
-            s = controller.observe(out, t)
-            states.append(s)
-            cols["measured"][i], cols["predicted"][i] = s.measured_ul, s.predicted_ul
-        if controller.target_ul is not None:
-            cols["target"][i] = controller.target_ul
-        for cmd in act.poll(t):
-            duty = cmd.level
-            est.heater.add(pouch, cmd.t_ns, duty)
-    return ClosedLoopRun(
-        np.arange(n) / rate,
-        cols["target"],
-        cols["true"],
-        cols["measured"],
-        cols["predicted"],
-        cols["duty"],
-        states,
-    )
-
-
-# ---- live ----------------------------------------------------------------------------------------
-
-
-@dataclass
-class ControlTrace:
-    """What a live controller saw and did, for plots: its states, and the twin's truth if any."""
-
-    states: list[ControlState] = field(default_factory=list)
-    truth: list[tuple[int, float]] = field(default_factory=list)
-    """(t_ns, true volume µL) from ``lpm/<pouch>/truth``."""
-
-
-def _receive(sub, handle: Callable[[bytes], None]) -> None:
-    """Hand every sample's payload to ``handle`` until the session closes."""
-    while True:
-        try:
-            sample = sub.recv()
-        except zenoh.ZError:
-            return
-        try:
-            handle(sample.payload.to_bytes())
-        except Exception:  # a bad message or a bug must not stop the heater's safety
-            log.exception("handling a message on %s failed", sample.key_expr)
-
-
-def run_control(
-    session: zenoh.Session,
-    controllers: Sequence[Controller],
-    stop: threading.Event,
-    *,
-    actuator: dict | None = None,
-    traces: dict[str, ControlTrace] | None = None,
-) -> None:
-    """Run ``controllers`` live until ``stop``: estimates and targets in, heater and state out.
-
-    Each pouch's estimates (``lpm/<pouch>/estimate``) and targets (``lpm/<pouch>/target``)
-    are received in their own threads from ring channels (never in a Zenoh callback);
-    each estimate updates the controller and publishes its :class:`ControlState` on
-    ``lpm/<pouch>/control``. The heaters are driven by :func:`run_actuators` with the
-    controllers as decision sources, so the safety and the final OFF are the schedule
-    mode's. ``traces``, if given, collects states (and truth) per pouch for a plot.
-    """
-    t0 = time.monotonic()
-
-    def clock() -> float:
-        return time.monotonic() - t0
-
-    def on_estimate(c: Controller, pub, trace: ControlTrace | None) -> Callable[[bytes], None]:
-        def handle(payload: bytes) -> None:
-            est = decode(Estimate, payload)
-            if est.pouch != c.pouch:
-                raise MessageError(f"estimate of {est.pouch!r} on {c.pouch!r}'s key")
-            state = c.observe(est, clock())
-            pub.put(encode(state))
-            if trace is not None:
-                trace.states.append(state)
-
-        return handle
-
-    def on_target(c: Controller, pub) -> Callable[[bytes], None]:
-        def handle(payload: bytes) -> None:
-            try:
-                target = decode(Target, payload)
-                if target.pouch != c.pouch:
-                    raise MessageError(f"target for {target.pouch!r} on {c.pouch!r}'s key")
-                c.set_target(target.volume_ul)
-            except ValueError as exc:  # MessageError is one
-                log.warning("refused target: %s", exc)
-                pub.put(encode(c.refused(time.time_ns(), str(exc))))
-                return
-            log.info(
-                "%s: target %s",
-                c.pouch,
-                f"{target.volume_ul:g} µL" if target.volume_ul is not None else "released",
-            )
-
-        return handle
-
-    def on_truth(trace: ControlTrace) -> Callable[[bytes], None]:
-        def handle(payload: bytes) -> None:
-            t = decode(Truth, payload)
-            trace.truth.append((t.t_ns, t.volume_ul))
-
-        return handle
-
-    ring = zenoh.handlers.RingChannel
-    jobs = []
-    for c in controllers:
-        pub = session.declare_publisher(key(c.pouch, "control"))
-        trace = traces.setdefault(c.pouch, ControlTrace()) if traces is not None else None
-        jobs.append(
-            (
-                session.declare_subscriber(key(c.pouch, "estimate"), ring(16)),
-                on_estimate(c, pub, trace),
-            )
-        )
-        jobs.append(
-            (session.declare_subscriber(key(c.pouch, "target"), ring(16)), on_target(c, pub))
-        )
-        if trace is not None:
-            jobs.append(
-                (session.declare_subscriber(key(c.pouch, "truth"), ring(256)), on_truth(trace))
-            )
-    for sub, handle in jobs:
-        threading.Thread(target=_receive, args=(sub, handle), daemon=True).start()
-    actuators = [
-        Actuator(c.pouch, c, t0_ns=time.time_ns(), **(actuator or {})) for c in controllers
-    ]
-    run_actuators(session, actuators, stop, clock)
-
-
-def controllers_from_args(args: argparse.Namespace) -> list[Controller]:
-    """The controllers of ``actuate --target-volume`` / ``grasp`` (ValueError: a bad target)."""
-    over = {
-        k: v
-        for k, v in (
-            ("min_ul", args.min_volume),
-            ("max_ul", args.max_volume),
-            ("timeout_s", args.timeout),
-        )
-        if v is not None
-    }
-    config = ControlConfig(**over)
-    kind = CONTROLLERS[args.controller]
-    return [kind(p, config, args.target_volume) for p in args.pouch]
-
-
-def main(args: argparse.Namespace, stop: threading.Event) -> int:
-    """``rt-estimator actuate --target-volume V``: hold the pouches at V µL until ``stop``."""
-    from .bus import open_session, options_from_args
-
-    controllers = controllers_from_args(args)
-    with open_session(options_from_args(args)) as session:
-        log.info(
-            "%s control of %s to %g µL",
-            args.controller,
-            ", ".join(c.pouch for c in controllers),
-            args.target_volume,
-        )
-        run_control(session, controllers, stop, actuator=_actuator_args(args))
-    log.info("heaters off, stopped")
-    return 0
-
-
-def _actuator_args(args: argparse.Namespace) -> dict:
-    return {"max_on_s": args.max_on, "heartbeat_s": args.heartbeat, "cooldown_s": args.cooldown}
-
-
-# ---- the gripper ---------------------------------------------------------------------------------
-
-
-class Phase(NamedTuple):
-    """A stretch of a grasp: ``close``, ``hold`` or ``release``, in wall-clock ns."""
-
-    name: str
-    start_ns: int
-    end_ns: int
-
-
-def grasp_sequence(
-    controllers: Sequence[Controller],
-    target_ul: float,
-    stop: threading.Event,
-    *,
-    hold_s: float,
-    close_timeout_s: float = 90.0,
-    release_s: float = 15.0,
-    tolerance: float = 0.10,
-) -> list[Phase]:
-    """Close every finger on ``target_ul``, hold ``hold_s``, release; then set ``stop``.
-
-    The hold starts when every finger has finished its ramp and its predicted volume is
-    within ``tolerance`` of the target (or after ``close_timeout_s``, with a warning):
-    the object is gripped when both fingers are there, not when the command was given.
-    """
-    phases: list[Phase] = []
-
-    def closed() -> bool:
-        states = [c.state for c in controllers]
-        return all(
-            s is not None
-            and s.status == "tracking"
-            and s.reference_ul == target_ul
-            and abs(s.error_ul) <= tolerance * target_ul
-            for s in states
-        )
-
-    try:
-        for c in controllers:
-            c.set_target(target_ul)
-        start = time.time_ns()
-        deadline = time.monotonic() + close_timeout_s
-        while not closed() and time.monotonic() < deadline and not stop.wait(0.1):
-            pass
-        if stop.is_set():
-            return phases
-        if not closed():
-            log.warning(
-                "the fingers did not reach %g µL in %g s: holding anyway",
-                target_ul,
-                close_timeout_s,
-            )
-        phases.append(Phase("close", start, start := time.time_ns()))
-        if stop.wait(hold_s):
-            return phases
-        phases.append(Phase("hold", start, start := time.time_ns()))
-        for c in controllers:
-            c.set_target(None)
-        stop.wait(release_s)
-        phases.append(Phase("release", start, time.time_ns()))
-        return phases
-    finally:
-        stop.set()
-
-
-def main_grasp(args: argparse.Namespace, stop: threading.Event) -> int:
-    """``rt-estimator grasp``: both fingers to one volume, hold, release, plot."""
-    from .bus import open_session, options_from_args
-    from .plots import plot_control
-
-    target = args.target_volume
-    args.target_volume = None  # the sequence sets it, once the bus is up
-    controllers = controllers_from_args(args)
-    for c in controllers:
-        c.check_target(target)
-    traces: dict[str, ControlTrace] = {}
-    phases: list[Phase] = []
-
-    def sequence() -> None:
-        phases.extend(
-            grasp_sequence(
-                controllers,
-                target,
-                stop,
-                hold_s=args.hold,
-                close_timeout_s=args.close_timeout,
-                release_s=args.release,
-            )
-        )
-
-    with open_session(options_from_args(args)) as session:
-        worker = threading.Thread(target=sequence, daemon=True)
-        worker.start()
-        run_control(session, controllers, stop, actuator=_actuator_args(args), traces=traces)
-        worker.join(5)
-    if not any(t.states for t in traces.values()):
-        print("error: no estimates arrived: is the estimator running?", file=sys.stderr)
-        return 1
-    title = f"grasp: {', '.join(traces)} to {target:g} µL, held {args.hold:g} s ({args.controller})"
-    print(plot_control(traces, args.output, phases=phases, title=title))
-    return 0
-
-
-def main_target(args: argparse.Namespace) -> int:
-    """``rt-estimator target``: send each pouch's controller a Target and say whether it took it."""
-    from .bus import open_session, options_from_args
-
-    volume = None if args.volume == "release" else float(args.volume)
-    failed = 0
-    with open_session(options_from_args(args)) as session:
-        for p in args.pouch:
-            pub = session.declare_publisher(key(p, "target"))
-            answers = session.declare_subscriber(key(p, "control"), zenoh.handlers.RingChannel(64))
-            deadline = time.monotonic() + args.wait
-            while not pub.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sent = time.time_ns()
-            pub.put(encode(Target(pouch=p, t_ns=sent, volume_ul=volume)))
-            answer = None
-            while answer is None and time.monotonic() < deadline + 2.0:
-                sample = answers.try_recv()
-                if sample is None:
-                    time.sleep(0.02)
-                    continue
-                state = decode(ControlState, sample.payload.to_bytes())
-                if state.status == "refused" and state.t_ns >= sent:
-                    answer = f"refused: {state.note}"
-                elif state.target_ul == volume and state.status != "refused":
-                    answer = (
-                        f"{state.status}, target {volume if volume is None else f'{volume:g} µL'}"
-                    )
-            if answer is None or answer.startswith("refused"):
-                failed += 1
-            print(f"{p}: {answer or 'no controller answered'}")
-    return 1 if failed else 0

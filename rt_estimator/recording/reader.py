@@ -1,21 +1,8 @@
-"""Reading recordings back, and replaying them onto the bus.
+"""Reading recordings back: the one reader for training, evaluation, replay and ``info``.
 
-- :func:`read_messages` — the one reader for training and evaluation: the
-  messages of files, directories or a rotated set, in log-time order across
-  files, filtered by key expression, decoded with :func:`.messages.decode`. A
-  message that does not decode is skipped and counted, never fatal.
-  :func:`read_raw` is the same without decoding (payloads as recorded).
-- :func:`summary` — message count per topic and duration, from the file's
-  summary section (cheap); ``rt-estimator info``.
-- :func:`replay` — ``rt-estimator replay``: publish recorded messages on their
-  topics with their original spacing scaled by 1/speed, or as fast as possible,
-  like ``ros2 bag play``. By default only the *inputs* of an estimator
-  (``INPUT_KEYS``: markers, heater, truth, target), so a live estimator fed by a
-  replay publishes its own estimates and health without the recorded ones
-  mixed in; ``keys=None`` (``--all``) replays every topic.
-
-A crashed file (no footer) is read in file order up to where it breaks, with a
-warning: ``rt-estimator recover`` makes it a valid file.
+Files, directories or a rotated set, in log-time order across files, filtered by key
+expression. A message that does not decode is skipped and counted, never fatal; a
+crashed file (no footer) is read up to where it breaks, with a warning.
 """
 
 from __future__ import annotations
@@ -23,11 +10,8 @@ from __future__ import annotations
 import heapq
 import logging
 import os
-import threading
-import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -36,28 +20,25 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 
-from .bus import BusOptions, message_type, open_session
-from .messages import MessageError, decode
-from .recorder import DAMAGE, RecoverReport, salvage
+from ..bus.keys import message_type
+from ..bus.messages import MessageError, decode
+from .recover import DAMAGE, RecoverReport, salvage
 
 __all__ = [
-    "INPUT_KEYS",
     "RawMessage",
     "RecordingSummary",
-    "ReplayReport",
     "read_messages",
     "read_raw",
     "recording_files",
-    "replay",
     "summary",
+    "topic_filter",
 ]
 
 log = logging.getLogger(__name__)
 
-INPUT_KEYS = ("lpm/*/markers", "lpm/*/heater", "lpm/*/truth", "lpm/*/target")
-"""What ``replay`` publishes by default: what a live estimator (and an evaluator) consumes."""
-
 Paths = str | os.PathLike[str] | Iterable[str | os.PathLike[str]]
+
+
 Topics = str | Iterable[str] | None
 
 
@@ -244,90 +225,3 @@ def _count(f, path: Path) -> RecordingSummary:
         end_ns=end or 0,
         metadata=metadata,
     )
-
-
-@dataclass
-class ReplayReport:
-    messages: int = 0
-    topics: Counter[str] = field(default_factory=Counter)
-    duration_s: float = 0.0
-    matched: bool = False
-    """A subscriber was listening when the replay started."""
-
-
-def replay(
-    paths: Paths,
-    bus: BusOptions | None = None,
-    keys: Sequence[str] | None = INPUT_KEYS,
-    speed: float | None = 1.0,
-    stop: threading.Event | None = None,
-    wait_s: float = 2.0,
-) -> ReplayReport:
-    """Publish the recorded messages on ``keys`` (None: all) onto the bus, on their own topics.
-
-    ``speed`` scales time (2.0 is twice as fast); None publishes as fast as
-    possible. Publishers block rather than drop when the network is congested.
-    Before the first message it waits up to ``wait_s`` for a matching subscriber,
-    so the beginning of the recording is not published into the void. Stops
-    between two messages when ``stop`` is set.
-    """
-    if speed is not None and not speed > 0:
-        raise ValueError(f"speed must be > 0, got {speed}")
-    stop = stop or threading.Event()
-    files = recording_files(paths)
-    match = topic_filter(keys)
-    topics = sorted({t for p in files for t in summary(p).topics if match(t)})
-    report = ReplayReport()
-    with open_session(bus or BusOptions()) as session:
-        pubs: dict[str, zenoh.Publisher] = {}
-        for topic in topics:
-            try:
-                pubs[topic] = session.declare_publisher(
-                    topic, congestion_control=zenoh.CongestionControl.BLOCK
-                )
-            except zenoh.ZError:
-                log.warning("%r is not a Zenoh key expression: not replayed", topic)
-        report.matched = _wait_for_subscriber(list(pubs.values()), wait_s, stop)
-        if pubs and not report.matched:
-            log.warning("no subscriber after %.1f s: replaying anyway", wait_s)
-        log.info("replaying %d topic(s) from %d file(s)", len(pubs), len(files))
-        start = time.perf_counter()
-        t0: int | None = None
-        for topic, payload, log_time_ns, _ in read_raw(files, list(pubs)):
-            if speed is not None:
-                if t0 is None:
-                    t0, start = log_time_ns, time.perf_counter()
-                if not _sleep_until(start + (log_time_ns - t0) / 1e9 / speed, stop):
-                    break
-            elif stop.is_set():
-                break
-            pubs[topic].put(payload)
-            report.messages += 1
-            report.topics[topic] += 1
-        report.duration_s = time.perf_counter() - start
-    return report
-
-
-def _wait_for_subscriber(pubs: list[zenoh.Publisher], wait_s: float, stop: threading.Event) -> bool:
-    deadline = time.monotonic() + wait_s
-    while not stop.is_set():
-        if any(p.matching_status.matching for p in pubs):
-            return True
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.02)
-    return False
-
-
-def _sleep_until(t: float, stop: threading.Event) -> bool:
-    """Sleep until ``perf_counter() >= t`` in short slices; False if stopped first.
-
-    Slices, not ``stop.wait``: the event is set from a signal handler, which must
-    never find the main thread inside the event's own lock.
-    """
-    while not stop.is_set():
-        left = t - time.perf_counter()
-        if left <= 0:
-            return True
-        time.sleep(min(left, 0.05))
-    return False

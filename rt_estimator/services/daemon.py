@@ -1,22 +1,11 @@
-"""The estimator daemon: :class:`.estimator.Estimator` on the bus, for as long as it runs.
+"""The estimator daemon: the :class:`Estimator` on the bus, for as long as it runs.
 
-Threads, each doing one thing, none of them inside a Zenoh callback:
-
-- **frames** — receives marker frames, estimates, publishes. The latency path:
-  nothing else runs here.
-- **heater** — receives heater commands into the :class:`.estimator.HeaterTrack`.
-- **control** — answers the ``status`` and ``reload`` queryables.
-- **health** — publishes Health once per period.
-- the **main** thread — waits for signals (SIGINT/SIGTERM stop, SIGHUP reloads).
-
-Inputs and outputs use two Zenoh sessions. Closing the input session is how the
-daemon stops: the frames thread's ``recv()`` drains what is queued, then ends,
-while the output session is still open to publish those last estimates.
-
-Recording runs in a child process (``rt-estimator record``): MCAP writing is
-≈ 10 µs of Python per message, and in this process it would contend for the
-GIL with the frames thread. The recorder reports its status on the bus and the
-daemon folds it into Health.
+Three phases — start (outputs, recorder, control threads), serve (inputs, then the
+liveliness token; SIGHUP reloads), stop (close the inputs, drain, final Health) — and
+threads that each do one thing, none inside a Zenoh callback: **frames** (the latency
+path: receive, estimate, publish), **heater**, **control** (status and reload queries),
+**health**. Closing the input session is how it stops: the frames thread drains what is
+queued while the output session is still open to publish those last estimates.
 """
 
 from __future__ import annotations
@@ -26,18 +15,16 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
 import numpy as np
 import zenoh
 
-from . import __version__
-from .bus import BusOptions, estimator_key, key, open_session
-from .config import EstimatorConfig
-from .estimator import Estimator
-from .intake import REJECTIONS, REPAIRS, Rejected
-from .messages import (
+from .. import __version__
+from ..bus.keys import estimator_key, key
+from ..bus.messages import (
     Health,
     HeaterCommand,
     Latency,
@@ -47,28 +34,18 @@ from .messages import (
     decode,
     encode,
 )
-from .model import ModelError, load_model
+from ..bus.session import BusOptions, open_session
+from ..core.model import ModelError, load_model
+from ..estimation.config import EstimatorConfig
+from ..estimation.estimator import Estimator
+from ..estimation.intake import REJECTIONS, REPAIRS, Rejected
+from .logs import RateLimitedLog
+from .recorder import RecorderSupervisor
+from .signals import handle_signals
 
 __all__ = ["Daemon", "run_daemon"]
 
 log = logging.getLogger("rt_estimator.daemon")
-
-
-class _RateLimitedLog:
-    """Log each kind of trouble at most once per ``period`` seconds, with how often it happened."""
-
-    def __init__(self, period: float = 10.0) -> None:
-        self.period = period
-        self._last: dict[str, float] = {}
-        self._since: dict[str, int] = {}
-
-    def warning(self, kind: str, msg: str) -> None:
-        now = time.monotonic()
-        self._since[kind] = self._since.get(kind, 0) + 1
-        if now - self._last.get(kind, -1e9) >= self.period:
-            n = self._since.pop(kind)
-            self._last[kind] = now
-            log.warning("%s%s", msg, f" (×{n} in the last {self.period:.0f} s)" if n > 1 else "")
 
 
 class Daemon:
@@ -100,83 +77,85 @@ class Daemon:
         """Held while a frame is estimated, and while a reload swaps the model."""
         self._stopping = threading.Event()
         self._reload_asked = threading.Event()
-        self._recorder = None
-        self._recorder_status: RecorderStatus | None = None
-        self._rate_log = _RateLimitedLog()
+        self._rate_log = RateLimitedLog(log)
         self._publishers: dict[str, zenoh.Publisher] = {}
-
-    # ---- lifecycle -------------------------------------------------------------------------
-
-    def run(self) -> int:
-        """Serve until SIGINT/SIGTERM (when called from the main thread) or :meth:`stop`."""
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, lambda *_: self.stop())
-            signal.signal(signal.SIGTERM, lambda *_: self.stop())
-            signal.signal(signal.SIGHUP, lambda *_: self._reload_asked.set())
-        name = self.config.name
-        with open_session(self.bus) as out_s:
-            self._out = out_s
-            self._start_recorder()
-            fifo = zenoh.handlers.FifoChannel
-            status_q = out_s.declare_queryable(estimator_key(name, "status"), fifo(16))
-            reload_q = out_s.declare_queryable(estimator_key(name, "reload"), fifo(4))
-            health_pub = out_s.declare_publisher(estimator_key(name, "health"))
-            rec_sub = None
-            if self._recorder is not None:
-                ring = zenoh.handlers.RingChannel(1)
-                rec_sub = out_s.declare_subscriber(self._recorder.status_key, ring)
-                self._await_recorder(rec_sub)
-            _start(
-                (self._control_loop, status_q, self._answer_status),
-                (self._control_loop, reload_q, self._answer_reload),
-                (self._health_loop, health_pub, rec_sub),
-            )
-            with open_session(self.bus.sibling()) as in_s:
-                ring = zenoh.handlers.RingChannel
-                frames = in_s.declare_subscriber(self.config.key, ring(self.config.queue))
-                heater = in_s.declare_subscriber("lpm/*/heater", ring(256))
-                # Last, on the input session: whoever sees it knows the subscriptions are in place.
-                token = in_s.liveliness().declare_token(estimator_key(name))  # noqa: F841
-                workers = _start((self._frames_loop, frames), (self._heater_loop, heater))
-                log.info("serving %s with model %s as %r", self.config.key, self.model_id, name)
-                while not self._stopping.wait(0.2):
-                    if self._reload_asked.is_set():
-                        self._reload_asked.clear()
-                        self.reload(None)
-            # The input session is closed: the frames thread drains its queue, then ends.
-            for t in workers:
-                t.join(10)
-            self._stop_recorder()
-            self._publish_health(health_pub)
-        log.info(
-            "stopped after %.1f s: %d frames in, %d estimates out",
-            self.uptime,
-            self.frames_in,
-            self.estimates_out,
-        )
-        return 0
+        self._recorder = self._recorder_for(config)
 
     @property
     def model_id(self) -> str:
         return self.estimator.model.model_id
 
-    def stop(self) -> None:
-        self._stopping.set()
-
     @property
     def uptime(self) -> float:
         return time.monotonic() - self.started
 
-    # ---- the latency path ------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stopping.set()
+
+    # ---- the three phases -------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Serve until SIGINT/SIGTERM (when called from the main thread) or :meth:`stop`."""
+        on_signal = {signal.SIGINT: self.stop, signal.SIGTERM: self.stop,
+                     signal.SIGHUP: self._reload_asked.set}  # fmt: skip
+        with handle_signals(on_signal), open_session(self.bus) as out:
+            health = self._start(out)
+            with open_session(self.bus.sibling()) as inputs:
+                workers = self._subscribe(inputs)
+                self._serve()
+            self._finish(workers, health)
+        log.info("stopped after %.1f s: %d frames in, %d estimates out", self.uptime,
+                 self.frames_in, self.estimates_out)  # fmt: skip
+        return 0
+
+    def _start(self, out: zenoh.Session) -> zenoh.Publisher:
+        """Outputs first: the recorder, the queryables, Health. Returns the Health publisher."""
+        self._out = out
+        name = self.config.name
+        if self._recorder is not None:
+            self._recorder.start(out)
+        fifo = zenoh.handlers.FifoChannel
+        status_q = out.declare_queryable(estimator_key(name, "status"), fifo(16))
+        reload_q = out.declare_queryable(estimator_key(name, "reload"), fifo(4))
+        health = out.declare_publisher(estimator_key(name, "health"))
+        _start_threads(
+            (self._control_loop, status_q, self._answer_status),
+            (self._control_loop, reload_q, self._answer_reload),
+            (self._health_loop, health),
+        )
+        return health
+
+    def _subscribe(self, inputs: zenoh.Session) -> list[threading.Thread]:
+        """Inputs, then the liveliness token: whoever sees it knows the subscriptions are in."""
+        ring = zenoh.handlers.RingChannel
+        frames = inputs.declare_subscriber(self.config.key, ring(self.config.queue))
+        heater = inputs.declare_subscriber("lpm/*/heater", ring(256))
+        self._token = inputs.liveliness().declare_token(estimator_key(self.config.name))
+        workers = _start_threads((self._frames_loop, frames), (self._heater_loop, heater))
+        log.info("serving %s with model %s as %r", self.config.key, self.model_id,
+                 self.config.name)  # fmt: skip
+        return workers
+
+    def _serve(self) -> None:
+        while not self._stopping.wait(0.2):
+            if self._reload_asked.is_set():
+                self._reload_asked.clear()
+                self.reload(None)
+
+    def _finish(self, workers: list[threading.Thread], health: zenoh.Publisher) -> None:
+        """The input session is closed: the frames thread drains its queue, then ends."""
+        for t in workers:
+            t.join(10)
+        if self._recorder is not None:
+            self._recorder.stop()
+        self._publish_health(health)
+
+    # ---- the latency path -------------------------------------------------------------------
 
     def _frames_loop(self, sub: zenoh.Subscriber) -> None:
         est = self.estimator
         budget_ns = int(self.config.latency_budget_ms * 1e6)
-        while True:
-            try:
-                sample = sub.recv()
-            except zenoh.ZError:
-                return  # the input session closed and the queue is empty
+        for sample in sub:  # ends when the input session closes and the queue is empty
             self.frames_in += 1
             key_expr = str(sample.key_expr)
             try:
@@ -202,15 +181,11 @@ class Daemon:
             if latency > budget_ns:
                 self.late += 1
 
-    # ---- the other threads -----------------------------------------------------------------
+    # ---- the other threads ------------------------------------------------------------------
 
     def _heater_loop(self, sub: zenoh.Subscriber) -> None:
         track = self.estimator.heater
-        while True:
-            try:
-                sample = sub.recv()
-            except zenoh.ZError:
-                return
+        for sample in sub:
             try:
                 cmd = decode(HeaterCommand, sample.payload.to_bytes())
             except MessageError as exc:
@@ -218,16 +193,13 @@ class Daemon:
                 continue
             track.add(cmd.pouch, cmd.t_ns, cmd.level)
 
-    def _control_loop(self, queryable: zenoh.Queryable, answer) -> None:
-        while True:
-            try:
-                query = queryable.recv()
-            except zenoh.ZError:
-                return
-            try:
-                query.reply(query.key_expr, answer(query))
-            except Exception:
-                log.exception("answering %s failed", query.key_expr)
+    def _control_loop(self, queryable: zenoh.Queryable, answer: Callable) -> None:
+        for query in queryable:
+            with query:  # finalised when the block ends: the asker's get() returns at once
+                try:
+                    query.reply(query.key_expr, answer(query))
+                except Exception:
+                    log.exception("answering %s failed", query.key_expr)
 
     def _answer_status(self, _query: zenoh.Query) -> bytes:
         return encode(self.status())
@@ -235,37 +207,27 @@ class Daemon:
     def _answer_reload(self, query: zenoh.Query) -> bytes:
         raw = query.payload.to_bytes().decode(errors="replace").strip() if query.payload else ""
         error = self.reload(Path(raw) if raw else None)
-        model_id = self.model_id
-        return msgspec.json.encode({"ok": error is None, "model_id": model_id, "error": error})
+        return msgspec.json.encode({"ok": error is None, "model_id": self.model_id, "error": error})
 
-    def _health_loop(self, pub: zenoh.Publisher, rec_sub) -> None:
+    def _health_loop(self, pub: zenoh.Publisher) -> None:
         period = self.config.health_period_s
         next_t = time.monotonic() + period
         while not self._stopping.wait(max(0.0, next_t - time.monotonic())):
             next_t += period
-            if rec_sub is not None:
-                sample = rec_sub.try_recv()
-                if sample is not None:
-                    with contextlib.suppress(MessageError):
-                        self._recorder_status = decode(RecorderStatus, sample.payload.to_bytes())
+            if self._recorder is not None:
+                self._recorder.poll()
             self._publish_health(pub)
-            self._restart_dead_recorder(rec_sub)
 
     def _publish_health(self, pub: zenoh.Publisher) -> None:
         with contextlib.suppress(zenoh.ZError):  # the session may be closing
             pub.put(encode(self.health()))
 
-    # ---- reports ---------------------------------------------------------------------------
+    # ---- reports ----------------------------------------------------------------------------
 
     def health(self) -> Health:
         lat, self._latencies = self._latencies, []
         counts = self.estimator.intake.counts
-        if self._recorder is not None and self._recorder.poll() is not None:
-            rec = RecorderStatus(
-                ok=False, error=f"recorder exited with code {self._recorder.returncode}"
-            )
-        else:
-            rec = self._recorder_status
+        rec: RecorderStatus | None = self._recorder.status if self._recorder else None
         return Health(
             name=self.config.name,
             t_ns=time.time_ns(),
@@ -303,7 +265,7 @@ class Daemon:
             last_reload_error=self.last_reload_error,
         )
 
-    # ---- hot reload ------------------------------------------------------------------------
+    # ---- hot reload -------------------------------------------------------------------------
 
     def reload(self, path: Path | None) -> str | None:
         """Serve the model at ``path`` (default: the current file again); None or the error.
@@ -328,62 +290,19 @@ class Daemon:
         log.info("now serving model %s from %s; every pouch restarts", model.model_id, path)
         return None
 
-    # ---- recording -------------------------------------------------------------------------
-
-    def _start_recorder(self) -> None:
-        rec = self.config.recording
+    def _recorder_for(self, config: EstimatorConfig) -> RecorderSupervisor | None:
+        rec = config.recording
         if not rec.dir:
-            return
-        from .recorder import start_recorder
-
-        self._recorder = start_recorder(
-            Path(rec.dir),
-            key=rec.key,
-            bus=self.bus,
-            prefix=rec.prefix,
-            max_mb=rec.max_mb,
-            max_minutes=rec.max_minutes,
-            metadata={
-                "estimator": self.config.name,
-                "model_id": self.model_id,
+            return None
+        meta = {"estimator": config.name, "model_id": self.model_id,
                 "model_path": str(self.model_path),
-                "config": msgspec.json.encode(self.config).decode(),
-            },
-        )
-
-    def _await_recorder(self, rec_sub: zenoh.Subscriber, timeout_s: float = 15.0) -> None:
-        """Wait for the recorder's first status: frames are served only once they are recorded."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and self._recorder.poll() is None:
-            sample = rec_sub.try_recv()
-            if sample is not None:
-                self._recorder_status = decode(RecorderStatus, sample.payload.to_bytes())
-                return
-            time.sleep(0.02)
-        log.error("the recorder did not report within %.0f s: serving anyway", timeout_s)
-
-    def _restart_dead_recorder(self, rec_sub: zenoh.Subscriber) -> None:
-        """Start a new recorder if ours died (killed, crashed): a rig never stops recording.
-
-        Its crashed file stays in the directory for ``rt-estimator recover``; the new one
-        writes the next file and reports on the same status key.
-        """
-        rec = self._recorder
-        if rec is None or rec.poll() is None or self._stopping.is_set():
-            return
-        error = f"recorder exited with code {rec.returncode}; started a new one"
-        self._rate_log.warning("recorder", error)
-        while rec_sub.try_recv() is not None:  # the dead one's last word is not the new one's
-            pass
-        self._recorder_status = RecorderStatus(ok=False, error=error)
-        self._start_recorder()
-
-    def _stop_recorder(self) -> None:
-        if self._recorder is not None:
-            self._recorder.stop()
+                "config": msgspec.json.encode(config).decode()}  # fmt: skip
+        return RecorderSupervisor(rec.dir, self.bus, key=rec.key, prefix=rec.prefix,
+                                  max_mb=rec.max_mb, max_minutes=rec.max_minutes,
+                                  metadata=meta)  # fmt: skip
 
 
-def _start(*jobs: tuple) -> list[threading.Thread]:
+def _start_threads(*jobs: tuple) -> list[threading.Thread]:
     """One daemon thread per ``(function, *args)``, started."""
     threads = [
         threading.Thread(target=f, args=args, name=f.__name__, daemon=True) for f, *args in jobs

@@ -1,37 +1,17 @@
 """``rt-estimator demo`` (``make demo``): the whole system on this machine for about a minute.
 
-Real processes, each in its own process group, on a private loopback bus whose hub
-is this process (:mod:`.launch`):
-
-- the estimator daemon (``rt-estimator run``) serving the shipped model, with
-  recording on: its recorder child writes every topic to MCAP;
-- the twin of a two-pouch gripper, ``gripper-L`` and ``gripper-R``
-  (``rt-estimator simulate --truth``);
-- the actuator on the paper's random schedule (``rt-estimator actuate``), seeded
-  with :data:`SEED`: the first pairs are 25 s on / 5 s off (L) and 27 s / 6 s (R),
-  so both pouches inflate visibly from about 10 s in, deflate, and inflate again
-  before the minute is up.
-
-While it runs, one status line: frames, estimates, latency (capture → estimate
-arriving in this process), and per pouch the measured volume and the volume
-predicted for the longest horizon. Then everything stops in order — actuator
-first (heaters OFF), twin, estimator last (it drains; its recorder finishes the
-file) — and a summary says how fast and how accurate the live estimates were:
-the prediction made at frame t for t + H against the twin's truth at t + H, in µL
-and as NRMSE of the height, beside persistence (the measured value at t). It
-writes ``summary.json`` and a plot (:func:`.plots.plot_live`) next to the
-recording. Ctrl-C stops early and still summarises; a child that dies stops the
-demo with its log.
-
-The twin's capture-timestamp jitter is off here, so latencies are exact.
+Real processes on a private loopback bus (:mod:`.launch`): the estimator serving the
+shipped model with recording on, the twin of a two-pouch gripper, the actuator on the
+paper's random schedule (seed :data:`SEED`: both pouches inflate from about 10 s). A
+status line while it runs; then everything stops in order (heaters off first, the
+estimator last so its recording is complete) and a summary says how fast and how
+accurate the live estimates were against the twin's truth, beside persistence.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,11 +20,11 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from .launch import ChildDied, Launcher
-from .messages import Estimate, Health, Truth, decode
-from .metrics import abs_volume_error, nrmse
+from ..bus.messages import Estimate, Health, Truth, decode
+from ..core.metrics import abs_volume_error, nrmse
+from .launch import Launcher
 
-__all__ = ["POUCHES", "SEED", "Accuracy", "accuracy", "main", "run_demo"]
+__all__ = ["POUCHES", "SEED", "Accuracy", "accuracy", "report", "run_demo"]
 
 POUCHES = ("gripper-L", "gripper-R")
 SEED = 14
@@ -204,7 +184,7 @@ def run_demo(
     """
     import zenoh
 
-    from .model import load_model
+    from ..core.model import load_model
 
     m = load_model(model)  # a clear ModelError now, not a dead daemon later
     stop = stop or threading.Event()
@@ -247,7 +227,7 @@ def run_demo(
     summary = _summary(live, m, ran_s, time.monotonic() - started, files, stop.is_set())
     summary["bus"] = run.hub
     if plot and files:
-        from .plots import plot_live
+        from ..viz.plots import plot_live
 
         summary["plot"] = str(plot_live(files, out / "demo.png"))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -325,40 +305,3 @@ def report(s: dict, out: Path) -> str:
         lines.append(f"  {s['plot']}")
     lines.append(f"  {out / 'summary.json'} (logs in {out / 'logs'})")
     return "\n".join(lines)
-
-
-def main(args: argparse.Namespace) -> int:
-    """``rt-estimator demo``."""
-    from .model import ModelError
-
-    if not args.model.exists():
-        print(f"error: no model at {args.model}. The demo serves the shipped model; train one "
-              "with `rt-estimator train RECORDINGS -o recordings/model.npz`, or pass "
-              "--model FILE.", file=sys.stderr)  # fmt: skip
-        return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    out = args.out / time.strftime("%Y%m%d-%H%M%S")
-    tty = sys.stdout.isatty()
-    last = [0.0]
-
-    def status(line: str) -> None:
-        if tty:
-            print(f"\r\033[K{line}", end="", flush=True)
-        elif time.monotonic() - last[0] >= 5.0:  # a log, not a terminal: every 5 s
-            last[0] = time.monotonic()
-            print(line, flush=True)
-
-    try:
-        summary = run_demo(args.model, out, args.seconds, args.seed, plot=not args.no_plot,
-                           stop=stop, status=status)  # fmt: skip
-    except ModelError as exc:
-        print(f"\nerror: {exc}", file=sys.stderr)
-        return 2
-    except (ChildDied, TimeoutError) as exc:
-        print(f"\nerror: {exc}\n(everything else was stopped; logs in {out / 'logs'})",
-              file=sys.stderr)  # fmt: skip
-        return 1
-    print(report(summary, out))
-    return 0 if all(p["estimates"] for p in summary["pouches"].values()) else 1

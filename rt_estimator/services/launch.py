@@ -1,21 +1,10 @@
 """Start the project's processes on a private loopback bus, and always stop them again.
 
-The demo and the end-to-end benchmarks run the real system: a twin, an actuator,
-an estimator daemon (with its recorder child), measuring helpers. A
-:class:`Launcher` is the *hub* of their bus — it listens on a free loopback port
-and every child ``--connect``\\ s to it — and owns the children:
-
-- each child runs in its own process group (``start_new_session``), so a Ctrl-C
-  at the terminal reaches only the launcher, which then stops the children in
-  the right order (the actuator first, so heaters are left OFF; the estimator
-  last, so it drains and its recorder finishes the file);
-- on Linux each child also gets ``PR_SET_PDEATHSIG``: if the launcher itself is
-  killed, the kernel sends the child SIGTERM, and it shuts down cleanly;
-- :meth:`Launcher.close` (the end of the ``with`` block, whatever the reason)
-  stops every child still running — SIGINT, then SIGTERM, then SIGKILL of its
-  whole process group — so nothing is left behind;
-- a child's output goes to a log file, never to a pipe nobody reads (a full pipe
-  blocks the child).
+A :class:`Launcher` is the hub of the bus (it listens on a free loopback port and every
+child connects to it) and owns the children: each in its own process group (a Ctrl-C
+reaches only the launcher, which stops them in order), each told by the kernel to stop
+if the launcher dies (``PR_SET_PDEATHSIG``), each logging to a file, and all stopped —
+SIGINT, SIGTERM, then SIGKILL of the group — when the ``with`` block ends.
 """
 
 from __future__ import annotations
@@ -32,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .bus import BusOptions, open_session
+from ..bus.session import BusOptions, open_session
 
 __all__ = ["Child", "ChildDied", "Launcher", "free_endpoint"]
 
@@ -124,7 +113,7 @@ class Launcher:
 
         ``finite``: the child ends by itself, so exit code 0 does not count as a death.
         """
-        head = [str(script)] if script else ["-m", "rt_estimator.cli"]
+        head = [str(script)] if script else ["-m", "rt_estimator"]
         log = self.log_dir / f"{name}.log"
         with open(log, "w") as out:
             process = subprocess.Popen(

@@ -1,28 +1,14 @@
 """The live twin: pouches on the bus in real time (``rt-estimator simulate``).
 
-Each pouch follows its heater commands (``lpm/<pouch>/heater``) and publishes a
-:class:`~rt_estimator.messages.MarkerFrame` on ``lpm/<pouch>/markers`` every
-1/120 s (and its :class:`~rt_estimator.messages.Truth` on ``lpm/<pouch>/truth``
-if asked), all pouches of a process on one clock:
-
-- frames go out on absolute deadlines ``start + k / rate``: the rate never drifts,
-  and the loop sleeps between frames rather than spinning (2-core machines);
-- a loop that falls far behind (suspended, starved) skips ahead and the skipped
-  frames are missing from the bus, as a capture system drops frames; the physics
-  still integrates them;
-- the **dead-man**: a pouch that hears no command for ``deadman_s`` (default 2 s)
-  turns its heater off by itself, until commands come back; malformed commands
-  are rejected, counted and logged at a bounded rate;
-- heater commands are drained from a ``RingChannel`` in the loop's own thread,
-  never handled inside a Zenoh callback.
-
-A command's duty is applied as ``duty`` if ``on`` and ``duty > 0``, 1 if ``on``
-with no duty, else 0.
+Each pouch follows its heater commands and publishes a MarkerFrame every 1/120 s (and
+its Truth if asked), all pouches of a process on one clock of absolute deadlines: the
+rate never drifts, and a loop that falls far behind skips ahead, as a capture system
+drops frames. The dead-man: a pouch that hears no command for ``deadman_s`` turns its
+heater off by itself.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import threading
@@ -32,13 +18,12 @@ import msgspec
 import numpy as np
 import zenoh
 
-from . import capture as cap
-from .bus import key, open_session, options_from_args
-from .capture import CaptureParams, marker_frame
-from .messages import HeaterCommand, MessageError, decode, encode
-from .twin import PouchParams, Twin, draw_pouch
+from ..bus.keys import key
+from ..bus.messages import HeaterCommand, MessageError, decode, encode
+from ..plant.capture_model import CaptureParams, marker_frame
+from ..plant.twin import PouchParams, Twin, draw_pouch
 
-__all__ = ["LiveStats", "main", "run_live", "warm_up"]
+__all__ = ["LiveStats", "run_live", "run_twins", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -159,17 +144,21 @@ def warm_up() -> None:
     Twin(PouchParams(), CaptureParams()).step(1.0)
 
 
-def main(args: argparse.Namespace, stop: threading.Event) -> int:
-    """``rt-estimator simulate``: the live twins of ``args.pouch`` on the bus until ``stop``."""
-    capture = cap.capture_from_args(args)
-    twins = {
-        p: Twin(draw_pouch(args.seed, p), capture, seed=args.seed, pouch=p) for p in args.pouch
-    }
+def run_twins(
+    session,
+    pouches: list[str],
+    stop: threading.Event,
+    *,
+    seed: int = 0,
+    capture: CaptureParams | None = None,
+    truth: bool = False,
+    deadman_s: float = 2.0,
+    duration_s: float | None = None,
+) -> LiveStats:
+    """The live twins of ``pouches`` (drawn from ``seed``) on the bus until ``stop``."""
+    twins = {p: Twin(draw_pouch(seed, p), capture, seed=seed, pouch=p) for p in pouches}
     warm_up()
-    with open_session(options_from_args(args)) as session:
-        log.info("publishing %s at %g Hz", ", ".join(twins), capture.rate_hz)
-        stats = run_live(
-            session, twins, stop, truth=args.truth, deadman_s=args.deadman, duration_s=args.duration
-        )
+    log.info("publishing %s at %g Hz", ", ".join(twins), next(iter(twins.values())).capture.rate_hz)
+    stats = run_live(session, twins, stop, truth=truth, deadman_s=deadman_s, duration_s=duration_s)
     log.info("stopped: %s", json.dumps(msgspec.to_builtins(stats)))
-    return 0
+    return stats

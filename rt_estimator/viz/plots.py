@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import heights, pouch_frame, to_local, volume
-from .messages import CORNERS
+from ..bus.messages import CORNERS
+from ..core.geometry import heights, pouch_frame, to_local, volume
+from ..plant.twin import load_runs
+from ..recording.reader import read_messages
 
 __all__ = ["Trace", "load_trace", "plot_control", "plot_evaluation", "plot_live", "plot_run"]
 
@@ -46,8 +48,6 @@ def load_trace(path: str | Path, pouch: str | None = None) -> Trace:
     """The run of ``pouch`` (default: the first one found) in an ``.mcap`` or ``.npz`` file."""
     path = Path(path)
     if path.suffix == ".npz":
-        from .twin import load_runs
-
         runs = load_runs(path)
         pouch = pouch or next(iter(runs))
         if pouch not in runs:
@@ -62,8 +62,6 @@ def load_trace(path: str | Path, pouch: str | None = None) -> Trace:
 
 
 def _trace_from_mcap(path: Path, pouch: str | None) -> Trace:
-    from .replay import read_messages
-
     frames, heat, truth = [], [], {}
     for topic, msg, _ in read_messages(path, f"lpm/{pouch or '*'}/*"):
         kind = topic.rsplit("/", 1)[1]
@@ -312,8 +310,6 @@ def plot_live(paths, out: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .replay import read_messages
 
     by_kind: dict[str, dict[str, list]] = {"estimate": {}, "truth": {}, "heater": {}}
     for topic, msg, _ in read_messages(paths, [f"lpm/*/{kind}" for kind in by_kind]):

@@ -1,0 +1,1 @@
+"""The bus: the messages, their key expressions, and Zenoh sessions."""

@@ -1,0 +1,150 @@
+"""Key expressions: the public interface of the bus (the README's key table).
+
+    lpm/<pouch>/markers | heater | estimate | truth | target | control
+    lpm/rig/<rig>/markers
+    lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
+    lpm/@recorder/<name>/status
+
+The MCAP topic of a message is its key, so this grammar also names recordings' channels.
+"""
+
+from __future__ import annotations
+
+import re
+
+import msgspec
+import zenoh
+
+from .messages import (
+    NAME_PATTERN,
+    ControlState,
+    Estimate,
+    Health,
+    HeaterCommand,
+    MarkerFrame,
+    RecorderStatus,
+    RigFrame,
+    Target,
+    Truth,
+)
+
+__all__ = [
+    "NAME_RE",
+    "ROOT",
+    "TOPICS",
+    "TOPIC_TYPES",
+    "estimator_key",
+    "key",
+    "message_type",
+    "parse_key",
+    "parse_rig_key",
+    "recorder_key",
+    "rig_key",
+    "subscription_keys",
+]
+
+ROOT = "lpm"
+NAME_RE = re.compile(NAME_PATTERN)
+TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {
+    "markers": MarkerFrame,
+    "heater": HeaterCommand,
+    "estimate": Estimate,
+    "truth": Truth,
+    "target": Target,
+    "control": ControlState,
+}
+TOPICS = tuple(TOPIC_TYPES)
+RIG_TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {"markers": RigFrame}
+"""Topics of a whole rig, ``lpm/rig/<rig>/<topic>``: one message per capture tick."""
+SERVICE_TYPES: dict[str, type[msgspec.Struct]] = {
+    "@estimator/health": Health,
+    "@recorder/status": RecorderStatus,
+}
+"""``lpm/<service>/<name>/<topic>`` → its message type."""
+
+_NAME = NAME_PATTERN.strip("^$")
+_KEY_RE = re.compile(rf"^{ROOT}/({_NAME})/([a-z]+)$")
+_RIG_KEY_RE = re.compile(rf"^{ROOT}/rig/({_NAME})/([a-z]+)$")
+_SERVICE_KEY_RE = re.compile(rf"^{ROOT}/(@[a-z]+)/{_NAME}/([a-z]+)$")
+
+
+def _checked(what: str, name: str) -> str:
+    if not NAME_RE.match(name):
+        raise ValueError(f"invalid {what} {name!r}: expected [A-Za-z0-9_-]+")
+    return name
+
+
+def key(pouch: str, topic: str) -> str:
+    """``lpm/<pouch>/<topic>``, checking both parts so a bad id never reaches the bus."""
+    if topic not in TOPICS:
+        raise ValueError(f"unknown topic {topic!r}: expected one of {', '.join(TOPICS)}")
+    return f"{ROOT}/{_checked('pouch id', pouch)}/{topic}"
+
+
+def parse_key(key_expr: str) -> tuple[str, str] | None:
+    """``(pouch, topic)`` of a per-pouch key, or None for anything else."""
+    m = _KEY_RE.match(key_expr)
+    if m is None or m.group(2) not in TOPICS:
+        return None
+    return m.group(1), m.group(2)
+
+
+def rig_key(rig: str, topic: str = "markers") -> str:
+    """``lpm/rig/<rig>/<topic>``: one message per capture tick for the whole rig."""
+    if topic not in RIG_TOPIC_TYPES:
+        raise ValueError(f"unknown rig topic {topic!r}: expected {sorted(RIG_TOPIC_TYPES)}")
+    return f"{ROOT}/rig/{_checked('rig name', rig)}/{topic}"
+
+
+def parse_rig_key(key_expr: str) -> tuple[str, str] | None:
+    """``(rig, topic)`` of a rig key, or None for anything else."""
+    m = _RIG_KEY_RE.match(key_expr)
+    if m is None or m.group(2) not in RIG_TOPIC_TYPES:
+        return None
+    return m.group(1), m.group(2)
+
+
+def message_type(key_expr: str) -> type[msgspec.Struct] | None:
+    """The message type carried on ``key_expr`` (the MCAP topic name), or None if unknown."""
+    if (parsed := parse_key(key_expr)) is not None:
+        return TOPIC_TYPES[parsed[1]]
+    if (parsed := parse_rig_key(key_expr)) is not None:
+        return RIG_TOPIC_TYPES[parsed[1]]
+    m = _SERVICE_KEY_RE.match(key_expr)
+    return SERVICE_TYPES.get(f"{m.group(1)}/{m.group(2)}") if m else None
+
+
+def estimator_key(name: str, what: str | None = None) -> str:
+    """``lpm/@estimator/<name>[/<what>]`` (health, status, reload; bare for liveliness)."""
+    base = f"{ROOT}/@estimator/{_checked('estimator name', name)}"
+    return f"{base}/{what}" if what else base
+
+
+def recorder_key(name: str) -> str:
+    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz."""
+    return f"{ROOT}/@recorder/{_checked('recorder name', name)}/status"
+
+
+SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status")
+"""Topics under verbatim ``@`` chunks, which Zenoh's ``*`` and ``**`` never match."""
+
+
+def subscription_keys(key: str) -> list[str]:
+    """``key``, plus the service topics (:data:`SERVICE_KEYS`) it is meant to cover.
+
+    ``@estimator`` and ``@recorder`` are verbatim chunks: ``lpm/**`` does not
+    match ``lpm/@estimator/e1/health``. A key that would cover a service topic
+    were its chunk an ordinary one (``lpm/**`` does, ``lpm/*/markers`` does not)
+    subscribes to that topic as well, so ``record --key 'lpm/**'`` records
+    Health and recorder status like everything else.
+    """
+    try:
+        k = zenoh.KeyExpr(key)
+    except zenoh.ZError:
+        raise ValueError(f"invalid key expression {key!r}") from None
+    extra = [
+        s
+        for s in SERVICE_KEYS
+        if k.includes(zenoh.KeyExpr(s.replace("@", ""))) and not k.intersects(zenoh.KeyExpr(s))
+    ]
+    return [key, *extra]

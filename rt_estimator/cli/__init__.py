@@ -1,0 +1,1 @@
+"""The command line: every parser and handler; the domain modules never see argparse."""

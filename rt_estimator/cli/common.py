@@ -1,0 +1,123 @@
+"""What many commands share: bus flags, logging, schedule and capture-model flags.
+
+Commands import the modules that do the work inside their handlers, so ``--help`` stays
+instant and a command never pays for Numba or Zenoh it does not use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from ..bus.session import DEFAULT_HUB, BusOptions
+
+if TYPE_CHECKING:
+    from ..plant.capture_model import CaptureParams
+    from ..plant.schedule import Schedule
+
+Sub = argparse._SubParsersAction
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every bus-facing command shares."""
+    g = parser.add_argument_group("bus")
+    g.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_HUB})",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (default: a free loopback port)",
+    )
+    g.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default peer)")
+    g.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh JSON5 config (routers, TLS, access control), used as is",
+    )
+    g.add_argument(
+        "--lowlatency",
+        action="store_true",
+        help="Zenoh low-latency transport (lower round trip, lower throughput)",
+    )
+
+
+def bus_options(args: argparse.Namespace) -> BusOptions:
+    """The bus of a command's flags; the flags given explicitly win over a Zenoh config file."""
+    explicit = {k for k in ("connect", "listen", "mode") if getattr(args, k, None)}
+    if getattr(args, "lowlatency", False):
+        explicit.add("lowlatency")
+    return BusOptions(
+        mode=args.mode or "peer",
+        connect=tuple(args.connect) if args.connect else (DEFAULT_HUB,),
+        listen=tuple(args.listen or ()),
+        config_file=args.zenoh_config,
+        lowlatency=bool(args.lowlatency),
+        explicit=frozenset(explicit),
+    )
+
+
+def add_verbose(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def add_schedule_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("schedule (random from --seed and the pouch id, or explicit)")
+    g.add_argument("--pairs", type=int, default=1000, help="random (t_on, t_off) pairs (1000)")
+    g.add_argument("--schedule", metavar="T_ON:T_OFF,…", help='explicit pairs, e.g. "10:5,20:8"')
+    g.add_argument("--schedule-file", type=Path, help="explicit pairs, T_ON:T_OFF per line")
+    g.add_argument("--repeats", type=int, default=5, help="repeats of each pair (5)")
+    g.add_argument("--pause", type=float, default=7.5, help="s off after each pair's repeats")
+
+
+def schedule_of(args: argparse.Namespace, pouch: str) -> Schedule:
+    """The explicit schedule if one was given (same for every pouch), else the random one."""
+    from ..plant.schedule import Schedule
+
+    kw = {"repeats": args.repeats, "pause_s": args.pause}
+    text = " ".join(
+        [args.schedule or "", args.schedule_file.read_text() if args.schedule_file else ""]
+    )
+    if text.strip():
+        return Schedule.parse(text, **kw)
+    return Schedule.random(args.seed, pouch, args.pairs, **kw)
+
+
+def add_capture_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("capture model (defaults in parentheses)")
+    g.add_argument("--rate", type=float, help="frames per second (120)")
+    g.add_argument("--noise", type=float, metavar="MM", help="noise σ per axis (0.2 mm)")
+    g.add_argument("--jitter-ms", type=float, help="timestamp jitter σ (0.25 ms)")
+    g.add_argument("--occlusion-rate", type=float, metavar="HZ", help="per marker (0.02/s)")
+    g.add_argument("--swap-rate", type=float, metavar="HZ", help="corner label swaps (0.005/s)")
+    g.add_argument("--clean", action="store_true", help="perfect capture (rates and noise 0)")
+
+
+def capture_of(args: argparse.Namespace) -> CaptureParams:
+    """The capture model of the ``simulate`` / ``dataset`` flags (None = the default)."""
+    import msgspec
+
+    from ..plant.capture_model import CLEAN, CaptureParams
+
+    given = {
+        "rate_hz": args.rate,
+        "noise_mm": args.noise,
+        "jitter_ms": args.jitter_ms,
+        "occlusion_rate_hz": args.occlusion_rate,
+        "swap_rate_hz": args.swap_rate,
+    }
+    base = CLEAN if args.clean else CaptureParams()
+    return msgspec.structs.replace(base, **{k: v for k, v in given.items() if v is not None})

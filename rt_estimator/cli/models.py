@@ -1,0 +1,294 @@
+"""``train``, ``evaluate`` and ``paper-eval``: models from recordings, and honest numbers."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .common import Sub
+
+
+def add_train(sub: Sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="fit a model on recordings (MCAP or data.npy); held-out segments score it",
+        description="Read recordings as the daemon would (intake, per-pouch calibration, "
+        "heater lookup), cut them into segments at gaps and heater cycles, hold out a seeded "
+        "test and validation split by segment, stream the ridge system over the training "
+        "segments, choose β (and any comma-separated hyper-parameters) on validation, score "
+        "on the test segments and write the model with its provenance and metrics.",
+    )
+
+    _train_arguments(p)
+    p.set_defaults(handler=_train)
+
+
+def _grid(args: argparse.Namespace):
+    from ..offline.grid import Grid
+
+    names = (
+        "variant",
+        "units",
+        "scale",
+        "heater",
+        "heater_scale",
+        "direct_input",
+        "alpha",
+        "lam",
+        "tau",
+        "leak",
+        "spectral_radius",
+        "input_scaling",
+        "degree",
+        "bias",
+        "seed",
+    )
+    return Grid(**{n: getattr(args, n) for n in names})  # fmt: skip
+
+
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    from ..offline.grid import Grid
+
+    p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, or data.npy")
+    p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (.npz)")
+    p.add_argument("--horizons", default="1,30,60,120", help="frames ahead (default 1,30,60,120)")
+    p.add_argument(
+        "--variant",
+        default="physres",
+        help="physres, esn, leaky-physres, a comma list of them, or all (physres)",
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="bound the search: try candidates in passes while time is left "
+        "(default: try every candidate in one pass)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights (0)")
+    p.add_argument("--washout", type=int, default=100, help="frames left out after a restart")
+    g = p.add_argument_group(
+        "hyper-parameters (a comma-separated list tries each; the best on validation wins; "
+        "'esn:1/300' gives the ESN 1 and the other variants 300)"
+    )
+    g.add_argument("--units", default="1000", help="reservoir size N (1000)")
+    g.add_argument("--scale", default="1", help="input scale, mm per unit of input (1)")
+    g.add_argument("--heater", default="on", help="heater state as an input: on, off (on)")
+    g.add_argument("--heater-scale", default="1", help="the heater input is level / this (1)")
+    g.add_argument("--direct-input", default="off", help="readout of [x, u, 1]: on, off (off)")
+    g.add_argument("--alpha", default="1", help="physres, leaky-physres: sigmoid scaling α (1)")
+    g.add_argument("--lam", default="1", help="physres, leaky-physres: latency λ (1)")
+    g.add_argument("--tau", default="1", help="state delay τ (1)")
+    d = Grid()
+    g.add_argument("--leak", default=str(d.leak), help=f"esn, leaky-physres: leak rate ({d.leak})")
+    g.add_argument("--spectral-radius", default=str(d.spectral_radius),
+                   help=f"esn: ρ of W ({d.spectral_radius})")  # fmt: skip
+    g.add_argument("--input-scaling", default=str(d.input_scaling),
+                   help=f"esn: W_in range ±s ({d.input_scaling})")  # fmt: skip
+    g.add_argument(
+        "--degree",
+        default=str(d.degree),
+        help=f"esn: inputs per unit, = units for a dense W ({d.degree})",
+    )
+    g.add_argument("--bias", default=str(d.bias), help=f"esn: bias range ±b ({d.bias})")
+    s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
+    s.add_argument("--test-fraction", type=float, default=0.2, help="held out for the test (0.2)")
+    s.add_argument("--val-fraction", type=float, default=0.1, help="to choose β and more (0.1)")
+    s.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+
+def _train(args: argparse.Namespace) -> int:
+    """Fit, score on the held-out segments, write the model."""
+    import msgspec
+    import numpy as np
+
+    from ..core.model import save_model
+    from ..estimation.config import load_config
+    from ..offline.evaluation import ArxFit, evaluate, format_table
+    from ..offline.segments import read_segments
+    from ..offline.training import Split, candidate_grid, train
+
+    horizons = [int(h) for h in args.horizons.split(",")]
+    config = load_config(args.config)
+    split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
+    arx = ArxFit(horizons, args.washout)
+    result = train(
+        args.files,
+        candidate_grid(_grid(args), budgeted=args.budget is not None),
+        horizons=horizons,
+        washout=args.washout,
+        split=split,
+        config=config,
+        progress=not args.quiet,
+        budget_s=args.budget,
+        observe=arx.add,
+    )
+    model = result.model
+    if len(result.search) > 1:
+        print("candidates (validation NRMSE of the centre marker's height coordinate):")
+        info = model.provenance["search_info"]
+        print(f"{info['tried']} of {info['candidates']} tried in {info['seconds']:.0f} s")
+        for row in sorted(result.search, key=lambda r: r.get("score", np.inf)):
+            if "score" not in row:
+                continue
+            keys = ("variant", "n_units", "scale_mm", "heater", "heater_scale", "direct_input",
+                    "leak", "spectral_radius", "input_scaling", "degree", "alpha", "lam",
+                    "tau")  # fmt: skip
+            desc = " ".join(f"{k}={row[k]}" for k in keys if k in row)
+            print(f"  {row['score']:.4f}  {desc}")
+    tests = (
+        seg
+        for src in args.files
+        for seg in read_segments(src, config=config, fps=model.fps)
+        if split.role(seg) == "test"
+    )
+    report = evaluate(
+        {model.spec.variant: model},
+        tests,
+        progress=not args.quiet,
+        arx=arx.result(fitted_on="the model's training and validation segments")
+        if all(arx.frames.values())
+        else None,  # segments too short for its washout and horizons: no ARX column
+    )
+    model = model.replace(metrics={"test": msgspec.to_builtins(report)})
+    save_model(args.output, model)
+    print(format_table(report, title=f"held-out segments ({report.frames} frames)"))
+    print(f"{args.output}: model {model.model_id}, {model.spec.variant} N={model.spec.n_units}, "
+          f"trained on {model.provenance['frames'].get('train', 0)} frames")  # fmt: skip
+    return 0
+
+
+def add_evaluate(sub: Sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="the causal protocol: a model (and baselines) vs persistence, per horizon",
+        description="Run MODEL (and each --baseline model) forward over the recordings as the "
+        "daemon would, and score each horizon on the same frames against the measured frames "
+        "and, on twin data, the truth (with the noise floor), beside persistence.",
+    )
+    p.add_argument("model", type=Path, help="model file (.npz)")
+    p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, data.npy")
+    p.add_argument("--baseline", action="append", type=Path, metavar="MODEL",
+                   help="another model scored beside it, e.g. an ESN (repeatable)")  # fmt: skip
+    p.add_argument("--arx-train", action="append", type=Path, metavar="FILE",
+                   help="fit the ARX baseline on this recording's training and validation "
+                   "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
+    p.add_argument("--json", type=Path, help="write the full report here")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
+    p.add_argument("--floor", type=float, default=20.0, help="µL below which Eq. 10 skips (20)")
+    p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+    p.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import msgspec
+
+    from ..core.model import load_model
+    from ..estimation.config import load_config
+    from ..offline.evaluation import evaluate, fit_arx, format_table
+    from ..offline.segments import read_segments
+    from ..offline.training import Split
+
+    main = load_model(args.model)
+    models = {main.spec.variant: main}
+    for path in args.baseline or []:
+        m = load_model(path)
+        models[m.spec.variant if m.spec.variant not in models else Path(path).stem] = m
+    config = load_config(args.config)
+    arx = None
+    if getattr(args, "arx_train", None):
+        recorded = main.provenance.get("split", {})
+        split = Split(**{k: recorded[k] for k in ("seed", "test", "val") if k in recorded})
+        arx = fit_arx(args.arx_train, split=split, horizons=main.horizons,
+                      washout=main.washout, config=config, fps=main.fps)  # fmt: skip
+    segments = (
+        seg
+        for src in args.files
+        for seg in read_segments(src, config=config, fps=main.fps, split_cycles=False)
+    )
+    report, tr = evaluate(
+        models, segments, floor_ul=args.floor, progress=not args.quiet, trace=True, arx=arx
+    )
+    if not report.frames:
+        print("error: no frames to evaluate", file=sys.stderr)
+        return 1
+    print(format_table(report, title=f"causal protocol: {', '.join(map(str, args.files))}"))
+    if args.json:
+        Path(args.json).write_bytes(msgspec.json.format(msgspec.json.encode(report)))
+        print(f"{args.json}: written")
+    if args.plots:
+        from ..viz.plots import plot_evaluation
+
+        for path in plot_evaluation(report, tr, args.plots):
+            print(f"{path}: written")
+    return 0
+
+
+def add_paper_eval(sub: Sub) -> None:
+    p = sub.add_parser(
+        "paper-eval",
+        help="the paper's offline protocol on a (416, 19588, 16) array, then the causal one",
+        description="Reproduce tatung/liquidpouch_reservoir's script exactly (pruned list, NaN "
+        "to 0, seed 42, permutation, Fortran-order flattening, half shift, experiment index as "
+        "reservoir time, pinv readout on 70 %%), then the causal protocol on the same data.",
+    )
+    p.add_argument("data", type=Path, help="data.npy (rt-estimator dataset -o data.npy)")
+    p.add_argument("--units", type=int, default=1000, help="reservoir size (1000, as published)")
+    p.add_argument("--block-rows", type=int, default=8192, help="rows of W_in drawn at a time")
+    p.add_argument("--no-causal", action="store_true", help="only the paper's protocol")
+    p.add_argument("--causal-units", type=int, default=1000, help="causal model's N (1000)")
+    p.add_argument("--causal-scale", type=float, default=300.0, help="its input scale, mm (300)")
+    p.add_argument("--causal-heater-scale", type=float, default=10.0, help="its heater's (10)")
+    p.add_argument("--json", type=Path, help="write both results here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+    p.set_defaults(handler=_paper_eval)
+
+
+def _paper_eval(args: argparse.Namespace) -> int:
+    """The paper's numbers, then the causal ones for the same data."""
+    import resource
+
+    import msgspec
+
+    from ..core.reservoir import ReservoirSpec
+    from ..offline.evaluation import format_table
+    from ..offline.paper import causal_on_paper_data, paper_protocol
+    from ..offline.training import Candidate
+    from ..plant.dataset import load_paper_data
+
+    data, dropped, _ = load_paper_data(args.data)
+    result = paper_protocol(data, n_units=args.units, dropped=dropped, block_rows=args.block_rows)
+    n = result.nrmse
+    print(
+        f"paper protocol ({result.experiments} experiments: {result.train} train, "
+        f"{result.test} test; N = {result.n_units}; W_in {result.inputs} × {result.n_units}, "
+        f"drawn in blocks, {result.w_in_bytes / 2**30:.1f} GiB at once):"
+    )
+    print(f"  NRMSE mean {n['mean']:.5f}  std {n['std']:.5f}  median {n['median']:.6f}   "
+          f"(paper: 0.00413, median 0.000159)")  # fmt: skip
+    print(f"  median volume error {result.volume_ape['median']:.4f} %   (paper: 0.016 %)")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  {result.seconds:.1f} s, peak RSS {rss:.0f} MiB")
+    out = {"paper": msgspec.to_builtins(result)}
+    if not args.no_causal:
+        spec = ReservoirSpec(n_units=args.causal_units)
+        cand = Candidate(spec, scale_mm=args.causal_scale, heater_scale=args.causal_heater_scale)
+        report = causal_on_paper_data(args.data, cand, progress=not args.quiet)
+        title = ("causal protocol on the same data (the paper's test experiments; horizons in its "
+                 "frames, which are resampled: the seconds are nominal):")  # fmt: skip
+        print(format_table(report, title=title))
+        print(
+            "They differ because the paper's target overlaps its input and the reservoir's time "
+            "is the experiment index, while the causal protocol predicts each frame H ahead "
+            "from past frames only."
+        )
+        out["causal"] = msgspec.to_builtins(report)
+    if args.json:
+        Path(args.json).write_bytes(msgspec.json.format(msgspec.json.encode(out)))
+    return 0

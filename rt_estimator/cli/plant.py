@@ -1,0 +1,271 @@
+"""``actuate``, ``simulate``, ``dataset``, ``grasp``, ``target``: driving pouches, real or twin."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from .common import (
+    Sub,
+    add_bus_arguments,
+    add_capture_arguments,
+    add_schedule_arguments,
+    add_verbose,
+    bus_options,
+    capture_of,
+    schedule_of,
+    setup_logging,
+)
+
+log = logging.getLogger("rt_estimator.cli")
+
+
+def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> None:
+    g = p.add_argument_group("closed-loop volume control (docs/control.md)")
+    g.add_argument("--target-volume", type=float, metavar="UL", required=grasp,
+                   help="hold this volume (µL) from the pouch's estimates instead of a schedule; "
+                   "change it at run time with a Target on lpm/<pouch>/target")  # fmt: skip
+    g.add_argument(
+        "--controller",
+        choices=("predictive", "thermostat"),
+        default="predictive",
+        help="on the predicted volume (default) or bang-bang on the measured",
+    )
+    g.add_argument("--min-volume", type=float, metavar="UL", help="reachable range, low (100)")
+    g.add_argument("--max-volume", type=float, metavar="UL", help="reachable range, high (2200)")
+    g.add_argument("--timeout", type=float, metavar="S", help="heater off without estimates (1)")
+
+
+def _add_safety_arguments(p: argparse.ArgumentParser, max_on: str) -> None:
+    p.add_argument("--max-on", type=float, help=f"max continuous heating, s ({max_on})")
+    p.add_argument("--cooldown", type=float, default=5.0, help="s off after a max-on trip (5)")
+    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s (0.5)")
+
+
+def _controllers(args: argparse.Namespace, target: float | None) -> list:
+    """The controllers of ``actuate --target-volume`` / ``grasp`` (ValueError: a bad target)."""
+    from ..plant.control import CONTROLLERS, ControlConfig
+
+    over = {k: v for k, v in (("min_ul", args.min_volume), ("max_ul", args.max_volume),
+                              ("timeout_s", args.timeout)) if v is not None}  # fmt: skip
+    kind = CONTROLLERS[args.controller]
+    return [kind(p, ControlConfig(**over), target) for p in args.pouch]
+
+
+def _safety(args: argparse.Namespace, mode: str) -> dict:
+    from ..plant.actuator import MAX_ON_S
+
+    max_on = MAX_ON_S[mode] if args.max_on is None else args.max_on
+    return {"max_on_s": max_on, "heartbeat_s": args.heartbeat, "cooldown_s": args.cooldown}
+
+
+def add_actuate(sub: Sub) -> None:
+    p = sub.add_parser(
+        "actuate",
+        help="drive pouch heaters on the paper's schedule (lpm/<pouch>/heater)",
+        description="Publish HeaterCommands on every transition plus a heartbeat, with a "
+        "maximum continuous on-time; the last command is always OFF (end, SIGINT, SIGTERM, "
+        "error). Random schedule: t_on 1-40 s, t_off 5-15 s, each pair 5 times, then 7.5 s off.",
+    )
+    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random schedules (0)")
+    _add_safety_arguments(p, "45; control: 300")
+    add_verbose(p)
+    add_schedule_arguments(p)
+    _add_control_arguments(p)
+    add_bus_arguments(p)
+    p.set_defaults(handler=_actuate)
+
+
+def _actuate(args: argparse.Namespace) -> int:
+    from ..bus.session import open_session
+    from ..plant.actuator import Actuator
+    from ..plant.schedule import ScheduleSource
+    from ..services.actuator import run_actuators
+    from ..services.controller import run_control
+    from ..services.signals import stop_on_signals
+
+    setup_logging(args.verbose)
+    if args.target_volume is not None:
+        controllers = _controllers(args, args.target_volume)
+        with stop_on_signals() as stop, open_session(bus_options(args)) as session:
+            log.info("%s control of %s to %g µL", args.controller,
+                     ", ".join(c.pouch for c in controllers), args.target_volume)  # fmt: skip
+            run_control(session, controllers, stop, actuator=_safety(args, "control"))
+        log.info("heaters off, stopped")
+        return 0
+    t0_ns = time.time_ns()
+    safety = _safety(args, "schedule")
+    actuators = [Actuator(p, ScheduleSource(schedule_of(args, p)), t0_ns=t0_ns, **safety)
+                 for p in args.pouch]  # fmt: skip
+    with stop_on_signals() as stop, open_session(bus_options(args)) as session:
+        log.info("driving %s", ", ".join(a.key for a in actuators))
+        run_actuators(session, actuators, stop)
+    log.info("heaters off, stopped")
+    return 0
+
+
+def add_simulate(sub: Sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="the pouch twin: live on the bus, or --offline to a file",
+        description="Live: follow lpm/<pouch>/heater, publish lpm/<pouch>/markers at 120 Hz "
+        "(and lpm/<pouch>/truth with --truth); heater off when commands stop for --deadman s. "
+        "--offline: run the schedule (as `actuate` would drive it) as fast as the CPU allows "
+        "and write markers, heater and truth to -o run.mcap (or the arrays to run.npz).",
+    )
+    p.add_argument("--pouch", action="append", default=[], metavar="ID", help="(repeatable)")
+    p.add_argument("--count", type=int, default=0, metavar="N",
+                   help="also N pouches <prefix>0 … <prefix>N-1, all in this process")  # fmt: skip
+    p.add_argument("--prefix", default="pouch-", help="name prefix for --count (pouch-)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
+    p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
+    p.add_argument("--deadman", type=float, default=2.0, help="live: s without commands (2)")
+    p.add_argument("--duration", type=float, help="s to run (live: until stopped)")
+    p.add_argument("--offline", action="store_true", help="simulate a schedule run to -o")
+    p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
+    p.add_argument("--start-ns", type=int, help="offline: wall-clock ns of the first frame")
+    add_verbose(p)
+    add_schedule_arguments(p)
+    add_capture_arguments(p)
+    add_bus_arguments(p)
+    p.set_defaults(handler=_simulate)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    pouches = [*args.pouch, *(f"{args.prefix}{i}" for i in range(max(args.count, 0)))]
+    if not pouches:
+        print("error: give --pouch ID (repeatable) or --count N", file=sys.stderr)
+        return 2
+    if args.offline:
+        if not (args.output and args.duration):
+            print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
+            return 2
+        from ..offline.simulate import record_offline
+
+        start = time.perf_counter()
+        runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
+                              schedules={p: schedule_of(args, p) for p in pouches},
+                              capture=capture_of(args), t0_ns=args.start_ns)  # fmt: skip
+        frames = sum(len(r.t_ns) for r in runs.values())
+        print(f"{args.output}: {len(runs)} pouches, {frames} frames, {args.duration:g} s "
+              f"simulated in {time.perf_counter() - start:.1f} s")  # fmt: skip
+        return 0
+    from ..bus.session import open_session
+    from ..services.signals import stop_on_signals
+    from ..services.twin_live import run_twins
+
+    with stop_on_signals() as stop, open_session(bus_options(args)) as session:
+        run_twins(session, pouches, stop, seed=args.seed, capture=capture_of(args),
+                  truth=args.truth, deadman_s=args.deadman, duration_s=args.duration)  # fmt: skip
+    return 0
+
+
+def add_dataset(sub: Sub) -> None:
+    p = sub.add_parser(
+        "dataset",
+        help="a paper-shaped data set (experiments, frames, 16) from the twin, as .npy",
+        description="Each experiment is one (t_on, t_off) pair x 5 + 7.5 s, simulated at "
+        "120 Hz for its real duration and resampled to --frames, as in the paper. float32; "
+        "columns: marker 0-4 x, y, z, then the heater; occluded markers are NaN. A JSON "
+        "sidecar (same name, .json) lists the pairs, pouches and mislabelled experiments.",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, help="data.npy")
+    p.add_argument("--experiments", type=int, default=416, help="(416)")
+    p.add_argument("--frames", type=int, default=19588, help="frames per experiment (19588)")
+    p.add_argument("--pouches", type=int, default=8, help="pouches sharing the experiments (8)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--truth", type=Path, metavar="FILE", help="also write true heights (E, F)")
+    add_capture_arguments(p)
+    p.set_defaults(handler=_dataset)
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from ..plant.dataset import make_dataset
+
+    start = time.perf_counter()
+    info = make_dataset(args.output, experiments=args.experiments, frames=args.frames,
+                        seed=args.seed, pouches=args.pouches, capture=capture_of(args),
+                        truth_path=args.truth)  # fmt: skip
+    took = time.perf_counter() - start
+    print(f"{args.output}: {info.shape} {info.dtype} in {took:.1f} s; "
+          f"mislabelled {info.mislabelled}; see {args.output.with_suffix('.json')}")  # fmt: skip
+    return 0
+
+
+def add_grasp(sub: Sub) -> None:
+    p = sub.add_parser(
+        "grasp",
+        help="two-finger gripper: close both pouches on a volume, hold, release, plot",
+        description="Drive every --pouch to --target-volume with the volume controller, hold "
+        "for --hold s once all are there, release (heaters off), and save a PNG of target, "
+        "predicted and measured volume (and the twin's truth, if published) and heater. "
+        "Needs the estimator (and the pouches, or `simulate --truth`) running on the bus.",
+    )
+    p.add_argument("--pouch", action="append", metavar="ID", help="(default gripper-L, gripper-R)")
+    p.add_argument("--hold", type=float, default=20.0, help="s to hold the grip (20)")
+    p.add_argument("--close-timeout", type=float, default=90.0, help="s to reach the volume (90)")
+    p.add_argument("--release", type=float, default=15.0, help="s to watch the release (15)")
+    p.add_argument("-o", "--output", type=Path, default=Path("grasp.png"), help="(grasp.png)")
+    _add_safety_arguments(p, "300")
+    add_verbose(p)
+    _add_control_arguments(p, grasp=True)
+    add_bus_arguments(p)
+    p.set_defaults(handler=_grasp)
+
+
+def _grasp(args: argparse.Namespace) -> int:
+    from ..bus.session import open_session
+    from ..services.controller import run_grasp
+    from ..services.signals import stop_on_signals
+    from ..viz.plots import plot_control
+
+    setup_logging(args.verbose)
+    args.pouch = args.pouch or ["gripper-L", "gripper-R"]
+    target = args.target_volume
+    controllers = _controllers(args, None)  # the sequence sets the target, once the bus is up
+    for c in controllers:
+        c.check_target(target)
+    with stop_on_signals() as stop, open_session(bus_options(args)) as session:
+        traces, phases = run_grasp(session, controllers, target, stop, hold_s=args.hold,
+                                   close_timeout_s=args.close_timeout, release_s=args.release,
+                                   actuator=_safety(args, "control"))  # fmt: skip
+    if not any(t.states for t in traces.values()):
+        print("error: no estimates arrived: is the estimator running?", file=sys.stderr)
+        return 1
+    title = f"grasp: {', '.join(traces)} to {target:g} µL, held {args.hold:g} s ({args.controller})"
+    print(plot_control(traces, args.output, phases=phases, title=title))
+    return 0
+
+
+def add_target(sub: Sub) -> None:
+    p = sub.add_parser(
+        "target",
+        help="set the target volume of running controllers (a Target on lpm/<pouch>/target)",
+        description="Publish a Target to each pouch's controller and print its answer (the "
+        "target taken, or refused and why). VOLUME in µL, or `release` (heater off).",
+    )
+    p.add_argument("volume", help="µL, or release")
+    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--wait", type=float, default=3.0, help="s to wait for a controller (3)")
+    add_bus_arguments(p)
+    p.set_defaults(handler=_target)
+
+
+def _target(args: argparse.Namespace) -> int:
+    from ..bus.session import open_session
+    from ..services.controller import send_target
+
+    volume = None if args.volume == "release" else float(args.volume)
+    failed = 0
+    with open_session(bus_options(args)) as session:
+        for p in args.pouch:
+            answer = send_target(session, p, volume, args.wait)
+            if answer is None or answer.startswith("refused"):
+                failed += 1
+            print(f"{p}: {answer or 'no controller answered'}")
+    return 1 if failed else 0

@@ -1,0 +1,184 @@
+"""``record``, ``replay``, ``info`` and ``recover``: recordings, like ``ros2 bag``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+
+
+def add_record(sub: Sub) -> None:
+    p = sub.add_parser(
+        "record",
+        help="record the bus to MCAP files in DIR until stopped",
+        description="Record every message on --key into DIR/<prefix>_<N>.mcap (json + "
+        "jsonschema channels, zstd, flushed every second, rotated by size and duration). "
+        "Publishes its status on lpm/@recorder/<name>/status once a second. A full or "
+        "unwritable disk is reported there and recording resumes when it works again.",
+    )
+    p.add_argument("dir", type=Path, help="directory of the recording (created if missing)")
+    p.add_argument("--key", default="lpm/**", help="key expression to record (default lpm/**)")
+    p.add_argument("--prefix", help="file name prefix (default rec-<date>-<time>)")
+    p.add_argument("--max-mb", type=float, help="start a new file after this many MiB")
+    p.add_argument("--max-minutes", type=float, help="start a new file after this many minutes")
+    p.add_argument("--name", default="recorder", help="name in the status key (default recorder)")
+    p.add_argument(
+        "--meta",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra metadata for every file (repeatable)",
+    )
+    p.add_argument("--parent", type=int, metavar="PID", help="stop when this parent process dies")
+    add_verbose(p)
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from ..services.recorder import record
+        from ..services.signals import stop_on_signals
+
+        setup_logging(args.verbose)
+        bad = [m for m in args.meta if "=" not in m]
+        if bad:
+            print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
+            return 2
+        with stop_on_signals() as stop:
+            record(
+                args.dir,
+                args.key,
+                bus_options(args),
+                name=args.name,
+                prefix=args.prefix,
+                max_mb=args.max_mb,
+                max_minutes=args.max_minutes,
+                metadata=dict(m.split("=", 1) for m in args.meta),
+                parent_pid=args.parent,
+                stop=stop,
+            )
+        return 0
+
+    p.set_defaults(handler=run)
+
+
+def add_replay(sub: Sub) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="publish recorded messages onto the bus, like `ros2 bag play`",
+        description="Publish the messages of MCAP files (or directories of them) on their "
+        "topics, with their recorded spacing. By default only the inputs of an estimator "
+        "(lpm/*/markers, heater, truth, target), so a live estimator answers them with its "
+        "own estimates; --all or --key replays other topics.",
+    )
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="time scale (default 1.0)")
+    pace.add_argument("--max", action="store_true", help="as fast as possible")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--key", action="append", help="key expression to replay (repeatable)")
+    which.add_argument("--all", action="store_true", help="replay every topic")
+    p.add_argument(
+        "--wait", type=float, default=2.0, help="seconds to wait for a subscriber (default 2)"
+    )
+    add_verbose(p)
+    add_bus_arguments(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from ..recording.replay import INPUT_KEYS, replay
+        from ..services.signals import stop_on_signals
+
+        setup_logging(args.verbose)
+        if not args.max and not args.speed > 0:
+            print("error: --speed must be > 0", file=sys.stderr)
+            return 2
+        keys = None if args.all else tuple(args.key or INPUT_KEYS)
+        try:
+            with stop_on_signals() as stop:
+                report = replay(
+                    args.files,
+                    bus_options(args),
+                    keys=keys,
+                    speed=None if args.max else args.speed,
+                    stop=stop,
+                    wait_s=args.wait,
+                )
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        print(
+            f"replayed {report.messages} messages on {len(report.topics)} topics "
+            f"in {report.duration_s:.2f} s"
+        )
+        return 0
+
+    p.set_defaults(handler=run)
+
+
+def add_info(sub: Sub) -> None:
+    p = sub.add_parser("info", help="what is in MCAP files: messages per topic, duration")
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
+    p.add_argument("--json", action="store_true", help="one JSON object per file")
+
+    def run(args: argparse.Namespace) -> int:
+        import msgspec
+
+        from ..recording.reader import recording_files, summary
+
+        status = 0
+        for path in recording_files(args.files):
+            try:
+                s = summary(path)
+            except (OSError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                status = 1
+                continue
+            if args.json:
+                print(msgspec.json.encode(s).decode())
+                continue
+            state = "complete" if s.complete else "NO FOOTER (crashed? run `rt-estimator recover`)"
+            print(f"{path}: {s.messages} messages, {s.duration_s:.1f} s, {state}")
+            for topic, n in sorted(s.topics.items()):
+                print(f"  {n:>9}  {topic}")
+        return status
+
+    p.set_defaults(handler=run)
+
+
+def add_recover(sub: Sub) -> None:
+    p = sub.add_parser(
+        "recover",
+        help="rewrite crashed MCAP files (no footer) into valid ones",
+        description="Rewrite every readable message of a crashed MCAP file into a valid file. "
+        "Without -o the file is replaced and the damaged original kept as FILE.crashed.",
+    )
+    p.add_argument("files", nargs="+", type=Path, help="MCAP files")
+    p.add_argument("-o", "--output", type=Path, help="write here instead (one input file only)")
+
+    def run(args: argparse.Namespace) -> int:
+        from ..recording.recover import recover
+
+        if args.output and len(args.files) != 1:
+            print("error: -o takes exactly one input file", file=sys.stderr)
+            return 2
+        status = 0
+        for path in args.files:
+            try:
+                r = recover(path, args.output)
+            except (OSError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                status = 1
+                continue
+            if r.already_valid:
+                print(f"{path}: already complete, left as is")
+                continue
+            print(
+                f"{path}: recovered {r.messages} messages on {r.channels} channels "
+                f"({r.duration_s:.1f} s) into {r.output}; readable up to byte "
+                f"{r.readable_bytes} of {r.size}"
+                + (f", {r.bad_chunks} bad chunks skipped" if r.bad_chunks else "")
+                + (f"; stopped: {r.stopped}" if r.stopped else "")
+            )
+        return status
+
+    p.set_defaults(handler=run)

@@ -1,0 +1,68 @@
+"""``run`` (the estimator daemon) and ``router`` (a Zenoh router for scale-out)."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+
+
+def add_run(sub: Sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="the estimator daemon: frames in, estimates out, until stopped",
+        description="Serve marker frames with a model until SIGINT/SIGTERM; SIGHUP reloads the "
+        "model file. Flags win over the TOML config (examples/estimator.toml).",
+    )
+    p.add_argument("--model", help="model file (.npz); overrides the config's `model`")
+    p.add_argument("--key", help="marker frames to serve (default lpm/*/markers)")
+    p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
+    p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
+    p.add_argument("--name", help="estimator name on the bus (default: estimator)")
+    add_verbose(p)
+    add_bus_arguments(p)
+    p.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import msgspec
+
+    from ..estimation.config import load_config
+    from ..services.daemon import run_daemon
+
+    setup_logging(args.verbose)
+    cfg = load_config(args.config)
+    over = {k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v}
+    if args.record:
+        over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
+    cfg = msgspec.structs.replace(cfg, **over)
+    cli_bus = bus_options(args)
+    bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
+    return run_daemon(cfg, bus)
+
+
+def add_router(sub: Sub) -> None:
+    p = sub.add_parser("router", help="a Zenoh router for client-mode processes (scale-out)")
+    add_bus_arguments(p)
+    p.set_defaults(handler=_router)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from ..bus.session import DEFAULT_HUB, run_router
+    from ..services.signals import stop_on_signals
+
+    setup_logging(False)
+    opts = bus_options(args)
+    opts = replace(
+        opts,
+        mode="router",
+        listen=opts.listen or (DEFAULT_HUB,),
+        connect=opts.connect if "connect" in opts.explicit else (),
+        explicit=opts.explicit | {"mode", "listen", "connect"},
+    )
+    print(f"router listening on {', '.join(opts.listen)}", flush=True)
+    with stop_on_signals() as stop:
+        run_router(opts, stop)
+    return 0

@@ -1,0 +1,1 @@
+"""The numerical core: geometry, metrics, reservoir, readout, model file, per-frame kernel."""

@@ -1,0 +1,1 @@
+"""Estimation without the bus: configuration, frame intake and calibration, the estimator."""

@@ -1,0 +1,1 @@
+"""Offline: segments of recordings, training, evaluation, the paper protocol, simulations."""

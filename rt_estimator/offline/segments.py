@@ -1,0 +1,312 @@
+"""Segments: recordings read as the daemon reads the bus, cut where its reservoir restarts.
+
+A **segment** is a stretch of one pouch's frames over which a reservoir runs without a
+restart. Every frame goes through the estimator's own intake (hygiene, calibration)
+and heater lookup; a segment starts when the pouch's calibration settles and ends at a
+gap or a source restart. For training, segments are also cut where the heater
+schedule starts a new cycle (so whole cycles can be held out) and after
+:data:`MAX_SEGMENT_S`. Paper-shaped ``.npy`` data sets read as one segment per experiment.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+import numba as nb
+import numpy as np
+
+from ..bus.messages import HeaterCommand, MessageError, Truth, decode
+from ..core.geometry import Calibration, calibrate, heights, to_local
+from ..core.readout import N_COORDS, InputEncoding
+from ..estimation.config import EstimatorConfig
+from ..estimation.estimator import intake_for
+from ..estimation.heater import HeaterTrack
+from ..estimation.intake import Accepted, IntakeOptions, repair_markers
+from ..plant.dataset import load_paper_data
+from ..recording.reader import read_raw, recording_files
+
+__all__ = ["MAX_SEGMENT_S", "Segment", "encode_segment", "pouch_encoding", "read_segments"]
+
+MAX_SEGMENT_S = 600.0
+"""Training segments are also cut after this long: a recording without heater cycles
+(a rig driven by hand) still streams in bounded pieces."""
+
+
+@dataclass
+class Segment:
+    """One pouch's frames between two reservoir restarts, as the daemon sees them."""
+
+    source: str
+    """The recording (file, directory or .npy) it came from."""
+    pouch: str
+    index: int
+    """Its number among this pouch's segments in this source (0, 1, …)."""
+    cycle: int | None
+    """Heater-schedule cycle in force at its first frame (None: not known)."""
+    calibration: Calibration
+    seq: np.ndarray
+    """(T,) sequence numbers."""
+    t_ns: np.ndarray
+    """(T,) capture times."""
+    local: np.ndarray
+    """(T, 5, 3) markers in the pouch's local frame, occlusions filled, labels repaired."""
+    height_mm: np.ndarray
+    """(T,) measured centre height above the pouch's rest height."""
+    heater: np.ndarray
+    """(T,) heater level in force at each frame (0–1)."""
+    true_local: np.ndarray | None = None
+    """(T, 5, 3) the twin's noise-free markers in the same local frame (NaN where missing)."""
+    true_height_mm: np.ndarray | None = None
+    """(T,) the twin's true centre height (NaN where missing)."""
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    @property
+    def name(self) -> str:
+        return f"{Path(self.source).name}:{self.pouch}#{self.index}"
+
+
+def encode_segment(segment: Segment, encoding: InputEncoding) -> tuple[np.ndarray, np.ndarray]:
+    """Reservoir inputs u (T, D) and targets z (T, 15) of a segment, in encoded units.
+
+    As in the daemon, coordinates are measured from the pouch's own rest pose, not
+    from the encoding's default one.
+    """
+    enc = pouch_encoding(encoding, segment.calibration)
+    u = enc.encode(segment.local, segment.heater if enc.heater else None)
+    return u, u[:, :N_COORDS]
+
+
+def pouch_encoding(encoding: InputEncoding, calibration: Calibration) -> InputEncoding:
+    """``encoding`` measured from one pouch's rest pose."""
+    return msgspec.structs.replace(encoding, rest=tuple(map(float, calibration.rest_local.ravel())))
+
+
+def read_segments(
+    source: str | Path,
+    *,
+    config: EstimatorConfig | None = None,
+    fps: float = 120.0,
+    split_cycles: bool = True,
+    counts: Counter | None = None,
+) -> Iterator[Segment]:
+    """The segments of one recording: an MCAP file, a directory of them, or a paper-shaped .npy.
+
+    Segments are yielded as they end, so memory holds only the open segment of each
+    pouch. ``split_cycles`` also cuts at heater-cycle boundaries and after
+    :data:`MAX_SEGMENT_S` (training); without it a segment runs until a gap, as the
+    daemon's reservoir does (evaluation). ``counts`` receives what the intake
+    rejected or repaired.
+    """
+    config = config or EstimatorConfig()
+    counts = Counter() if counts is None else counts
+    path = Path(source)
+    if not path.exists():
+        raise ValueError(f"{path}: no such recording")
+    if path.suffix == ".npy":
+        yield from _npy_segments(path, config, fps)
+        return
+    if not recording_files(path):
+        raise ValueError(f"{path}: no MCAP recording there")
+    yield from _Reader(str(source), config, fps, split_cycles, counts).segments()
+
+
+class _Open:
+    """The frames of a segment still being read, in arrays that grow by doubling."""
+
+    def __init__(self, index: int, cycle: int | None, calibration: Calibration) -> None:
+        self.index, self.cycle, self.calibration, self.n = index, cycle, calibration, 0
+        self.seq = np.empty(0, dtype=np.int64)
+        self.t_ns = np.empty(0, dtype=np.int64)
+        self.markers = np.empty((0, 5, 3))
+        self.height = np.empty(0)
+        self.heater = np.empty(0)
+        self.true = np.empty((0, 5, 3))
+        self.true_h = np.empty(0)
+        self.has_truth = False
+
+    def append(
+        self, a: Accepted, height: float, heater: float, truth: tuple[np.ndarray, float] | None
+    ) -> None:
+        if self.n == len(self.seq):
+            size = max(1024, 2 * self.n)
+            for name in ("seq", "t_ns", "markers", "height", "heater", "true", "true_h"):
+                old = getattr(self, name)
+                grown = np.full((size, *old.shape[1:]), np.nan if old.dtype.kind == "f" else 0,
+                                dtype=old.dtype)  # fmt: skip
+                grown[: self.n] = old[: self.n]
+                setattr(self, name, grown)
+        i = self.n
+        self.seq[i], self.t_ns[i], self.markers[i] = a.frame.seq, a.frame.t_ns, a.markers
+        self.height[i], self.heater[i] = height, heater
+        self.n += 1
+        if truth is not None:
+            self.set_truth(i, *truth)
+
+    def find(self, seq: int) -> int | None:
+        """Row of a frame already read (sequence numbers rise within a segment)."""
+        i = int(np.searchsorted(self.seq[: self.n], seq))
+        return i if i < self.n and self.seq[i] == seq else None
+
+    def set_truth(self, i: int, markers: np.ndarray, height: float) -> None:
+        self.true[i], self.true_h[i], self.has_truth = markers, height, True
+
+
+@dataclass
+class _Pouch:
+    segment: _Open | None = None
+    next_index: int = 0
+    early_truth: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+    """Truth that came before its frame, by sequence number."""
+
+
+class _Reader:
+    """One recording's messages → segments, pouch by pouch, in log-time order.
+
+    The frames go through the estimator's own intake (hygiene and calibration) and
+    heater track, in the order they were recorded, so a segment holds exactly the
+    frames the daemon estimates after a reservoir start, with the same inputs.
+    """
+
+    def __init__(
+        self, source: str, config: EstimatorConfig, fps: float, split: bool, counts: Counter
+    ) -> None:
+        self.source, self.split, self.counts = source, split, counts
+        self.max_frames = round(MAX_SEGMENT_S * fps)
+        self.intake = intake_for(config, fps)
+        self.heater = HeaterTrack()
+        self.pouches: dict[str, _Pouch] = {}
+
+    def segments(self) -> Iterator[Segment]:
+        topics = ["lpm/*/markers", "lpm/*/heater", "lpm/*/truth"]
+        for topic, payload, _, _ in read_raw(self.source, topics):
+            kind = topic.rsplit("/", 1)[-1]
+            if kind == "markers":
+                judged = self.intake.judge(topic, payload)
+                if isinstance(judged, Accepted):
+                    yield from self._frame(judged)
+                continue
+            try:
+                msg = decode(HeaterCommand if kind == "heater" else Truth, payload)
+            except MessageError:
+                self.counts[f"invalid_{kind}"] += 1
+                continue
+            if kind == "heater":
+                self.heater.add(msg.pouch, msg.t_ns, msg.level, msg.cycle)
+            else:
+                self._truth(self.pouches.setdefault(msg.pouch, _Pouch()), msg)
+        for name, p in self.pouches.items():
+            if p.segment is not None:
+                yield self._close(name, p)
+        self.counts.update(self.intake.counts)
+
+    @staticmethod
+    def _truth(p: _Pouch, msg: Truth) -> None:
+        row = (np.array(msg.markers, dtype=np.float64), msg.height_mm)
+        s = p.segment
+        i = s.find(msg.seq) if s is not None else None
+        if i is not None:
+            s.set_truth(i, *row)
+        elif s is None or msg.seq > s.seq[s.n - 1]:
+            p.early_truth[msg.seq] = row
+
+    def _frame(self, a: Accepted) -> Iterator[Segment]:
+        p = self.pouches.setdefault(a.pouch, _Pouch())
+        truth = p.early_truth.pop(a.frame.seq, None)
+        if p.early_truth:  # what is older than this frame never gets one
+            p.early_truth = {q: r for q, r in p.early_truth.items() if q > a.frame.seq}
+        if a.reset and p.segment is not None:
+            yield self._close(a.pouch, p)
+        if not a.settled:
+            return  # the daemon's estimates of these frames are all warming up
+        cmd = self.heater.command_at(a.pouch, a.frame.t_ns)
+        level, cycle = (0.0, None) if cmd is None else (cmd[1], cmd[2])
+        s = p.segment
+        if s is not None and self.split and (cycle != s.cycle or s.n >= self.max_frames):
+            yield self._close(a.pouch, p)
+        if p.segment is None:
+            p.segment = _Open(p.next_index, cycle, a.calibration)
+            p.next_index += 1
+        p.segment.append(a, a.height_mm - a.calibration.rest_height_mm, level, truth)
+
+    def _close(self, pouch: str, p: _Pouch) -> Segment:
+        s, n = p.segment, p.segment.n
+        cal = s.calibration
+        p.segment = None
+        seg = Segment(
+            source=self.source,
+            pouch=pouch,
+            index=s.index,
+            cycle=s.cycle,
+            calibration=cal,
+            seq=s.seq[:n].copy(),
+            t_ns=s.t_ns[:n].copy(),
+            local=to_local(s.markers[:n], cal.rot, cal.origin),
+            height_mm=s.height[:n].copy(),
+            heater=s.heater[:n].copy(),
+        )
+        if s.has_truth:
+            seg.true_local = to_local(s.true[:n], cal.rot, cal.origin)
+            seg.true_height_mm = s.true_h[:n].copy()
+        return seg
+
+
+@nb.njit(cache=True)
+def _repair_series(m: np.ndarray, margin: float) -> int:
+    """The intake's repairs (:func:`repair_markers`) over a series (T, 5, 3), in place.
+
+    Returns the first frame with every marker seen (the intake rejects frames before
+    it as ``occluded_start``), or T if there is none.
+    """
+    first = m.shape[0]
+    for i in range(m.shape[0]):
+        if first == m.shape[0]:
+            if not np.any(np.isnan(m[i])):
+                first = i
+            continue
+        repair_markers(m[i], m[i - 1], margin)
+    return first
+
+
+def _npy_segments(path: Path, config: EstimatorConfig, fps: float) -> Iterator[Segment]:
+    """One segment per experiment of a paper-shaped array (E, F, 16): coordinates, heater.
+
+    The mislabelled experiments are left out (:func:`load_paper_data`). Frames carry
+    no sequence numbers or clocks, so of the intake only its marker repairs apply,
+    by the same kernel. True heights come with the twin's truth file, if any.
+    """
+    data, dropped, truth = load_paper_data(path)
+    dropped = set(dropped)
+    n_frames = data.shape[1]
+    seq = np.arange(n_frames, dtype=np.int64)
+    t_ns = np.round(seq * (1e9 / fps)).astype(np.int64)
+    for e in range(len(data)):
+        if e in dropped:
+            continue
+        m = np.array(data[e, :, :N_COORDS], dtype=np.float64).reshape(n_frames, 5, 3)
+        first = _repair_series(m, IntakeOptions().swap_margin_mm)
+        start = first + config.pose_frames - 1
+        if start >= n_frames:
+            continue
+        cal = calibrate(m[first : start + 1])
+        rest = slice(start, None)
+        seg = Segment(
+            source=str(path),
+            pouch=f"experiment-{e}",
+            index=e,
+            cycle=e,
+            calibration=cal,
+            seq=seq[rest],
+            t_ns=t_ns[rest],
+            local=to_local(m[rest], cal.rot, cal.origin),
+            height_mm=heights(m[rest]) - cal.rest_height_mm,
+            heater=np.array(data[e, rest, N_COORDS], dtype=np.float64),
+        )
+        if truth is not None:
+            seg.true_height_mm = np.array(truth[e, rest], dtype=np.float64)
+        yield seg

@@ -1,0 +1,101 @@
+"""Offline runs of the twin, recorded as the live system would record them.
+
+:func:`record_offline` drives each pouch with the commands its actuator would publish
+(schedule or any decision source, heartbeats and safety included) and writes markers,
+heater (and truth) on their keys, log time = capture time, as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from ..bus.keys import key
+from ..bus.messages import HeaterCommand, encode
+from ..plant.actuator import Actuator
+from ..plant.capture_model import CaptureParams, marker_frame
+from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
+from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
+from ..recording.writer import RecordingWriter
+
+__all__ = ["record_offline"]
+
+
+def _commands(actuator: Actuator, duration_s: float) -> list[HeaterCommand]:
+    """What the actuator would publish over ``duration_s``, in simulated time."""
+    out, t = [], 0.0
+    while t < duration_s and not actuator.finished:
+        out += actuator.poll(t)
+        t = actuator.next_due(t)
+    return [*out, actuator.stop(min(t, duration_s))]
+
+
+def record_offline(
+    path: str | Path,
+    pouches: list[str],
+    duration_s: float,
+    *,
+    seed: int = 0,
+    schedules: dict[str, Schedule | DecisionSource] | None = None,
+    capture: CaptureParams | None = None,
+    truth: bool = True,
+    t0_ns: int | None = None,
+) -> dict[str, Run]:
+    """Simulate a schedule run of ``pouches`` and record it as the live system would.
+
+    Each pouch follows its schedule, or any decision source (e.g. random duty levels to
+    train a model for control). The heater follows the commands the actuator would
+    publish (heartbeats and safety included); ``.mcap`` gets markers, heater (and truth)
+    on their key expressions with log time = capture time; ``.npz`` gets the arrays
+    (:func:`save_runs`).
+    """
+    path = Path(path)
+    if path.suffix not in (".mcap", ".npz"):
+        raise ValueError(f"{path}: write a .mcap recording or a .npz of arrays")
+    t0_ns = time.time_ns() if t0_ns is None else t0_ns
+    capture = capture or CaptureParams()
+    n = round(duration_s * capture.rate_hz)
+    runs, cmds = {}, {}
+    for p in pouches:
+        sched = (schedules or {}).get(p) or Schedule.random(seed, p)
+        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
+        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
+        t_cmd = np.array([c.t_ns for c in cmds[p]])
+        duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
+        frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)
+        heater = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
+        runs[p] = simulate_offline(draw_pouch(seed, p), heater, capture=capture, seed=seed,
+                                   pouch=p, t0_ns=t0_ns)  # fmt: skip
+    if path.suffix == ".npz":
+        save_runs(path, runs)
+        return runs
+    events = []  # (log time, order, pouch, kind, index): heater first at equal times
+    for p in pouches:
+        events += [(c.t_ns, 0, p, "heater", i) for i, c in enumerate(cmds[p])]
+        events += [(int(t), 1, p, "markers", i) for i, t in enumerate(runs[p].t_ns)]
+    events.sort()
+    meta = {
+        "source": "twin",
+        "seed": str(seed),
+        "pouches": ",".join(pouches),
+        "duration_s": str(duration_s),
+        "capture": msgspec.json.encode(capture).decode(),
+    }
+    keys = {(p, t): key(p, t) for p in pouches for t in ("heater", "markers", "truth")}
+    with RecordingWriter(path, metadata=meta) as w:
+        for t_ns, _, p, kind, i in events:
+            if kind == "heater":
+                w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
+                continue
+            r = runs[p]
+            w.write(keys[p, kind], encode(marker_frame(p, i, t_ns, r.markers[i])), t_ns)
+            if truth:
+                row = (r.height_mm[i], r.volume_ul[i], r.plate_c[i], r.liquid_c[i], r.vapour_ul[i])
+                truth_i = truth_message(
+                    p, i, t_ns, r.true_markers[i], float(r.heater[i]), *map(float, row)
+                )
+                w.write(keys[p, "truth"], encode(truth_i), t_ns)
+    return runs

@@ -1,0 +1,1 @@
+"""The plant: heating schedules, the actuator, the twin and its capture model, controllers."""

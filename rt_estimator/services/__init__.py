@@ -1,0 +1,1 @@
+"""Services: the long-running processes on the bus (daemon, recorder, actuator, twin, demo)."""

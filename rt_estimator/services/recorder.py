@@ -1,0 +1,276 @@
+"""The recorder as a process: ``rt-estimator record``, and a service's own recorder child.
+
+:func:`record` is the process loop — its own Zenoh session, ring-buffered subscribers
+drained in its own loop, a RecorderStatus on ``lpm/@recorder/<name>/status`` once a
+second. :func:`start_recorder` runs it as a child process, which keeps MCAP's ≈ 10 µs of
+Python per message out of the estimating process (DESIGN §12, the GIL note).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from ..bus.keys import recorder_key, subscription_keys
+from ..bus.messages import MessageError, RecorderStatus, decode, encode
+from ..bus.session import BusOptions, child_argv, open_session
+from ..recording.writer import RotatingRecorder, metadata_strings
+
+__all__ = [
+    "DEFAULT_KEY",
+    "RecorderProcess",
+    "RecorderSupervisor",
+    "record",
+    "start_recorder",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_KEY = "lpm/**"
+
+
+STATUS_PERIOD_S = 1.0
+
+
+POLL_S = 0.005
+"""How long the record loop sleeps when its queue is empty (recording is not latency-bound)."""
+
+
+BATCH = 1024
+"""Messages written between two housekeeping passes (flush, rotation, status) under load."""
+
+
+def record(
+    directory: str | os.PathLike[str],
+    key: str = DEFAULT_KEY,
+    bus: BusOptions | None = None,
+    *,
+    name: str = "recorder",
+    prefix: str | None = None,
+    max_mb: float | None = None,
+    max_minutes: float | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    parent_pid: int | None = None,
+    stop: threading.Event | None = None,
+    queue: int = 1 << 16,
+) -> RecorderStatus:
+    """Record every message on ``key`` into ``directory`` until ``stop`` is set.
+
+    Also stops when ``parent_pid`` is no longer this process's parent, so a
+    recorder started by a daemon that was killed does not run on forever. The
+    queue is a RingChannel (it never stalls Zenoh): it holds ``queue`` messages,
+    seconds of data at rig rates, should the disk stall. Returns the final status.
+    """
+    keys = subscription_keys(key)  # first: a bad key is a ValueError before anything starts
+    stop = stop or threading.Event()
+    prefix = prefix or time.strftime("rec-%Y%m%d-%H%M%S")
+    meta = {"recorder.key": key, "recorder.name": name, **(metadata or {})}
+    rec = RotatingRecorder(
+        directory,
+        prefix,
+        meta,
+        max_bytes=int(max_mb * 2**20) if max_mb else None,
+        max_seconds=max_minutes * 60 if max_minutes else None,
+    )
+    with open_session(bus or BusOptions()) as session:
+        subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(queue)) for k in keys]
+        status = session.declare_publisher(recorder_key(name))
+        log.info("recording %s into %s/%s_<N>.mcap", ", ".join(keys), directory, prefix)
+        next_status = 0.0
+        try:
+            while not stop.is_set():
+                n = sum(_drain(sub, rec, BATCH) for sub in subs)
+                rec.tick()
+                now = time.monotonic()
+                if now >= next_status:
+                    next_status = now + STATUS_PERIOD_S
+                    status.put(encode(rec.status()))
+                    if parent_pid is not None and os.getppid() != parent_pid:
+                        log.warning("parent process %d is gone: stopping", parent_pid)
+                        break
+                if n == 0:
+                    time.sleep(POLL_S)
+            for sub in subs:  # what had arrived when we were told to stop
+                _drain(sub, rec, queue)
+        finally:
+            rec.close()
+            with contextlib.suppress(zenoh.ZError):
+                status.put(encode(rec.status()))
+    log.info(
+        "recorded %d messages in %d file(s); %d lost, %d on unknown topics, %d rejected",
+        rec.messages,
+        len(rec.files),
+        rec.lost,
+        rec.unknown,
+        rec.rejected,
+    )
+    return rec.status()
+
+
+def _drain(sub: zenoh.Subscriber, rec: RotatingRecorder, limit: int) -> int:
+    n = 0
+    while n < limit:
+        sample = sub.try_recv()
+        if sample is None:
+            break
+        rec.write(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        n += 1
+    return n
+
+
+class RecorderProcess:
+    """A ``rt-estimator record`` child process, as :func:`start_recorder` returns it."""
+
+    def __init__(self, process: subprocess.Popen, status_key: str, directory: Path) -> None:
+        self.process = process
+        self.status_key = status_key
+        """Where it publishes its RecorderStatus, once a second."""
+        self.directory = directory
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.process.returncode
+
+    def poll(self) -> int | None:
+        return self.process.poll()
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, then wait: the recorder finishes its file and exits 0. SIGKILL after timeout."""
+        if self.process.poll() is None:
+            self.process.terminate()
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.error("recorder %d did not stop in %.0f s: killing it", self.pid, timeout)
+            self.process.kill()
+            return self.process.wait()
+
+
+def start_recorder(
+    directory: str | os.PathLike[str],
+    key: str = DEFAULT_KEY,
+    bus: BusOptions | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    *,
+    name: str | None = None,
+    prefix: str | None = None,
+    max_mb: float | None = None,
+    max_minutes: float | None = None,
+    **popen: Any,
+) -> RecorderProcess:
+    """Start ``rt-estimator record`` as a child process on the same bus as ``bus``.
+
+    The child runs in its own process group, so a Ctrl-C meant for the parent
+    does not stop it before the parent has drained (stop it with
+    :meth:`RecorderProcess.stop`), and it exits by itself if the parent dies.
+    ``name`` (default ``rec-<parent pid>``) makes its status key unique.
+    """
+    name = name or f"rec-{os.getpid()}"
+    argv = [sys.executable, "-m", "rt_estimator", "record", str(directory)]
+    argv += [
+        "--key",
+        key,
+        "--name",
+        name,
+        "--parent",
+        str(os.getpid()),
+        *child_argv(bus or BusOptions()),
+    ]
+    if prefix:
+        argv += ["--prefix", prefix]
+    if max_mb:
+        argv += ["--max-mb", str(max_mb)]
+    if max_minutes:
+        argv += ["--max-minutes", str(max_minutes)]
+    for k, v in metadata_strings(metadata or {}).items():
+        argv += ["--meta", f"{k}={v}"]
+    popen.setdefault("start_new_session", True)
+    process = subprocess.Popen(argv, **popen)
+    return RecorderProcess(process, recorder_key(name), Path(directory))
+
+
+class RecorderSupervisor:
+    """A service's own recorder child: started, awaited, restarted if it dies, stopped.
+
+    Its status (the child's ``RecorderStatus``, 1 Hz on the bus) is what the service
+    folds into its Health. A rig never stops recording: a child that dies (killed,
+    crashed) is replaced by a new one writing the next file, and its crashed file stays
+    for ``rt-estimator recover``.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        bus: BusOptions,
+        *,
+        key: str = DEFAULT_KEY,
+        prefix: str | None = None,
+        max_mb: float | None = None,
+        max_minutes: float | None = None,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        self._args = dict(directory=directory, key=key, bus=bus, prefix=prefix, max_mb=max_mb,
+                          max_minutes=max_minutes, metadata=metadata)  # fmt: skip
+        self.status: RecorderStatus | None = None
+        """The last status the recorder reported (or why there is none)."""
+        self._process: RecorderProcess | None = None
+        self._sub: zenoh.Subscriber | None = None
+        self._stopping = False
+
+    def start(self, session: zenoh.Session, timeout_s: float = 15.0) -> None:
+        """Start the child and wait for its first status: frames are served once recorded."""
+        self._process = start_recorder(**self._args)
+        self._sub = session.declare_subscriber(
+            self._process.status_key, zenoh.handlers.RingChannel(1)
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self._process.poll() is None:
+            if self._take_status():
+                return
+            time.sleep(0.02)
+        log.error("the recorder did not report within %.0f s: serving anyway", timeout_s)
+
+    def poll(self) -> None:
+        """Take the latest status; start a new recorder if this one died."""
+        self._take_status()
+        p = self._process
+        if p is None or p.poll() is None or self._stopping:
+            return
+        error = f"recorder exited with code {p.returncode}; started a new one"
+        log.warning("%s", error)
+        while self._sub.try_recv() is not None:  # the dead one's last word is not the new one's
+            pass
+        self.status = RecorderStatus(ok=False, error=error)
+        self._process = start_recorder(**self._args)
+
+    def stop(self) -> None:
+        """Stop the child (it finishes its file); its final status is kept."""
+        self._stopping = True
+        if self._process is None:
+            return
+        code = self._process.stop()
+        self._take_status()
+        if code != 0:
+            self.status = RecorderStatus(ok=False, error=f"recorder exited with code {code}")
+
+    def _take_status(self) -> bool:
+        sample = self._sub.try_recv() if self._sub is not None else None
+        if sample is None:
+            return False
+        with contextlib.suppress(MessageError):
+            self.status = decode(RecorderStatus, sample.payload.to_bytes())
+        return True

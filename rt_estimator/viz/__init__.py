@@ -1,0 +1,1 @@
+"""Seeing it: plots of runs, evaluations, live demos and control."""
