@@ -6,10 +6,10 @@
 
 - **model**: the control model. Twin recordings of three pouches (seed 202, not the
   pouches controlled below) driven by random duty levels held 2–15 s
-  (:class:`rt_estimator.control.RandomDuty`), then ``rt-estimator train`` with horizons
+  (:class:`rt_estimator.plant.control.RandomDuty`), then ``rt-estimator train`` with horizons
   up to 3 s (N = 300, inputs scaled by 10 mm, readout of [x, u, 1]). ≈ 2 min.
 - **offline**: the step sequence rest → 1000 → 1800 → 800 µL (80 s each) on 8 twin
-  pouches, each under both controllers (:func:`rt_estimator.control.simulate_closed_loop`:
+  pouches, each under both controllers (`offline.closed_loop.simulate_closed_loop`:
   twin → estimator → controller → actuator, no bus, same classes as live). Overshoot,
   settling time (last exit from ±10 % of the target) and steady band (last 20 s) are
   measured on the twin's true volume.

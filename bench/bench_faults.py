@@ -2,7 +2,7 @@
 
     python bench/bench_faults.py [--kills 6] [--rounds 3] [--seed 0] [--skip kills,restarts,disk]
 
-The CI tests in tests/test_reliability.py run one of each; this runs them many times,
+The CI tests in tests/test_faults.py run one of each; this runs them many times,
 with the functions those tests call, and writes ``bench/results/faults.json`` and
 ``faults.md``:
 
@@ -41,8 +41,8 @@ from common import table, write  # noqa: E402
 
 from rt_estimator.bus.session import BusOptions, open_session  # noqa: E402
 from rt_estimator.core.model import save_model  # noqa: E402
-from tests import test_reliability as rel  # noqa: E402
-from tests.conftest import Procs, free_port, make_model, tmpfs  # noqa: E402
+from tests import scenarios as rel  # noqa: E402
+from tests.harness import Procs, free_port, make_model, tmpfs  # noqa: E402
 
 ROLES = {"peer": ("twin", "actuator", "estimator"), "router": ("router", "twin", "actuator",
                                                                "estimator")}  # fmt: skip

@@ -1,4 +1,4 @@
-"""Bad input, heavy: the fuzzing properties of tests/test_reliability.py at 10,000+ cases,
+"""Bad input, heavy: the fuzzing properties of tests/scenarios.py at 10,000+ cases,
 and a long live run of random garbage against a real daemon.
 
     python bench/bench_fuzz.py [--examples 10000] [--live 20000] [--seed 0]
@@ -42,8 +42,8 @@ def main() -> int:
     import numpy as np
     from common import table, write
 
-    from tests import test_reliability as rel
-    from tests.conftest import make_model
+    from tests import scenarios as rel
+    from tests.harness import make_model
 
     result: dict = {"examples": args.examples}
     rows = []
@@ -65,7 +65,7 @@ def main() -> int:
     live = live_garbage(args.live, np.random.default_rng(args.seed))
     result["live"] = live
     body = f"""
-Properties of `tests/test_reliability.py` run with {args.examples} generated cases each
+Properties of `tests/scenarios.py` run with {args.examples} generated cases each
 (CI runs {300} by default; `RT_FUZZ_EXAMPLES` sets it). A failure would stop the run with
 the shrunk case; "payloads" counts every message judged (a frame-path case is a whole
 sequence of frames and garbage).
@@ -95,16 +95,17 @@ Outcomes, by type and reason:
 
 
 def live_garbage(n: int, rng) -> dict:
-    """:func:`tests.test_reliability.publish_garbage` at scale, plus heater garbage."""
+    """:func:`tests.scenarios.publish_garbage` at scale, plus heater garbage."""
     import tempfile
 
     import zenoh
 
     from rt_estimator.bus.session import BusOptions, open_session
     from rt_estimator.core.model import save_model
-    from tests import test_reliability as rel
-    from tests.conftest import Pouch, Procs, drain, free_port, make_model, start_daemon, wait_alive
-    from tests.conftest import wait_for as wait
+    from tests import harness
+    from tests import scenarios as rel
+    from tests.harness import Pouch, Procs, drain, free_port, make_model, start_daemon, wait_alive
+    from tests.harness import wait_for as wait
 
     huge_rows = 200_000
     hub, twin_hub = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
@@ -146,10 +147,11 @@ def live_garbage(n: int, rng) -> dict:
                 p.send(30)
             delivered = {r: k for r, k in sent.items() if r not in ("refused", "unrouted")}
             frames_in = sum(delivered.values()) + p1.seq + p2.seq
-            status = wait(lambda: (s := rel.status_of(bus)).frames_in >= frames_in and s, 120)
-            h = wait(lambda: (h := rel.latest_health(health)) and h.frames_in == frames_in and h,
-                     10)  # fmt: skip
-            got = rel.estimates(drain(est, 2.0))
+            status = wait(lambda: (s := harness.status_of(bus)).frames_in >= frames_in and s, 120)
+            h = wait(
+                lambda: (h := harness.latest_health(health)) and h.frames_in == frames_in and h, 10
+            )
+            got = harness.estimates(drain(est, 2.0))
             answered = all(
                 [e.seq for e in got if e.pouch == p.pouch] == list(range(p.seq)) for p in (p1, p2)
             )

@@ -2,7 +2,7 @@
 
     python bench/bench_soak.py [--minutes 10] [--pouches 100] [--warmup 60]
 
-What ``tests/test_reliability.py::test_soak…`` runs for 30 s at 25 pouches, here at
+What ``tests/test_soak.py::test_soak…`` runs for 30 s at 25 pouches, here at
 full size with a full-size model (N = 1000, horizons 1, 30, 60, 120). Goals: the
 daemon's RSS grows by no more than 5 % from the first minute after warm-up to the last;
 the latency percentiles (capture → publish, from the daemon's 1 Hz Health) do not drift
@@ -26,8 +26,8 @@ sys.path.insert(0, str(ROOT))
 from common import table, write  # noqa: E402
 
 from rt_estimator.core.model import save_model  # noqa: E402
-from tests import test_reliability as rel  # noqa: E402
-from tests.conftest import Procs, make_model  # noqa: E402
+from tests import scenarios as rel  # noqa: E402
+from tests.harness import Procs, make_model  # noqa: E402
 
 DRIFT = 1.5
 """Last-minute percentile / first-minute percentile above which latency has drifted."""

@@ -3,7 +3,7 @@
     python bench/bench_step.py [--frames 2000] [--rounds 10] [--data twin|walk]
 
 What the estimator daemon pays per frame and per pouch: one
-``StreamingEstimator.update`` call (to the local frame, encode, PhysRes step,
+``StreamingModel.update`` call (to the local frame, encode, PhysRes step,
 readout of 4 × 15 outputs, decode, back to capture coordinates, 4 heights), timed
 call by call from Python, for each readout precision. Beside it, in the same run
 and interleaved round by round (the machine is shared): the reference's numpy
@@ -152,7 +152,7 @@ def variant_costs(
     accuracy: dict | None = None,
     names: tuple[str, ...] = VARIANTS,
 ) -> dict:
-    """Per-frame cost of each variant's ``StreamingEstimator.update`` (µs), interleaved."""
+    """Per-frame cost of each variant's ``StreamingModel.update`` (µs), interleaved."""
     specs = variant_specs(accuracy)
     total = frames * rounds
     markers, heater = pouch_run(data, total + FPS, seed + 1)

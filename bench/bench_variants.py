@@ -16,7 +16,7 @@
    baseline (fitted on the same training recordings and split), on the held-out
    pouches and on ``recordings/sample.mcap``: the same frames for every predictor.
 4. The per-frame cost of each variant (``bench_step.variant_costs``: median and p99 of
-   ``StreamingEstimator.update`` at N = 1000, float32 and float64 readout).
+   ``StreamingModel.update`` at N = 1000, float32 and float64 readout).
 
 Writes ``bench/results/variants.json`` and ``variants.md``.
 """

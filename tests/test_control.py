@@ -31,7 +31,7 @@ from rt_estimator.plant.control import (
 )
 from rt_estimator.services.controller import ControlTrace, grasp_sequence
 
-from .conftest import ROOT, wait_for
+from .harness import ROOT, wait_for
 
 CONTROL_MODEL = ROOT / "recordings" / "control.npz"
 needs_model = pytest.mark.skipif(

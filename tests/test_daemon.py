@@ -12,7 +12,7 @@ from rt_estimator.core.model import save_model
 from rt_estimator.recording.reader import read_messages, summary
 from rt_estimator.recording.recover import is_complete
 
-from .conftest import (
+from .harness import (
     Pouch,
     drain,
     estimates,
@@ -143,7 +143,7 @@ def test_records_everything_and_finishes_the_file_on_sigterm(sessions, hub, proc
 
 
 def test_scale_out_through_a_router_each_pouch_served_once(sessions, procs, tmp_path):
-    from .conftest import free_port
+    from .harness import free_port
 
     router = f"tcp/127.0.0.1:{free_port()}"
     r = procs.start("router", "--listen", router)

@@ -15,7 +15,7 @@ from rt_estimator.recording.reader import summary
 from rt_estimator.recording.recover import is_complete
 from rt_estimator.services.demo import POUCHES, run_demo
 
-from .conftest import ROOT, wait_for
+from .harness import ROOT, wait_for
 
 
 def on_bus(hub: str) -> dict[int, str]:

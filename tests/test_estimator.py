@@ -15,7 +15,7 @@ from rt_estimator.estimation.intake import Rejected
 from rt_estimator.plant.capture_model import CLEAN, marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
 
-from .conftest import make_model
+from .harness import make_model
 
 T0 = 1_700_000_000_000_000_000
 DT = 1_000_000_000 // 120

@@ -12,7 +12,7 @@ from rt_estimator.bus.messages import HeaterCommand, decode
 from rt_estimator.cli.main import main
 from rt_estimator.core.metrics import nrmse
 from rt_estimator.core.model import load_model
-from rt_estimator.core.streaming import StreamingEstimator
+from rt_estimator.core.streaming import StreamingModel
 from rt_estimator.estimation.estimator import Estimator
 from rt_estimator.estimation.intake import Rejected
 from rt_estimator.offline.evaluation import NOISE_FLOOR, PERSISTENCE, evaluate, predict
@@ -20,7 +20,7 @@ from rt_estimator.offline.segments import read_segments
 from rt_estimator.recording.reader import read_raw, summary
 from rt_estimator.recording.writer import RecordingWriter
 
-from .conftest import ROOT, drain, estimates, start_daemon, wait_alive
+from .harness import ROOT, drain, estimates, start_daemon, wait_alive
 
 SAMPLE = ROOT / "recordings" / "sample.mcap"
 MODEL = ROOT / "recordings" / "model.npz"
@@ -41,7 +41,7 @@ def offline_estimates(model, path, precision="auto"):
     """Every Estimate the daemon's own code gives for a recording, by (pouch, seq)."""
     est = Estimator(model)
     if precision != "auto":
-        stream = StreamingEstimator(model, est.config.max_pouches, precision=precision)
+        stream = StreamingModel(model, est.config.max_pouches, precision=precision)
         stream.warm()
         est.use(model, stream)
     out = {}

@@ -12,7 +12,7 @@ from rt_estimator.core.geometry import heights, to_global, to_local
 from rt_estimator.core.model import VERSION, Model, ModelError, load_model, save_model
 from rt_estimator.core.readout import InputEncoding, fit, predict
 from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
-from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM, StreamingEstimator, readout_bounds_mm
+from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM, StreamingModel, readout_bounds_mm
 
 HORIZONS = (1, 5, 12)
 
@@ -225,7 +225,7 @@ def test_streaming_equals_the_batch_path(direct_input):
     rot, origin = rotation(5), np.array([120.0, -40.0, 300.0])
     frames = to_global(motion(300, 9), rot, origin)
     heater = (np.arange(300) // 40 % 2).astype(float)
-    est = StreamingEstimator(model, 3, precision="float64")
+    est = StreamingModel(model, 3, precision="float64")
     est.warm()
     est.reset(1, rot, origin)
     markers, hs = stream(est, 1, frames, heater)
@@ -247,7 +247,7 @@ def test_estimator_state_is_the_batch_state_bit_for_bit():
     )  # fmt: skip
     frames = motion(50, 6) * 0.05
     heater = np.arange(50) % 3 / 2
-    est = StreamingEstimator(model, 1, precision="float64")
+    est = StreamingModel(model, 1, precision="float64")
     est.reset(0)
     states = []
     for f, h in zip(frames, heater, strict=True):
@@ -260,7 +260,7 @@ def test_estimator_state_is_the_batch_state_bit_for_bit():
 def test_predictions_do_not_depend_on_the_pouch_pose(model):
     local = motion(200, 4)
     heater = np.zeros(200)
-    est = StreamingEstimator(model, 2, precision="float64")
+    est = StreamingModel(model, 2, precision="float64")
     poses = [(rotation(1), np.array([0.0, 0.0, 0.0])), (rotation(2), np.array([300.0, 5, -80]))]
     got = []
     for slot, (rot, origin) in enumerate(poses):
@@ -275,7 +275,7 @@ def test_predictions_do_not_depend_on_the_pouch_pose(model):
 def test_reduced_precision_stays_within_its_bound(model, precision):
     frames = motion(300, 2)
     heater = np.zeros(300)
-    exact, fast = StreamingEstimator(model, 1, "float64"), StreamingEstimator(model, 1, precision)
+    exact, fast = StreamingModel(model, 1, "float64"), StreamingModel(model, 1, precision)
     assert fast.precision == precision
     m64, _ = stream(exact, 0, frames, heater)
     m32, _ = stream(fast, 0, frames, heater)
@@ -286,13 +286,13 @@ def test_reduced_precision_stays_within_its_bound(model, precision):
 def test_auto_precision_takes_the_fastest_within_tolerance(model):
     bounds = readout_bounds_mm(model)
     assert bounds["float64"] == 0.0 and bounds["mixed"] < bounds["float32"]
-    est = StreamingEstimator(model, 1)
+    est = StreamingModel(model, 1)
     assert est.precision == next(p for p, b in bounds.items() if b <= DEFAULT_TOLERANCE_MM)
     assert readout_bounds_mm(make_model(direct_input=True))["float32"] == np.inf
 
 
 def test_bad_frames_are_refused_and_change_nothing(model):
-    est = StreamingEstimator(model, 2)
+    est = StreamingModel(model, 2)
     est.reset(0)
     frames = motion(5, 3)
     for f in frames:
@@ -314,7 +314,7 @@ def test_bad_frames_are_refused_and_change_nothing(model):
 
 
 def test_warm_leaves_every_slot_alone_and_reset_sets_rest_height(model):
-    est = StreamingEstimator(model, 2, precision="float64")
+    est = StreamingModel(model, 2, precision="float64")
     est.reset(1, rest_height_mm=0.8)
     est.update(1, flat_pouch(), 0.0)
     ring = est.states.ring.copy()
@@ -339,7 +339,7 @@ def test_unknown_extra_entries_are_ignored(tmp_path, model):
 
 
 def test_reset_refuses_a_bad_pose(model):
-    est = StreamingEstimator(model, 1)
+    est = StreamingModel(model, 1)
     with pytest.raises(ValueError, match="rotation"):
         est.reset(0, 2 * np.eye(3), np.zeros(3))
     with pytest.raises(ValueError, match="origin"):

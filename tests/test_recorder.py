@@ -21,7 +21,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from rt_estimator.bus.keys import recorder_key, subscription_keys
+from rt_estimator.bus.keys import recorder_key
 from rt_estimator.bus.messages import (
     Estimate,
     MarkerFrame,
@@ -38,7 +38,7 @@ from rt_estimator.recording.recover import RecoverReport, is_complete, recover, 
 from rt_estimator.recording.writer import RecordingWriter, RotatingRecorder
 from rt_estimator.services.recorder import start_recorder
 
-from .conftest import fill
+from .harness import fill
 
 ROOT = Path(__file__).resolve().parent.parent
 NODE_READER = ROOT / "tests" / "mcap_reader"
@@ -354,45 +354,6 @@ def test_node_reader_sees_what_python_wrote(tmp_path):
 
 
 # ---- the record process ---------------------------------------------------------------------
-
-
-def test_bus_helpers_for_the_recorder():
-    import argparse
-
-    from rt_estimator.bus.keys import message_type
-    from rt_estimator.bus.session import child_argv
-    from rt_estimator.cli.common import add_bus_arguments
-    from rt_estimator.cli.common import bus_options as options_from_args
-
-    assert recorder_key("r1") == "lpm/@recorder/r1/status"
-    assert message_type("lpm/@recorder/r1/status") is RecorderStatus
-    with pytest.raises(ValueError, match="invalid recorder name"):
-        recorder_key("a/b")
-
-    def child(opts: BusOptions) -> BusOptions:
-        parser = argparse.ArgumentParser()
-        add_bus_arguments(parser)
-        return options_from_args(parser.parse_args(child_argv(opts)))
-
-    hub = BusOptions(listen=("tcp/127.0.0.1:7447",), explicit=frozenset({"listen"}))
-    c = child(hub)  # the hub's child dials the hub, and listens on a free port
-    assert (c.mode, c.connect, c.listen) == ("peer", ("tcp/127.0.0.1:7447",), ())
-    peer = BusOptions(connect=("tcp/127.0.0.1:9000",), listen=("tcp/127.0.0.1:0",))
-    assert child(peer).connect == ("tcp/127.0.0.1:9000",)
-    router = BusOptions(mode="router", connect=(), listen=("tcp/127.0.0.2:7447",))
-    assert (child(router).mode, child(router).connect) == ("peer", ("tcp/127.0.0.2:7447",))
-    tls = BusOptions(config_file="zenoh.json5", mode="client", explicit=frozenset({"mode"}))
-    assert child_argv(tls) == ["--zenoh-config", "zenoh.json5", "--mode", "client"]
-
-
-def test_subscription_keys_cover_verbatim_service_topics():
-    assert subscription_keys("lpm/**") == [
-        "lpm/**",
-        "lpm/@estimator/*/health",
-        "lpm/@recorder/*/status",
-    ]
-    assert subscription_keys("lpm/*/markers") == ["lpm/*/markers"]
-    assert subscription_keys("lpm/@estimator/**") == ["lpm/@estimator/**"]
 
 
 def wait_matched(pub: zenoh.Publisher, timeout: float = 30.0) -> None:

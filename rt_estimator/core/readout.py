@@ -1,19 +1,10 @@
 """Inputs, targets and the trained linear readout.
 
-- :class:`InputEncoding` turns the 15 marker coordinates, in the pouch's local frame
-  (:func:`rt_estimator.geometry.to_local`), into the reservoir input u(t): relative
-  to the rest pose, divided by a scale, optionally followed by the heater state. Its
-  inverse turns predicted outputs back into local coordinates.
-- :func:`targets`: the coordinates H frames ahead, one 15-block per horizon.
-- :class:`RidgeAccumulator`: streaming ridge regression. XᵀX and XᵀY are summed chunk
-  by chunk, so memory is constant in the number of frames, and one eigendecomposition
-  of XᵀX gives the solution for any number of ridge parameters β. β = 0 is the
-  pseudo-inverse readout of the reference (``pinv(X) @ Y``).
-- :func:`fit`: segments → reservoir → features → accumulate → solve.
-
-The features are ``[x, 1]`` (the design's readout with a bias column) or, with
-``direct_input``, ``[x, u, 1]`` (the usual ESN option of feeding the input straight
-to the readout).
+:class:`InputEncoding` turns a pouch's 15 local coordinates (and the heater) into the
+reservoir's input; :func:`targets` are the coordinates H frames ahead, one block per
+horizon; :class:`RidgeAccumulator` is streaming ridge regression (memory constant in the
+frames, every β from one eigendecomposition, β = 0 is the reference's pinv); :func:`fit`
+runs segments → reservoir → features → accumulate → solve.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The per-frame path: marker frames of many pouches in, predictions out, one Numba call each.
 
-:class:`StreamingEstimator` keeps every pouch's reservoir state and pose in
+:class:`StreamingModel` keeps every pouch's reservoir state and pose in
 preallocated arrays and does the whole frame — to the pouch's local frame, encode,
 reservoir step, readout, decode, back to capture coordinates, heights — in
 :func:`update_frame`. It is the latency path of the daemon.
@@ -22,7 +22,7 @@ from .reservoir import advance, copy_into
 __all__ = [
     "DEFAULT_TOLERANCE_MM",
     "Precision",
-    "StreamingEstimator",
+    "StreamingModel",
     "readout_bounds_mm",
     "update_frame",
 ]
@@ -123,7 +123,7 @@ def update_frame(
     return True
 
 
-class StreamingEstimator:
+class StreamingModel:
     """Per-frame predictions for up to ``capacity`` pouches, one slot each (filterpy-style).
 
     ``reset(slot, rot, origin, rest_height_mm)`` starts a pouch at its pose;
@@ -194,7 +194,7 @@ class StreamingEstimator:
     ) -> None:
         """Start ``slot`` afresh (x0) for a pouch with its local frame and rest pose.
 
-        All four come from :func:`rt_estimator.geometry.calibrate` on the pouch's rest
+        All four come from :func:`..geometry.calibrate` on the pouch's rest
         frames: (rot, origin) its local frame, its rest height, and its markers at rest
         in the local frame (5, 3), from which inputs are measured. Defaults: the
         capture frame itself, and the model's rest height and rest pose.

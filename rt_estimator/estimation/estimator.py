@@ -14,7 +14,7 @@ import msgspec
 from ..bus.messages import CORNERS, Estimate, Flags, MarkerFrame, Prediction, encode
 from ..core.geometry import volume_per_mm
 from ..core.model import Model
-from ..core.streaming import StreamingEstimator
+from ..core.streaming import StreamingModel
 from .config import EstimatorConfig
 from .heater import HeaterTrack
 from .intake import Accepted, Intake, Rejected
@@ -48,13 +48,13 @@ class Estimator:
     def pouches(self) -> list[str]:
         return list(self._slots)
 
-    def prepare(self, model: Model) -> StreamingEstimator:
+    def prepare(self, model: Model) -> StreamingModel:
         """Per-pouch state for ``model``, its kernels compiled and run once (slow only here)."""
-        stream = StreamingEstimator(model, self.config.max_pouches)
+        stream = StreamingModel(model, self.config.max_pouches)
         stream.warm()
         return stream
 
-    def use(self, model: Model, stream: StreamingEstimator | None = None) -> None:
+    def use(self, model: Model, stream: StreamingModel | None = None) -> None:
         """Serve ``model`` from the next frame on; every pouch starts again with a washout."""
         self.model, self._stream = model, stream or self.prepare(model)
         self._horizons_s = [h / model.fps for h in model.horizons]

@@ -71,7 +71,7 @@ def metadata_strings(metadata: Mapping[str, Any]) -> dict[str, str]:
 class RecordingWriter:
     """One MCAP file, a channel per topic, flushed at least every ``flush_interval_s``.
 
-    Topics with a message type (:func:`.bus.message_type`) get a ``jsonschema``
+    Topics with a message type (:func:`..bus.keys.message_type`) get a ``jsonschema``
     channel; topics outside the contract are still kept, on schemaless ``json``
     channels (their messages counted in ``unknown``). Payloads are checked to be
     JSON (≈ 0.3–0.8 µs, a few % of the MCAP cost), so every channel's encoding is

@@ -1,12 +1,6 @@
-"""Pictures of a run: heater, centre height, volume and markers over time.
-
-Reads a recording (``.mcap``, through :func:`rt_estimator.replay.read_messages`)
-or a twin run file (``.npz``, :func:`rt_estimator.twin.save_runs`). The measured
-height and volume come from the captured markers through the project's geometry,
-with the rest value taken from the first second (a run starts at rest); the
-twin's truth, when the run has it, is drawn beside them. Markers are shown in the
-pouch's own frame (:func:`rt_estimator.geometry.pouch_frame`), as displacements
-from rest: the centre rises, the corners are drawn in.
+"""Pictures: a run (heater, height, volume, markers), an evaluation (the paper's Fig. 4, 5, 7),
+the live demo, closed-loop control. Heights and volumes come from the markers through the
+project's geometry, the twin's truth beside them when a run has it.
 """
 
 from __future__ import annotations
@@ -182,7 +176,7 @@ _COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple")
 
 
 def plot_evaluation(report, trace, out_dir: str | Path) -> list[Path]:
-    """Fig. 4-, 5- and 7-like PNGs of an evaluation (:func:`rt_estimator.evaluation.evaluate`)."""
+    """Fig. 4-, 5- and 7-like PNGs of an evaluation (``offline.evaluation.evaluate``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -358,14 +352,14 @@ def _on_spans(commands: list, end_ns: int) -> list[tuple[int, int]]:
     return spans + ([(since, end_ns)] if since is not None else [])
 
 
-# --- closed-loop control (rt_estimator.control) ---------------------------------------------
+# --- closed-loop control (services.controller) ----------------------------------------------------
 
 
 def plot_control(traces, out: str | Path, *, phases=(), title: str | None = None) -> Path:
     """Volume (target, reference, predicted, measured, truth) and heater duty per pouch.
 
-    ``traces`` maps pouch → :class:`rt_estimator.control.ControlTrace`; ``phases`` are
-    :class:`rt_estimator.control.Phase` spans (close, hold, release), shaded.
+    ``traces`` maps pouch → :class:`rt_estimator.services.controller.ControlTrace`; ``phases`` are
+    :class:`rt_estimator.services.controller.Phase` spans (close, hold, release), shaded.
     """
     import matplotlib
 

@@ -1,22 +1,16 @@
-"""Reliability (issue 8): bad input, crashes, restarts, a full disk, load, security defaults.
-
-The CI-sized runs. ``bench/bench_fuzz.py``, ``bench_faults.py`` and ``bench_soak.py``
-call the same functions for longer and write the figures quoted in RELIABILITY.md, so
-a figure there and a test here always measure the same thing.
+"""Reliability scenarios: fuzzing strategies, garbage on the bus, crashes, restarts, a full disk,
+the soak. The tests run them at CI size; ``bench/bench_fuzz.py``, ``bench_faults.py`` and
+``bench_soak.py`` run the same functions for longer (the figures in RELIABILITY.md).
 """
 
 from __future__ import annotations
 
-import bisect
-import contextlib
 import copy
 import functools
 import math
 import os
 import re
-import shutil
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -25,10 +19,8 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from zenoh import SampleKind
 
 from rt_estimator.bus.messages import (
     MESSAGE_TYPES,
@@ -53,43 +45,40 @@ from rt_estimator.bus.messages import (
 from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
 from rt_estimator.estimation.intake import REJECTIONS, Rejected
-from rt_estimator.plant.capture_model import marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
 
-from .conftest import (
+from .harness import (
+    T0,
+    Paced,
     Pouch,
+    Tap,
+    children,
     drain,
     estimates,
     fill,
     free_port,
-    make_model,
-    query_one,
+    health_where,
+    listens,
+    rss_mib,
     start_daemon,
+    twin_payloads,
     wait_alive,
     wait_for,
 )
 
-T0 = 1_700_000_000_000_000_000
-DT = 1_000_000_000 // 120
 FUZZ_EXAMPLES = int(os.environ.get("RT_FUZZ_EXAMPLES", "300"))
 """Generated cases per property: a few hundred in CI, ``bench_fuzz.py`` asks for 10,000+."""
+
+
 OUTCOMES: Counter = Counter()
 """What the fuzzing properties saw, by outcome (``bench_fuzz.py`` reports it)."""
+
+
 fuzz = settings(
     max_examples=FUZZ_EXAMPLES,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-
-
-# ---- bad input: every decoder ------------------------------------------------------------------
-
-
-@functools.cache
-def twin_payloads(pouch: str = "p1", n: int = 400, seed: int = 1) -> tuple[bytes, ...]:
-    """``n`` consecutive frames of a twin pouch (noise, occlusions, label swaps), as sent."""
-    twin = Twin(draw_pouch(seed, pouch), seed=seed, pouch=pouch)
-    return tuple(encode(marker_frame(pouch, i, T0 + i * DT, twin.step(0.0))) for i in range(n))
 
 
 def sample_messages() -> dict[type, msgspec.Struct]:
@@ -186,6 +175,7 @@ def sample_messages() -> dict[type, msgspec.Struct]:
 
 SAMPLES = {kind: msgspec.to_builtins(msg) for kind, msg in sample_messages().items()}
 
+
 json_values = st.recursive(
     st.none()
     | st.booleans()
@@ -197,8 +187,14 @@ json_values = st.recursive(
     ),
     max_leaves=24,
 )
+
+
 NON_FINITE = (b"NaN", b"-NaN", b"Infinity", b"-Infinity", b"1e999", b"-1e999", b"inf", b"1e309")
+
+
 NUMBER = re.compile(rb"-?\d+(\.\d+)?([eE][-+]?\d+)?")
+
+
 OVERSIZED = (
     b"[" * 100_000,
     b'{"pouch":' * 20_000,
@@ -298,12 +294,6 @@ def judge_payload(kind: type, payload: bytes) -> str:
     return "decoded"
 
 
-def test_every_message_type_has_a_fuzzing_seed():
-    assert set(SAMPLES) == set(MESSAGE_TYPES)
-    for kind, doc in SAMPLES.items():
-        assert judge_payload(kind, msgspec.json.encode(doc)) == "decoded"
-
-
 @fuzz
 @given(kind=st.sampled_from(MESSAGE_TYPES), data=st.data())
 def test_every_decoder_returns_a_message_or_raises_message_error(kind, data):
@@ -312,25 +302,12 @@ def test_every_decoder_returns_a_message_or_raises_message_error(kind, data):
     OUTCOMES[f"decode {kind.__name__}: {outcome}"] += 1
 
 
-def test_a_model_file_nested_too_deeply_is_refused(tmp_path):
-    from rt_estimator.core.model import ModelError, load_model
-
-    path = tmp_path / "deep.npz"
-    np.savez(path, header=np.array('{"a": ' + "[" * 100_000), w_in=np.zeros(1), w_out=np.zeros(1))
-    with pytest.raises(ModelError, match="header is not JSON"):
-        load_model(path)
-
-
-# ---- bad input: the daemon's frame path ---------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def model():
-    return make_model(n_units=64, horizons=(1, 30))
-
-
 G_DOC = {**SAMPLES[MarkerFrame], "pouch": "g"}
+
+
 WRONG_KEYS = ("lpm/g/markers", "lpm/x y/markers", "lpm/*/markers", "lpm/p1/markers/x", "lpm/p1")
+
+
 GARBAGE = st.one_of(
     st.tuples(st.just("lpm/p1/markers"), st.binary(max_size=200)),
     st.tuples(st.just("lpm/p1/markers"), json_values.map(msgspec.json.encode)),
@@ -398,8 +375,6 @@ def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
     assert sum(counts[r] for r in REJECTIONS) + counts["accepted"] == n_sent
 
 
-# ---- bad input, live: garbage to a running daemon -----------------------------------------------
-
 BAD_KEYS = (
     "lpm/p2/markers",
     "lpm/x y/markers",
@@ -410,16 +385,24 @@ BAD_KEYS = (
     "lpm/a$*/markers",
 )
 """Keys the daemon receives on ``lpm/*/markers`` that cannot carry a p1 frame: ``bad_key``."""
+
+
 REFUSED_KEYS = ("lpm//markers", "lpm/#/markers", "lpm/a*/markers", "/lpm/p1/markers", "lpm/p1/")
 """Not key expressions at all: Zenoh refuses them at the publisher, nothing reaches the bus."""
+
+
 UNROUTED_KEYS = ("lpm/p1/markers/x", "lpm/p1/marker", "lpm/@x/markers", "lab/p1/markers")
 """Valid keys outside ``lpm/*/markers``: the daemon never sees them."""
+
+
 WRONG_TYPES = {
     "pouch": (5, "", "a/b", "x" * 65, None, ["p1"]),
     "seq": ("7", -1, 1.5, None, [], True),
     "t_ns": ("1", -5, 2.5, {}, None),
     "markers": ({}, [[0, 0]] * 5, [[0, 0, 0]] * 4, [[0, 0, 0]] * 6, [["a", 0, 0]] * 5, "x"),
 }
+
+
 CASES = (
     "bytes",
     "json",
@@ -515,91 +498,6 @@ def publish_garbage(session, rng, p1, others, n: int, every: int = 4, **kw) -> C
     return sent
 
 
-def status_of(session, name: str = "est") -> Status:
-    return decode(Status, query_one(session, f"lpm/@estimator/{name}/status"))
-
-
-def latest_health(sub, timeout: float = 3.0) -> Health | None:
-    """The newest Health a RingChannel subscriber holds (waiting for one if it is empty)."""
-    samples = drain(sub, 0.05) or [s for s in [wait_for(sub.try_recv, timeout, 0.02)] if s]
-    return decode(Health, samples[-1].payload.to_bytes()) if samples else None
-
-
-@pytest.mark.slow
-def test_garbage_to_a_running_daemon_is_counted_by_reason(
-    sessions, hub, procs, model_file, tmp_path
-):
-    """Random bytes, wrong types, huge arrays, NaN/inf, bad and invalid keys, resends and
-    pouches beyond capacity, between the frames of two good pouches: the daemon answers every
-    good frame, rejects every bad one for the reason it must, and says so in Status/Health."""
-    import zenoh
-
-    config = tmp_path / "est.toml"
-    config.write_text("max_pouches = 2\n")
-    bus = sessions(listen=True)
-    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(20_000))
-    health = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(4))
-    d = start_daemon(procs, hub, model_file, "--config", str(config))
-    assert wait_alive(bus)
-    p1, p2 = Pouch(bus, "p1", 1), Pouch(bus, "p2", 2)
-    for p in (p1, p2):
-        p.send(30)
-    sent = publish_garbage(bus, np.random.default_rng(8), p1, [p2], 400, huge_rows=20_000)
-    for p in (p1, p2):
-        p.send(30)
-
-    delivered = {r: n for r, n in sent.items() if r not in ("refused", "unrouted")}
-    frames_in = sum(delivered.values()) + p1.seq + p2.seq
-    st_ = wait_for(lambda: (s := status_of(bus)).frames_in >= frames_in and s, 20)
-    assert st_ and st_.frames_in == frames_in, (st_, sent)
-    assert st_.rejected == delivered
-    got = estimates(drain(est_sub))
-    for p in (p1, p2):
-        assert [e.seq for e in got if e.pouch == p.pouch] == list(range(p.seq))
-    h = wait_for(lambda: (h := latest_health(health)) and h.frames_in == frames_in and h, 5)
-    assert h and h.rejected == delivered and h.missing == 0 and h.estimates_out == len(got)
-    assert d.poll() is None
-    assert procs.stop(d) == 0
-
-
-# ---- crash: kill -9 the daemon's recorder -------------------------------------------------------
-
-
-def children(pid: int) -> list[int]:
-    """The live child processes of ``pid``, from /proc."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
-        except (OSError, IndexError):
-            continue
-        if int(ppid) == pid and state != "Z":
-            out.append(int(stat.parent.name))
-    return out
-
-
-class Paced:
-    """A :class:`Pouch` sending at ``rate_hz`` in its own thread, keeping each frame's send time."""
-
-    def __init__(self, pouch, rate_hz: float = 120.0) -> None:
-        self.pouch, self.period = pouch, 1.0 / rate_hz
-        self.sent_at: list[float] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        start = time.monotonic()
-        while not self._stop.is_set():
-            self.sent_at.append(time.monotonic())
-            self.pouch.send(1, pace_s=0.0)
-            self._stop.wait(max(0.0, start + len(self.sent_at) * self.period - time.monotonic()))
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-
-
 def recording_into(sub, other_than: str | None = None) -> str | None:
     """The file of the newest RecorderStatus on ``sub`` (a RingChannel) if it says it is
     recording, has messages on disk, and writes another file than ``other_than``."""
@@ -663,65 +561,6 @@ def recorder_kills(bus, procs, hub, model_file, directory: Path, rounds: int, se
     assert all(is_complete(p) for p in files)
     answered = [e.seq for e in estimates(drain(est_sub))]
     return rounds_out, answered, sender
-
-
-@pytest.mark.slow
-def test_kill9_of_the_daemons_recorder_loses_about_a_second_and_recording_resumes(
-    sessions, hub, procs, model_file, tmp_path
-):
-    bus = sessions(listen=True)
-    rounds, answered, sender = recorder_kills(bus, procs, hub, model_file, tmp_path, rounds=1)
-    print("kill -9 of the recorder child:", rounds)
-    assert all(r["lost_s"] <= 1.2 for r in rounds)
-    assert all(r["gap_s"] < 10 for r in rounds)  # the daemon started a new recorder
-    assert answered == list(range(len(sender.sent_at)))  # estimating never stopped
-
-
-# ---- restart: kill -9 and restart each process, one at a time -----------------------------------
-
-
-class Tap:
-    """Arrival time and payload of every sample on ``keys``, and the estimator's liveliness."""
-
-    def __init__(self, session, keys=("lpm/*/estimate", "lpm/*/truth", "lpm/*/markers",
-                                      "lpm/*/heater")) -> None:  # fmt: skip
-        self.samples: list[tuple[float, str, bytes]] = []
-        self.alive: list[tuple[float, bool]] = []
-        self._subs = [session.declare_subscriber(k, self._on) for k in keys]
-        self._subs.append(
-            session.liveliness().declare_subscriber("lpm/@estimator/*", self._on_token)
-        )
-
-    def _on(self, sample) -> None:  # only appends: nothing in a Zenoh callback may block
-        self.samples.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
-
-    def _on_token(self, sample) -> None:
-        self.alive.append((time.monotonic(), sample.kind == SampleKind.PUT))
-
-    def forget(self, before: float) -> None:
-        """Drop what arrived before ``before`` (long runs would otherwise pile it up)."""
-        del self.samples[: bisect.bisect_left(self.samples, (before,))]
-
-    def times(self, topic: str, since: float = 0.0, until: float = math.inf) -> list[float]:
-        return [t for t, k, _ in list(self.samples) if k.endswith(topic) and since <= t < until]
-
-    def first(self, topic: str, since: float, timeout: float = 30.0) -> float | None:
-        """Arrival of the first ``topic`` sample after ``since`` (waiting for it)."""
-        hit = wait_for(lambda: self.times(topic, since), timeout, 0.02)
-        return hit[0] if hit else None
-
-    def heater(self, since: float) -> list[tuple[float, str, float]]:
-        """(arrival, pouch, heater duty) of every Truth since ``since``."""
-        truths = [(t, decode(Truth, p)) for t, k, p in list(self.samples)
-                  if k.endswith("/truth") and t >= since]  # fmt: skip
-        return [(t, m.pouch, m.heater) for t, m in truths]
-
-
-def listens(port: int) -> bool:
-    """Whether something accepts TCP connections on 127.0.0.1:``port``."""
-    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 1):
-        return True
-    return False
 
 
 class Rig:
@@ -834,37 +673,6 @@ class Rig:
         self.session.close()
 
 
-@pytest.fixture
-def rig(procs, model_file, request):
-    r = Rig(procs, model_file, mode=request.param)
-    yield r
-    r.close()
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    ("rig", "roles"),
-    [("peer", ("twin", "actuator", "estimator")), ("router", ("router",))],
-    indirect=["rig"],
-)
-def test_each_process_restarts_alone_and_estimates_resume(rig, roles):
-    for role in roles:
-        got = rig.restart(role)
-        print(rig.mode, role, {k: round(v, 3) for k, v in got.items()})
-        assert got["resume_s"] <= 2.0, (role, got)
-        if role == "actuator":  # while it was gone, the twin's dead-man turned the heater off
-            assert got["heater_off_s"] <= 3.5 and got["heater_back_s"] < 5.0
-
-
-# ---- disk full, end to end through the daemon ---------------------------------------------------
-
-
-def health_where(sub, predicate, timeout: float = 15.0) -> Health | None:
-    """The first Health on ``sub`` (a RingChannel) for which ``predicate`` holds."""
-    return wait_for(lambda: (h := latest_health(sub, 0.5)) is not None and predicate(h) and h,
-                    timeout, 0.05)  # fmt: skip
-
-
 def disk_full(bus, procs, hub, model_file, disk: Path, out_dir: Path) -> dict:
     """``run --record`` on the small file system ``disk``; fill it up, then free it.
 
@@ -919,25 +727,6 @@ def disk_full(bus, procs, hub, model_file, disk: Path, out_dir: Path) -> dict:
         "frames_recorded": len(recorded),
         "error": full.recording.error,
     }
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("tiny_disk", ["1m"], indirect=True)
-def test_a_full_disk_is_reported_estimating_goes_on_and_recording_resumes(
-    sessions, hub, procs, model_file, tiny_disk, tmp_path
-):
-    print(disk_full(sessions(listen=True), procs, hub, model_file, tiny_disk, tmp_path))
-
-
-# ---- load: a soak at many pouches -------------------------------------------------------------
-
-
-def rss_mib(pid: int) -> float:
-    """Resident memory of a process now, MiB (from /proc)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise ValueError(f"no VmRSS for {pid}")
 
 
 def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> dict:
@@ -1020,199 +809,3 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
         "rss_mib": [round(m, 2) for _, m in rss],
         "latency": [(round(t, 1), h.latency.p50_us, h.latency.p99_us) for t, h in reports],
     }
-
-
-@pytest.mark.slow
-def test_soak_every_frame_answered_and_memory_flat(procs, model_file):
-    """30 s at 25 pouches (bench_soak.py: 10 minutes at 100): no frame dropped, none late in
-    coming out, and the daemon's memory flat after warm-up (latency drift: bench only)."""
-    r = soak(procs, model_file, seconds=30, pouches=25, warmup_s=10)
-    print({k: v for k, v in r.items() if k not in ("rss_mib", "latency")})
-    assert r["skipped_by_twin"] == 0 and r["missing"] == 0 and not r["rejected"]
-    assert r["estimates_out"] == r["frames_in"]
-    # Estimates go out with Zenoh's congestion control "drop": a subscriber that falls behind
-    # (this one, on a busy machine) may lose a few rather than slow the estimator down.
-    assert r["estimates_seen"] >= 0.98 * r["estimates_sent_to_seen"]
-    assert r["frames_in"] >= r["frames_sent"] - 2 * 120 * r["pouches"]  # peers meet in ≤ 2 s
-    assert r["rss_growth_pct"] <= 5.0
-
-
-# ---- security defaults ----------------------------------------------------------------------
-
-
-def sockets(pid: int) -> list[tuple[str, str, int, str]]:
-    """The inet sockets a process holds: (protocol, local address, port, TCP state)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        with contextlib.suppress(OSError):
-            target = os.readlink(fd)
-            if target.startswith("socket:["):
-                inodes.add(target[8:-1])
-    found = []
-    for proto in ("tcp", "tcp6", "udp", "udp6"):
-        for line in Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[9] not in inodes:
-                continue
-            addr, port = fields[1].split(":")
-            raw = b"".join(bytes.fromhex(addr[i : i + 8])[::-1] for i in range(0, len(addr), 8))
-            family = socket.AF_INET6 if proto.endswith("6") else socket.AF_INET
-            state = {"0A": "LISTEN", "01": "ESTABLISHED"}.get(fields[3], fields[3])
-            found.append((proto, socket.inet_ntop(family, raw), int(port, 16), state))
-    return found
-
-
-@pytest.mark.slow
-def test_default_config_listens_on_loopback_only_and_does_not_scout(sessions, hub, procs,
-                                                                    model_file):  # fmt: skip
-    """The real sockets of a daemon and a twin started with nothing but where the hub is."""
-    import ipaddress
-
-    bus = sessions(listen=True)
-    d = start_daemon(procs, hub, model_file)
-    twin = procs.start("simulate", "--pouch", "s1", "--connect", hub)
-    assert wait_alive(bus)
-    assert wait_for(lambda: any(s[3] == "ESTABLISHED" for s in sockets(twin.pid)), 20)
-    for p in (d, twin):
-        held = sockets(p.pid)
-        listening = [(a, port) for proto, a, port, state in held if state == "LISTEN"]
-        assert listening, held
-        assert all(ipaddress.ip_address(a).is_loopback for a, _ in listening), held
-        assert not [s for s in held if s[0].startswith("udp")], held  # no multicast scouting
-
-
-def test_no_pickle_anywhere():
-    """No module of the package, its tests or benchmarks can unpickle anything."""
-    import ast
-
-    from .conftest import ROOT
-
-    unsafe_modules = {"pickle", "cPickle", "_pickle", "dill", "cloudpickle", "joblib", "shelve"}
-    problems = []
-    for path in sorted(ROOT.glob("rt_estimator/**/*.py")) + sorted(ROOT.glob("tests/**/*.py")) + \
-            sorted(ROOT.glob("bench/**/*.py")) + sorted(ROOT.glob("examples/**/*.py")):  # fmt: skip
-        tree = ast.parse(path.read_text(), str(path))
-        for node in ast.walk(tree):
-            where = f"{path.relative_to(ROOT)}:{getattr(node, 'lineno', '?')}"
-            if isinstance(node, ast.Import | ast.ImportFrom):
-                names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
-                if {n.split(".")[0] for n in names} & unsafe_modules:
-                    problems.append(f"{where}: imports {', '.join(names)}")
-            elif isinstance(node, ast.Call):
-                func = ast.unparse(node.func)
-                kw = {k.arg: k.value for k in node.keywords}
-                pickle_kw = kw.get("allow_pickle")
-                if pickle_kw is not None and not (
-                    isinstance(pickle_kw, ast.Constant) and pickle_kw.value is False
-                ):
-                    problems.append(f"{where}: {func}(allow_pickle={ast.unparse(pickle_kw)})")
-                if func in ("np.load", "numpy.load") and pickle_kw is None:
-                    problems.append(f"{where}: {func} without allow_pickle=False")
-                if func.endswith(("read_pickle", "to_pickle", "torch.load")):
-                    problems.append(f"{where}: {func}")
-    assert not problems, "\n".join(problems)
-
-
-def make_certificates(directory: Path) -> Path:
-    """A CA and one node key and certificate for 127.0.0.1/localhost, as README shows."""
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
-    certs = directory / "certs"
-    certs.mkdir()
-    ext = certs / "node.ext"
-    ext.write_text("basicConstraints=CA:FALSE\nsubjectAltName=IP:127.0.0.1,DNS:localhost\n"
-                   "extendedKeyUsage=serverAuth,clientAuth\n")  # fmt: skip
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
-    for cmd in (
-        ["req", "-x509", *ec, "-keyout", "ca-key.pem", "-out", "ca.pem", "-days", "2",
-         "-subj", "/CN=rt-estimator test CA"],
-        ["req", *ec, "-keyout", "node-key.pem", "-out", "node.csr", "-subj", "/CN=localhost"],
-        ["x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
-         "-CAcreateserial", "-out", "node.pem", "-days", "2", "-extfile", "node.ext"],
-    ):  # fmt: skip
-        subprocess.run(["openssl", *cmd], cwd=certs, check=True, capture_output=True)
-    return certs
-
-
-def client_session(endpoint: str, config_file: Path | None = None):
-    from rt_estimator.bus.session import BusOptions, open_session
-
-    explicit = frozenset({"mode", "connect"})
-    return open_session(BusOptions(mode="client", connect=(endpoint,),
-                                   config_file=str(config_file) if config_file else None,
-                                   explicit=explicit))  # fmt: skip
-
-
-@pytest.mark.slow
-def test_two_processes_talk_over_tls_with_the_example_config(procs, tmp_path, monkeypatch):
-    """examples/zenoh-tls.json5 as is: a router and a twin talk over mTLS on tls/127.0.0.1;
-    plain tcp and a client without a certificate are turned away."""
-    import zenoh
-
-    from .conftest import ROOT
-
-    example = ROOT / "examples" / "zenoh-tls.json5"
-    make_certificates(tmp_path)
-    monkeypatch.chdir(tmp_path)  # the example's certificate paths are relative
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    tls = ["--zenoh-config", str(example)]
-    r = procs.start("router", *tls, "--listen", endpoint, cwd=tmp_path)
-    assert wait_for(lambda: listens(int(endpoint.rsplit(":", 1)[1])), 20, 0.02)
-    sim = procs.start("simulate", "--pouch", "t1", *tls, "--mode", "client", "--connect",
-                      endpoint, cwd=tmp_path)  # fmt: skip
-    with client_session(endpoint, example) as s:
-        sub = s.declare_subscriber("lpm/t1/markers", zenoh.handlers.RingChannel(8))
-        frame = wait_for(sub.try_recv, 30)
-        assert frame and decode(MarkerFrame, frame.payload.to_bytes()).pouch == "t1"
-    assert not [s for s in sockets(sim.pid) if s[3] == "LISTEN"]  # a client listens nowhere
-    assert {(a, port) for _, a, port, state in sockets(r.pid) if state == "LISTEN"} == {
-        ("127.0.0.1", int(endpoint.rsplit(":", 1)[1]))
-    }
-    with pytest.raises(zenoh.ZError):
-        client_session(endpoint.replace("tls/", "tcp/")).close()
-    no_cert = tmp_path / "ca-only.json5"
-    no_cert.write_text('{transport: {link: {tls: {root_ca_certificate: "certs/ca.pem"}}}}')
-    with pytest.raises(zenoh.ZError):
-        client_session(endpoint, no_cert).close()
-
-
-@pytest.mark.slow
-def test_access_control_example_lets_only_the_actuator_drive_heaters(procs, tmp_path,
-                                                                     monkeypatch):  # fmt: skip
-    """examples/zenoh-acl.json5 as is: the actuator's heater commands are delivered, the same
-    command from another user is not (its frames are), and strangers cannot connect."""
-    import zenoh
-
-    from .conftest import ROOT
-
-    (tmp_path / "zenoh-users.txt").write_text("actuator:act-pw\nrig:rig-pw\n")
-    users = {}
-    for user in ("actuator", "rig"):
-        users[user] = tmp_path / f"{user}.json5"
-        users[user].write_text(
-            f'{{transport: {{auth: {{usrpwd: {{user: "{user}", password: "{user[:3]}-pw"}}}}}}}}'
-        )
-    monkeypatch.chdir(tmp_path)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    procs.start("router", "--zenoh-config", str(ROOT / "examples" / "zenoh-acl.json5"),
-                "--listen", endpoint, cwd=tmp_path)  # fmt: skip
-    assert wait_for(lambda: listens(port), 20, 0.02)
-    with (
-        client_session(endpoint, users["rig"]) as watcher,
-        client_session(endpoint, users["rig"]) as rogue,
-    ):
-        heard = []
-        watcher.declare_subscriber("lpm/**", lambda s: heard.append(str(s.key_expr)))
-        procs.start("actuate", "--pouch", "a1", "--schedule", "40:5", "--zenoh-config",
-                    str(users["actuator"]), "--mode", "client", "--connect", endpoint,
-                    cwd=tmp_path)  # fmt: skip
-        assert wait_for(lambda: "lpm/a1/heater" in heard, 30), "the actuator was not heard"
-        for _ in range(20):
-            rogue.put("lpm/a2/heater", b'{"pouch": "a2", "seq": 0, "t_ns": 1, "on": true}')
-            rogue.put("lpm/a2/markers", b"{}")
-            time.sleep(0.01)
-        assert wait_for(lambda: heard.count("lpm/a2/markers") == 20, 5)
-        assert "lpm/a2/heater" not in heard
-    with pytest.raises(zenoh.ZError):
-        client_session(endpoint).close()  # no credentials
