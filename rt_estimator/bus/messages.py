@@ -240,6 +240,11 @@ class RecorderStatus(_Message):
     """Payloads that were not JSON, not recorded (every channel's encoding is json)."""
     error: str | None = None
     """The last failure, kept until recording resumes."""
+    deleted_files: int = 0
+    """Files deleted by the retention budget (``--keep-gb``, ``--keep-days``), since start."""
+    deleted_bytes: int = 0
+    kept_bytes: int = 0
+    """Bytes of recordings in the directory (the open file included) after the last check."""
 
 
 class Health(_Message):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -105,11 +106,16 @@ def child_argv(opts: BusOptions) -> list[str]:
     return argv
 
 
-def run_router(opts: BusOptions, stop: threading.Event) -> None:
+def run_router(
+    opts: BusOptions, stop: threading.Event, ready: Callable[[], object] | None = None
+) -> None:
     """Be a Zenoh router until ``stop`` is set (``rt-estimator router``).
 
     There is no ``zenohd`` on PyPI, and a Python session in router mode routes
     for client-mode sessions just as well; a real ``zenohd`` can replace it.
+    ``ready`` is called once the router listens (systemd's READY=1).
     """
     with open_session(opts):
+        if ready is not None:
+            ready()
         stop.wait()

@@ -7,7 +7,6 @@ instant and a command never pays for Numba or Zenoh it does not use.
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -64,14 +63,18 @@ def bus_options(args: argparse.Namespace) -> BusOptions:
 
 
 def add_verbose(parser: argparse.ArgumentParser) -> None:
+    """``-v`` and the log flags (``--log-format``, ``--log-level``) of a service."""
+    from .ops import add_log_arguments
+
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_log_arguments(parser)
 
 
-def setup_logging(verbose: bool) -> None:
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+def setup_logging(verbose: bool, args: argparse.Namespace | None = None) -> None:
+    """One line per event, no colours off a terminal; ``--log-format``/``--log-level``."""
+    from .ops import logging_from_args
+
+    logging_from_args(args or argparse.Namespace(), verbose)
 
 
 def add_schedule_arguments(p: argparse.ArgumentParser) -> None:

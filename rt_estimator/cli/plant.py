@@ -88,7 +88,7 @@ def _actuate(args: argparse.Namespace) -> int:
     from ..services.controller import run_control
     from ..services.signals import stop_on_signals
 
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args)
     if args.target_volume is not None:
         controllers = _controllers(args, args.target_volume)
         with stop_on_signals() as stop, open_session(bus_options(args)) as session:
@@ -136,7 +136,7 @@ def add_simulate(sub: Sub) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args)
     pouches = [*args.pouch, *(f"{args.prefix}{i}" for i in range(max(args.count, 0)))]
     if not pouches:
         print("error: give --pouch ID (repeatable) or --count N", file=sys.stderr)
@@ -224,7 +224,7 @@ def _grasp(args: argparse.Namespace) -> int:
     from ..services.signals import stop_on_signals
     from ..viz.plots import plot_control
 
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args)
     args.pouch = args.pouch or ["gripper-L", "gripper-R"]
     target = args.target_volume
     controllers = _controllers(args, None)  # the sequence sets the target, once the bus is up

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+from .ops import add_retention_arguments
 
 
 def add_record(sub: Sub) -> None:
@@ -34,12 +35,14 @@ def add_record(sub: Sub) -> None:
     p.add_argument("--parent", type=int, metavar="PID", help="stop when this parent process dies")
     add_verbose(p)
     add_bus_arguments(p)
+    add_retention_arguments(p)
 
     def run(args: argparse.Namespace) -> int:
+        from ..ops.sdnotify import Notifier
         from ..services.recorder import record
         from ..services.signals import stop_on_signals
 
-        setup_logging(args.verbose)
+        setup_logging(args.verbose, args)
         bad = [m for m in args.meta if "=" not in m]
         if bad:
             print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
@@ -56,6 +59,9 @@ def add_record(sub: Sub) -> None:
                 metadata=dict(m.split("=", 1) for m in args.meta),
                 parent_pid=args.parent,
                 stop=stop,
+                keep_gb=args.keep_gb,
+                keep_days=args.keep_days,
+                notifier=Notifier.from_env(),
             )
         return 0
 
@@ -88,7 +94,7 @@ def add_replay(sub: Sub) -> None:
         from ..recording.replay import INPUT_KEYS, replay
         from ..services.signals import stop_on_signals
 
-        setup_logging(args.verbose)
+        setup_logging(args.verbose, args)
         if not args.max and not args.speed > 0:
             print("error: --speed must be > 0", file=sys.stderr)
             return 2

@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+from .ops import add_metrics_argument, add_retention_arguments
 
 
 def add_run(sub: Sub) -> None:
@@ -23,6 +24,8 @@ def add_run(sub: Sub) -> None:
     p.add_argument("--name", help="estimator name on the bus (default: estimator)")
     add_verbose(p)
     add_bus_arguments(p)
+    add_retention_arguments(p)
+    add_metrics_argument(p)
     p.set_defaults(handler=_run)
 
 
@@ -31,13 +34,14 @@ def _run(args: argparse.Namespace) -> int:
 
     from ..estimation.config import load_config
     from ..services.daemon import run_daemon
+    from .ops import apply_run_arguments
 
-    setup_logging(args.verbose)
+    setup_logging(args.verbose, args)
     cfg = load_config(args.config)
     over = {k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v}
     if args.record:
         over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
-    cfg = msgspec.structs.replace(cfg, **over)
+    cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)
     cli_bus = bus_options(args)
     bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
     return run_daemon(cfg, bus)
@@ -45,15 +49,17 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_router(sub: Sub) -> None:
     p = sub.add_parser("router", help="a Zenoh router for client-mode processes (scale-out)")
+    add_verbose(p)
     add_bus_arguments(p)
     p.set_defaults(handler=_router)
 
 
 def _router(args: argparse.Namespace) -> int:
-    from ..bus.session import DEFAULT_HUB, run_router
+    from ..bus.session import DEFAULT_HUB
+    from ..services.router import serve_router
     from ..services.signals import stop_on_signals
 
-    setup_logging(False)
+    setup_logging(args.verbose, args)
     opts = bus_options(args)
     opts = replace(
         opts,
@@ -64,5 +70,5 @@ def _router(args: argparse.Namespace) -> int:
     )
     print(f"router listening on {', '.join(opts.listen)}", flush=True)
     with stop_on_signals() as stop:
-        run_router(opts, stop)
+        serve_router(opts, stop)
     return 0

@@ -54,6 +54,10 @@ class RecordingConfig(_Section):
     prefix: str = "estimator"
     max_mb: float = 512.0
     max_minutes: float = 30.0
+    keep_gb: float | None = None
+    """Retention: delete the oldest closed files to stay under this many GiB (None: no limit)."""
+    keep_days: float | None = None
+    """Retention: delete closed files older than this many days (None: no limit)."""
 
 
 class EstimatorConfig(_Section):
@@ -75,6 +79,8 @@ class EstimatorConfig(_Section):
     health_period_s: float = 1.0
     queue: int = 4096
     """Frames buffered between Zenoh and the estimating thread."""
+    metrics: str | None = None
+    """Serve Prometheus metrics on this IP:PORT (e.g. ``127.0.0.1:9464``); None: off."""
     geometry: PouchGeometry = PouchGeometry()
     geometry_by_pouch: dict[str, PouchGeometry] = {}
     rest_height_mm: dict[str, float] = {}

@@ -23,6 +23,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .. import __version__
+from ..ops.retention import hold
 from .writer import metadata_strings
 
 __all__ = ["DAMAGE", "RecoverReport", "is_complete", "recover", "salvage"]
@@ -125,6 +126,8 @@ def recover(
     tmp = final.with_name(final.name + ".tmp")
     try:
         with open(source, "rb") as f, open(tmp, "wb") as out:
+            hold(f)  # being recovered: no retention budget deletes it meanwhile
+            hold(out)
             _rewrite(salvage(f, report), Writer(out, compression=CompressionType.ZSTD), report)
     except BaseException:
         tmp.unlink(missing_ok=True)

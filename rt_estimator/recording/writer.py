@@ -29,6 +29,8 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from .. import __version__
 from ..bus.keys import message_type
 from ..bus.messages import RecorderStatus, schema_text
+from ..ops.logs import RateLimitedLog
+from ..ops.retention import Retention, hold
 
 __all__ = ["RecordingWriter", "RotatingRecorder", "metadata_strings", "versions"]
 
@@ -105,6 +107,7 @@ class RecordingWriter:
         self._schemaless: dict[str, int] = {}
         self._schemas: dict[type, int] = {}
         self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed by close/abandon)
+        hold(self._file)  # "open, not to be deleted" to the retention of any recorder
         try:
             self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self._mcap.start(library=f"rt_estimator {__version__}; {LIBRARY_IDENTIFIER}")
@@ -228,9 +231,13 @@ class RotatingRecorder:
         flush_interval_s: float = 1.0,
         retry_s: float = 1.0,
         chunk_size: int = 1 << 20,
+        retention: Retention | None = None,
     ) -> None:
         self.directory = Path(directory)
         self.prefix = prefix
+        self.retention = retention
+        """Deletes the oldest closed files to keep the directory within a budget."""
+        self._retain_at = 0
         self.metadata = dict(metadata or {})
         self.files: list[Path] = []
         """Every file written so far, in order (abandoned ones included)."""
@@ -243,7 +250,7 @@ class RotatingRecorder:
         self._retry_at = 0
         self._writer: RecordingWriter | None = None
         self._done = self._unknown = self._rejected = 0
-        self._logged_at = -LOG_EVERY_S
+        self._rate_log = RateLimitedLog(log, LOG_EVERY_S)
         self._name_re = re.compile(rf"^{re.escape(prefix)}_(\d+)\.mcap$")
 
     @property
@@ -277,6 +284,7 @@ class RotatingRecorder:
         """Housekeeping when idle: flush a quiet file on time, rotate it when it is due."""
         w = self._writer
         if w is None:
+            self._retain()
             return
         try:
             w.maybe_flush()
@@ -288,6 +296,8 @@ class RotatingRecorder:
     def close(self) -> None:
         if self._writer is not None:
             self._close_current()
+            if self.retention is not None:
+                self.retention.enforce()  # the footer made the last file bigger
 
     def __enter__(self) -> RotatingRecorder:
         return self
@@ -297,6 +307,7 @@ class RotatingRecorder:
 
     def status(self) -> RecorderStatus:
         w = self._writer
+        r = self.retention
         return RecorderStatus(
             ok=self.error is None,
             file=str(w.path) if w else None,
@@ -304,6 +315,9 @@ class RotatingRecorder:
             lost=self.lost,
             rejected=self.rejected,
             error=self.error,
+            deleted_files=r.deleted_files if r else 0,
+            deleted_bytes=r.deleted_bytes if r else 0,
+            kept_bytes=r.kept_bytes if r else 0,
         )
 
     def _open(self) -> RecordingWriter | None:
@@ -329,6 +343,15 @@ class RotatingRecorder:
             self.error = None
         if w.size >= self._max_bytes or w.flushed_ns - w.opened_ns >= self._max_ns:
             self._close_current()
+        self._retain()
+
+    def _retain(self) -> None:
+        """Apply the retention budget, at most every ``retention.check_s``."""
+        r = self.retention
+        if r is None or (now := time.monotonic_ns()) < self._retain_at:
+            return
+        self._retain_at = now + int(r.check_s * 1e9)
+        r.enforce(self._writer.path if self._writer else None)
 
     def _next_index(self) -> int:
         taken = [
@@ -356,16 +379,15 @@ class RotatingRecorder:
         self._done += w.flushed
         self._unknown += w.unknown
         self._rejected += w.rejected
+        if self.retention is not None:
+            self.retention.changed()
+            self._retain_at = 0  # a file just closed: count it at once
 
     def _failed(self, exc: OSError, path: Path) -> None:
         self.error = f"{path}: {exc.strerror or exc}"
         self._retry_at = time.monotonic_ns() + self._retry_ns
-        now = time.monotonic()
-        if now - self._logged_at >= LOG_EVERY_S:
-            self._logged_at = now
-            log.error(
-                "recording failed: %s; %d messages lost so far; retrying every %.1f s",
-                self.error,
-                self.lost,
-                self._retry_ns / 1e9,
-            )
+        self._rate_log.error(
+            "failed",
+            f"recording failed: {self.error}; {self.lost} messages lost so far; "
+            f"retrying every {self._retry_ns / 1e9:.1f} s",
+        )

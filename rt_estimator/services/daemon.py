@@ -39,7 +39,11 @@ from ..core.model import ModelError, load_model
 from ..estimation.config import EstimatorConfig
 from ..estimation.estimator import Estimator
 from ..estimation.intake import REJECTIONS, REPAIRS, Rejected
-from .logs import RateLimitedLog
+from ..ops.logs import RateLimitedLog
+from ..ops.metrics import LatencyHistogram, MetricsServer
+from ..ops.sdnotify import Notifier
+from ..ops.summary import health_line
+from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
 from .signals import handle_signals
 
@@ -51,7 +55,9 @@ log = logging.getLogger("rt_estimator.daemon")
 class Daemon:
     """One estimator process: serves ``config.key`` until :meth:`stop`."""
 
-    def __init__(self, config: EstimatorConfig, bus: BusOptions) -> None:
+    def __init__(
+        self, config: EstimatorConfig, bus: BusOptions, notifier: Notifier | None = None
+    ) -> None:
         if not config.model:
             raise ValueError("no model: pass --model FILE or set `model` in the config")
         try:
@@ -73,6 +79,7 @@ class Daemon:
         self.reloads = 0
         self.last_reload_error: str | None = None
         self._latencies: list[float] = []
+        self._budget_ns = int(config.latency_budget_ms * 1e6)
         self._lock = threading.Lock()
         """Held while a frame is estimated, and while a reload swaps the model."""
         self._stopping = threading.Event()
@@ -80,6 +87,12 @@ class Daemon:
         self._rate_log = RateLimitedLog(log)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._recorder = self._recorder_for(config)
+        # systemd: READY once serving, the watchdog pets only while the frames loop is alive
+        self.notifier = notifier or Notifier()
+        self.frames_beat = Heartbeat("frames")
+        self.watchdog = Watchdog(self.notifier, (self.frames_beat,))
+        self.latency_histogram = LatencyHistogram()
+        self.last_health: Health | None = None
 
     @property
     def model_id(self) -> str:
@@ -98,12 +111,19 @@ class Daemon:
         """Serve until SIGINT/SIGTERM (when called from the main thread) or :meth:`stop`."""
         on_signal = {signal.SIGINT: self.stop, signal.SIGTERM: self.stop,
                      signal.SIGHUP: self._reload_asked.set}  # fmt: skip
+        metrics = self._serve_metrics()
         with handle_signals(on_signal), open_session(self.bus) as out:
             health = self._start(out)
             with open_session(self.bus.sibling()) as inputs:
                 workers = self._subscribe(inputs)
+                self.notifier.ready(f"serving {self.config.key} with model {self.model_id}")
+                self.watchdog.start()
                 self._serve()
+                self.notifier.stopping()
+                self.watchdog.stop()
             self._finish(workers, health)
+        if metrics is not None:
+            metrics.close()
         log.info("stopped after %.1f s: %d frames in, %d estimates out", self.uptime,
                  self.frames_in, self.estimates_out)  # fmt: skip
         return 0
@@ -153,33 +173,38 @@ class Daemon:
     # ---- the latency path -------------------------------------------------------------------
 
     def _frames_loop(self, sub: zenoh.Subscriber) -> None:
-        est = self.estimator
-        budget_ns = int(self.config.latency_budget_ms * 1e6)
+        beat = self.frames_beat
+        beat.idle()  # waiting for frames is healthy, however long
         for sample in sub:  # ends when the input session closes and the queue is empty
-            self.frames_in += 1
-            key_expr = str(sample.key_expr)
-            try:
-                with self._lock:
-                    out = est.process(key_expr, sample.payload.to_bytes())
-            except Exception:  # a bug must not take the rig down; it is counted and logged
-                log.exception("estimating a frame on %s failed", key_expr)
-                est.intake.counts["internal_error"] += 1
-                continue
-            if isinstance(out, Rejected):
-                self._rate_log.warning(out.reason, f"rejected frame ({out.reason}): {out.detail}")
-                continue
-            pub = self._publishers.get(out.pouch)
-            if pub is None:
-                pub = self._publishers[out.pouch] = self._out.declare_publisher(
-                    key(out.pouch, "estimate")
-                )
-            out.publish_ns = time.time_ns()
-            pub.put(encode(out))
-            self.estimates_out += 1
-            latency = out.publish_ns - out.t_ns
-            self._latencies.append(latency)
-            if latency > budget_ns:
-                self.late += 1
+            beat.busy()
+            self._frame(sample)
+            beat.idle()
+
+    def _frame(self, sample: zenoh.Sample) -> None:
+        self.frames_in += 1
+        key_expr = str(sample.key_expr)
+        try:
+            with self._lock:
+                out = self.estimator.process(key_expr, sample.payload.to_bytes())
+        except Exception:  # a bug must not take the rig down; it is counted and logged
+            log.exception("estimating a frame on %s failed", key_expr)
+            self.estimator.intake.counts["internal_error"] += 1
+            return
+        if isinstance(out, Rejected):
+            self._rate_log.warning(out.reason, f"rejected frame ({out.reason}): {out.detail}")
+            return
+        pub = self._publishers.get(out.pouch)
+        if pub is None:
+            pub = self._publishers[out.pouch] = self._out.declare_publisher(
+                key(out.pouch, "estimate")
+            )
+        out.publish_ns = time.time_ns()
+        pub.put(encode(out))
+        self.estimates_out += 1
+        latency = out.publish_ns - out.t_ns
+        self._latencies.append(latency)
+        if latency > self._budget_ns:
+            self.late += 1
 
     # ---- the other threads ------------------------------------------------------------------
 
@@ -219,13 +244,17 @@ class Daemon:
             self._publish_health(pub)
 
     def _publish_health(self, pub: zenoh.Publisher) -> None:
+        self.last_health = health = self.health()
         with contextlib.suppress(zenoh.ZError):  # the session may be closing
-            pub.put(encode(self.health()))
+            pub.put(encode(health))
+        if not self.watchdog.stalled:
+            self.notifier.status(health_line(health))
 
     # ---- reports ----------------------------------------------------------------------------
 
     def health(self) -> Health:
         lat, self._latencies = self._latencies, []
+        self.latency_histogram.add(lat)
         counts = self.estimator.intake.counts
         rec: RecorderStatus | None = self._recorder.status if self._recorder else None
         return Health(
@@ -272,8 +301,14 @@ class Daemon:
 
         Loading and warming happen on the calling thread, off the latency path; the
         frames thread is held only for the swap. A file that does not load is
-        refused and the current model keeps serving.
+        refused and the current model keeps serving. systemd hears RELOADING, then READY.
         """
+        self.notifier.reloading()
+        error = self._reload(path)
+        self.notifier.ready(f"reload refused: {error}" if error else f"serving {self.model_id}")
+        return error
+
+    def _reload(self, path: Path | None) -> str | None:
         path = path or self.model_path
         try:
             model = load_model(path)
@@ -299,7 +334,16 @@ class Daemon:
                 "config": msgspec.json.encode(config).decode()}  # fmt: skip
         return RecorderSupervisor(rec.dir, self.bus, key=rec.key, prefix=rec.prefix,
                                   max_mb=rec.max_mb, max_minutes=rec.max_minutes,
+                                  keep_gb=rec.keep_gb, keep_days=rec.keep_days,
                                   metadata=meta)  # fmt: skip
+
+    def _serve_metrics(self) -> MetricsServer | None:
+        """The Prometheus endpoint (``metrics = "127.0.0.1:PORT"``), or None."""
+        if not self.config.metrics:
+            return None
+        from .metrics import DaemonCollector
+
+        return MetricsServer(self.config.metrics, DaemonCollector(self))
 
 
 def _start_threads(*jobs: tuple) -> list[threading.Thread]:
@@ -323,5 +367,5 @@ def _latency(ns: list[float]) -> Latency:
 
 
 def run_daemon(config: EstimatorConfig, bus: BusOptions) -> int:
-    """Entry point of ``rt-estimator run``."""
-    return Daemon(config, bus).run()
+    """Entry point of ``rt-estimator run``: under systemd, it speaks to systemd."""
+    return Daemon(config, bus, Notifier.from_env()).run()

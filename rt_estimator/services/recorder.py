@@ -24,6 +24,10 @@ import zenoh
 from ..bus.keys import recorder_key, subscription_keys
 from ..bus.messages import MessageError, RecorderStatus, decode, encode
 from ..bus.session import BusOptions, child_argv, open_session
+from ..ops.retention import Retention
+from ..ops.sdnotify import Notifier
+from ..ops.summary import recorder_line
+from ..ops.watchdog import Heartbeat, Watchdog
 from ..recording.writer import RotatingRecorder, metadata_strings
 
 __all__ = [
@@ -63,6 +67,9 @@ def record(
     parent_pid: int | None = None,
     stop: threading.Event | None = None,
     queue: int = 1 << 16,
+    keep_gb: float | None = None,
+    keep_days: float | None = None,
+    notifier: Notifier | None = None,
 ) -> RecorderStatus:
     """Record every message on ``key`` into ``directory`` until ``stop`` is set.
 
@@ -70,6 +77,8 @@ def record(
     recorder started by a daemon that was killed does not run on forever. The
     queue is a RingChannel (it never stalls Zenoh): it holds ``queue`` messages,
     seconds of data at rig rates, should the disk stall. Returns the final status.
+    ``keep_gb``/``keep_days`` set a retention budget (:mod:`..ops.retention`);
+    ``notifier`` speaks to systemd (ready, watchdog from the record loop, status).
     """
     keys = subscription_keys(key)  # first: a bad key is a ValueError before anything starts
     stop = stop or threading.Event()
@@ -81,28 +90,43 @@ def record(
         meta,
         max_bytes=int(max_mb * 2**20) if max_mb else None,
         max_seconds=max_minutes * 60 if max_minutes else None,
+        retention=_retention(directory, keep_gb, keep_days),
     )
+    notifier = notifier or Notifier()
+    beat = Heartbeat("record")
+    watchdog = Watchdog(notifier, (beat,))
     with open_session(bus or BusOptions()) as session:
         subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(queue)) for k in keys]
         status = session.declare_publisher(recorder_key(name))
         log.info("recording %s into %s/%s_<N>.mcap", ", ".join(keys), directory, prefix)
         next_status = 0.0
+        ready = False
         try:
             while not stop.is_set():
+                beat.busy()
                 n = sum(_drain(sub, rec, BATCH) for sub in subs)
                 rec.tick()
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + STATUS_PERIOD_S
                     status.put(encode(rec.status()))
+                    if not ready:  # subscribed, and the bus has heard from us
+                        notifier.ready(recorder_line(rec.status()))
+                        watchdog.start()
+                        ready = True
+                    elif not watchdog.stalled:
+                        notifier.status(recorder_line(rec.status()))
                     if parent_pid is not None and os.getppid() != parent_pid:
                         log.warning("parent process %d is gone: stopping", parent_pid)
                         break
                 if n == 0:
                     time.sleep(POLL_S)
+            notifier.stopping()
+            watchdog.stop()
             for sub in subs:  # what had arrived when we were told to stop
                 _drain(sub, rec, queue)
         finally:
+            watchdog.stop()
             rec.close()
             with contextlib.suppress(zenoh.ZError):
                 status.put(encode(rec.status()))
@@ -115,6 +139,18 @@ def record(
         rec.rejected,
     )
     return rec.status()
+
+
+def _retention(
+    directory: str | os.PathLike[str], keep_gb: float | None, keep_days: float | None
+) -> Retention | None:
+    if not (keep_gb or keep_days):
+        return None
+    return Retention(
+        directory,
+        max_bytes=int(keep_gb * 2**30) if keep_gb else None,
+        max_age_s=keep_days * 86400 if keep_days else None,
+    )
 
 
 def _drain(sub: zenoh.Subscriber, rec: RotatingRecorder, limit: int) -> int:
@@ -170,6 +206,8 @@ def start_recorder(
     prefix: str | None = None,
     max_mb: float | None = None,
     max_minutes: float | None = None,
+    keep_gb: float | None = None,
+    keep_days: float | None = None,
     **popen: Any,
 ) -> RecorderProcess:
     """Start ``rt-estimator record`` as a child process on the same bus as ``bus``.
@@ -196,6 +234,10 @@ def start_recorder(
         argv += ["--max-mb", str(max_mb)]
     if max_minutes:
         argv += ["--max-minutes", str(max_minutes)]
+    if keep_gb:
+        argv += ["--keep-gb", str(keep_gb)]
+    if keep_days:
+        argv += ["--keep-days", str(keep_days)]
     for k, v in metadata_strings(metadata or {}).items():
         argv += ["--meta", f"{k}={v}"]
     popen.setdefault("start_new_session", True)
@@ -221,10 +263,13 @@ class RecorderSupervisor:
         prefix: str | None = None,
         max_mb: float | None = None,
         max_minutes: float | None = None,
+        keep_gb: float | None = None,
+        keep_days: float | None = None,
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
         self._args = dict(directory=directory, key=key, bus=bus, prefix=prefix, max_mb=max_mb,
-                          max_minutes=max_minutes, metadata=metadata)  # fmt: skip
+                          max_minutes=max_minutes, keep_gb=keep_gb, keep_days=keep_days,
+                          metadata=metadata)  # fmt: skip
         self.status: RecorderStatus | None = None
         """The last status the recorder reported (or why there is none)."""
         self._process: RecorderProcess | None = None

@@ -1,0 +1,1 @@
+"""Running the services for months: systemd notify and watchdog, logs, retention, metrics."""
