@@ -34,6 +34,7 @@ from rt_estimator.bus.messages import (
     MessageError,
     Prediction,
     RecorderStatus,
+    RigEstimate,
     RigFrame,
     RigPouch,
     Status,
@@ -117,6 +118,24 @@ def sample_messages() -> dict[type, msgspec.Struct]:
             flags=Flags(filled=[1], gap=True),
         ),
         Truth: twin.truth("p1", 1, T0, 1.0),
+        RigEstimate: RigEstimate(
+            rig="rig-1",
+            seq=4,
+            t_ns=T0,
+            publish_ns=T0 + 5,
+            model_id="abc",
+            horizons_frames=[1, 30],
+            horizons_s=[1 / 120, 0.25],
+            pouches=["p1", "p2"],
+            height_mm=[0.5, 0.25],
+            volume_ul=[3.0, 1.5],
+            predicted_height_mm=[[0.5, 0.7], [0.2, 0.1]],
+            predicted_volume_ul=[[3.0, 4.0], [1.2, 0.6]],
+            predicted_markers=[[xyz, xyz], [xyz, xyz]],
+            warming_up=[1],
+            filled=[0],
+            refused={"capacity": ["p3"]},
+        ),
         RigFrame: RigFrame(
             rig="rig-1",
             seq=4,
@@ -381,10 +400,10 @@ BAD_KEYS = (
     "lpm/p.1/markers",
     "lpm/é/markers",
     "lpm/*/markers",
-    "lpm/**/markers",
     "lpm/a$*/markers",
 )
-"""Keys the daemon receives on ``lpm/*/markers`` that cannot carry a p1 frame: ``bad_key``."""
+"""Keys the daemon receives on ``lpm/*/markers`` that cannot carry a p1 frame: ``bad_key``.
+(``lpm/**/markers`` is not among them: it reaches the rig subscription as well.)"""
 
 
 REFUSED_KEYS = ("lpm//markers", "lpm/#/markers", "lpm/a*/markers", "/lpm/p1/markers", "lpm/p1/")

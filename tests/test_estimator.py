@@ -177,14 +177,14 @@ from rt_estimator.core.model import load_model
 from rt_estimator.estimation import intake
 from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
-kernels = {"intake._clean": intake._clean, "geometry.height": geometry.height,
+kernels = {"intake._judge": intake._judge, "geometry.height": geometry.height,
            "streaming.update_frame": streaming.update_frame}
 est = Estimator(load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
 before = {k: len(f.signatures) for k, f in kernels.items()}
 est.warm()
 after = {k: len(f.signatures) for k, f in kernels.items()}
 counted = sum(est.intake.counts.values())
-print(before["intake._clean"], min(after.values()), len(est.pouches), counted)
+print(before["intake._judge"], min(after.values()), len(est.pouches), counted)
 """
     out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "m.npz")],
                          capture_output=True, text=True, check=True)  # fmt: skip

@@ -149,7 +149,9 @@ def test_replay_into_a_live_daemon_gives_the_offline_estimates(
     part = first_seconds(SAMPLE, tmp_path / "part.mcap", 28.0)  # heaters go off at 25 and 27 s
     bus = sessions(listen=True)
     sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(20_000))
-    d = start_daemon(procs, hub, MODEL)
+    config = tmp_path / "est.toml"  # twice as fast as recorded: stamps run up to 14 s ahead
+    config.write_text("future_s = 30.0\n")
+    d = start_daemon(procs, hub, MODEL, "--config", str(config))
     assert wait_alive(bus), d.stdout.read() if d.poll() is not None else "daemon not alive"
     r = procs.start("replay", str(part), "--connect", hub, "--speed", "2")
     assert r.wait(60) == 0, r.stdout.read()

@@ -25,6 +25,8 @@ from .scenarios import (
     SAMPLES,
     judge_payload,
     publish_garbage,
+    test_every_decoder_returns_a_message_or_raises_message_error,  # noqa: F401
+    test_garbage_between_frames_changes_nothing_and_is_counted,  # noqa: F401
 )
 
 

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rt_estimator.estimation.intake import (
+    COUNTED,
     REJECTIONS,
-    REPAIRS,
     Accepted,
     Intake,
     IntakeOptions,
@@ -28,9 +28,9 @@ def payload(seq, pouch="p1", markers=None, t_ns=None) -> bytes:
     )
 
 
-def feed(intake, seq, **kw):
+def feed(intake, seq, now=0, **kw):
     pouch = kw.get("pouch", "p1")
-    return intake.judge(f"lpm/{pouch}/markers", payload(seq, **kw))
+    return intake.judge(f"lpm/{pouch}/markers", payload(seq, **kw), now)
 
 
 def test_first_frame_starts_the_pouch():
@@ -80,20 +80,47 @@ def test_a_long_gap_restarts_and_flags_a_short_one_does_not():
     assert it.counts["missing"] == 12 + 13 and it.counts["gap"] == 1
 
 
-def test_source_restart_is_not_out_of_order():
+def test_a_source_restart_is_believed_after_three_frames_of_the_new_sequence():
     it = Intake()
     feed(it, 1000)
-    again = feed(it, 0, t_ns=T0 + 1000 * DT + 5_000_000_000)  # seq reset, 5 s later
-    assert isinstance(again, Accepted) and again.reset and not again.gap
-    assert it.counts["restart"] == 1
+    later = T0 + 1000 * DT + 5_000_000_000  # the sequence starts again, 5 s later
+    first, second = (feed(it, k, t_ns=later + k * DT) for k in (0, 1))
+    assert first.reason == second.reason == "restart_pending"
+    third = feed(it, 2, t_ns=later + 2 * DT)
+    assert isinstance(third, Accepted) and third.reset and not third.gap
+    assert it.counts["restart"] == 1 and it.counts["restart_pending"] == 2
 
 
-def test_clock_jump_is_counted_but_frames_flow():
+def test_one_spoofed_frame_restarts_nothing_and_adds_nothing_to_missing():
+    it = Intake()
+    for s in range(1, 5):
+        feed(it, s)
+    # An older sequence number, well-formed and a second later: one frame's word only.
+    assert feed(it, 0, t_ns=T0 + 4 * DT + 1_000_000_000).reason == "restart_pending"
+    # A sequence number far ahead of what the clock allows.
+    assert feed(it, 50_000, t_ns=T0 + 5 * DT).reason == "inconsistent"
+    after = feed(it, 5, t_ns=T0 + 5 * DT + 2_000_000_000)  # the real pouch goes on
+    assert isinstance(after, Accepted) and not after.reset
+    assert it.counts["missing"] == 0 and it.counts["restart"] == 0
+
+
+def test_timestamps_that_go_backwards_are_refused_and_a_leap_ahead_is_counted():
     it = Intake()
     feed(it, 1)
-    a = feed(it, 2, t_ns=T0 - 50_000_000_000)
+    assert feed(it, 2, t_ns=T0 - 50_000_000_000).reason == "backwards"
+    a = feed(it, 3, t_ns=T0 + 50_000_000_000)  # the clock leapt ahead: frames flow, counted
     assert isinstance(a, Accepted) and not a.reset
-    assert it.counts["clock_jump"] == 1
+    assert it.counts["backwards"] == 1 and it.counts["clock_jump"] == 1
+
+
+def test_frames_from_the_future_or_the_past_are_refused_against_the_receivers_clock():
+    it = Intake(IntakeOptions(future_s=1.0, stale_s=10.0))
+    now = T0 + 10 * DT
+    assert feed(it, 1, t_ns=now + 2_000_000_000, now=now).reason == "future"
+    assert feed(it, 2, t_ns=12_345, now=now).reason == "stale"  # 1970
+    assert isinstance(feed(it, 3, t_ns=now - 5_000_000, now=now), Accepted)
+    assert isinstance(feed(it, 4, t_ns=12_345), Accepted | Rejected)  # offline: no clock check
+    assert it.counts["future"] == 1 and it.counts["stale"] == 1
 
 
 def test_occluded_markers_are_filled_from_the_last_good_value():
@@ -113,7 +140,19 @@ def test_occlusion_on_the_first_frame_cannot_be_filled():
     m[0] = None
     it = Intake()
     assert feed(it, 1, markers=m).reason == "occluded_start"
+    assert it.pouches == []  # refused on its first frame: no slot kept
     assert isinstance(feed(it, 2), Accepted)
+
+
+def test_a_marker_is_filled_for_a_while_then_the_frames_are_refused():
+    it = Intake(IntakeOptions(fill_frames=5))
+    feed(it, 1)
+    blind = [None] * 5
+    assert [isinstance(feed(it, s, markers=blind), Accepted) for s in range(2, 9)] == [
+        True] * 5 + [False] * 2  # fmt: skip
+    assert it.counts["occluded"] == 2
+    assert isinstance(feed(it, 9), Accepted)  # seen again: filling may start over
+    assert isinstance(feed(it, 10, markers=blind), Accepted)
 
 
 @pytest.mark.parametrize(("a", "b"), [(1, 0), (0, 3), (1, 3), (4, 0)])
@@ -142,6 +181,21 @@ def test_allow_list_and_capacity():
     assert feed(it, 1, pouch="p2").reason == "capacity"
 
 
+def test_junk_ids_cannot_lock_a_real_pouch_out():
+    it = Intake(IntakeOptions(max_pouches=8, idle_s=2.0, expire_s=60.0))
+    now = T0
+    for k in range(8):  # one frame each from made-up ids fills every slot
+        assert isinstance(feed(it, 1, pouch=f"junk{k}", t_ns=now, now=now), Accepted)
+    assert feed(it, 1, pouch="real", t_ns=now, now=now).reason == "capacity"
+    later = now + 3_000_000_000  # the junk is idle now: the real pouch gets a slot
+    real = feed(it, 2, pouch="real", t_ns=later, now=later)
+    assert isinstance(real, Accepted) and real.reset and "real" in it.pouches
+    feed(it, 3, pouch="real", t_ns=later + 30_000_000_000, now=later + 30_000_000_000)
+    much_later = later + 58_000_000_000  # the junk has been silent for 61 s: forgotten
+    feed(it, 4, pouch="real", t_ns=much_later, now=much_later)
+    assert it.pouches == ["real"] and it.counts["expired"] == 7 and it.counts["evicted"] == 1
+
+
 def test_degenerate_corners_are_rejected():
     assert feed(Intake(), 1, markers=np.zeros((5, 3))).reason == "degenerate"
 
@@ -151,7 +205,7 @@ def test_every_counted_name_is_documented():
     for s in range(1, 4):
         feed(it, s)
     it.judge("lpm/p1/markers", b"x")
-    assert set(it.counts) <= set(REJECTIONS) | set(REPAIRS) | {"accepted", "missing"}
+    assert set(it.counts) <= set(COUNTED) | {"evicted", "expired"}
 
 
 coord = st.one_of(

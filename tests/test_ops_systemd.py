@@ -79,16 +79,17 @@ HANG = """
 import sys, threading, time
 from rt_estimator.estimation.estimator import Estimator
 
-real = Estimator.process
+real = Estimator.process_frames
 
-def process(self, key_expr, payload):  # fault injection: these pouches' frames are slow / hang
-    if key_expr == "lpm/slow/markers":
-        time.sleep(0.1)
-    elif key_expr == "lpm/hang/markers":
+def process_frames(self, frames, now_ns=0):  # fault injection: these pouches are slow / hang
+    pouches = {f.pouch for f in frames}
+    if "slow" in pouches:
+        time.sleep(0.1)  # a slow batch (the frames drained at one wake-up)
+    if "hang" in pouches:
         threading.Event().wait()  # holds the daemon's frame lock forever: a real deadlock
-    return real(self, key_expr, payload)
+    return real(self, frames, now_ns)
 
-Estimator.process = process
+Estimator.process_frames = process_frames
 from rt_estimator.cli import main
 sys.exit(main(sys.argv[1:]))
 """

@@ -9,6 +9,7 @@ import sys
 import time
 from collections import Counter
 
+import msgspec
 import pytest
 import zenoh
 
@@ -125,11 +126,22 @@ def test_replay_publishes_the_recorded_inputs_in_order_with_their_spacing(
     sub = bus_s.declare_subscriber("lpm/**", zenoh.handlers.RingChannel(10_000))
 
     got, span, out = receive_replay(procs, sub, str(path), "--connect", hub)
-    assert got == inputs  # the same payloads, in order; estimates are not inputs
+    # The same messages, in order (estimates are not inputs), their stamps moved by one offset
+    # so that the first is now: a live estimator checks them against its own clock.
+    assert [k for k, _ in got] == [k for k, _ in inputs]
+    sent = [msgspec.json.decode(p) for _, p in got]
+    recorded = [msgspec.json.decode(p) for _, p in inputs]
+    shifts = {a["t_ns"] - b["t_ns"] for a, b in zip(sent, recorded, strict=True)}
+    assert len(shifts) == 1 and abs(shifts.pop() - (time.time_ns() - T0)) < 60e9  # T0: logged
+    assert [{**a, "t_ns": 0} for a in sent] == [{**b, "t_ns": 0} for b in recorded]
     assert 0.8 < span < 3.0, span  # spacing respected (loosely: this is not a timing test)
     assert "replayed 64 messages on 2 topics" in out
 
-    got, fast, _ = receive_replay(procs, sub, str(path), "--max", "--all", "--connect", hub)
+    got, _, _ = receive_replay(procs, sub, str(path), "--keep-time", "--connect", hub)
+    assert got == inputs  # as recorded, byte for byte
+
+    got, fast, _ = receive_replay(procs, sub, str(path), "--max", "--all", "--keep-time",
+                                  "--connect", hub)  # fmt: skip
     assert [x for x in got if not x[0].endswith("estimate")] == inputs
     assert sum(t.endswith("estimate") for t, _ in got) == 60
     assert fast < span / 2, (fast, span)

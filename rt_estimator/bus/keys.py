@@ -1,7 +1,7 @@
 """Key expressions: the public interface of the bus (the README's key table).
 
     lpm/<pouch>/markers | heater | estimate | truth | target | control
-    lpm/rig/<rig>/markers
+    lpm/rig/<rig>/markers | estimate
     lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
     lpm/@recorder/<name>/status
 
@@ -23,6 +23,7 @@ from .messages import (
     HeaterCommand,
     MarkerFrame,
     RecorderStatus,
+    RigEstimate,
     RigFrame,
     Target,
     Truth,
@@ -54,7 +55,7 @@ TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {
     "control": ControlState,
 }
 TOPICS = tuple(TOPIC_TYPES)
-RIG_TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {"markers": RigFrame}
+RIG_TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {"markers": RigFrame, "estimate": RigEstimate}
 """Topics of a whole rig, ``lpm/rig/<rig>/<topic>``: one message per capture tick."""
 SERVICE_TYPES: dict[str, type[msgspec.Struct]] = {
     "@estimator/health": Health,

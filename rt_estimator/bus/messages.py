@@ -25,6 +25,7 @@ __all__ = [
     "MessageError",
     "Prediction",
     "RecorderStatus",
+    "RigEstimate",
     "RigFrame",
     "RigPouch",
     "Status",
@@ -166,6 +167,40 @@ class Estimate(_Message):
     flags: Flags = msgspec.field(default_factory=Flags)
 
 
+class RigEstimate(_Message):
+    """The estimator's answer to one rig frame (``lpm/rig/<rig>/estimate``): one message a tick.
+
+    Columns, pouch by pouch: ``pouches[i]``'s measured height is ``height_mm[i]`` and its
+    prediction for ``horizons_s[k]`` ahead is ``predicted_height_mm[i][k]``. Predicted
+    markers are included for small rigs only (``predicted_markers[i][k]``: 5 markers), so a
+    large rig costs one small message per tick. Pouches of the tick that got no estimate
+    are in ``refused``, by reason.
+    """
+
+    rig: PouchId
+    seq: Seq
+    t_ns: TimeNs
+    """Capture time of the rig frame this answers."""
+    publish_ns: TimeNs
+    model_id: str
+    horizons_frames: list[int]
+    horizons_s: list[float]
+    pouches: list[PouchId]
+    height_mm: list[float]
+    """Measured centre height of each pouch in that frame, above its rest value."""
+    volume_ul: list[float]
+    predicted_height_mm: list[list[float]]
+    predicted_volume_ul: list[list[float]]
+    predicted_markers: list[list[list[Marker]]] | None = None
+    warming_up: list[int] = []
+    """Indices (into ``pouches``) of estimates still warming up."""
+    gap: list[int] = []
+    filled: list[int] = []
+    """Indices of pouches with occluded markers filled from their last good value."""
+    relabelled: list[int] = []
+    refused: dict[str, list[PouchId]] = {}
+
+
 class Truth(_Message):
     """The twin's noise-free state (``lpm/<pouch>/truth``), for evaluation only."""
 
@@ -261,6 +296,12 @@ class Health(_Message):
     """Frames not estimated, by reason (``malformed``, ``duplicate``, ``out_of_order``, …)."""
     repaired: dict[str, int] = {}
     """Frames estimated after a repair, by kind (``filled``, ``relabelled``, ``gap``, …)."""
+    heater_refused: dict[str, int] = {}
+    """Heater commands not taken, by reason (``malformed``, ``bad_key``, ``unknown_pouch``)."""
+    evicted: int = 0
+    """Pouches that gave their slot to a new one (silent, and every slot taken)."""
+    expired: int = 0
+    """Pouches forgotten after a long silence (``expire_s``)."""
     missing: int = 0
     """Frames never received: holes in the pouches' sequence numbers."""
     late: int = 0
@@ -295,6 +336,7 @@ MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
     RigFrame,
     HeaterCommand,
     Estimate,
+    RigEstimate,
     Truth,
     Target,
     ControlState,

@@ -87,6 +87,9 @@ def add_replay(sub: Sub) -> None:
     p.add_argument(
         "--wait", type=float, default=2.0, help="seconds to wait for a subscriber (default 2)"
     )
+    p.add_argument("--keep-time", action="store_true",
+                   help="publish the recorded timestamps (default: moved so the first is now, "
+                   "as a live estimator checks them against its clock)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
 
@@ -108,6 +111,7 @@ def add_replay(sub: Sub) -> None:
                     speed=None if args.max else args.speed,
                     stop=stop,
                     wait_s=args.wait,
+                    retime=not args.keep_time,
                 )
         except (OSError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)

@@ -22,6 +22,9 @@ def add_run(sub: Sub) -> None:
     p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
     p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
     p.add_argument("--name", help="estimator name on the bus (default: estimator)")
+    p.add_argument("--take-over", action="store_true",
+                   help="if an estimator of this name already serves, stop it and serve instead "
+                   "(default: refuse to start)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
     add_retention_arguments(p)
@@ -44,7 +47,7 @@ def _run(args: argparse.Namespace) -> int:
     cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)
     cli_bus = bus_options(args)
     bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
-    return run_daemon(cfg, bus)
+    return run_daemon(cfg, bus, take_over=args.take_over)
 
 
 def add_router(sub: Sub) -> None:

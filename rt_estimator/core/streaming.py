@@ -242,6 +242,25 @@ class StreamingModel:
             raise ValueError("markers and heater must be finite (fill occluded markers first)")
         return self.markers, self.heights
 
+    def update_many(
+        self, slots: np.ndarray, markers: np.ndarray, heater: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Consume one frame for each of ``slots`` (P,): markers (P, 5, 3), heater (P,).
+
+        Returns (ok (P,), predicted markers (P, n_h, 5, 3), heights (P, n_h)); a frame that
+        is not finite is refused (ok False) and changes nothing. Slots are stepped in order,
+        so a slot may appear twice.
+        """
+        n = len(slots)
+        n_h = len(self.model.horizons)
+        ok = np.zeros(n, dtype=np.bool_)
+        out_m = np.empty((n, n_h, 5, 3))
+        out_h = np.empty((n, n_h))
+        for i in range(n):
+            ok[i] = self._step(int(slots[i]), markers[i], float(heater[i]))
+            out_m[i], out_h[i] = self.markers, self.heights
+        return ok, out_m, out_h
+
     def warm(self) -> None:
         """Compile (or load) and run every kernel once, on scratch state."""
         res = self.model.reservoir

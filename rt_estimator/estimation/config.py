@@ -63,7 +63,15 @@ class RecordingConfig(_Section):
 class EstimatorConfig(_Section):
     name: str = "estimator"
     key: str = "lpm/*/markers"
-    """Marker frames to serve; shard with narrower keys (``lpm/L-$*/markers``, $* in a chunk)."""
+    """Per-pouch marker frames to serve; shard with narrower keys (``lpm/L-$*/markers``)."""
+    rig_key: str = "lpm/rig/*/markers"
+    """Rig frames to serve (one message per capture tick for a whole rig); "" for none."""
+    small_rig_pouches: int = 32
+    """Rigs up to this size also get a per-pouch Estimate per pouch and frame, and predicted
+    markers in their RigEstimate; larger rigs get one RigEstimate per tick with heights and
+    volumes (1000 pouches at 120 Hz would otherwise cost 120,000 puts a second)."""
+    estimate_pouches: list[str] = []
+    """Pouches of large rigs that get per-pouch Estimates anyway (a controller's, say)."""
     model: str | None = None
     pouches: list[str] = []
     """Serve only these pouches (empty: any valid id, up to ``max_pouches``)."""
@@ -74,6 +82,12 @@ class EstimatorConfig(_Section):
     """Frames averaged to calibrate a pouch (local frame, rest pose) when it first appears."""
     moved_mm: float = 3.0
     """After a restart, corners this far from their calibrated places mean: calibrate again."""
+    fill_frames: int = 60
+    """An occluded marker is filled from its last good value for at most this many frames."""
+    future_s: float = 1.0
+    """Frames stamped more than this ahead of this machine's clock are refused (``future``)."""
+    stale_s: float = 10.0
+    """Frames stamped more than this behind this machine's clock are refused (``stale``)."""
     latency_budget_ms: float = 5.0
     """Estimates later than this after capture are counted as late."""
     health_period_s: float = 1.0
@@ -101,6 +115,9 @@ class EstimatorConfig(_Section):
             pose_frames=self.pose_frames,
             moved_mm=self.moved_mm,
             rest_height_mm=dict(self.rest_height_mm),
+            fill_frames=self.fill_frames,
+            future_s=self.future_s,
+            stale_s=self.stale_s,
         )
 
 

@@ -1,30 +1,65 @@
-"""The estimator without the bus: marker frames in, Estimates out, for many pouches.
+"""The estimator without the bus: marker frames in, estimates out, for many pouches.
 
-Everything the daemon does to a frame — judge and calibrate it (:mod:`.intake`), step
-that pouch's reservoir and read out every horizon (:mod:`..core.streaming`), measure
-and predict height and volume — and nothing about threads or Zenoh. The daemon, replay
-and the closed-loop simulation run this same code, so a live estimate and an offline
-one of the same frame are the same numbers.
+Everything the daemon does to frames — judge and calibrate them (:mod:`.intake`), step
+each pouch's reservoir and read out every horizon (:mod:`..core.streaming`), measure and
+predict height and volume — and nothing about threads or Zenoh. A per-pouch frame is a
+batch of one, a rig frame one batch of its pouches, and frames drained together one
+batch too: the same kernels either way, so a live estimate, a replayed one and an
+offline one of the same frame are the same numbers.
 """
 
 from __future__ import annotations
 
-import msgspec
+from dataclasses import dataclass
 
-from ..bus.messages import CORNERS, Estimate, Flags, MarkerFrame, Prediction, encode
+import msgspec
+import numpy as np
+
+from ..bus.messages import (
+    CORNERS,
+    Estimate,
+    Flags,
+    MarkerFrame,
+    Prediction,
+    RigEstimate,
+    RigFrame,
+    RigPouch,
+    encode,
+)
 from ..core.geometry import volume_per_mm
 from ..core.model import Model
 from ..core.streaming import StreamingModel
 from .config import EstimatorConfig
 from .heater import HeaterTrack
-from .intake import Accepted, Intake, Rejected
+from .intake import GAP, RELABELLED, RESET, Batch, Intake, Rejected
 
-__all__ = ["Estimator", "intake_for"]
+__all__ = ["Estimator", "Stepped", "intake_for"]
 
 
 def intake_for(config: EstimatorConfig, fps: float) -> Intake:
     """The intake an estimator with ``config`` judges frames with (the offline reader's too)."""
     return Intake(config.intake_options(fps))
+
+
+@dataclass(slots=True)
+class Stepped:
+    """The accepted frames of a batch, estimated: row j answers ``batch`` row ``rows[j]``."""
+
+    batch: Batch
+    rows: np.ndarray
+    height_mm: np.ndarray
+    """(k,) measured centre heights above each pouch's rest height."""
+    volume_ul: np.ndarray
+    markers: np.ndarray
+    """(k, n_h, 5, 3) predicted markers, capture coordinates."""
+    heights: np.ndarray
+    """(k, n_h) predicted centre heights above the rest height."""
+    dv_dh: np.ndarray
+    """(k,) µL per mm of each pouch."""
+    warming_up: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rows)
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -33,20 +68,20 @@ _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 1
 
 
 class Estimator:
-    """Frames in, Estimates out; one reservoir slot per pouch, given on its first frame."""
+    """Frames in, estimates out; one reservoir slot per pouch (the intake's slot)."""
 
     def __init__(self, model: Model, config: EstimatorConfig | None = None) -> None:
         self.config = config or EstimatorConfig()
         self.intake = intake_for(self.config, model.fps)
-        self.heater = HeaterTrack()
-        self._slots: dict[str, int] = {}
-        self._since_reset: list[int] = []
-        self._dv_dh: list[float] = []
+        self.heater = HeaterTrack(self.config.max_pouches)
+        n = self.config.max_pouches
+        self._since_reset = np.zeros(n, dtype=np.int64)
+        self._dv_dh = np.zeros(n)
         self.use(model)
 
     @property
     def pouches(self) -> list[str]:
-        return list(self._slots)
+        return self.intake.pouches
 
     def prepare(self, model: Model) -> StreamingModel:
         """Per-pouch state for ``model``, its kernels compiled and run once (slow only here)."""
@@ -58,75 +93,137 @@ class Estimator:
         """Serve ``model`` from the next frame on; every pouch starts again with a washout."""
         self.model, self._stream = model, stream or self.prepare(model)
         self._horizons_s = [h / model.fps for h in model.horizons]
-        self._slots.clear()
-        self._since_reset.clear()
-        self._dv_dh.clear()
         self.intake.forget()
 
     def warm(self) -> None:
-        """Send synthetic frames down the whole path once, on scratch state.
+        """Send synthetic frames down every path once (per-pouch and rig), on scratch state.
 
         ``prepare`` compiles the reservoir's kernels; this also loads (or, on a fresh
         machine, compiles) the intake's, the calibration's and the encoder's, so the
         first real frame is not the slow one. Nothing of this estimator changes.
         """
         scratch = Estimator(
-            self.model, msgspec.structs.replace(self.config, pouches=[], max_pouches=1)
+            self.model, msgspec.structs.replace(self.config, pouches=[], max_pouches=2)
         )
         for k in range(self.config.pose_frames + self.model.reservoir.spec.tau + 2):
             markers: list = [list(m) for m in _WARM_POUCH]
             if k == self.config.pose_frames:
                 markers[CORNERS[0]] = None  # the occlusion repair, too
-            frame = MarkerFrame(pouch="warm-up", seq=k, t_ns=(k + 1) * 8_333_333, markers=markers)
+            t_ns = (k + 1) * 8_333_333
+            frame = MarkerFrame(pouch="warm-up", seq=k, t_ns=t_ns, markers=markers)
             out = scratch.process("lpm/warm-up/markers", encode(frame))
             if isinstance(out, Rejected):
                 raise RuntimeError(f"warm-up frame {k} rejected: {out.reason}: {out.detail}")
             encode(out)
+            rig = RigFrame(rig="warm-up", seq=k, t_ns=t_ns,
+                           pouches=[RigPouch(pouch="warm-rig", markers=markers)])  # fmt: skip
+            stepped = scratch.process_rig("lpm/rig/warm-up/markers", encode(rig))
+            if isinstance(stepped, Rejected) or not len(stepped):
+                raise RuntimeError(f"warm-up rig frame {k} refused")
+            encode(scratch.rig_estimate("warm-up", stepped, markers=True))
+            scratch.estimates(stepped)
 
-    def process(self, key_expr: str, payload: bytes) -> Estimate | Rejected:
-        """Judge one frame and, if it is accepted, estimate it (``publish_ns`` left to the
-        publisher, who stamps it when it puts)."""
-        judged = self.intake.judge(key_expr, payload)
-        if isinstance(judged, Rejected):
-            return judged
-        return self._estimate(judged)
+    # ---- frames in -------------------------------------------------------------------------
 
-    def _estimate(self, a: Accepted) -> Estimate:
-        slot = self._slots.get(a.pouch)
-        if slot is None:
-            slot = self._slots[a.pouch] = len(self._slots)
-            self._since_reset.append(0)
-            self._dv_dh.append(volume_per_mm(self.config.geometry_of(a.pouch)))
-        cal = a.calibration
-        if a.reset:
-            self._stream.reset(slot, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
-            self._since_reset[slot] = 0
-        heater = self.heater.at(a.pouch, a.frame.t_ns) if self.model.encoding.heater else 0.0
-        markers, heights = self._stream.update(slot, a.markers, heater)
-        self._since_reset[slot] += 1
+    def process(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Estimate | Rejected:
+        """Judge one per-pouch frame and, if it is accepted, estimate it.
 
-        dv_dh = self._dv_dh[slot]
-        # One tolist() each: indexing and float() per horizon cost more than the readout itself.
-        per_horizon = zip(self.model.horizons, self._horizons_s, markers.tolist(),
-                          heights.tolist(), strict=True)  # fmt: skip
-        preds = [
-            Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * dv_dh)
-            for h, hs, m, z in per_horizon
-        ]
-        h_now = a.height_mm - cal.rest_height_mm
-        return Estimate(
-            pouch=a.pouch,
-            seq=a.frame.seq,
-            t_ns=a.frame.t_ns,
-            publish_ns=0,
-            model_id=self.model.model_id,
-            height_mm=h_now,
-            volume_ul=h_now * dv_dh,
-            predictions=preds,
-            flags=Flags(
-                warming_up=self._since_reset[slot] <= self.model.washout or not a.settled,
-                gap=a.gap,
-                filled=a.filled,
-                relabelled=a.relabelled,
-            ),
-        )
+        ``now_ns``: the receiver's clock, for the timestamp checks (0: none, offline).
+        ``publish_ns`` is left to the publisher, who stamps it when it puts.
+        """
+        batch = self.intake.judge_one(key_expr, payload, now_ns)
+        if isinstance(batch, Rejected):
+            return batch
+        if batch.rejected:
+            return batch.rejected[0]
+        return self.estimates(self.step(batch))[0]
+
+    def process_rig(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Stepped | Rejected:
+        """Judge and estimate one rig frame: all its pouches in one batch."""
+        batch = self.intake.judge_rig(key_expr, payload, now_ns)
+        return batch if isinstance(batch, Rejected) else self.step(batch)
+
+    def process_frames(self, frames: list[MarkerFrame], now_ns: int = 0) -> Stepped:
+        """Per-pouch frames that arrived together (decoded, keys checked), as one batch."""
+        batch = self.intake.judge_frames([f.pouch for f in frames], [f.seq for f in frames],
+                                         [f.t_ns for f in frames], [f.markers for f in frames],
+                                         now_ns)  # fmt: skip
+        return self.step(batch)
+
+    def step(self, batch: Batch) -> Stepped:
+        """Step the reservoir of every accepted frame of ``batch`` and read out its horizons."""
+        rows = batch.accepted
+        slots = batch.slots[rows]
+        pouches = batch.pouches
+        stream, intake = self._stream, self.intake
+        for j in np.flatnonzero(batch.has(RESET)[rows]):  # a new pouch, calibration, gap
+            s, pouch = int(slots[j]), pouches[rows[j]]
+            cal = intake.calibration(s)
+            stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
+            self._since_reset[s] = 0
+            self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
+        if self.model.encoding.heater:
+            t_ns = batch.t_ns[rows]
+            heater = np.array(
+                [self.heater.at(pouches[r], int(t)) for r, t in zip(rows, t_ns, strict=True)]
+            )
+        else:
+            heater = np.zeros(len(rows))
+        _, markers, heights = stream.update_many(slots, batch.markers[rows], heater)
+        since = np.empty(len(rows), dtype=np.int64)
+        for j, s in enumerate(slots):  # in order: a slot may come twice in drained frames
+            self._since_reset[s] += 1
+            since[j] = self._since_reset[s]
+        rest = stream.rest_heights[slots]
+        dv_dh = self._dv_dh[slots]
+        h_now = batch.height_mm[rows] - rest
+        warming = (since <= self.model.washout) | ~intake.settled_many(slots)
+        return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
+
+    # ---- estimates out ---------------------------------------------------------------------
+
+    def estimates(self, st: Stepped) -> list[Estimate]:
+        """One :class:`Estimate` per estimated frame (``publish_ns`` 0: the publisher stamps)."""
+        b, out = st.batch, []
+        model_id, horizons, horizons_s = self.model.model_id, self.model.horizons, self._horizons_s
+        heights, markers = st.heights.tolist(), st.markers.tolist()
+        h_now, v_now, dv_dh = st.height_mm.tolist(), st.volume_ul.tolist(), st.dv_dh.tolist()
+        for j, r in enumerate(st.rows.tolist()):
+            k = dv_dh[j]
+            # One tolist() each: indexing and float() per horizon cost more than the readout.
+            preds = [
+                Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * k)
+                for h, hs, m, z in zip(horizons, horizons_s, markers[j], heights[j], strict=True)
+            ]
+            out.append(Estimate(
+                pouch=b.pouches[r], seq=int(b.seq[r]), t_ns=int(b.t_ns[r]), publish_ns=0,
+                model_id=model_id, height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
+                flags=Flags(warming_up=bool(st.warming_up[j]), gap=b.gap(r),
+                            filled=b.filled_markers(r), relabelled=b.relabelled(r)),
+            ))  # fmt: skip
+        return out
+
+    def rig_estimate(self, rig: str, st: Stepped, *, markers: bool) -> RigEstimate:
+        """The one message of a rig frame: columns per pouch (``markers``: predicted markers)."""
+        b = st.batch
+        rows = st.rows
+        refused: dict[str, list[str]] = {}
+        for r in b.rejected:
+            if r.pouch is not None:
+                refused.setdefault(r.reason, []).append(r.pouch)
+        seq = int(b.seq[0]) if len(b.seq) else 0
+        t_ns = int(b.t_ns[0]) if len(b.t_ns) else 0
+        return RigEstimate(
+            rig=rig, seq=seq, t_ns=t_ns, publish_ns=0, model_id=self.model.model_id,
+            horizons_frames=list(self.model.horizons), horizons_s=self._horizons_s,
+            pouches=[b.pouches[r] for r in rows.tolist()],
+            height_mm=st.height_mm.tolist(), volume_ul=st.volume_ul.tolist(),
+            predicted_height_mm=st.heights.tolist(),
+            predicted_volume_ul=(st.heights * st.dv_dh[:, None]).tolist(),
+            predicted_markers=st.markers.tolist() if markers else None,
+            warming_up=np.flatnonzero(st.warming_up).tolist(),
+            gap=np.flatnonzero(b.has(GAP)[rows]).tolist(),
+            filled=np.flatnonzero(b.filled[rows]).tolist(),
+            relabelled=np.flatnonzero(b.has(RELABELLED)[rows]).tolist(),
+            refused=refused,
+        )  # fmt: skip

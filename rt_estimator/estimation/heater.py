@@ -9,7 +9,7 @@ both use :class:`HeaterTrack`.
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
 
 __all__ = ["HEATER_LAG_NS", "HeaterTrack"]
 
@@ -17,20 +17,30 @@ HEATER_LAG_NS = 20_000_000
 
 
 class HeaterTrack:
-    """The latest heater commands per pouch: ``(t_ns, level, cycle)``, oldest first.
+    """The latest heater commands per pouch, ``(t_ns, level, cycle)`` oldest first, bounded.
 
-    Written by the thread that receives heater commands and read by the estimating
-    thread: a bounded deque per pouch is safe to share for that.
+    At most ``max_pouches`` pouches are kept (the one least recently commanded goes first)
+    and ``depth`` commands each: a flood of made-up pouch ids cannot grow it. Written by
+    the thread that receives heater commands and read by the estimating thread.
     """
 
-    def __init__(self, depth: int = 64) -> None:
-        self._depth = depth
-        self._by_pouch: dict[str, deque[tuple[int, float, int | None]]] = {}
+    def __init__(self, max_pouches: int = 1024, depth: int = 16) -> None:
+        self._max, self._depth = max_pouches, depth
+        self._by_pouch: OrderedDict[str, deque[tuple[int, float, int | None]]] = OrderedDict()
+        self.evicted = 0
+
+    def __len__(self) -> int:
+        return len(self._by_pouch)
 
     def add(self, pouch: str, t_ns: int, level: float, cycle: int | None = None) -> None:
         q = self._by_pouch.get(pouch)
         if q is None:
-            q = self._by_pouch.setdefault(pouch, deque(maxlen=self._depth))
+            while len(self._by_pouch) >= self._max:
+                self._by_pouch.popitem(last=False)
+                self.evicted += 1
+            q = self._by_pouch[pouch] = deque(maxlen=self._depth)
+        else:
+            self._by_pouch.move_to_end(pouch)
         q.append((t_ns, level, cycle))
 
     def command_at(self, pouch: str, t_ns: int) -> tuple[int, float, int | None] | None:

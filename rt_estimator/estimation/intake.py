@@ -1,33 +1,36 @@
-"""Frame hygiene and calibration: what arrives on ``lpm/<pouch>/markers``, made clean, or a reason.
+"""Frame hygiene and calibration: what arrives, made clean, or a reason — one frame or a rig's tick.
 
-A capture system misbehaves in known ways (malformed, duplicated, reordered or
-missing frames, occlusions, swapped corner labels, a restarted source): each has one
-defined answer, counted by reason (the table is in ``docs/intake.md``). Each pouch is
-also calibrated here — its local frame, rest pose and rest height, from its first
-``pose_frames`` frames, taken again when a restart finds its corners moved — so the
-live estimator and the offline reader share one definition of both. Nothing here
-does I/O.
+A capture system misbehaves in known ways (malformed, duplicated, reordered or missing
+frames, occlusions, swapped corner labels, a restarted source, a wrong clock) and a
+neighbour on the bus can misbehave on purpose: each case has one defined answer,
+counted by reason (the table is in ``docs/intake.md``). Each pouch is also calibrated
+here — its local frame, rest pose and rest height — so the live estimator and the
+offline reader share one definition of both. Per-pouch frames and rig frames go
+through the same kernel (:func:`_judge`); nothing here does I/O.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from itertools import chain
 
 import numba as nb
 import numpy as np
 
-from ..bus.keys import NAME_RE
-from ..bus.messages import CORNERS, MarkerFrame, MessageError, decode
+from ..bus.keys import parse_key, parse_rig_key
+from ..bus.messages import CORNERS, MarkerFrame, MessageError, RigFrame, decode
 from ..core.geometry import Calibration, calibrate, height, to_global
 
 __all__ = [
+    "GAP",
     "REJECTIONS",
+    "RELABELLED",
     "REPAIRS",
+    "RESET",
     "Accepted",
+    "Batch",
     "Intake",
     "IntakeOptions",
     "Rejected",
@@ -41,7 +44,13 @@ REJECTIONS = (
     "capacity",
     "duplicate",
     "out_of_order",
+    "restart_pending",
+    "inconsistent",
+    "backwards",
+    "future",
+    "stale",
     "occluded_start",
+    "occluded",
     "degenerate",
 )
 """Reasons a frame gets no estimate."""
@@ -50,6 +59,25 @@ REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump")
 
 _CORNERS = np.array(CORNERS)
 _NAN3 = (math.nan, math.nan, math.nan)
+COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
+"""Everything the intake counts; a rejection's code is its index + 1 (0: accepted)."""
+(
+    _DUPLICATE,
+    _OUT_OF_ORDER,
+    _RESTART_PENDING,
+    _INCONSISTENT,
+    _BACKWARDS,
+    _FUTURE,
+    _STALE,
+    _OCCLUDED_START,
+    _OCCLUDED,
+    _DEGENERATE,
+) = (REJECTIONS.index(r) + 1 for r in REJECTIONS[4:])
+(_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_ACCEPTED,
+ _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
+# Flags of an accepted frame.
+_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE = (1 << i for i in range(6))
+RESET, GAP, RELABELLED = _RESET, _GAP, _RELABELLED
 
 
 @dataclass(frozen=True)
@@ -57,7 +85,10 @@ class IntakeOptions:
     gap_frames: int = 12
     """More missing frames than this in a row (0.1 s at 120 Hz) restart the pouch's state."""
     restart_after_s: float = 1.0
-    """A sequence number that goes back, on a frame this much newer, means the source restarted."""
+    """A sequence number that goes back, on a frame this much newer, may be a source restart."""
+    restart_frames: int = 3
+    """Consecutive frames of the new sequence it takes to believe a restart (one frame's word
+    is not enough: a spoofed frame must not restart a pouch)."""
     clock_jump_s: float = 1.0
     """A timestamp this far from what the sequence implies is counted as a clock jump."""
     fps: float = 120.0
@@ -66,12 +97,23 @@ class IntakeOptions:
     """Pouches to serve; empty means any valid id (up to ``max_pouches``)."""
     swap_margin_mm: float = 1.0
     """A relabelling must explain the frame better than the labels by this much (summed)."""
+    fill_frames: int = 60
+    """A marker occluded longer than this (0.5 s at 120 Hz) is no longer filled: rejected."""
     pose_frames: int = 24
     """Frames averaged to calibrate a pouch (local frame, rest pose) when it first appears."""
     moved_mm: float = 3.0
     """After a restart, corners this far from their calibrated places mean: calibrate again."""
     rest_height_mm: Mapping[str, float] = field(default_factory=dict)
     """Per-pouch rest height of the centre marker, instead of the calibrated one."""
+    future_s: float | None = None
+    """Frames stamped more than this ahead of the receiver's clock are refused (None: no check;
+    the estimator sets it, offline readers do not)."""
+    stale_s: float | None = None
+    """Frames stamped more than this behind the receiver's clock are refused (None: no check)."""
+    idle_s: float = 2.0
+    """A pouch silent this long gives its slot to a new one when all slots are taken."""
+    expire_s: float = 60.0
+    """A pouch silent this long is forgotten (its next frame starts it again)."""
 
 
 @dataclass(slots=True)
@@ -79,7 +121,9 @@ class Accepted:
     """A clean frame, ready to step the reservoir."""
 
     pouch: str
-    frame: MarkerFrame
+    seq: int
+    t_ns: int
+    slot: int
     markers: np.ndarray
     """(5, 3) float64 capture coordinates, occlusions filled and labels repaired."""
     reset: bool
@@ -104,144 +148,384 @@ class Rejected:
 
 
 @dataclass(slots=True)
-class _Track:
-    seq: int
-    t_ns: int
-    last: np.ndarray
-    pose: _Pose
+class Batch:
+    """Frames judged together (a rig's tick, or per-pouch frames drained at once), as arrays.
 
+    Row i is ``pouches[i]``; ``code[i] == 0`` means accepted, else it is the index + 1 in
+    :data:`REJECTIONS` of the reason. Only the accepted rows are in :attr:`accepted`.
+    """
 
-class _Pose:
-    """One pouch's calibration: the mean of its first frames, taken again if it was moved."""
-
-    def __init__(self, options: IntakeOptions, pouch: str) -> None:
-        self.options, self.pouch = options, pouch
-        self.calibration: Calibration | None = None
-        self._sum, self._n = np.zeros((5, 3)), 0
+    pouches: list[str]
+    slots: np.ndarray
+    seq: np.ndarray
+    t_ns: np.ndarray
+    markers: np.ndarray
+    """(P, 5, 3) as repaired (rows of rejected frames are left as they came)."""
+    code: np.ndarray
+    flags: np.ndarray
+    filled: np.ndarray
+    height_mm: np.ndarray
+    rejected: list[Rejected]
 
     @property
-    def settled(self) -> bool:
-        return self._n >= self.options.pose_frames
+    def accepted(self) -> np.ndarray:
+        return np.flatnonzero(self.code == 0)
 
-    def observe(self, markers: np.ndarray, restart: bool) -> bool:
-        """Take one clean frame; True if the reservoir must start again on it."""
-        reset = restart
-        if self.calibration is None or (restart and self._moved(markers)):
-            self._sum[:], self._n = 0.0, 0
-        if not self.settled:
-            self._sum += markers
-            self._n += 1
-            if self._n == 1 or self.settled:
-                cal = calibrate(self._sum / self._n)
-                rest = self.options.rest_height_mm.get(self.pouch)
-                self.calibration = cal if rest is None else cal._replace(rest_height_mm=rest)
-                reset = True
-        return reset
+    def has(self, flag: int) -> np.ndarray:
+        """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`) set."""
+        return (self.flags & flag) != 0
 
-    def _moved(self, markers: np.ndarray) -> bool:
-        """Have the corners left their calibrated places (by more than the corners' play)?"""
-        cal = self.calibration
-        rest = to_global(cal.rest_local, cal.rot, cal.origin)
-        corners = list(CORNERS)
-        return bool(np.max(np.abs(markers[corners] - rest[corners])) > self.options.moved_mm)
+    def reset(self, i: int) -> bool:
+        return bool(self.flags[i] & _RESET)
+
+    def gap(self, i: int) -> bool:
+        return bool(self.flags[i] & _GAP)
+
+    def relabelled(self, i: int) -> bool:
+        return bool(self.flags[i] & _RELABELLED)
+
+    def filled_markers(self, i: int) -> list[int]:
+        bits = int(self.filled[i])
+        return [k for k in range(5) if bits >> k & 1] if bits else []
 
 
-@dataclass
 class Intake:
-    """Judges frames pouch by pouch; counts every decision by reason."""
+    """Judges frames pouch by pouch, each pouch in a slot; counts every decision by reason."""
 
-    options: IntakeOptions = field(default_factory=IntakeOptions)
-    counts: Counter = field(default_factory=Counter)
-    _tracks: dict[str, _Track] = field(default_factory=dict)
+    def __init__(self, options: IntakeOptions | None = None) -> None:
+        self.options = opts = options or IntakeOptions()
+        self._tally = np.zeros(len(COUNTED) + 1, dtype=np.int64)
+        """Counts by :data:`COUNTED` (shifted by one: index 0 is unused), kept by the kernel."""
+        self._other: Counter = Counter()
+        n = opts.max_pouches
+        self._slot_of: dict[str, int] = {}
+        self._pouch_of: list[str | None] = [None] * n
+        self._free = list(range(n - 1, -1, -1))
+        # Per-slot state the kernel reads and writes (int64: seq, t_ns, seen_ns, …).
+        self._ints = np.zeros((n, _NINT), dtype=np.int64)
+        self._last = np.zeros((n, 5, 3))
+        self._fill_age = np.zeros((n, 5), dtype=np.int64)
+        self._cal_sum = np.zeros((n, 5, 3))
+        self._rest = np.full((n, 5, 3), np.nan)
+        """Each slot's calibrated markers at rest, in capture coordinates (the moved test)."""
+        self._calibration: list[Calibration | None] = [None] * n
+        self._params = np.array(
+            [opts.gap_frames, opts.restart_after_s * 1e9, opts.restart_frames,
+             opts.clock_jump_s * 1e9, opts.fps, opts.swap_margin_mm, opts.fill_frames,
+             opts.pose_frames, opts.moved_mm,
+             -1.0 if opts.future_s is None else opts.future_s * 1e9,
+             -1.0 if opts.stale_s is None else opts.stale_s * 1e9],
+            dtype=np.float64,
+        )  # fmt: skip
+        self._sweep_ns = 0
 
     @property
     def pouches(self) -> list[str]:
-        return list(self._tracks)
+        return list(self._slot_of)
+
+    @property
+    def counts(self) -> Counter:
+        """Every decision so far, by reason (a snapshot: :data:`COUNTED` and slot events)."""
+        out = Counter({name: int(n) for name, n in zip(COUNTED, self._tally[1:], strict=True) if n})
+        out.update(self._other)
+        return out
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Count something the caller saw (e.g. ``internal_error``)."""
+        self._other[name] += n
+
+    def slot(self, pouch: str) -> int | None:
+        return self._slot_of.get(pouch)
 
     def forget(self) -> None:
         """Drop every pouch's history (after a model reload, say): next frames restart."""
-        self._tracks.clear()
+        for pouch in list(self._slot_of):
+            self._release(pouch)
 
-    def judge(self, key_expr: str, payload: bytes) -> Accepted | Rejected:
-        """Decode, validate and repair one frame that arrived on ``key_expr``."""
+    # ---- one frame -------------------------------------------------------------------------
+
+    def judge(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Accepted | Rejected:
+        """Decode, validate, repair and calibrate one frame that arrived on ``key_expr``.
+
+        ``now_ns`` is the receiver's clock (for ``future_s`` / ``stale_s``; 0: no check).
+        """
+        batch = self.judge_one(key_expr, payload, now_ns)
+        if isinstance(batch, Rejected):
+            return batch
+        return batch.rejected[0] if batch.rejected else self.accepted(batch)[0]
+
+    def judge_one(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Batch | Rejected:
+        """:meth:`judge` as a batch of one (what the estimator steps)."""
+        frame = self.decode_frame(key_expr, payload)
+        if isinstance(frame, Rejected):
+            return frame
+        return self.judge_frames([frame.pouch], [frame.seq], [frame.t_ns], [frame.markers],
+                                 now_ns)  # fmt: skip
+
+    def decode_frame(self, key_expr: str, payload: bytes) -> MarkerFrame | Rejected:
+        """A per-pouch frame decoded and its key checked, or why not (counted)."""
         try:
             frame = decode(MarkerFrame, payload)
         except MessageError as exc:
             return self._reject("malformed", str(exc))
-        parts = key_expr.split("/")
-        if len(parts) != 3 or parts[1] != frame.pouch or not NAME_RE.match(parts[1]):
+        if parse_key(key_expr) != (frame.pouch, "markers"):
             return self._reject("bad_key", f"frame of {frame.pouch!r} on {key_expr!r}", frame.pouch)
-        return self._judge_frame(frame)
+        return frame
 
-    def _judge_frame(self, f: MarkerFrame) -> Accepted | Rejected:
+    # ---- many frames at once ---------------------------------------------------------------
+
+    def judge_rig(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Batch | Rejected:
+        """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch."""
+        parsed = parse_rig_key(key_expr)
+        if parsed is None:
+            return self._reject("bad_key", f"a rig frame on {key_expr!r}")
+        try:
+            frame = decode(RigFrame, payload)
+        except MessageError as exc:
+            return self._reject("malformed", str(exc))
+        if parsed != (frame.rig, "markers"):
+            return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
+        n = len(frame.pouches)
+        return self.judge_frames([p.pouch for p in frame.pouches], [frame.seq] * n,
+                                 [frame.t_ns] * n, [p.markers for p in frame.pouches],
+                                 now_ns)  # fmt: skip
+
+    def judge_frames(
+        self,
+        pouches: Sequence[str],
+        seq: Sequence[int],
+        t_ns: Sequence[int],
+        markers: Sequence[Sequence[tuple[float, float, float] | None]],
+        now_ns: int = 0,
+    ) -> Batch:
+        """Judge decoded frames (row i: ``pouches[i]``'s frame ``seq[i]``) in one kernel call."""
+        n = len(pouches)
+        m = np.array(
+            [c for rows in markers for row in rows for c in (_NAN3 if row is None else row)],
+            dtype=np.float64,
+        ).reshape(n, 5, 3)
+        slots = np.empty(n, dtype=np.int64)
+        rejected: list[Rejected] = []
+        code = np.zeros(n, dtype=np.int64)
+        if now_ns and now_ns >= self._sweep_ns:
+            self._expire(now_ns)
+        for i, pouch in enumerate(pouches):
+            s = self._slot_of.get(pouch)
+            if s is None:
+                s, why = self._admit(pouch, now_ns)
+                if s is None:
+                    rejected.append(self._reject(why[0], why[1], pouch))
+                    code[i] = REJECTIONS.index(why[0]) + 1
+                    s = -1
+            slots[i] = s
+        seq_a = np.asarray(seq, dtype=np.int64)
+        t_a = np.asarray(t_ns, dtype=np.int64)
+        flags = np.zeros(n, dtype=np.int64)
+        filled = np.zeros(n, dtype=np.int64)
+        heights = np.full(n, np.nan)
+        events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
+                        self._rest, slots, seq_a, t_a, m, now_ns, code, flags, filled, heights,
+                        self._tally)  # fmt: skip
+        batch = Batch(list(pouches), slots, seq_a, t_a, m, code, flags, filled, heights, rejected)
+        if events:  # calibrations to compute, rejections to describe: rare
+            for i in np.flatnonzero(flags & _CALIBRATE):
+                self._calibrate(int(slots[i]))
+            for i in np.flatnonzero((code > 0) & (slots >= 0)):
+                s = int(slots[i])
+                rejected.append(Rejected(REJECTIONS[code[i] - 1],
+                                         f"seq {seq_a[i]} at {t_a[i]} ns", pouches[i]))  # fmt: skip
+                if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
+                    self._release(pouches[i])
+        return batch
+
+    def accepted(self, batch: Batch) -> list[Accepted]:
+        """The accepted rows of a batch as :class:`Accepted` (for one frame, and offline)."""
+        out = []
+        for i in batch.accepted:
+            s = int(batch.slots[i])
+            out.append(Accepted(batch.pouches[i], int(batch.seq[i]), int(batch.t_ns[i]), s,
+                                batch.markers[i], batch.reset(i), self._calibration[s],
+                                self.settled(s), batch.gap(i), batch.filled_markers(i),
+                                batch.relabelled(i), float(batch.height_mm[i])))  # fmt: skip
+        return out
+
+    def calibration(self, slot: int) -> Calibration:
+        return self._calibration[slot]
+
+    def settled(self, slot: int) -> bool:
+        return bool(self._ints[slot, _CAL_N] >= self.options.pose_frames)
+
+    def settled_many(self, slots: np.ndarray) -> np.ndarray:
+        return self._ints[slots, _CAL_N] >= self.options.pose_frames
+
+    # ---- slots -----------------------------------------------------------------------------
+
+    def _admit(self, pouch: str, now_ns: int) -> tuple[int | None, tuple[str, str]]:
         opts = self.options
-        track = self._tracks.get(f.pouch)
-        if track is None:
-            if opts.allow and f.pouch not in opts.allow:
-                return self._reject("unknown_pouch", f"{f.pouch!r} is not served here", f.pouch)
-            if len(self._tracks) >= opts.max_pouches:
-                return self._reject("capacity", f"already {opts.max_pouches} pouches", f.pouch)
+        if opts.allow and pouch not in opts.allow:
+            return None, ("unknown_pouch", f"{pouch!r} is not served here")
+        if not self._free:
+            idle = self._ints[:, _SEEN]
+            oldest = int(
+                np.argmin(np.where(self._ints[:, _ACTIVE] > 0, idle, np.iinfo(np.int64).max))
+            )
+            if now_ns and now_ns - idle[oldest] > opts.idle_s * 1e9:
+                self._other["evicted"] += 1
+                self._release(self._pouch_of[oldest])
+            else:
+                return None, ("capacity", f"already {opts.max_pouches} pouches, none idle")
+        s = self._free.pop()
+        self._slot_of[pouch] = s
+        self._pouch_of[s] = pouch
+        self._ints[s] = 0
+        self._ints[s, _SEEN] = now_ns
+        return s, ("", "")
 
-        restart = gap = False
-        if track is None:
-            restart = True
-        else:
-            step = f.seq - track.seq
-            dt_s = (f.t_ns - track.t_ns) * 1e-9
-            if step == 0:
-                return self._reject("duplicate", f"seq {f.seq} again", f.pouch)
-            if step < 0:
-                if dt_s < opts.restart_after_s:
-                    return self._reject("out_of_order", f"seq {f.seq} after {track.seq}", f.pouch)
-                restart = True
-                self.counts["restart"] += 1
-            elif step > 1:
-                self.counts["missing"] += step - 1
-                if step - 1 > opts.gap_frames:
-                    restart = gap = True
-                    self.counts["gap"] += 1
-            if not restart and abs(dt_s - step / opts.fps) > opts.clock_jump_s:
-                self.counts["clock_jump"] += 1
+    def _release(self, pouch: str) -> None:
+        s = self._slot_of.pop(pouch)
+        self._pouch_of[s] = None
+        self._ints[s] = 0
+        self._calibration[s] = None
+        self._free.append(s)
 
-        occluded = None in f.markers
-        if track is None and occluded:
-            missing = [i for i, p in enumerate(f.markers) if p is None]
-            return self._reject("occluded_start", f"markers {missing} occluded", f.pouch)
-        rows = [p if p is not None else _NAN3 for p in f.markers] if occluded else f.markers
-        m = np.fromiter(chain.from_iterable(rows), np.float64, 15).reshape(5, 3)  # 2× np.array
-        last = m if track is None else track.last
-        filled_bits, relabelled, h = _clean(m, last, opts.swap_margin_mm, track is not None)
-        filled = [i for i in range(5) if filled_bits >> i & 1] if filled_bits else []
-        if filled:
-            self.counts["filled"] += 1
-        if relabelled:
-            self.counts["relabelled"] += 1
-        if not math.isfinite(h):
-            return self._reject("degenerate", "corners span no plane", f.pouch)
+    def _expire(self, now_ns: int) -> None:
+        """Forget pouches silent for ``expire_s`` (checked about once a second)."""
+        self._sweep_ns = now_ns + 1_000_000_000
+        limit = now_ns - self.options.expire_s * 1e9
+        active = self._ints[:, _ACTIVE] > 0
+        for s in np.flatnonzero(active & (self._ints[:, _SEEN] < limit)):
+            self._other["expired"] += 1
+            self._release(self._pouch_of[s])
 
-        if track is None:
-            track = self._tracks[f.pouch] = _Track(f.seq, f.t_ns, m, _Pose(opts, f.pouch))
-        else:
-            track.seq, track.t_ns, track.last = f.seq, f.t_ns, m
-        reset = track.pose.observe(m, restart)
-        self.counts["accepted"] += 1
-        pose = track.pose
-        return Accepted(f.pouch, f, m, reset, pose.calibration, pose.settled, gap, filled,
-                        relabelled, h)  # fmt: skip
+    def _calibrate(self, s: int) -> None:
+        """The calibration from the frames summed so far (the kernel asked for it)."""
+        cal = calibrate(self._cal_sum[s] / self._ints[s, _CAL_N])
+        rest = self.options.rest_height_mm.get(self._pouch_of[s])
+        self._calibration[s] = cal if rest is None else cal._replace(rest_height_mm=rest)
+        self._rest[s] = to_global(cal.rest_local, cal.rot, cal.origin)
 
     def _reject(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
-        self.counts[reason] += 1
+        self._tally[COUNTED.index(reason) + 1] += 1
         return Rejected(reason, detail, pouch)
 
 
-@nb.njit(cache=True)
-def _clean(m: np.ndarray, last: np.ndarray, margin: float, repair: bool) -> tuple[int, bool, float]:
-    """:func:`repair_markers` (unless ``repair`` is False: a first frame), then the height.
+# ---- the kernel ------------------------------------------------------------------------------
 
-    One kernel call per frame: the call, not the arithmetic, is what costs here.
+_ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N = range(8)
+_NINT = 8
+"""Columns of the per-slot int64 state."""
+
+
+@nb.njit(cache=True)
+def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, code, flags,
+           filled, heights, tally):  # fmt: skip
+    """Judge frame i of pouch slot ``slots[i]`` for every i, in order.
+
+    Writes ``code`` (0 = accepted, else a rejection's code), ``flags``, ``filled`` (bits)
+    and ``heights``, repairs ``m`` in place, moves each slot's state on and counts into
+    ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
+    batch are judged in order. Returns how many frames need Python afterwards (a
+    calibration to compute, a rejection to describe).
     """
-    filled, relabelled = repair_markers(m, last, margin) if repair else (0, False)
-    return filled, relabelled, height(m, 0.0)
+    events = 0
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        if s < 0:
+            continue
+        c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
+                                            rest[s], seq[i], t_ns[i], m[i], now_ns)  # fmt: skip
+        code[i], flags[i], filled[i], heights[i] = c, f, bits, h
+        tally[_N_MISSING + 1] += missing
+        if c:
+            tally[c] += 1
+            events += 1
+            continue
+        tally[_N_ACCEPTED + 1] += 1
+        tally[_N_FILLED + 1] += bits != 0
+        tally[_N_GAP + 1] += (f & _GAP) != 0
+        tally[_N_RESTART + 1] += (f & _RESTART) != 0
+        tally[_N_RELABELLED + 1] += (f & _RELABELLED) != 0
+        tally[_N_CLOCK_JUMP + 1] += (f & _CLOCK_JUMP) != 0
+        events += (f & _CALIBRATE) != 0
+    return events
+
+
+@nb.njit(cache=True)
+def _judge_one(p, st, last, fill_age, cal_sum, rest, seq, t_ns, m, now_ns):
+    """One frame of one slot (its state ``st``): (code, flags, filled bits, height, missing)."""
+    gap_frames, restart_after, restart_frames, clock_jump = p[0], p[1], p[2], p[3]
+    fps, margin, fill_frames, pose_frames, moved, future, stale = p[4:11]
+    nan = np.nan
+    if now_ns > 0:
+        if future >= 0.0 and t_ns - now_ns > future:
+            return _FUTURE, 0, 0, nan, 0
+        if stale >= 0.0 and now_ns - t_ns > stale:
+            return _STALE, 0, 0, nan, 0
+    f, bits, missing = 0, 0, 0
+    first = st[_ACTIVE] == 0
+    if first:
+        for k in range(5):
+            if np.isnan(m[k, 0]) or np.isnan(m[k, 1]) or np.isnan(m[k, 2]):
+                return _OCCLUDED_START, 0, 0, nan, 0
+        f |= _RESET
+    else:
+        step, dt = seq - st[_SEQ], t_ns - st[_T]
+        if step == 0:
+            return _DUPLICATE, 0, 0, nan, 0
+        if step < 0:
+            if dt < restart_after:
+                return _OUT_OF_ORDER, 0, 0, nan, 0
+            # A newer frame with an older sequence: believed after restart_frames in a row.
+            n = st[_CAND_N] + 1 if st[_CAND_N] and seq == st[_CAND_SEQ] + 1 else 1
+            st[_CAND_SEQ], st[_CAND_T], st[_CAND_N] = seq, t_ns, n
+            if n < restart_frames:
+                return _RESTART_PENDING, 0, 0, nan, 0
+            f |= _RESTART | _RESET
+        else:
+            if dt <= 0:
+                return _BACKWARDS, 0, 0, nan, 0
+            if step - 1 > gap_frames:
+                if dt * fps * 2.0 < step * 1e9:  # the sequence ran ahead of the clock
+                    return _INCONSISTENT, 0, 0, nan, 0
+                f |= _GAP | _RESET
+            elif abs(dt / 1e9 - step / fps) > clock_jump / 1e9:
+                f |= _CLOCK_JUMP
+            missing = step - 1
+        # Fill occluded markers from the last frame (for a while), undo a corner swap.
+        for k in range(5):
+            seen = not (np.isnan(m[k, 0]) or np.isnan(m[k, 1]) or np.isnan(m[k, 2]))
+            if not seen and fill_age[k] >= fill_frames:
+                return _OCCLUDED, 0, 0, nan, missing
+        bits, swapped = repair_markers(m, last, margin)
+        if swapped:
+            f |= _RELABELLED
+    h = height(m, 0.0)
+    if not np.isfinite(h):
+        return _DEGENERATE, 0, 0, nan, missing
+    # Accepted: move the slot on, and calibrate.
+    for k in range(5):
+        fill_age[k] = fill_age[k] + 1 if bits >> k & 1 else 0
+    st[_ACTIVE], st[_SEQ], st[_T], st[_SEEN], st[_CAND_N] = 1, seq, t_ns, max(now_ns, t_ns), 0
+    last[:] = m
+    if first or (f & (_RESTART | _GAP) and _moved(m, rest, moved)):
+        st[_CAL_N] = 0
+        cal_sum[:] = 0.0
+    if st[_CAL_N] < pose_frames:
+        cal_sum += m
+        st[_CAL_N] += 1
+        if st[_CAL_N] == 1 or st[_CAL_N] == pose_frames:
+            f |= _CALIBRATE | _RESET
+    return 0, f, bits, h, missing
+
+
+@nb.njit(cache=True)
+def _moved(m, rest, limit) -> bool:
+    """Have the corners left their calibrated places (by more than the corners' play)?"""
+    for k in _CORNERS:
+        for c in range(3):
+            if abs(m[k, c] - rest[k, c]) > limit:
+                return True
+    return False
 
 
 @nb.njit(cache=True)

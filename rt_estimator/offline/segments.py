@@ -25,7 +25,7 @@ from ..core.readout import N_COORDS, InputEncoding
 from ..estimation.config import EstimatorConfig
 from ..estimation.estimator import intake_for
 from ..estimation.heater import HeaterTrack
-from ..estimation.intake import Accepted, IntakeOptions, repair_markers
+from ..estimation.intake import Accepted, IntakeOptions, Rejected, repair_markers
 from ..plant.dataset import load_paper_data
 from ..recording.reader import read_raw, recording_files
 
@@ -142,7 +142,7 @@ class _Open:
                 grown[: self.n] = old[: self.n]
                 setattr(self, name, grown)
         i = self.n
-        self.seq[i], self.t_ns[i], self.markers[i] = a.frame.seq, a.frame.t_ns, a.markers
+        self.seq[i], self.t_ns[i], self.markers[i] = a.seq, a.t_ns, a.markers
         self.height[i], self.heater[i] = height, heater
         self.n += 1
         if truth is not None:
@@ -183,13 +183,18 @@ class _Reader:
         self.pouches: dict[str, _Pouch] = {}
 
     def segments(self) -> Iterator[Segment]:
-        topics = ["lpm/*/markers", "lpm/*/heater", "lpm/*/truth"]
+        topics = ["lpm/*/markers", "lpm/rig/*/markers", "lpm/*/heater", "lpm/*/truth"]
         for topic, payload, _, _ in read_raw(self.source, topics):
             kind = topic.rsplit("/", 1)[-1]
             if kind == "markers":
-                judged = self.intake.judge(topic, payload)
-                if isinstance(judged, Accepted):
-                    yield from self._frame(judged)
+                if topic.startswith("lpm/rig/"):
+                    batch = self.intake.judge_rig(topic, payload)
+                    accepted = [] if isinstance(batch, Rejected) else self.intake.accepted(batch)
+                else:
+                    judged = self.intake.judge(topic, payload)
+                    accepted = [judged] if isinstance(judged, Accepted) else []
+                for a in accepted:
+                    yield from self._frame(a)
                 continue
             try:
                 msg = decode(HeaterCommand if kind == "heater" else Truth, payload)
@@ -217,14 +222,14 @@ class _Reader:
 
     def _frame(self, a: Accepted) -> Iterator[Segment]:
         p = self.pouches.setdefault(a.pouch, _Pouch())
-        truth = p.early_truth.pop(a.frame.seq, None)
+        truth = p.early_truth.pop(a.seq, None)
         if p.early_truth:  # what is older than this frame never gets one
-            p.early_truth = {q: r for q, r in p.early_truth.items() if q > a.frame.seq}
+            p.early_truth = {q: r for q, r in p.early_truth.items() if q > a.seq}
         if a.reset and p.segment is not None:
             yield self._close(a.pouch, p)
         if not a.settled:
             return  # the daemon's estimates of these frames are all warming up
-        cmd = self.heater.command_at(a.pouch, a.frame.t_ns)
+        cmd = self.heater.command_at(a.pouch, a.t_ns)
         level, cycle = (0.0, None) if cmd is None else (cmd[1], cmd[2])
         s = p.segment
         if s is not None and self.split and (cycle != s.cycle or s.n >= self.max_frames):

@@ -14,6 +14,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import zenoh
 
 from ..bus.session import BusOptions, open_session
@@ -23,7 +24,7 @@ __all__ = ["INPUT_KEYS", "ReplayReport", "replay"]
 
 log = logging.getLogger(__name__)
 
-INPUT_KEYS = ("lpm/*/markers", "lpm/*/heater", "lpm/*/truth", "lpm/*/target")
+INPUT_KEYS = ("lpm/*/markers", "lpm/rig/*/markers", "lpm/*/heater", "lpm/*/truth", "lpm/*/target")
 """What ``replay`` publishes by default: what a live estimator (and an evaluator) consumes."""
 
 
@@ -43,6 +44,7 @@ def replay(
     speed: float | None = 1.0,
     stop: threading.Event | None = None,
     wait_s: float = 2.0,
+    retime: bool = True,
 ) -> ReplayReport:
     """Publish the recorded messages on ``keys`` (None: all) onto the bus, on their own topics.
 
@@ -51,6 +53,11 @@ def replay(
     Before the first message it waits up to ``wait_s`` for a matching subscriber,
     so the beginning of the recording is not published into the void. Stops
     between two messages when ``stop`` is set.
+
+    ``retime`` moves every message's ``t_ns`` (and ``publish_ns``) by one offset, so the
+    first is stamped now: a live estimator checks frames against its own clock, and the
+    intervals (what the estimates depend on) stay exactly as recorded. Faster than real
+    time, timestamps run ahead of the clock: an estimator then needs a larger ``future_s``.
     """
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0, got {speed}")
@@ -74,7 +81,12 @@ def replay(
         log.info("replaying %d topic(s) from %d file(s)", len(pubs), len(files))
         start = time.perf_counter()
         t0: int | None = None
+        shift: int | None = None
         for topic, payload, log_time_ns, _ in read_raw(files, list(pubs)):
+            if retime:
+                if shift is None:
+                    shift = time.time_ns() - log_time_ns
+                payload = _shifted(payload, shift)
             if speed is not None:
                 if t0 is None:
                     t0, start = log_time_ns, time.perf_counter()
@@ -87,6 +99,21 @@ def replay(
             report.topics[topic] += 1
         report.duration_s = time.perf_counter() - start
     return report
+
+
+def _shifted(payload: bytes, shift_ns: int) -> bytes:
+    """``payload`` with its ``t_ns`` and ``publish_ns`` moved by ``shift_ns`` (else as is)."""
+    try:
+        doc = msgspec.json.decode(payload)
+    except (msgspec.DecodeError, RecursionError):
+        return payload
+    if not isinstance(doc, dict):
+        return payload
+    for name in ("t_ns", "publish_ns"):
+        v = doc.get(name)
+        if isinstance(v, int) and not isinstance(v, bool):
+            doc[name] = max(0, v + shift_ns)
+    return msgspec.json.encode(doc)
 
 
 def _wait_for_subscriber(pubs: list[zenoh.Publisher], wait_s: float, stop: threading.Event) -> bool:

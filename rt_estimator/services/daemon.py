@@ -15,6 +15,7 @@ import logging
 import signal
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,8 +24,9 @@ import numpy as np
 import zenoh
 
 from .. import __version__
-from ..bus.keys import estimator_key, key
+from ..bus.keys import estimator_key, key, parse_key, parse_rig_key, rig_key
 from ..bus.messages import (
+    Estimate,
     Health,
     HeaterCommand,
     Latency,
@@ -47,7 +49,10 @@ from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
 from .signals import handle_signals
 
-__all__ = ["Daemon", "run_daemon"]
+__all__ = ["DRAIN", "Daemon", "NameTaken", "run_daemon"]
+
+DRAIN = 256
+"""Per-pouch frames estimated together at most: what had arrived by the wake-up."""
 
 log = logging.getLogger("rt_estimator.daemon")
 
@@ -56,7 +61,12 @@ class Daemon:
     """One estimator process: serves ``config.key`` until :meth:`stop`."""
 
     def __init__(
-        self, config: EstimatorConfig, bus: BusOptions, notifier: Notifier | None = None
+        self,
+        config: EstimatorConfig,
+        bus: BusOptions,
+        notifier: Notifier | None = None,
+        *,
+        take_over: bool = False,
     ) -> None:
         if not config.model:
             raise ValueError("no model: pass --model FILE or set `model` in the config")
@@ -80,6 +90,10 @@ class Daemon:
         self.last_reload_error: str | None = None
         self._latencies: list[float] = []
         self._budget_ns = int(config.latency_budget_ms * 1e6)
+        self._rig_publishers: dict[str, zenoh.Publisher] = {}
+        self._estimate_pouches = frozenset(config.estimate_pouches)
+        self.heater_refused: Counter = Counter()
+        self.take_over = take_over
         self._lock = threading.Lock()
         """Held while a frame is estimated, and while a reload swaps the model."""
         self._stopping = threading.Event()
@@ -90,7 +104,8 @@ class Daemon:
         # systemd: READY once serving, the watchdog pets only while the frames loop is alive
         self.notifier = notifier or Notifier()
         self.frames_beat = Heartbeat("frames")
-        self.watchdog = Watchdog(self.notifier, (self.frames_beat,))
+        self.rigs_beat = Heartbeat("rigs")
+        self.watchdog = Watchdog(self.notifier, (self.frames_beat, self.rigs_beat))
         self.latency_histogram = LatencyHistogram()
         self.last_health: Health | None = None
 
@@ -113,6 +128,7 @@ class Daemon:
                      signal.SIGHUP: self._reload_asked.set}  # fmt: skip
         metrics = self._serve_metrics()
         with handle_signals(on_signal), open_session(self.bus) as out:
+            self._claim_name(out)
             health = self._start(out)
             with open_session(self.bus.sibling()) as inputs:
                 workers = self._subscribe(inputs)
@@ -137,23 +153,53 @@ class Daemon:
         fifo = zenoh.handlers.FifoChannel
         status_q = out.declare_queryable(estimator_key(name, "status"), fifo(16))
         reload_q = out.declare_queryable(estimator_key(name, "reload"), fifo(4))
+        takeover_q = out.declare_queryable(estimator_key(name, "takeover"), fifo(4))
         health = out.declare_publisher(estimator_key(name, "health"))
         _start_threads(
             (self._control_loop, status_q, self._answer_status),
             (self._control_loop, reload_q, self._answer_reload),
+            (self._control_loop, takeover_q, self._answer_takeover),
             (self._health_loop, health),
         )
         return health
 
+    def _claim_name(self, out: zenoh.Session) -> None:
+        """One estimator per name on a bus: refuse a name that is taken, or take it over."""
+        name, key_ = self.config.name, estimator_key(self.config.name)
+        deadline = time.monotonic() + 2.0  # a fresh session needs a moment to meet the bus
+        while time.monotonic() < deadline and not _connected(out):
+            time.sleep(0.05)
+        if not _alive(out, key_):
+            return
+        if not self.take_over:
+            raise NameTaken(
+                f"an estimator named {name!r} already serves on this bus: choose another "
+                "--name, or --take-over to stop it and serve in its place"
+            )
+        log.warning("taking over %r from the estimator that serves under that name", name)
+        for _ in out.get(estimator_key(name, "takeover"), timeout=5.0):
+            pass
+        deadline = time.monotonic() + 15.0
+        while _alive(out, key_):
+            if time.monotonic() > deadline:
+                raise NameTaken(f"the estimator named {name!r} did not stop within 15 s")
+            time.sleep(0.1)
+
     def _subscribe(self, inputs: zenoh.Session) -> list[threading.Thread]:
         """Inputs, then the liveliness token: whoever sees it knows the subscriptions are in."""
         ring = zenoh.handlers.RingChannel
-        frames = inputs.declare_subscriber(self.config.key, ring(self.config.queue))
-        heater = inputs.declare_subscriber("lpm/*/heater", ring(256))
-        self._token = inputs.liveliness().declare_token(estimator_key(self.config.name))
-        workers = _start_threads((self._frames_loop, frames), (self._heater_loop, heater))
-        log.info("serving %s with model %s as %r", self.config.key, self.model_id,
-                 self.config.name)  # fmt: skip
+        c = self.config
+        heater = inputs.declare_subscriber("lpm/*/heater", ring(1024))
+        jobs: list[tuple] = [(self._heater_loop, heater)]
+        if c.key:
+            jobs.append((self._frames_loop, inputs.declare_subscriber(c.key, ring(c.queue))))
+        if c.rig_key:
+            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 64)))
+            jobs.append((self._rigs_loop, rigs))
+        self._token = inputs.liveliness().declare_token(estimator_key(c.name))
+        workers = _start_threads(*jobs)
+        keys = " and ".join(k for k in (c.key, c.rig_key) if k)
+        log.info("serving %s with model %s as %r", keys, self.model_id, c.name)
         return workers
 
     def _serve(self) -> None:
@@ -173,50 +219,123 @@ class Daemon:
     # ---- the latency path -------------------------------------------------------------------
 
     def _frames_loop(self, sub: zenoh.Subscriber) -> None:
+        """Per-pouch frames: each wake-up takes what is waiting too, and estimates it as one
+        batch (a lone pouch is a batch of one: it waits for nothing)."""
         beat = self.frames_beat
         beat.idle()  # waiting for frames is healthy, however long
         for sample in sub:  # ends when the input session closes and the queue is empty
             beat.busy()
-            self._frame(sample)
+            samples = [sample]
+            while len(samples) < DRAIN and (more := sub.try_recv()) is not None:
+                samples.append(more)
+            self._guarded(self._frames, samples)
             beat.idle()
 
-    def _frame(self, sample: zenoh.Sample) -> None:
-        self.frames_in += 1
-        key_expr = str(sample.key_expr)
+    def _rigs_loop(self, sub: zenoh.Subscriber) -> None:
+        """Rig frames: a rig's tick is one batch."""
+        beat = self.rigs_beat
+        beat.idle()
+        for sample in sub:
+            beat.busy()
+            self._guarded(self._rig, sample)
+            beat.idle()
+
+    def _guarded(self, work: Callable, arg) -> None:
         try:
-            with self._lock:
-                out = self.estimator.process(key_expr, sample.payload.to_bytes())
+            work(arg)
         except Exception:  # a bug must not take the rig down; it is counted and logged
-            log.exception("estimating a frame on %s failed", key_expr)
-            self.estimator.intake.counts["internal_error"] += 1
+            log.exception("estimating frames failed")
+            self.estimator.intake.count("internal_error")
+
+    def _frames(self, samples: list) -> None:
+        intake = self.estimator.intake
+        frames = []
+        for sample in samples:
+            f = intake.decode_frame(str(sample.key_expr), sample.payload.to_bytes())
+            if isinstance(f, Rejected):
+                self._refused(f)
+            else:
+                frames.append(f)
+        self.frames_in += len(samples)
+        if not frames:
             return
-        if isinstance(out, Rejected):
-            self._rate_log.warning(out.reason, f"rejected frame ({out.reason}): {out.detail}")
+        with self._lock:
+            stepped = self.estimator.process_frames(frames, time.time_ns())
+        for r in stepped.batch.rejected:
+            self._refused(r)
+        self._publish_estimates(self.estimator.estimates(stepped))
+
+    def _rig(self, sample: zenoh.Sample) -> None:
+        key_expr = str(sample.key_expr)
+        with self._lock:
+            st = self.estimator.process_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
+        if isinstance(st, Rejected):
+            self.frames_in += 1
+            self._refused(st)
             return
-        pub = self._publishers.get(out.pouch)
+        b = st.batch
+        self.frames_in += len(b.pouches)
+        for r in b.rejected:
+            self._refused(r)
+        rig = parse_rig_key(key_expr)[0]
+        small = len(b.pouches) <= self.config.small_rig_pouches
+        msg = self.estimator.rig_estimate(rig, st, markers=small)
+        pub = self._rig_publishers.get(rig)
         if pub is None:
-            pub = self._publishers[out.pouch] = self._out.declare_publisher(
-                key(out.pouch, "estimate")
-            )
-        out.publish_ns = time.time_ns()
-        pub.put(encode(out))
-        self.estimates_out += 1
-        latency = out.publish_ns - out.t_ns
-        self._latencies.append(latency)
-        if latency > self._budget_ns:
-            self.late += 1
+            pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
+        msg.publish_ns = time.time_ns()
+        pub.put(encode(msg))
+        self._count_latency(msg.publish_ns - msg.t_ns, len(st))
+        if small or self._estimate_pouches:
+            wanted = self.estimator.estimates(st)
+            if not small:
+                wanted = [e for e in wanted if e.pouch in self._estimate_pouches]
+            self._publish_estimates(wanted, count=False)
+
+    def _publish_estimates(self, estimates: list[Estimate], count: bool = True) -> None:
+        for out in estimates:
+            pub = self._publishers.get(out.pouch)
+            if pub is None:
+                pub = self._publishers[out.pouch] = self._out.declare_publisher(
+                    key(out.pouch, "estimate")
+                )
+            out.publish_ns = time.time_ns()
+            pub.put(encode(out))
+            if count:
+                self._count_latency(out.publish_ns - out.t_ns, 1)
+
+    def _count_latency(self, latency_ns: int, estimates: int) -> None:
+        self.estimates_out += estimates
+        self._latencies.append(latency_ns)
+        if latency_ns > self._budget_ns:
+            self.late += estimates
+
+    def _refused(self, r: Rejected) -> None:
+        self._rate_log.warning(r.reason, f"rejected frame ({r.reason}): {r.detail}")
 
     # ---- the other threads ------------------------------------------------------------------
 
     def _heater_loop(self, sub: zenoh.Subscriber) -> None:
-        track = self.estimator.heater
+        """Heater commands into the heater track: the pouch is the key's, and must be served."""
+        track, allow = self.estimator.heater, frozenset(self.config.pouches)
         for sample in sub:
+            key_expr = str(sample.key_expr)
             try:
                 cmd = decode(HeaterCommand, sample.payload.to_bytes())
             except MessageError as exc:
-                self._rate_log.warning("heater", str(exc))
+                self._heater_refused("malformed", str(exc))
+                continue
+            if parse_key(key_expr) != (cmd.pouch, "heater"):
+                self._heater_refused("bad_key", f"command for {cmd.pouch!r} on {key_expr!r}")
+                continue
+            if allow and cmd.pouch not in allow:
+                self._heater_refused("unknown_pouch", f"{cmd.pouch!r} is not served here")
                 continue
             track.add(cmd.pouch, cmd.t_ns, cmd.level)
+
+    def _heater_refused(self, reason: str, detail: str) -> None:
+        self.heater_refused[reason] += 1
+        self._rate_log.warning(f"heater-{reason}", f"refused heater command ({reason}): {detail}")
 
     def _control_loop(self, queryable: zenoh.Queryable, answer: Callable) -> None:
         for query in queryable:
@@ -228,6 +347,11 @@ class Daemon:
 
     def _answer_status(self, _query: zenoh.Query) -> bytes:
         return encode(self.status())
+
+    def _answer_takeover(self, _query: zenoh.Query) -> bytes:
+        log.warning("another estimator takes over the name %r: stopping", self.config.name)
+        self.stop()
+        return msgspec.json.encode({"ok": True, "stopping": self.config.name})
 
     def _answer_reload(self, query: zenoh.Query) -> bytes:
         raw = query.payload.to_bytes().decode(errors="replace").strip() if query.payload else ""
@@ -267,6 +391,9 @@ class Daemon:
             estimates_out=self.estimates_out,
             rejected={r: counts[r] for r in (*REJECTIONS, "internal_error") if counts[r]},
             repaired={r: counts[r] for r in REPAIRS if counts[r]},
+            heater_refused={r: n for r, n in self.heater_refused.items() if n},
+            evicted=counts["evicted"],
+            expired=counts["expired"],
             missing=counts["missing"],
             late=self.late,
             latency=_latency(lat),
@@ -366,6 +493,19 @@ def _latency(ns: list[float]) -> Latency:
     )
 
 
-def run_daemon(config: EstimatorConfig, bus: BusOptions) -> int:
+def run_daemon(config: EstimatorConfig, bus: BusOptions, *, take_over: bool = False) -> int:
     """Entry point of ``rt-estimator run``: under systemd, it speaks to systemd."""
-    return Daemon(config, bus, Notifier.from_env()).run()
+    return Daemon(config, bus, Notifier.from_env(), take_over=take_over).run()
+
+
+class NameTaken(ValueError):
+    """Another estimator serves under this name (``rt-estimator run`` says so, exit 2)."""
+
+
+def _connected(session: zenoh.Session) -> bool:
+    info = session.info
+    return bool(list(info.peers_zid()) or list(info.routers_zid()))
+
+
+def _alive(session: zenoh.Session, token: str) -> bool:
+    return any(r.ok is not None for r in session.liveliness().get(token, timeout=1.0))
