@@ -30,6 +30,7 @@ BENCHES = {
     "train": "bench_train.py",
     "record": "bench_record.py",
     "twin": "bench_twin.py",
+    "natnet": "bench_natnet.py",
 }
 LONG = {
     "control": "bench_control.py",

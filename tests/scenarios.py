@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from rt_estimator.bus.messages import (
     MESSAGE_TYPES,
+    BridgeStatus,
     ControlState,
     Estimate,
     Flags,
@@ -118,6 +119,23 @@ def sample_messages() -> dict[type, msgspec.Struct]:
             flags=Flags(filled=[1], gap=True),
         ),
         Truth: twin.truth("p1", 1, T0, 1.0),
+        BridgeStatus: BridgeStatus(
+            name="natnet",
+            source="natnet",
+            rig="bench",
+            t_ns=T0,
+            uptime_s=3.5,
+            connected=True,
+            server={"address": "127.0.0.1", "bitstream": [4, 1]},
+            pouches=2,
+            resolved=2,
+            frames_in=400,
+            frames_out=399,
+            pouch_frames_out=798,
+            dropped={"malformed": 1},
+            markers={"occluded": 3},
+            stamps={"mid_exposure": 400},
+        ),
         RigEstimate: RigEstimate(
             rig="rig-1",
             seq=4,

@@ -3,7 +3,7 @@
     lpm/<pouch>/markers | heater | estimate | truth | target | control
     lpm/rig/<rig>/markers | estimate
     lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
-    lpm/@recorder/<name>/status
+    lpm/@recorder/<name>/status,  lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
 
 The MCAP topic of a message is its key, so this grammar also names recordings' channels.
 """
@@ -17,6 +17,7 @@ import zenoh
 
 from .messages import (
     NAME_PATTERN,
+    BridgeStatus,
     ControlState,
     Estimate,
     Health,
@@ -34,6 +35,7 @@ __all__ = [
     "ROOT",
     "TOPICS",
     "TOPIC_TYPES",
+    "bridge_key",
     "estimator_key",
     "key",
     "message_type",
@@ -60,6 +62,7 @@ RIG_TOPIC_TYPES: dict[str, type[msgspec.Struct]] = {"markers": RigFrame, "estima
 SERVICE_TYPES: dict[str, type[msgspec.Struct]] = {
     "@estimator/health": Health,
     "@recorder/status": RecorderStatus,
+    "@bridge/status": BridgeStatus,
 }
 """``lpm/<service>/<name>/<topic>`` → its message type."""
 
@@ -121,12 +124,18 @@ def estimator_key(name: str, what: str | None = None) -> str:
     return f"{base}/{what}" if what else base
 
 
+def bridge_key(name: str, what: str | None = None) -> str:
+    """``lpm/@bridge/<name>[/<what>]``: a capture or heater bridge's status; bare for liveliness."""
+    base = f"{ROOT}/@bridge/{_checked('bridge name', name)}"
+    return f"{base}/{what}" if what else base
+
+
 def recorder_key(name: str) -> str:
     """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz."""
     return f"{ROOT}/@recorder/{_checked('recorder name', name)}/status"
 
 
-SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status")
+SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status")
 """Topics under verbatim ``@`` chunks, which Zenoh's ``*`` and ``**`` never match."""
 
 

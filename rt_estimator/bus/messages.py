@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 
 __all__ = [
+    "BridgeStatus",
     "ControlState",
     "Estimate",
     "Flags",
@@ -282,6 +283,45 @@ class RecorderStatus(_Message):
     """Bytes of recordings in the directory (the open file included) after the last check."""
 
 
+class BridgeStatus(_Message):
+    """A bridge's state (``lpm/@bridge/<name>/status``, 1 Hz, JSON). Counters are since start."""
+
+    name: str
+    source: str
+    """The capture system (``natnet``)."""
+    rig: str
+    t_ns: int
+    uptime_s: float
+    connected: bool
+    """Frames are arriving from the source."""
+    server: dict[str, Any] = {}
+    """What the source says about the server: address, application, bitstream version, clock."""
+    pouches: int = 0
+    resolved: int = 0
+    """Pouches of the rig file the current model and frames let the bridge map."""
+    frames_in: int = 0
+    """Scene frames decoded."""
+    frames_out: int = 0
+    """Ticks published (rig frames, or sets of per-pouch frames)."""
+    pouch_frames_out: int = 0
+    dropped: dict[str, int] = {}
+    """Packets or frames not published, by reason."""
+    markers: dict[str, int] = {}
+    """Markers published as null, by reason (``occluded``, ``mislabelled``), and ``unknown``."""
+    missing_frames: int = 0
+    restarts: int = 0
+    model_changes: int = 0
+    stamps: dict[str, int] = {}
+    """Frames by how their capture time was found (``mid_exposure``, ``receive``)."""
+    latency: Latency = msgspec.field(default_factory=Latency)
+    """Packet received (kernel time) → published, over the last status period."""
+    server_latency: Latency = msgspec.field(default_factory=Latency)
+    """The server's own mid-exposure → transmit, over the last status period."""
+    unresolved: dict[str, str] = {}
+    """Pouches that cannot be mapped now, and why."""
+    last_error: str | None = None
+
+
 class Health(_Message):
     """Estimator health (``lpm/@estimator/<name>/health``, 1 Hz). Counters are since start."""
 
@@ -342,6 +382,7 @@ MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
     ControlState,
     Health,
     RecorderStatus,
+    BridgeStatus,
     Status,
 )
 

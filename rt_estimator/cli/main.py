@@ -7,13 +7,14 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import models, plant, recordings, serve, tools
+from . import capture, models, plant, recordings, serve, tools
 from .common import Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
     tools.add_demo,
     serve.add_run,
     plant.add_simulate,
+    capture.add_capture,
     plant.add_actuate,
     recordings.add_record,
     recordings.add_info,

@@ -164,8 +164,11 @@ class RateLimitedLog:
         self._last: dict[str, float] = {}
         self._since: dict[str, int] = {}
 
-    def log(self, level: int, kind: str, msg: str) -> bool:
-        """Count one event of ``kind``; log it if ``kind`` was quiet for ``period``."""
+    def log(self, level: int, kind: str, msg: str, *args: object) -> bool:
+        """Count one event of ``kind``; log it if ``kind`` was quiet for ``period``.
+
+        ``args`` fill ``msg`` %-style, only when the line is logged.
+        """
         now = time.monotonic()
         self._since[kind] = self._since.get(kind, 0) + 1
         if now - self._last.get(kind, -1e18) < self.period:
@@ -173,11 +176,12 @@ class RateLimitedLog:
         n = self._since.pop(kind)
         self._last[kind] = now
         suffix = f" (×{n} in the last {self.period:.0f} s)" if n > 1 else ""
-        self.logger.log(level, "%s%s", msg, suffix, extra={"kind": kind, "repeats": n})
+        text = msg % args if args else msg
+        self.logger.log(level, "%s%s", text, suffix, extra={"kind": kind, "repeats": n})
         return True
 
-    def warning(self, kind: str, msg: str) -> bool:
-        return self.log(logging.WARNING, kind, msg)
+    def warning(self, kind: str, msg: str, *args: object) -> bool:
+        return self.log(logging.WARNING, kind, msg, *args)
 
-    def error(self, kind: str, msg: str) -> bool:
-        return self.log(logging.ERROR, kind, msg)
+    def error(self, kind: str, msg: str, *args: object) -> bool:
+        return self.log(logging.ERROR, kind, msg, *args)
