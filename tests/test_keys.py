@@ -63,6 +63,7 @@ def test_subscription_keys_cover_verbatim_service_topics():
         "lpm/**",
         "lpm/@estimator/*/health",
         "lpm/@recorder/*/status",
+        "lpm/@bridge/*/status",
     ]
     assert subscription_keys("lpm/*/markers") == ["lpm/*/markers"]
     assert subscription_keys("lpm/@estimator/**") == ["lpm/@estimator/**"]
