@@ -23,7 +23,16 @@ import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
-_PACKAGES = ("numpy", "numba", "llvmlite", "eclipse-zenoh", "mcap", "msgspec", "reservoirpy")
+_PACKAGES = (
+    "numpy",
+    "numba",
+    "llvmlite",
+    "eclipse-zenoh",
+    "mcap",
+    "msgspec",
+    "reservoirpy",
+    "foxglove-sdk",
+)
 
 
 def machine() -> dict[str, Any]:

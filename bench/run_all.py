@@ -29,6 +29,7 @@ BENCHES = {
     "capacity": "bench_capacity.py",
     "train": "bench_train.py",
     "record": "bench_record.py",
+    "foxglove": "bench_foxglove.py",
     "twin": "bench_twin.py",
     "natnet": "bench_natnet.py",
 }
@@ -98,6 +99,12 @@ def headline_rows() -> list[list[str]]:
                      f"{c['bytes_per_msg_1s_chunks_at_360_per_s']:.0f} B/msg",
                      f"bare mcap Writer {c['bare_mcap_msgs_per_s']:,} msg/s",
                      f"{c['write_cost_vs_bare_mcap']:.2f}× its cost", _date(r)])  # fmt: skip
+    if r := _load("foxglove"):
+        c, base = r["cases"]["3D, 30 scenes/s (default)"], r["cases"]["without 3D (baseline)"]
+        rows.append(["recording with Foxglove 3D (30 scenes/s), one pouch",
+                     f"{c['us_per_msg']:.1f} µs/msg, +{c['added_us_per_msg']:.1f} µs",
+                     f"recorder without 3D {base['us_per_msg']:.1f} µs/msg",
+                     f"{c['ratio_to_baseline']:.2f}× its cost", _date(r)])  # fmt: skip
     if r := _load("twin"):
         live = r["live"]
         per = next(iter(live["per_pouch"].values()))["period_us"]

@@ -159,9 +159,11 @@ def test_rotation_by_size_makes_self_contained_files(tmp_path):
         with open(p, "rb") as f:
             reader = make_reader(f)
             s = reader.get_summary()  # each one complete, with its own schema, channel, metadata
-            assert len(s.schemas) == 1 and len(s.channels) == 1
+            json_channels = [c for c in s.channels.values() if c.message_encoding == "json"]
+            assert len(json_channels) == 1 and json_channels[0].schema_id in s.schemas
             assert [m.metadata["model_id"] for m in reader.iter_metadata()] == ["m1"]
-            total += s.statistics.message_count
+            counts = s.statistics.channel_message_counts
+            total += counts[json_channels[0].id]  # the rest are the Foxglove 3D channels
     assert total == n == rec.messages and rec.lost == 0
     seqs = [m.seq for _, m, _ in read_messages(tmp_path)]
     assert seqs == list(range(n))

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import capture, models, plant, recordings, serve, tools
+from . import capture, models, plant, recordings, serve, tools, view
 from .common import Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
@@ -19,6 +19,7 @@ COMMANDS: list[Callable[[Sub], None]] = [
     recordings.add_record,
     recordings.add_info,
     recordings.add_replay,
+    view.add_view,
     recordings.add_recover,
     models.add_train,
     models.add_evaluate,

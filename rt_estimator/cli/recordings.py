@@ -33,6 +33,11 @@ def add_record(sub: Sub) -> None:
         help="extra metadata for every file (repeatable)",
     )
     p.add_argument("--parent", type=int, metavar="PID", help="stop when this parent process dies")
+    p.add_argument(
+        "--no-3d", action="store_true", help="without the Foxglove 3D channels (/foxglove/…)"
+    )
+    p.add_argument("--scene-hz", type=float, default=30.0, metavar="HZ",
+                   help="most 3D scenes per pouch and second (30; 0: every message)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
     add_retention_arguments(p)
@@ -62,6 +67,8 @@ def add_record(sub: Sub) -> None:
                 keep_gb=args.keep_gb,
                 keep_days=args.keep_days,
                 notifier=Notifier.from_env(),
+                foxglove=not args.no_3d,
+                scene_hz=max(args.scene_hz, 0.0),
             )
         return 0
 

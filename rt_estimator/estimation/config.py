@@ -58,6 +58,8 @@ class RecordingConfig(_Section):
     """Retention: delete the oldest closed files to stay under this many GiB (None: no limit)."""
     keep_days: float | None = None
     """Retention: delete closed files older than this many days (None: no limit)."""
+    foxglove: bool = True
+    """Add the Foxglove 3D channels (scenes, pouch frames, log lines) to every file."""
 
 
 class EstimatorConfig(_Section):

@@ -61,7 +61,7 @@ def recording_files(paths: Paths) -> list[Path]:
 def topic_filter(topics: Topics) -> Callable[[str], bool]:
     """A predicate on topic names: True when a topic intersects one of the key expressions."""
     if topics is None:
-        return lambda topic: True
+        return _is_key
     exprs = []
     for t in [topics] if isinstance(topics, str) else topics:
         try:
@@ -77,6 +77,15 @@ def topic_filter(topics: Topics) -> Callable[[str], bool]:
         return any(e.intersects(k) for e in exprs)
 
     return match
+
+
+def _is_key(topic: str) -> bool:
+    """Foxglove's channels (``/foxglove/…``) were never on the bus: not messages to read."""
+    try:
+        zenoh.KeyExpr(topic)
+    except zenoh.ZError:
+        return False
+    return True
 
 
 def read_raw(paths: Paths, topics: Topics = None) -> Iterator[RawMessage]:

@@ -21,7 +21,7 @@ import time
 from collections.abc import Mapping
 from importlib import metadata as dist_metadata
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import msgspec
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -32,7 +32,7 @@ from ..bus.messages import RecorderStatus, schema_text
 from ..ops.logs import RateLimitedLog
 from ..ops.retention import Retention, hold
 
-__all__ = ["RecordingWriter", "RotatingRecorder", "metadata_strings", "versions"]
+__all__ = ["Drawing", "RecordingWriter", "RotatingRecorder", "metadata_strings", "versions"]
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +70,16 @@ def metadata_strings(metadata: Mapping[str, Any]) -> dict[str, str]:
     }
 
 
+class Drawing(Protocol):
+    """More channels drawn from the recorded messages (the Foxglove 3D ones: ``viz.foxglove``).
+
+    ``attach`` registers its channels on a new file's MCAP writer and returns what writes
+    them: ``write(topic, payload, log_time_ns)`` is called for every recorded message.
+    """
+
+    def attach(self, mcap: Writer) -> Any: ...
+
+
 class RecordingWriter:
     """One MCAP file, a channel per topic, flushed at least every ``flush_interval_s``.
 
@@ -92,6 +102,7 @@ class RecordingWriter:
         *,
         flush_interval_s: float = 1.0,
         chunk_size: int = 1 << 20,
+        drawing: Drawing | None = None,
     ) -> None:
         self.path = Path(path)
         self.messages = 0
@@ -116,6 +127,7 @@ class RecordingWriter:
             )
             # On disk now: killed before its first chunk, the file is still one recover reads.
             self._file.flush()
+            self._drawn = drawing.attach(self._mcap) if drawing is not None else None
         except BaseException:
             with contextlib.suppress(OSError):  # closing flushes again, and fails again
                 self._file.close()
@@ -147,6 +159,8 @@ class RecordingWriter:
             payload,
             log_time_ns if publish_time_ns is None else publish_time_ns,
         )
+        if self._drawn is not None:
+            self._drawn.write(topic, payload, log_time_ns)
         now = time.monotonic_ns()
         if now >= self._flush_at:
             self.flush(now)
@@ -232,6 +246,7 @@ class RotatingRecorder:
         retry_s: float = 1.0,
         chunk_size: int = 1 << 20,
         retention: Retention | None = None,
+        drawing: Drawing | None = None,
     ) -> None:
         self.directory = Path(directory)
         self.prefix = prefix
@@ -245,7 +260,10 @@ class RotatingRecorder:
         self.error: str | None = None
         self._max_bytes = max_bytes or sys.maxsize
         self._max_ns = int(max_seconds * 1e9) if max_seconds else sys.maxsize
-        self._writer_args = {"flush_interval_s": flush_interval_s, "chunk_size": chunk_size}
+        self.drawing = drawing
+        """Drawn into every file (one for the whole run, so the pouch frames carry over)."""
+        self._writer_args = {"flush_interval_s": flush_interval_s, "chunk_size": chunk_size,
+                             "drawing": drawing}  # fmt: skip
         self._retry_ns = int(retry_s * 1e9)
         self._retry_at = 0
         self._writer: RecordingWriter | None = None

@@ -462,6 +462,7 @@ class Daemon:
         return RecorderSupervisor(rec.dir, self.bus, key=rec.key, prefix=rec.prefix,
                                   max_mb=rec.max_mb, max_minutes=rec.max_minutes,
                                   keep_gb=rec.keep_gb, keep_days=rec.keep_days,
+                                  foxglove=rec.foxglove,
                                   metadata=meta)  # fmt: skip
 
     def _serve_metrics(self) -> MetricsServer | None:

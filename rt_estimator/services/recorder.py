@@ -70,6 +70,8 @@ def record(
     keep_gb: float | None = None,
     keep_days: float | None = None,
     notifier: Notifier | None = None,
+    foxglove: bool = True,
+    scene_hz: float = 30.0,
 ) -> RecorderStatus:
     """Record every message on ``key`` into ``directory`` until ``stop`` is set.
 
@@ -79,6 +81,8 @@ def record(
     seconds of data at rig rates, should the disk stall. Returns the final status.
     ``keep_gb``/``keep_days`` set a retention budget (:mod:`..ops.retention`);
     ``notifier`` speaks to systemd (ready, watchdog from the record loop, status).
+    ``foxglove`` adds the 3D channels (``viz.foxglove``, at most ``scene_hz`` scenes per
+    pouch and second) and this process's warnings as Foxglove log lines.
     """
     keys = subscription_keys(key)  # first: a bad key is a ValueError before anything starts
     stop = stop or threading.Event()
@@ -91,7 +95,11 @@ def record(
         max_bytes=int(max_mb * 2**20) if max_mb else None,
         max_seconds=max_minutes * 60 if max_minutes else None,
         retention=_retention(directory, keep_gb, keep_days),
+        drawing=(drawing := _foxglove(scene_hz) if foxglove else None),
     )
+    package_log = logging.getLogger("rt_estimator")
+    if drawing is not None:
+        package_log.addHandler(drawing.logs)
     notifier = notifier or Notifier()
     beat = Heartbeat("record")
     watchdog = Watchdog(notifier, (beat,))
@@ -128,6 +136,8 @@ def record(
         finally:
             watchdog.stop()
             rec.close()
+            if drawing is not None:
+                package_log.removeHandler(drawing.logs)
             with contextlib.suppress(zenoh.ZError):
                 status.put(encode(rec.status()))
     log.info(
@@ -139,6 +149,16 @@ def record(
         rec.rejected,
     )
     return rec.status()
+
+
+def _foxglove(scene_hz: float):
+    """The Foxglove 3D drawing of a run, or None (logged) where foxglove-sdk cannot load."""
+    try:
+        from ..viz.foxglove import Converter
+    except ImportError as exc:
+        log.warning("recording without the Foxglove 3D channels: %s", exc)
+        return None
+    return Converter(scene_hz=scene_hz)
 
 
 def _retention(
@@ -208,6 +228,7 @@ def start_recorder(
     max_minutes: float | None = None,
     keep_gb: float | None = None,
     keep_days: float | None = None,
+    foxglove: bool = True,
     **popen: Any,
 ) -> RecorderProcess:
     """Start ``rt-estimator record`` as a child process on the same bus as ``bus``.
@@ -238,6 +259,8 @@ def start_recorder(
         argv += ["--keep-gb", str(keep_gb)]
     if keep_days:
         argv += ["--keep-days", str(keep_days)]
+    if not foxglove:
+        argv.append("--no-3d")
     for k, v in metadata_strings(metadata or {}).items():
         argv += ["--meta", f"{k}={v}"]
     popen.setdefault("start_new_session", True)
@@ -265,11 +288,12 @@ class RecorderSupervisor:
         max_minutes: float | None = None,
         keep_gb: float | None = None,
         keep_days: float | None = None,
+        foxglove: bool = True,
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
         self._args = dict(directory=directory, key=key, bus=bus, prefix=prefix, max_mb=max_mb,
                           max_minutes=max_minutes, keep_gb=keep_gb, keep_days=keep_days,
-                          metadata=metadata)  # fmt: skip
+                          foxglove=foxglove, metadata=metadata)  # fmt: skip
         self.status: RecorderStatus | None = None
         """The last status the recorder reported (or why there is none)."""
         self._process: RecorderProcess | None = None
