@@ -3,7 +3,7 @@
     python bench/bench_step.py [--frames 2000] [--rounds 10] [--data twin|walk]
 
 What the estimator daemon pays per frame and per pouch: one
-``StreamingModel.update`` call (to the local frame, encode, PhysRes step,
+``StreamingEstimator.update`` call (to the local frame, encode, PhysRes step,
 readout of 4 × 15 outputs, decode, back to capture coordinates, 4 heights), timed
 call by call from Python, for each readout precision. Beside it, in the same run
 and interleaved round by round (the machine is shared): the reference's numpy
@@ -20,12 +20,22 @@ are realistic. Writes ``bench/results/step.json`` and ``step.md``.
 reservoir variant at N = 1000, float32 and float64 readout, interleaved round by
 round, beside the variant's accuracy where ``bench/results/variants.json`` has it
 (``bench/bench_variants.py``), whose chosen hyper-parameters it then times.
+
+**Batched** (``--batch-sizes``, default 1,10,200,1000; ``--batch-only`` for this part
+alone): ``StreamingModel.update_many`` for P pouches per call, on the shipped model
+(``recordings/model.npz``, else the one trained here), every precision, 1 and 2 threads,
+beside today's per-pouch ``_update`` loop and per-pouch ``update()`` calls in the same
+run: µs per pouch-frame, weight bytes per batch and per pouch-frame, FLOP per batch and
+the fraction of this machine's peak (measured in the same run). Writes
+``bench/results/step_batch.json`` and ``step_batch.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,15 +45,16 @@ import numba as nb
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from baseline_frame import PerFrameEstimator, _update
 from common import RESULTS, percentiles, table, time_calls, write
 
-from rt_estimator.core.geometry import pouch_frame, to_local
+from rt_estimator.core.fma import _fma_tile
+from rt_estimator.core.geometry import calibrate, pouch_frame, to_local
 from rt_estimator.core.metrics import nrmse
-from rt_estimator.core.model import Model
+from rt_estimator.core.model import Model, load_model
 from rt_estimator.core.readout import DEFAULT_HORIZONS, InputEncoding, accumulate, predict
 from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
-from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM
-from rt_estimator.core.streaming import update_frame as _update
+from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM, StreamingModel
 
 FPS = 120
 PRECISIONS = ("float32", "mixed", "float64")
@@ -152,7 +163,7 @@ def variant_costs(
     accuracy: dict | None = None,
     names: tuple[str, ...] = VARIANTS,
 ) -> dict:
-    """Per-frame cost of each variant's ``StreamingModel.update`` (µs), interleaved."""
+    """Per-frame cost of each variant's ``StreamingEstimator.update`` (µs), interleaved."""
     specs = variant_specs(accuracy)
     total = frames * rounds
     markers, heater = pouch_run(data, total + FPS, seed + 1)
@@ -165,7 +176,7 @@ def variant_costs(
         info[name] = {"spec": {"variant": spec.variant, **msgspec.to_builtins(spec)},
                       "val_nrmse": trained["val_nrmse"]}  # fmt: skip
         for prec in VARIANT_PRECISIONS:
-            est = model.streaming(1, precision=prec)
+            est = PerFrameEstimator(model, 1, precision=prec)
             est.warm()
             est.reset(0, rot, origin)
             ests[name, prec] = est
@@ -230,6 +241,241 @@ def _kernel_loop(args, markers, heater):
         _update(*args, 0, markers[i], heater[i])
 
 
+# --- batched: P pouches per call ------------------------------------------------------------
+
+BATCH_SIZES = (1, 10, 200, 1000)
+SHIPPED = Path(__file__).resolve().parent.parent / "recordings" / "model.npz"
+
+
+@nb.njit
+def _per_pouch(args, slots, markers, heater):
+    """Today's frame path for a batch: one ``_update`` per pouch, looped in Numba (no dispatch)."""
+    for p in range(slots.shape[0]):
+        _update(*args, slots[p], markers[p], heater[p])
+
+
+@nb.njit
+def _tile_in_l1(x, w, y, reps):
+    """The readout's register tile on data that stays in L1: the kernel's own ceiling."""
+    for _ in range(reps):
+        if x.itemsize == 8:
+            _fma_tile(x, w, y, 0, 0, 4, 3)
+        else:
+            _fma_tile(x, w, y, 0, 0, 6, 2)
+
+
+def peak_gflops(matmul: bool = True) -> dict:
+    """Peak FLOP/s of one core, float64 and float32: the FMA tile in L1 (best of 15 short
+    runs: the machine is shared), and a 1000³ matmul (OpenBLAS on one thread, in a child
+    process so that the setting takes)."""
+    out = {}
+    for dtype, (rows, cols) in ((np.float64, (4, 12)), (np.float32, (6, 16))):
+        x, w, y = np.full((rows, 128), 0.5, dtype), np.full((128, cols), 0.25, dtype), \
+            np.zeros((rows, cols), dtype)  # fmt: skip
+        reps = 20_000
+        _tile_in_l1(x, w, y, 10)
+        best = min(_timed(_tile_in_l1, x, w, y, reps) for _ in range(15))
+        out[f"fma_tile_{np.dtype(dtype).name}"] = 2 * rows * cols * 128 * reps / best / 1e9
+    if not matmul:
+        return out
+    code = ("import time, numpy as np\n"
+            "for d in (np.float64, np.float32):\n"
+            "    a = np.random.default_rng(0).random((1000, 1000)).astype(d); a @ a\n"
+            "    t = min((lambda t0: (a @ a, time.perf_counter() - t0)[1])(time.perf_counter())"
+            " for _ in range(5))\n"
+            "    print(2e9 / t / 1e9)\n")  # fmt: skip
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if run.returncode == 0:
+        f64, f32 = map(float, run.stdout.split())
+        out |= {"matmul_float64": f64, "matmul_float32": f32}
+    return out
+
+
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+def cpu_details() -> dict:
+    """What /proc/cpuinfo says beyond the model name (family/model tell the core generation)."""
+    keys = {"cpu family", "model", "cpu MHz", "cache size"}
+    info: dict = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = line.partition(":")
+            if k.strip() in keys and k.strip() not in info:
+                info[k.strip()] = v.strip()
+            if k.strip() == "flags" and "simd" not in info:
+                info["simd"] = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f")
+                                if f in v.split()]  # fmt: skip
+    except OSError:
+        pass
+    return info
+
+
+def flop_per_pouch_frame(model: Model) -> dict:
+    """Floating-point operations of one pouch-frame (an FMA counts 2), by part, for PhysRes.
+
+    drive 2·D·N + N; the sigmoid per unit: its argument (4), the degree-11 polynomial
+    (11 FMA), m squarings (2^m reduction of exp), 1/(1 + e) (2); readout 2·F·K; encode,
+    decode and heights a few hundred. Min-max is integer work, not counted.
+    """
+    n, d = model.spec.n_units, model.encoding.n_inputs
+    f, k = model.w_out.shape
+    bound, m = abs(model.spec.alpha), 0
+    while bound > 0.25:
+        bound, m = bound / 2, m + 1
+    n_h = len(model.horizons)
+    return {"encode": 15 * 8 + 1, "drive": 2 * d * n + n, "sigmoid": n * (4 + 22 + m + 2),
+            "readout": 2 * f * k, "decode": n_h * (15 * 12 + 120)}  # fmt: skip
+
+
+def batch_scene(model: Model, n_pouches: int, n_frames: int, seed: int):
+    """Twin frames of one pouch, seen by ``n_pouches`` pouches at random poses and offsets.
+
+    Returns (calibrations, frames(i, P) → (markers (P, 5, 3), heater (P,)) for call i).
+    """
+    markers, heater = pouch_run("twin", n_frames + FPS, seed)
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(n_pouches, 3, 3)))
+    q *= np.sign(np.linalg.det(q))[:, None, None]
+    shift = rng.uniform(-500, 500, (n_pouches, 1, 3))
+    offsets = rng.integers(0, n_frames, n_pouches)
+    cals = [calibrate(markers[:FPS] @ q[p] + shift[p]) for p in range(n_pouches)]
+    markers, heater = markers[FPS:], heater[FPS:]
+
+    def frames(calls: range, p: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = (np.asarray(calls)[:, None] + offsets[:p]) % n_frames
+        m = np.einsum("cpij,pjk->cpik", markers[idx], q[:p]) + shift[:p]
+        return np.ascontiguousarray(m), np.ascontiguousarray(heater[idx])
+
+    return cals, frames
+
+
+def batch_costs(model: Model, about: str, sizes: tuple[int, ...], rounds: int,
+                pouch_frames: int, threads: tuple[int, ...]) -> dict:  # fmt: skip
+    """µs per pouch-frame of ``update_many`` at each P, precision and thread count, beside
+    the per-pouch ``_update`` loop and per-pouch ``update()`` calls, round by round."""
+    flop = flop_per_pouch_frame(model)
+    total = sum(flop.values())
+    cals, frames = batch_scene(model, max(sizes), 4000, seed=11)
+    peaks, runs = [peak_gflops()], {}
+    for p in sizes:  # the machine is shared: the peak is the best of one run per batch size
+        runs[p] = batch_runs(model, p, cals, frames, rounds, pouch_frames, threads)
+        peaks.append(peak_gflops(matmul=False))
+    peak = {k: max(q.get(k, 0.0) for q in peaks) for k in peaks[0]}
+    for dtype in ("float64", "float32"):
+        peak[dtype] = max(v for k, v in peak.items() if k.endswith(dtype))
+    rows = []
+    for p, by_key in runs.items():
+        for key, (est, call) in by_key.items():
+            prec, method, th = key
+            us, best = call["median_us"] / p, call["best_round_median_us"] / p
+            wbytes = est.weight_bytes * (1 if method == "batched" else p)
+            arith = "float32" if prec == "float32" else "float64"
+            floor_us = ((total - flop["readout"]) / peak["float64"]
+                        + flop["readout"] / peak[arith]) / 1e3  # fmt: skip
+            rows.append({"precision": prec, "P": p, "method": method, "threads": th,
+                         "us_per_pouch_frame": us, "best_round_us": best, "call": call,
+                         "weight_bytes_per_batch": wbytes,
+                         "weight_bytes_per_pouch_frame": wbytes / p,
+                         "flop_per_batch": total * p, "gflops": total / best / 1e3,
+                         "floor_at_peak_us": floor_us,
+                         "fraction_of_peak": floor_us / best})  # fmt: skip
+    return {"model": about, "served_precision": PerFrameEstimator(model, 1).precision,
+            "bounds_mm": StreamingModel(model, 1).bounds_mm, "rounds": rounds,
+            "pouch_frames_per_round": pouch_frames, "peak_gflops": peak, "cpu": cpu_details(),
+            "flop_per_pouch_frame": flop, "rows": rows}  # fmt: skip
+
+
+def batch_runs(model, p, cals, frames, rounds, pouch_frames, threads) -> dict:
+    """{(precision, method, threads): (estimator, call percentiles)} for batches of ``p``."""
+    calls = max(5, pouch_frames // p)
+    slots = np.arange(p, dtype=np.int64)
+    markers, heater = frames(range(rounds * calls), p)
+    runners, ests = {}, {}
+    for prec in PRECISIONS:
+        for th in threads:
+            est = ests[prec, "batched", th] = StreamingModel(model, p, prec, threads=th)
+            runners[prec, "batched", th] = lambda i, e=est: e.update_many(
+                slots, markers[i], heater[i])  # fmt: skip
+        base = PerFrameEstimator(model, p, prec)
+        ests[prec, "per-pouch _update loop", 1] = ests[prec, "per-pouch update() calls", 1] = base
+        runners[prec, "per-pouch _update loop", 1] = lambda i, a=base._step.args: _per_pouch(
+            a, slots, markers[i], heater[i])  # fmt: skip
+        runners[prec, "per-pouch update() calls", 1] = lambda i, b=base: [
+            b.update(s, markers[i, s], heater[i, s]) for s in slots]  # fmt: skip
+    for est in ests.values():
+        est.warm()
+        for s, cal in enumerate(cals[:p]):
+            est.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
+    samples: dict = {k: [] for k in runners}
+    for r in range(rounds):
+        for key, fn in runners.items():
+            samples[key].append(time_calls(lambda i, fn=fn, b=r * calls: fn(b + i), calls))
+    out = {}
+    for k, v in samples.items():
+        call = percentiles(np.concatenate(v))
+        call["best_round_median_us"] = min(float(np.median(r)) for r in v) / 1e3
+        out[k] = ests[k], call
+    return out
+
+
+def batch_model(trained: Model | None) -> tuple[Model, str]:
+    """The shipped model when there is one (what the demo serves), else the one trained here."""
+    if SHIPPED.exists() or trained is None:
+        return load_model(SHIPPED), f"shipped {SHIPPED.relative_to(SHIPPED.parents[1])}"
+    return trained, "trained by this benchmark on twin data"
+
+
+def _row_order(r: dict) -> tuple:
+    return PRECISIONS.index(r["precision"]), r["P"], r["method"] != "batched", r["threads"]
+
+
+def batch_markdown(b: dict) -> str:
+    peak, cpu = b["peak_gflops"], b["cpu"]
+    served = b["served_precision"]
+    head = ["precision", "P", "method", "threads", "µs / pouch-frame", "best round",
+            "call p99 µs",
+            "KiB weights / batch", "KiB / pouch-frame", "MFLOP / batch", "GFLOP/s (best)",
+            "floor at peak µs", "of peak"]  # fmt: skip
+    rows = [[r["precision"] + (" (served)" if r["precision"] == served else ""), r["P"],
+             r["method"], r["threads"], r["us_per_pouch_frame"], r["best_round_us"],
+             r["call"]["p99_us"],
+             r["weight_bytes_per_batch"] / 1024, r["weight_bytes_per_pouch_frame"] / 1024,
+             r["flop_per_batch"] / 1e6, r["gflops"], r["floor_at_peak_us"],
+             f"{100 * r['fraction_of_peak']:.0f} %"]
+            for r in sorted(b["rows"], key=_row_order)]  # fmt: skip
+    flop = b["flop_per_pouch_frame"]
+    parts = ", ".join(f"{k} {v / 1e3:.1f}k" for k, v in flop.items())
+    bounds = ", ".join(f"{k} {v:.3g} mm" for k, v in b["bounds_mm"].items())
+    return f"""
+## Batched: P pouches per call (`StreamingModel.update_many`)
+
+Model: {b["model"]}; it serves **{served}** (worst-case readout bounds: {bounds}).
+CPU: family {cpu.get("cpu family")}, model {cpu.get("model")}, {cpu.get("cpu MHz")} MHz
+nominal, {"/".join(cpu.get("simd", []))}. Peak of one core measured in this run:
+float64 {peak["float64"]:.1f}, float32 {peak["float32"]:.1f} GFLOP/s (the readout's FMA tile
+in L1: {peak.get("fma_tile_float64", 0):.1f} / {peak.get("fma_tile_float32", 0):.1f};
+OpenBLAS 1000³ on one thread: {peak.get("matmul_float64", 0):.1f} /
+{peak.get("matmul_float32", 0):.1f}).
+
+"batched" is the whole frame path of P pouches in one call from Python; "per-pouch
+`_update` loop" is today's kernel once per pouch, looped in Numba (no call overhead: the
+most favourable baseline); "per-pouch update() calls" is today's Python call per pouch.
+Median over {b["rounds"]} interleaved rounds, and the best round's median (the machine is
+shared: the best round is closest to what the code costs alone). FLOP per pouch-frame: {parts}
+(total {sum(flop.values()) / 1e3:.0f}k). "Floor at peak": that FLOP count at the measured
+peak (readout at its arithmetic's, the rest at float64's); "of peak" = floor / best round.
+Weights: W_in (float32) + W_out as stored, read from memory once per batch by "batched"
+and once per pouch by the baselines.
+
+{table(head, rows)}
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=2000, help="frames per method per round")
@@ -238,9 +484,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help="variants to time per frame, comma-separated, or none")  # fmt: skip
+    p.add_argument("--batch-sizes", default=",".join(map(str, BATCH_SIZES)),
+                   help="pouches per batched call, comma-separated, or none")  # fmt: skip
+    p.add_argument("--batch-threads", default="1,2", help="thread counts of the batched call")
+    p.add_argument("--batch-only", action="store_true", help="only the batched part")
     a = p.parse_args(argv)
 
-    model, trained = train_model(a.data, a.seed)
+    sizes = tuple(int(v) for v in a.batch_sizes.split(",") if v and v != "none")
+    model = trained = None
+    if not (a.batch_only and SHIPPED.exists()):
+        model, trained = train_model(a.data, a.seed)
+    if sizes:
+        shipped, about = batch_model(model)
+        threads = tuple(int(v) for v in a.batch_threads.split(","))
+        batched = batch_costs(shipped, about, sizes, max(a.rounds // 2, 3), a.frames, threads)
+        body = batch_markdown(batched)
+        command = "python bench/bench_step.py" + " --batch-only" * a.batch_only
+        write("step_batch", "Per-frame compute, batched", {"batched": batched}, body, command)
+        print(body)
+    if a.batch_only:
+        return 0
     total = a.frames * a.rounds
     markers, heater = pouch_run(a.data, total + FPS, a.seed + 1)
     rot, origin = pouch_frame(markers[:FPS])
@@ -249,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     # Ours, one estimator per precision, all on the same frames.
     ests = {}
     for prec in PRECISIONS:
-        est = model.streaming(1, precision=prec)
+        est = PerFrameEstimator(model, 1, precision=prec)
         est.warm()
         est.reset(0, rot, origin)
         ests[prec] = est
@@ -322,7 +585,7 @@ def main(argv: list[str] | None = None) -> int:
         "kernel_only_us": kernel_us,
         "bytes_per_frame": {p: ests[p].weight_bytes + state_bytes for p in PRECISIONS},
         "readout_error": errors,
-        "auto_precision": model.streaming(1).precision,
+        "auto_precision": PerFrameEstimator(model, 1).precision,
         "tolerance_mm": DEFAULT_TOLERANCE_MM,
         "ratios": {
             f"{base} / ours ({p})": stats[base]["median_us"] / stats[f"ours ({p})"]["median_us"]

@@ -181,14 +181,20 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def write(name: str, title: str, result: dict[str, Any], body: str) -> tuple[Path, Path]:
-    """Write ``results/<name>.json`` (with the machine) and ``results/<name>.md``."""
+def write(
+    name: str, title: str, result: dict[str, Any], body: str, command: str | None = None
+) -> tuple[Path, Path]:
+    """Write ``results/<name>.json`` (with the machine) and ``results/<name>.md``.
+
+    ``command``: what made them, if not ``python bench/bench_<name>.py``.
+    """
     RESULTS.mkdir(parents=True, exist_ok=True)
     result = {"machine": machine(), **result}
     m = result["machine"]
     versions = ", ".join(f"{k} {v}" for k, v in m["versions"].items())
+    command = command or f"python bench/bench_{name}.py"
     md = (
-        f"# {title}\n\n`python bench/bench_{name}.py` — {m['date']}; {m['cpu']}, "
+        f"# {title}\n\n`{command}` — {m['date']}; {m['cpu']}, "
         f"{m['cores']} cores; Python {m['python']}, {versions}; "
         f"load average {m['load_average'][0]:.2f} at the end.\n\n{body.strip()}\n"
     )

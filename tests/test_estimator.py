@@ -178,7 +178,7 @@ from rt_estimator.estimation import intake
 from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
 kernels = {"intake._judge": intake._judge, "geometry.height": geometry.height,
-           "streaming.update_frame": streaming.update_frame}
+           "streaming._update_many": streaming._update_many}
 est = Estimator(load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
 before = {k: len(f.signatures) for k, f in kernels.items()}
 est.warm()

@@ -296,8 +296,8 @@ def test_bad_frames_are_refused_and_change_nothing(model):
     est.reset(0)
     frames = motion(5, 3)
     for f in frames:
-        est.update(0, f, 1.0)
-    ring, t, out = est.states.ring.copy(), est.states.t.copy(), est.markers.copy()
+        m, _ = est.update(0, f, 1.0)
+    ring, t, out = est.states.ring.copy(), est.states.t.copy(), m.copy()
     bad = frames[0].copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="finite"):
@@ -310,7 +310,12 @@ def test_bad_frames_are_refused_and_change_nothing(model):
     with pytest.raises(IndexError, match="slot 2"):
         est.update(2, frames[0], 1.0)
     assert np.array_equal(est.states.ring, ring) and np.array_equal(est.states.t, t)
-    assert np.array_equal(est.markers, out)
+    again, _ = est.update(0, frames[-1], 1.0)  # as if the refused frames had never come
+    clean = StreamingModel(model, 2)
+    clean.reset(0)
+    for f in (*frames, frames[-1]):
+        want, _ = clean.update(0, f, 1.0)
+    assert np.array_equal(again, want) and not np.array_equal(again, out)
 
 
 def test_warm_leaves_every_slot_alone_and_reset_sets_rest_height(model):

@@ -33,7 +33,10 @@ from .config import EstimatorConfig
 from .heater import HeaterTrack
 from .intake import GAP, RELABELLED, RESET, Batch, Intake, Rejected
 
-__all__ = ["Estimator", "Stepped", "intake_for"]
+__all__ = ["MAX_BATCH", "Estimator", "Stepped", "intake_for"]
+
+MAX_BATCH = 1024
+"""Frames the model steps in one call at most (its scratch is sized for it)."""
 
 
 def intake_for(config: EstimatorConfig, fps: float) -> Intake:
@@ -85,7 +88,7 @@ class Estimator:
 
     def prepare(self, model: Model) -> StreamingModel:
         """Per-pouch state for ``model``, its kernels compiled and run once (slow only here)."""
-        stream = StreamingModel(model, self.config.max_pouches)
+        stream = StreamingModel(model, self.config.max_pouches, max_batch=MAX_BATCH)
         stream.warm()
         return stream
 
@@ -169,7 +172,7 @@ class Estimator:
             )
         else:
             heater = np.zeros(len(rows))
-        _, markers, heights = stream.update_many(slots, batch.markers[rows], heater)
+        markers, heights = self._update(slots, batch.markers[rows], heater)
         since = np.empty(len(rows), dtype=np.int64)
         for j, s in enumerate(slots):  # in order: a slot may come twice in drained frames
             self._since_reset[s] += 1
@@ -179,6 +182,18 @@ class Estimator:
         h_now = batch.height_mm[rows] - rest
         warming = (since <= self.model.washout) | ~intake.settled_many(slots)
         return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
+
+    def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
+        """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (copies: the
+        model's buffers are its next call's)."""
+        n = len(slots)
+        n_h = len(self.model.horizons)
+        out_m, out_h = np.empty((n, n_h, 5, 3)), np.empty((n, n_h))
+        for a in range(0, n, MAX_BATCH):
+            b = min(n, a + MAX_BATCH)
+            _, m, h = self._stream.update_many(slots[a:b], markers[a:b], heater[a:b])
+            out_m[a:b], out_h[a:b] = m, h
+        return out_m, out_h
 
     # ---- estimates out ---------------------------------------------------------------------
 
