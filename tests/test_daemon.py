@@ -155,7 +155,7 @@ def test_scale_out_through_a_router_each_pouch_served_once(sessions, procs, tmp_
     procs.start("run", "--model", str(m1), "--name", "left", "--key", "lpm/L-$*/markers", *client)
     procs.start("run", "--model", str(m2), "--name", "right", "--key", "lpm/R-$*/markers", *client)
     sim = procs.start("simulate", "--pouch", "L-1", "--pouch", "L-2", "--pouch", "R-1",
-                      "--pouch", "R-2", *client)  # fmt: skip
+                      "--pouch", "R-2", "--per-pouch", *client)  # fmt: skip
 
     from rt_estimator.bus.session import BusOptions, open_session
 
@@ -187,7 +187,7 @@ def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, mo
     rec = tmp_path / "rec"
     d = start_daemon(procs, hub, model_file, "--record", str(rec))
     assert wait_alive(bus)
-    frames = bus.declare_subscriber("lpm/*/markers", zenoh.handlers.FifoChannel(20_000))
+    frames = bus.declare_subscriber("lpm/rig/twin/markers", zenoh.handlers.FifoChannel(20_000))
     ests = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(20_000))
     sim = procs.start("simulate", "--pouch", "g-L", "--pouch", "g-R", "--connect", hub)
     act = procs.start("actuate", "--pouch", "g-L", "--pouch", "g-R", "--schedule", "3:2",
@@ -198,9 +198,10 @@ def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, mo
     time.sleep(0.5)
     assert procs.stop(d, signal.SIGTERM) == 0
     seen = {}
-    for s in drain(frames):
+    for s in drain(frames):  # the twin publishes one rig frame per tick, both pouches in it
         f = msgspec.json.decode(s.payload.to_bytes())
-        seen.setdefault(f["pouch"], []).append(f["seq"])
+        for pouch in f["pouches"]:
+            seen.setdefault(pouch["pouch"], []).append(f["seq"])
     answered = {}
     for e in estimates(drain(ests)):
         answered.setdefault(e.pouch, []).append(e.seq)
@@ -217,8 +218,11 @@ def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, mo
     for topic, msg, _ in read_messages(files):
         if topic.endswith(("/markers", "/estimate", "/heater")):
             recorded.setdefault(topic, []).append(msg.seq)
+    assert "lpm/g-L/markers" not in recorded  # the twin is one rig
+    ticks = [s for s in recorded["lpm/rig/twin/markers"] if s >= 120]
+    assert recorded["lpm/rig/twin/estimate"][-len(ticks) :] == ticks  # one RigEstimate a tick
     for pouch in ("g-L", "g-R"):
         # Peers discover each other as they start: after the first second, nothing is missing.
-        assert [s for s in recorded[f"lpm/{pouch}/markers"] if s >= 120] == late_frames[pouch]
+        assert ticks == late_frames[pouch]
         assert [s for s in recorded[f"lpm/{pouch}/estimate"] if s >= 120] == late_frames[pouch]
         assert recorded[f"lpm/{pouch}/heater"]

@@ -98,7 +98,7 @@ def test_a_child_that_dies_stops_the_demo_and_the_others(model_file, tmp_path):
     finally:
         if demo.poll() is None:
             os.killpg(demo.pid, signal.SIGKILL)
-    assert demo.returncode == 1
+    assert demo.returncode == 1, out
     assert "twin" in out and "exited with code -9" in out
     assert all(is_complete(f) for f in tmp_path.glob("*/rec/*.mcap"))
     assert wait_for(lambda: not on_bus(hub), 5), on_bus(hub)

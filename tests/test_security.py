@@ -120,8 +120,8 @@ def test_two_processes_talk_over_tls_with_the_example_config(procs, tmp_path, mo
     tls = ["--zenoh-config", str(example)]
     r = procs.start("router", *tls, "--listen", endpoint, cwd=tmp_path)
     assert wait_for(lambda: listens(int(endpoint.rsplit(":", 1)[1])), 20, 0.02)
-    sim = procs.start("simulate", "--pouch", "t1", *tls, "--mode", "client", "--connect",
-                      endpoint, cwd=tmp_path)  # fmt: skip
+    sim = procs.start("simulate", "--pouch", "t1", "--per-pouch", *tls, "--mode", "client",
+                      "--connect", endpoint, cwd=tmp_path)  # fmt: skip
     with client_session(endpoint, example) as s:
         sub = s.declare_subscriber("lpm/t1/markers", zenoh.handlers.RingChannel(8))
         frame = wait_for(sub.try_recv, 30)

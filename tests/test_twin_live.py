@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from rt_estimator.bus.messages import MarkerFrame, Truth, decode
+from rt_estimator.bus.messages import MarkerFrame, RigFrame, Truth, decode
 
 
 class Listen:
@@ -14,7 +14,8 @@ class Listen:
     def __init__(self, session) -> None:
         self.got: list[tuple[float, str, bytes]] = []
         self.subs = [
-            session.declare_subscriber(k, self._on) for k in ("lpm/*/markers", "lpm/*/truth")
+            session.declare_subscriber(k, self._on)
+            for k in ("lpm/*/markers", "lpm/rig/*/markers", "lpm/*/truth")
         ]
 
     def _on(self, sample) -> None:
@@ -34,7 +35,7 @@ def test_twin_publishes_at_120_hz_follows_the_heater_and_trips_its_dead_man(proc
     hub_session = sessions(listen=True)
     bus = Listen(hub_session)
     twin = procs.start("simulate", "--pouch", "gripper-L", "--pouch", "gripper-R", "--truth",
-                       "--seed", "3", "--connect", hub)  # fmt: skip
+                       "--seed", "3", "--rig", "gripper", "--connect", hub)  # fmt: skip
     left, right = "lpm/gripper-L/truth", "lpm/gripper-R/truth"
     bus.wait(lambda: bus.messages(left, Truth) and bus.messages(right, Truth), 30, "the twin")
 
@@ -42,12 +43,14 @@ def test_twin_publishes_at_120_hz_follows_the_heater_and_trips_its_dead_man(proc
     hub_session.put("lpm/gripper-L/heater", b"not a command")
     start = time.monotonic()
     time.sleep(2.0)
-    frames = [f for _, f in bus.messages("lpm/gripper-L/markers", MarkerFrame, since=start)]
-    assert 200 <= len(frames) <= 280
+    frames = [f for _, f in bus.messages("lpm/rig/gripper/markers", RigFrame, since=start)]
+    assert 200 <= len(frames) <= 280  # one rig frame a tick, both pouches in it
+    assert all([p.pouch for p in f.pouches] == ["gripper-L", "gripper-R"] for f in frames)
     seqs = [f.seq for f in frames]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     period_ms = np.median(np.diff([f.t_ns for f in frames])) / 1e6
     assert abs(period_ms - 1000 / 120) < 0.5
+    assert not bus.messages("lpm/gripper-L/markers", MarkerFrame)
     assert all(t.heater == 0.0 for _, t in bus.messages(left, Truth))
 
     # The actuator's commands heat the left pouch only.
@@ -71,3 +74,13 @@ def test_twin_publishes_at_120_hz_follows_the_heater_and_trips_its_dead_man(proc
     assert procs.stop(twin, signal.SIGTERM) == 0
     out = twin.stdout.read()
     assert "no heater command for 2.0 s" in out and "rejected heater command" in out
+
+
+def test_per_pouch_publishes_a_marker_frame_per_pouch(procs, sessions, hub):
+    bus = Listen(sessions(listen=True))
+    twin = procs.start("simulate", "--pouch", "p1", "--pouch", "p2", "--per-pouch", "--connect",
+                       hub)  # fmt: skip
+    bus.wait(lambda: bus.messages("lpm/p1/markers", MarkerFrame)
+             and bus.messages("lpm/p2/markers", MarkerFrame), 30, "per-pouch frames")  # fmt: skip
+    assert not bus.messages("lpm/rig/twin/markers", RigFrame)
+    assert procs.stop(twin) == 0

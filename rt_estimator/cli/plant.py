@@ -112,8 +112,9 @@ def add_simulate(sub: Sub) -> None:
     p = sub.add_parser(
         "simulate",
         help="the pouch twin: live on the bus, or --offline to a file",
-        description="Live: follow lpm/<pouch>/heater, publish lpm/<pouch>/markers at 120 Hz "
-        "(and lpm/<pouch>/truth with --truth); heater off when commands stop for --deadman s. "
+        description="Live: follow lpm/<pouch>/heater, publish every pouch's markers at 120 Hz "
+        "as one rig frame per tick on lpm/rig/<rig>/markers (--per-pouch: lpm/<pouch>/markers), "
+        "and lpm/<pouch>/truth with --truth; heater off when commands stop for --deadman s. "
         "--offline: run the schedule (as `actuate` would drive it) as fast as the CPU allows "
         "and write markers, heater and truth to -o run.mcap (or the arrays to run.npz).",
     )
@@ -124,6 +125,17 @@ def add_simulate(sub: Sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
     p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
     p.add_argument("--deadman", type=float, default=2.0, help="live: s without commands (2)")
+    p.add_argument(
+        "--rig",
+        default="twin",
+        metavar="NAME",
+        help="live: publish each tick as one RigFrame on lpm/rig/NAME/markers (twin)",
+    )
+    p.add_argument(
+        "--per-pouch",
+        action="store_true",
+        help="live: a MarkerFrame per pouch on lpm/<pouch>/markers instead",
+    )
     p.add_argument("--duration", type=float, help="s to run (live: until stopped)")
     p.add_argument("--offline", action="store_true", help="simulate a schedule run to -o")
     p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
@@ -161,7 +173,8 @@ def _simulate(args: argparse.Namespace) -> int:
 
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         run_twins(session, pouches, stop, seed=args.seed, capture=capture_of(args),
-                  truth=args.truth, deadman_s=args.deadman, duration_s=args.duration)  # fmt: skip
+                  truth=args.truth, deadman_s=args.deadman, duration_s=args.duration,
+                  rig=None if args.per_pouch else args.rig)  # fmt: skip
     return 0
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from ..bus.messages import Estimate, Health, Truth, decode
+from ..bus.messages import Estimate, Health, RigFrame, Truth, decode
 from ..core.metrics import abs_volume_error, nrmse
 from .launch import Launcher
 
@@ -57,6 +57,7 @@ class _Live:
         self._est = session.declare_subscriber("lpm/*/estimate", ring(1 << 14))
         self._truth = session.declare_subscriber("lpm/*/truth", ring(1 << 14))
         self._frames = session.declare_subscriber("lpm/*/markers", ring(1 << 14))
+        self._rigs = session.declare_subscriber("lpm/rig/*/markers", ring(1 << 12))
         self._health = session.declare_subscriber(f"lpm/@estimator/{NAME}/health", ring(1))
         self.pouches: dict[str, _Pouch] = {p: _Pouch() for p in POUCHES}
         self.latency_ns: list[int] = []
@@ -98,6 +99,9 @@ class _Live:
             self.pouches.setdefault(tr.pouch, _Pouch()).truth[tr.seq] = (tr.height_mm, tr.volume_ul)
         while (s := self._frames.try_recv()) is not None:
             self.pouches.setdefault(str(s.key_expr).split("/")[1], _Pouch()).frames += 1
+        while (s := self._rigs.try_recv()) is not None:
+            for pouch in decode(RigFrame, s.payload.to_bytes()).pouches:
+                self.pouches.setdefault(pouch.pouch, _Pouch()).frames += 1
         if (s := self._health.try_recv()) is not None:
             self.health = decode(Health, s.payload.to_bytes())
 

@@ -18,8 +18,8 @@ import msgspec
 import numpy as np
 import zenoh
 
-from ..bus.keys import key
-from ..bus.messages import HeaterCommand, MessageError, decode, encode
+from ..bus.keys import key, rig_key
+from ..bus.messages import HeaterCommand, MessageError, RigFrame, RigPouch, decode, encode
 from ..plant.capture_model import CaptureParams, marker_frame
 from ..plant.twin import PouchParams, Twin, draw_pouch
 
@@ -86,12 +86,16 @@ def run_live(
     deadman_s: float = 2.0,
     duration_s: float | None = None,
     max_lag_s: float = 0.25,
+    rig: str | None = None,
 ) -> LiveStats:
     """Publish every twin's frames in real time until ``stop`` (or ``duration_s``).
 
     Frames go out on absolute deadlines start + k / rate (sleeping, not spinning, in
     between), so the rate never drifts; a loop that falls more than ``max_lag_s``
-    behind (suspended, starved) skips ahead, as a capture system drops frames.
+    behind (suspended, starved) skips ahead, as a capture system drops frames. With
+    ``rig``, each tick is one RigFrame of every pouch on ``lpm/rig/<rig>/markers``, as a
+    motion-capture system delivers it (one capture time, the first pouch's jitter);
+    otherwise a MarkerFrame per pouch.
     """
     if not deadman_s > 0:
         raise ValueError(f"the dead-man timeout must be > 0 s, got {deadman_s}")
@@ -105,7 +109,8 @@ def run_live(
                                                       zenoh.handlers.RingChannel(64)), deadman_s)
         for p in twins
     }  # fmt: skip
-    markers = {p: session.declare_publisher(key(p, "markers")) for p in twins}
+    markers = {} if rig else {p: session.declare_publisher(key(p, "markers")) for p in twins}
+    rig_pub = session.declare_publisher(rig_key(rig)) if rig else None
     truths = {p: session.declare_publisher(key(p, "truth")) for p in twins} if truth else {}
     late = np.zeros(1 << 16)
     stats = LiveStats()
@@ -119,15 +124,25 @@ def run_live(
         lag = time.perf_counter() - deadline
         behind = int(lag / period) if lag > max_lag_s else 0
         now = time.monotonic()
+        tick_ns = wall0 + round((k + behind) * period * 1e9)
+        pouches = []
         for p, twin in twins.items():
             duty = heat[p].poll(now)
             for _ in range(behind):
                 twin.step(duty)
             twin.step(duty)
-            t_ns = wall0 + round((k + behind) * period * 1e9) + twin.jitter_ns
-            markers[p].put(encode(marker_frame(p, k + behind, t_ns, twin.markers)))
+            if rig_pub is None:
+                t_ns = tick_ns + twin.jitter_ns
+                markers[p].put(encode(marker_frame(p, k + behind, t_ns, twin.markers)))
+            else:
+                t_ns = tick_ns + next(iter(twins.values())).jitter_ns
+                pouches.append(
+                    RigPouch(pouch=p, markers=marker_frame(p, 0, 0, twin.markers).markers)
+                )
             if truth:
                 truths[p].put(encode(twin.truth(p, k + behind, t_ns, duty)))
+        if rig_pub is not None:
+            rig_pub.put(encode(RigFrame(rig=rig, seq=k + behind, t_ns=t_ns, pouches=pouches)))
         late[stats.frames % late.size] = lag
         stats.frames += 1
         stats.skipped += behind
@@ -154,11 +169,14 @@ def run_twins(
     truth: bool = False,
     deadman_s: float = 2.0,
     duration_s: float | None = None,
+    rig: str | None = None,
 ) -> LiveStats:
-    """The live twins of ``pouches`` (drawn from ``seed``) on the bus until ``stop``."""
+    """The live twins of ``pouches`` (drawn from ``seed``) on the bus until ``stop``: as one
+    rig (``rig``: a RigFrame per tick) or as separate pouches (a MarkerFrame each)."""
     twins = {p: Twin(draw_pouch(seed, p), capture, seed=seed, pouch=p) for p in pouches}
     warm_up()
     log.info("publishing %s at %g Hz", ", ".join(twins), next(iter(twins.values())).capture.rate_hz)
-    stats = run_live(session, twins, stop, truth=truth, deadman_s=deadman_s, duration_s=duration_s)
+    stats = run_live(session, twins, stop, truth=truth, deadman_s=deadman_s,
+                     duration_s=duration_s, rig=rig)  # fmt: skip
     log.info("stopped: %s", json.dumps(msgspec.to_builtins(stats)))
     return stats
