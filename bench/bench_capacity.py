@@ -1,7 +1,13 @@
 """Capacity: how many concurrent 120 Hz pouches one estimator process serves, found by stepping.
 
-    python bench/bench_capacity.py [--counts 50,100,150,200,250,300,400] [--seconds 10]
-                                   [--phase spread|burst] [--lowlatency]
+    python bench/bench_capacity.py [--layout rig|pouch] [--counts 50,100,150,200,250,300,400]
+                                   [--seconds 10] [--rig-size 200] [--phase spread|burst]
+                                   [--no-echo] [--lowlatency]
+
+Two layouts. ``pouch``: every pouch its own 120 Hz MarkerFrames on ``lpm/<pouch>/markers``
+and every estimate its own ``lpm/<pouch>/estimate``. ``rig``: N pouches as R rigs of
+``--rig-size`` pouches each (the last one smaller), one RigFrame per rig and tick on
+``lpm/rig/<rig>/markers`` and one RigEstimate back (as a capture system delivers frames).
 
 For each count N, on a private loopback bus whose hub is this process:
 
@@ -56,7 +62,7 @@ RATE = 120
 WARMUP_S = 3.0
 RUNS, RUN_S, PULSE_S = 16, 60.0, 20.0
 GOAL_P99_US = 5000.0
-GOAL_POUCHES = 200
+GOAL_POUCHES = {"rig": 1000, "pouch": 50}
 TOKEN = "bench/capacity/{}"
 PREFIX = "cap-"
 SAMPLED = f"lpm/{PREFIX}$*0/estimate"
@@ -87,7 +93,14 @@ def _first_whole(run: list[bytes], k: int) -> int:
 # ---- the helper processes (``--role publish|count|echo``) -------------------------------------
 
 
+def rigs_of(count: int, size: int) -> list[list[int]]:
+    """The pouch indices of each rig: ``size`` pouches each, the last one smaller."""
+    return [list(range(a, min(count, a + size))) for a in range(0, count, size)]
+
+
 def role_publish(args: argparse.Namespace) -> None:
+    if args.layout == "rig":
+        return _publish_rigs(args)
     runs = twin_frames()
     n, period = args.count, 1.0 / RATE
     total = round(args.seconds * RATE) * n
@@ -129,6 +142,83 @@ def role_publish(args: argparse.Namespace) -> None:
     }))  # fmt: skip
 
 
+def _publish_rigs(args: argparse.Namespace) -> None:
+    runs = twin_frames()
+    n, period = args.count, 1.0 / RATE
+    rigs = rigs_of(n, args.rig_size)
+    ticks = round(args.seconds * RATE)
+    offsets = [_first_whole(runs[i % RUNS], (i * 977) % len(runs[0])) for i in range(n)]
+    heads = [f'{{"pouch":"{PREFIX}{i}","markers":'.encode() for i in range(n)]
+    lag = np.zeros(ticks + 1)
+    sent = [0]
+
+    def work(s, stop, zenoh) -> None:
+        pubs = [s.declare_publisher(f"lpm/rig/r{r}/markers") for r in range(len(rigs))]
+        time.sleep(1.0)
+        token = s.liveliness().declare_token(TOKEN.format("publish"))  # noqa: F841
+        start = time.perf_counter()
+        j, total = 0, ticks * len(rigs)
+        while j < total and not stop.is_set():
+            k, r = divmod(j, len(rigs))
+            due = start + (j / len(rigs) if args.phase == "spread" else k) * period
+            wait = due - time.perf_counter()
+            if wait > 0.0005:
+                time.sleep(wait)
+            lag[k] = max(lag[k], time.perf_counter() - due)
+            body = b",".join(heads[i] + runs[i % RUNS][(offsets[i] + k) % len(runs[0])] + b"}"
+                             for i in rigs[r])  # fmt: skip
+            pubs[r].put(b'{"rig":"r%d","seq":%d,"t_ns":%d,"pouches":[%s]}'
+                        % (r, k, time.time_ns(), body))  # fmt: skip
+            j += 1
+        sent[0] = j
+        stop.set()
+
+    serve(args, work)
+    late = lag[: max(1, sent[0] // len(rigs))] * 1e6
+    Path(args.out).write_text(json.dumps({
+        "frames_sent": sent[0] // len(rigs) * n, "rig_frames_sent": sent[0],
+        "per_pouch": sent[0] // len(rigs),
+        "lag_p50_us": float(np.percentile(late, 50)), "lag_p99_us": float(np.percentile(late, 99)),
+        "lag_max_us": float(late.max()),
+    }))  # fmt: skip
+
+
+class _RigStamp(msgspec.Struct):
+    rig: str
+    seq: int
+    t_ns: int
+    pouches: list[str]
+
+
+def _count_rigs(args: argparse.Namespace) -> None:
+    """Take in every RigEstimate: each rig's sequence, the pouches it answers, its latency."""
+    first = round(WARMUP_S * RATE)
+    state: dict[str, list[int]] = {}
+    """rig → [last seq, pouch-estimates from ``first`` on, holes]."""
+    latency: list[int] = []
+
+    def work(s, stop, zenoh) -> None:
+        dec = msgspec.json.Decoder(_RigStamp)
+        sub = s.declare_subscriber("lpm/rig/*/estimate", zenoh.handlers.RingChannel(1 << 14))
+        token = s.liveliness().declare_token(TOKEN.format("count"))  # noqa: F841
+        for sample in sub:
+            t = time.time_ns()
+            e = dec.decode(sample.payload.to_bytes())
+            st = state.setdefault(e.rig, [e.seq - 1, 0, 0])
+            if e.seq >= first:
+                st[1] += len(e.pouches)
+                st[2] += max(0, e.seq - st[0] - 1) if st[0] >= first - 1 else 0
+                latency.append(t - e.t_ns)
+            st[0] = e.seq
+
+    serve(args, work)
+    np.save(args.out + ".npy", np.asarray(latency, dtype=np.int64))
+    Path(args.out).write_text(json.dumps({
+        "rigs": len(state), "answered": sum(s[1] for s in state.values()),
+        "holes": sum(s[2] for s in state.values()),
+    }))  # fmt: skip
+
+
 class _Stamp(msgspec.Struct):
     pouch: str
     seq: int
@@ -137,6 +227,8 @@ class _Stamp(msgspec.Struct):
 
 def role_count(args: argparse.Namespace) -> None:
     """Take in every estimate; check and time those of the sampled pouches (:data:`SAMPLED`)."""
+    if args.layout == "rig":
+        return _count_rigs(args)
     first = round(WARMUP_S * RATE)
     state: dict[str, list[int]] = {}
     """pouch → [last seq, frames answered from ``first`` on, holes]."""
@@ -175,7 +267,29 @@ def role_count(args: argparse.Namespace) -> None:
 
 def role_echo(args: argparse.Namespace) -> None:
     """The estimator's bus work without the estimate: decode a frame, publish a reply."""
-    from rt_estimator.bus.messages import MarkerFrame, decode
+    from rt_estimator.bus.messages import MarkerFrame, RigFrame, decode
+
+    if args.layout == "rig":
+
+        def rig_work(s, stop, zenoh) -> None:
+            sub = s.declare_subscriber("lpm/rig/*/markers", zenoh.handlers.RingChannel(64))
+            token = s.liveliness().declare_token("lpm/@estimator/cap")  # noqa: F841
+            pubs = {}
+            for sample in sub:
+                f = decode(RigFrame, sample.payload.to_bytes())
+                pub = pubs.get(f.rig)
+                if pub is None:
+                    pub = pubs[f.rig] = s.declare_publisher(f"lpm/rig/{f.rig}/estimate")
+                names = [p.pouch for p in f.pouches]
+                cols = [0.123456789] * len(names)  # a RigEstimate's columns: 2 + 2 × 4 per pouch
+                reply = {"rig": f.rig, "seq": f.seq, "t_ns": f.t_ns, "pouches": names,
+                         "height_mm": cols, "volume_ul": cols,
+                         "predicted_height_mm": [[0.123456789] * 4] * len(names),
+                         "predicted_volume_ul": [[0.123456789] * 4] * len(names)}  # fmt: skip
+                pub.put(msgspec.json.encode(reply))
+
+        serve(args, rig_work)
+        return
 
     pad = "x" * 1800  # an Estimate with 4 horizons is ≈ 1.9 kB of JSON
 
@@ -215,19 +329,21 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
         health = run.session.declare_subscriber(
             "lpm/@estimator/cap/health", zenoh.handlers.RingChannel(1)
         )
+        layout = ["--layout", args.layout, "--rig-size", str(args.rig_size)]
         if echo:
-            est = run.start("echo", "--role", "echo", script=me)
+            est = run.start("echo", "--role", "echo", *layout, script=me)
         else:
             est = run.start("estimator", "run", "--model", str(model), "--name", "cap")
         count_out = str(d / "count.json")
-        counter = run.start("count", "--role", "count", "--out", count_out, script=me)
+        counter = run.start("count", "--role", "count", *layout, "--out", count_out, script=me)
         run.wait_alive("lpm/@estimator/cap")
         run.wait_alive(TOKEN.format("count"))
         total = args.seconds + WARMUP_S
         pub_out = d / "publish.json"
         publisher = run.start("publish", "--role", "publish", "--count", str(count),
                               "--seconds", str(total), "--phase", args.phase,
-                              "--out", str(pub_out), script=me, finite=True)  # fmt: skip
+                              *layout, "--out", str(pub_out), script=me,
+                              finite=True)  # fmt: skip
         run.wait_alive(TOKEN.format("publish"))  # publishing from now on
         time.sleep(WARMUP_S)
         pids = {"estimator": est.pid, "publish": publisher.pid, "count": counter.pid}
@@ -243,7 +359,7 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
     pub = json.loads(pub_out.read_text())
     got = json.loads(Path(count_out).read_text())
     lat = tails(np.load(count_out + ".npy", allow_pickle=False))
-    sampled = sum(1 for i in range(count) if i % 10 == 0)
+    sampled = count if args.layout == "rig" else sum(1 for i in range(count) if i % 10 == 0)
     expected = sampled * (pub["per_pouch"] - round(WARMUP_S * RATE))
     answered_all = echo or (h is not None and h.estimates_out == pub["frames_sent"])
     ok = {
@@ -269,6 +385,45 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
         "checks": ok,
         "passed": all(ok.values()),
     }
+
+
+def in_process_rig(model: Path, count: int, rig_size: int, frames: int = 60) -> dict:
+    """``Estimator.process_rig`` + the RigEstimate's ``encode`` per tick, no bus (µs per
+    pouch-frame)."""
+    from rt_estimator.bus.messages import encode
+    from rt_estimator.core.model import load_model
+    from rt_estimator.estimation.estimator import Estimator
+
+    runs = twin_frames()
+    est = Estimator(load_model(model))
+    warm = round(WARMUP_S * RATE)
+    starts = [_first_whole(runs[i % RUNS], 0) for i in range(count)]
+    rigs = rigs_of(count, rig_size)
+
+    def tick(k: int) -> list[tuple[str, bytes]]:
+        out = []
+        for r, pouches in enumerate(rigs):
+            body = b",".join(b'{"pouch":"%s%d","markers":%s}' % (PREFIX.encode(), i,
+                             runs[i % RUNS][starts[i] + k]) for i in pouches)  # fmt: skip
+            out.append((f"lpm/rig/r{r}/markers", b'{"rig":"r%d","seq":%d,"t_ns":%d,'
+                        b'"pouches":[%s]}' % (r, k, 10**18 + k * 8_333_333, body)))  # fmt: skip
+        return out
+
+    payloads = [tick(k) for k in range(warm + frames)]
+    small = rig_size <= 32
+    for period in payloads[:warm]:
+        for key_expr, payload in period:
+            st = est.process_rig(key_expr, payload)
+            encode(est.rig_estimate(key_expr.split("/")[2], st, markers=small))
+    times = []
+    for period in payloads[warm:]:
+        t0 = time.perf_counter_ns()
+        for key_expr, payload in period:
+            st = est.process_rig(key_expr, payload)
+            encode(est.rig_estimate(key_expr.split("/")[2], st, markers=small))
+        times.append((time.perf_counter_ns() - t0) / count)
+    us = float(np.median(times)) / 1e3
+    return {"count": count, "per_frame_us": us, "pouches_per_core": 1e6 / (RATE * us)}
 
 
 def in_process(model: Path, count: int, frames: int = 60) -> dict:
@@ -322,12 +477,15 @@ def markdown(r: dict) -> str:
         ])  # fmt: skip
     ip = r["in_process"]
     best = r["capacity"] or f"< {r['steps'][0]['count']}"
+    layout = (f"rig layout: rigs of {c['rig_size']} pouches, one RigFrame per rig and tick, one "
+              "RigEstimate back" if c["layout"] == "rig" else
+              "per-pouch layout: a MarkerFrame per pouch and tick, an Estimate back")  # fmt: skip
     return f"""
-**Capacity: {best} pouches** (goal ≥ {GOAL_POUCHES}) at {RATE} Hz in one estimator process
-(the largest count stepped with every frame answered, none missing, and p99 capture →
-estimate ≤ {GOAL_P99_US / 1e3:g} ms), phase `{c["phase"]}`, transport
-{"lowlatency" if c["lowlatency"] else "default"}, {c["seconds"]:g} s per count after
-{WARMUP_S:g} s of warm-up; model: {c["model"]}.
+**Capacity: {best} pouches** (goal ≥ {GOAL_POUCHES[c["layout"]]}) at {RATE} Hz in one
+estimator process ({layout}; the largest count stepped with every frame answered, none
+missing, and p99 capture → estimate ≤ {GOAL_P99_US / 1e3:g} ms), phase `{c["phase"]}`,
+transport {"lowlatency" if c["lowlatency"] else "default"}, {c["seconds"]:g} s per count
+after {WARMUP_S:g} s of warm-up; model: {c["model"]}.
 
 {table(heads, rows)}
 
@@ -339,8 +497,8 @@ estimator process (all threads) over the measured seconds, in % of one core. "Pu
 behind" = how late the publisher itself was on its schedule: when it is large, the
 machine, not the estimator, was short of CPU.
 
-Baseline, in-process (no bus, same run): `Estimator.process` + `encode` takes
-**{ip["per_frame_us"]:.1f} µs** per frame over {ip["count"]} pouches, so one core could serve
+Baseline, in-process (no bus, same run): the estimator's own work and the encoding take
+**{ip["per_frame_us"]:.1f} µs** per pouch-frame over {ip["count"]} pouches, so one core could serve
 {ip["pouches_per_core"]:.0f} pouches if the bus cost nothing. The bare bus loop row (if any)
 is the same step with an echo process (receive, decode, publish an Estimate-sized reply,
 nothing estimated) in place of the estimator.
@@ -366,6 +524,14 @@ def main(argv: list[str] | None = None) -> int:
         help="pouch frames spread over the period (independent rigs) or all at once",
     )
     ap.add_argument("--no-echo", action="store_true", help="skip the bare bus loop baseline")
+    ap.add_argument(
+        "--layout",
+        choices=("rig", "pouch"),
+        default="rig",
+        help="rig frames (R rigs of --rig-size pouches) or per-pouch frames (rig)",
+    )
+    ap.add_argument("--rig-size", type=int, default=200,
+                    help="pouches per rig in the rig layout (200)")  # fmt: skip
     from rt_estimator.cli.common import add_bus_arguments
 
     add_bus_arguments(ap)
@@ -378,7 +544,8 @@ def main(argv: list[str] | None = None) -> int:
     steps = []
     with tempfile.TemporaryDirectory(prefix="bench-capacity-") as tmp:
         model, about = bench_model(Path(tmp))
-        baseline = in_process(model, GOAL_POUCHES)
+        baseline = (in_process_rig(model, max(counts), args.rig_size) if args.layout == "rig"
+                    else in_process(model, GOAL_POUCHES["pouch"]))  # fmt: skip
         for n in counts:
             s = step(n, args, model, Path(tmp))
             steps.append(s)
@@ -395,6 +562,8 @@ def main(argv: list[str] | None = None) -> int:
             "counts": counts,
             "seconds": args.seconds,
             "phase": args.phase,
+            "layout": args.layout,
+            "rig_size": args.rig_size if args.layout == "rig" else None,
             "lowlatency": args.lowlatency,
             "rate_hz": RATE,
             "warmup_s": WARMUP_S,

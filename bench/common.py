@@ -106,10 +106,11 @@ def bench_model(workdir: Path) -> tuple[Path, str]:
     from rt_estimator.core.model import Model, load_model, save_model
     from rt_estimator.core.readout import DEFAULT_HORIZONS, InputEncoding, readout_rows
     from rt_estimator.core.reservoir import ReservoirSpec, input_weights
+    from rt_estimator.core.streaming import StreamingModel
 
     def about(path: Path, what: str) -> tuple[Path, str]:
-        stream = load_model(path).streaming(1)
-        return path, f"{what}; {stream.precision} readout, {stream.weight_bytes >> 10} KiB/frame"
+        stream = StreamingModel(load_model(path), 1)
+        return path, f"{what}; {stream.precision} readout, {stream.weight_bytes >> 10} KiB/batch"
 
     shipped = Path(__file__).resolve().parent.parent / "recordings" / "model.npz"
     if shipped.exists():
