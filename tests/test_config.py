@@ -41,3 +41,14 @@ def test_bad_configs_say_what_is_wrong(tmp_path, text, needle):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_the_example_config_shows_every_setting_at_its_default():
+    """The example is the reference: every field appears, and with its default value."""
+    text = EXAMPLE.read_text()
+    example, default = load_config(EXAMPLE), load_config(None)
+    marked = {"model", "geometry_by_pouch"}  # marked "(no default)" / "(not a default)"
+    for field in EstimatorConfig.__struct_fields__:
+        assert f"{field} =" in text or f"[{field}" in text, f"{field} is not in the example"
+        if field not in marked:
+            assert getattr(example, field) == getattr(default, field), field

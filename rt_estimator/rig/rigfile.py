@@ -106,9 +106,10 @@ def _five(pouch: str, key: str, values: list) -> None:
 class RigConfig(_Section, kw_only=True):
     rig: PouchId = "rig"
     """The rig's name: its frames are published on ``lpm/rig/<rig>/markers``."""
-    publish: Literal["rig", "pouches", "both"] = "both"
-    """Rig frames (one message per tick), per-pouch MarkerFrames on ``lpm/<pouch>/markers``, or
-    both. The estimator of today reads per-pouch frames; rig frames cost one put per tick."""
+    publish: Literal["rig", "pouches", "both"] = "rig"
+    """Rig frames (one message per tick, what the estimator batches), per-pouch MarkerFrames
+    on ``lpm/<pouch>/markers`` (for consumers that read one pouch), or both (an estimator
+    then sees every pouch-frame twice and counts the second as a duplicate)."""
     up_axis: Literal["y", "z"] = "y"
     """Motive's streaming Up Axis. "y" (Motive's default) is turned to Z up."""
     units: Literal["m", "mm"] = "m"
