@@ -333,7 +333,7 @@ class Tap:
     """Arrival time and payload of every sample on ``keys``, and the estimator's liveliness."""
 
     def __init__(self, session, keys=("lpm/*/estimate", "lpm/*/truth", "lpm/*/markers",
-                                      "lpm/*/heater")) -> None:  # fmt: skip
+                                      "lpm/rig/*/markers", "lpm/*/heater")) -> None:  # fmt: skip
         self.samples: list[tuple[float, str, bytes]] = []
         self.alive: list[tuple[float, bool]] = []
         self._subs = [session.declare_subscriber(k, self._on) for k in keys]

@@ -69,6 +69,10 @@ def test_the_shipped_files_are_small_and_the_model_never_saw_the_sample(model):
 
 def test_offline_evaluation_is_the_daemons_estimator(model, segments):
     live = offline_estimates(model, SAMPLE, precision="float64")
+    # Offline sums the readout with BLAS, live with one FMA chain per output: the orders
+    # differ, so allow a few roundings of the largest sum (Σ|w| of an output, times its scale).
+    scale = max(model.encoding.scale[:15])
+    tol = 16 * np.finfo(np.float64).eps * np.abs(model.w_out).sum(axis=0).max() * scale
     assert len(live) == sum(len(s) for s in segments) + 2 * 23  # the calibration frames too
     for seg in segments:
         _, h = predict(model, seg)
@@ -77,7 +81,7 @@ def test_offline_evaluation_is_the_daemons_estimator(model, segments):
             assert e.flags.warming_up == (i < model.washout)
             assert abs(e.height_mm - seg.height_mm[i]) < 1e-9
             got = [p.height_mm for p in e.predictions]
-            assert np.max(np.abs(np.array(got) - h[i])) < 1e-9
+            assert np.max(np.abs(np.array(got) - h[i])) < tol
 
 
 def test_baselines_and_the_noise_floor_on_the_same_frames(model, segments):
