@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import capture, models, plant, recordings, serve, tools
+from . import capture, heater, models, plant, recordings, serve, tools
 from .common import Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
@@ -15,6 +15,7 @@ COMMANDS: list[Callable[[Sub], None]] = [
     serve.add_run,
     plant.add_simulate,
     capture.add_capture,
+    heater.add_heater_bridge,
     plant.add_actuate,
     recordings.add_record,
     recordings.add_info,
