@@ -32,6 +32,7 @@ BENCHES = {
     "foxglove": "bench_foxglove.py",
     "twin": "bench_twin.py",
     "natnet": "bench_natnet.py",
+    "heater": "bench_heater.py",
 }
 LONG = {
     "control": "bench_control.py",

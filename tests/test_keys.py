@@ -5,7 +5,9 @@ import argparse
 import pytest
 
 from rt_estimator.bus.keys import (
+    bridge_key,
     estimator_key,
+    heater_bridge_key,
     key,
     message_type,
     parse_key,
@@ -14,7 +16,15 @@ from rt_estimator.bus.keys import (
     rig_key,
     subscription_keys,
 )
-from rt_estimator.bus.messages import Estimate, Health, MarkerFrame, RecorderStatus, RigFrame
+from rt_estimator.bus.messages import (
+    BridgeStatus,
+    Estimate,
+    Health,
+    HeaterBridgeStatus,
+    MarkerFrame,
+    RecorderStatus,
+    RigFrame,
+)
 from rt_estimator.bus.session import BusOptions, child_argv
 from rt_estimator.cli.common import add_bus_arguments, bus_options
 
@@ -64,9 +74,15 @@ def test_subscription_keys_cover_verbatim_service_topics():
         "lpm/@estimator/*/health",
         "lpm/@recorder/*/status",
         "lpm/@bridge/*/status",
+        "lpm/@heater/*/status",
     ]
     assert subscription_keys("lpm/*/markers") == ["lpm/*/markers"]
     assert subscription_keys("lpm/@estimator/**") == ["lpm/@estimator/**"]
+
+
+def test_capture_and_heater_bridges_report_under_their_own_types():
+    assert message_type(bridge_key("mocap", "status")) is BridgeStatus
+    assert message_type(heater_bridge_key("board", "status")) is HeaterBridgeStatus
 
 
 def test_rig_keys_have_their_own_family():

@@ -272,3 +272,36 @@ def test_units_pass_systemd_analyze_verify(tmp_path):
         if line.strip() and "rt-estimator" in line
     ]
     assert out.returncode == 0 and not problems, out.stdout + out.stderr
+
+
+def test_heater_bridge_notifies_ready_watchdog_and_stopping(procs, hub, tmp_path):
+    """The example unit is Type=notify: the bridge must say READY and keep the watchdog fed."""
+    pytest.importorskip("serial")
+    link = tmp_path / "board"
+    board = procs.start("heater-bridge", "emulate", "--link", str(link), "--channels", "1")
+    assert board.stdout.readline().startswith("emulated heater board")
+    with FakeNotifySocket() as sd:
+        p = procs.start("heater-bridge", "serial", "--port", str(link), "--channel", "L=0",
+                        "--connect", hub, env=sd.env(watchdog_usec=400_000))  # fmt: skip
+        t_ready, _ = sd.wait_for("READY=1", timeout=30)
+        time.sleep(0.5)
+        assert sd.messages("WATCHDOG=1", since=t_ready)
+        assert procs.stop(p, signal.SIGTERM) == 0
+        sd.wait_for("STOPPING=1", timeout=5)
+
+
+def test_capture_bridge_notifies_ready_watchdog_and_stopping(procs, hub, tmp_path):
+    """Ready once its sockets are open, petting while it polls, even before Motive answers."""
+    from rt_estimator.rig.natnet_emulator import pouch_scene
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(pouch_scene(1, (4, 1)).rig_toml(rig="sd"))
+    with FakeNotifySocket() as sd:
+        p = procs.start("capture", "natnet", "--rig", str(rig), "--server", "127.0.0.1",
+                        "--local", "127.0.0.1", "--unicast", "--name", "sd", "--connect", hub,
+                        env=sd.env(watchdog_usec=400_000))  # fmt: skip
+        t_ready, _ = sd.wait_for("READY=1", timeout=30)
+        time.sleep(0.5)
+        assert sd.messages("WATCHDOG=1", since=t_ready)
+        assert procs.stop(p, signal.SIGTERM) == 0
+        sd.wait_for("STOPPING=1", timeout=5)

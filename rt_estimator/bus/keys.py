@@ -4,6 +4,7 @@
     lpm/rig/<rig>/markers | estimate
     lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
     lpm/@recorder/<name>/status,  lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
+    lpm/@heater/<name>/status,  liveliness lpm/@heater/<name>
 
 The MCAP topic of a message is its key, so this grammar also names recordings' channels.
 """
@@ -21,6 +22,7 @@ from .messages import (
     ControlState,
     Estimate,
     Health,
+    HeaterBridgeStatus,
     HeaterCommand,
     MarkerFrame,
     RecorderStatus,
@@ -37,6 +39,7 @@ __all__ = [
     "TOPIC_TYPES",
     "bridge_key",
     "estimator_key",
+    "heater_bridge_key",
     "key",
     "message_type",
     "parse_key",
@@ -63,6 +66,7 @@ SERVICE_TYPES: dict[str, type[msgspec.Struct]] = {
     "@estimator/health": Health,
     "@recorder/status": RecorderStatus,
     "@bridge/status": BridgeStatus,
+    "@heater/status": HeaterBridgeStatus,
 }
 """``lpm/<service>/<name>/<topic>`` → its message type."""
 
@@ -125,8 +129,14 @@ def estimator_key(name: str, what: str | None = None) -> str:
 
 
 def bridge_key(name: str, what: str | None = None) -> str:
-    """``lpm/@bridge/<name>[/<what>]``: a capture or heater bridge's status; bare for liveliness."""
+    """``lpm/@bridge/<name>[/<what>]``: a capture bridge's status; bare for liveliness."""
     base = f"{ROOT}/@bridge/{_checked('bridge name', name)}"
+    return f"{base}/{what}" if what else base
+
+
+def heater_bridge_key(name: str, what: str | None = None) -> str:
+    """``lpm/@heater/<name>[/<what>]``: a heater bridge's status; bare for liveliness."""
+    base = f"{ROOT}/@heater/{_checked('heater bridge name', name)}"
     return f"{base}/{what}" if what else base
 
 
@@ -135,7 +145,8 @@ def recorder_key(name: str) -> str:
     return f"{ROOT}/@recorder/{_checked('recorder name', name)}/status"
 
 
-SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status")
+SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status",
+                "lpm/@heater/*/status")  # fmt: skip
 """Topics under verbatim ``@`` chunks, which Zenoh's ``*`` and ``**`` never match."""
 
 

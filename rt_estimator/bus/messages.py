@@ -20,6 +20,8 @@ __all__ = [
     "Estimate",
     "Flags",
     "Health",
+    "HeaterBridgeStatus",
+    "HeaterChannel",
     "HeaterCommand",
     "Latency",
     "MarkerFrame",
@@ -322,6 +324,47 @@ class BridgeStatus(_Message):
     last_error: str | None = None
 
 
+class HeaterChannel(_Message):
+    """One channel of the board, as the bridge drives it."""
+
+    pouch: str
+    channel: int
+    duty: float
+    """What the bridge drives now, 0–1 (0 after the dead-man)."""
+    device_duty: float | None
+    """What the board last reported for it, 0–1 (None while unknown or disconnected)."""
+    last_command_age_s: float | None
+    """Seconds since the last command for this pouch (None: none yet)."""
+    deadman: bool = False
+    """Turned off because its commands stopped; cleared by the next one."""
+
+
+class HeaterBridgeStatus(_Message):
+    """A heater bridge's state (``lpm/@heater/<name>/status``, 1 Hz). Counters since start."""
+
+    name: str
+    t_ns: int
+    uptime_s: float
+    port: str
+    connected: bool
+    """The board is identified and driven now."""
+    firmware: str | None = None
+    protocol: int | None = None
+    device_channels: int | None = None
+    watchdog_ms: int | None = None
+    device_state: str | None = None
+    """``IDLE``, ``RUN`` or ``TRIP`` (its watchdog turned everything off), as last reported."""
+    device_faults: list[str] = []
+    """The board's fault bits, in words."""
+    device_trips: int | None = None
+    channels: list[HeaterChannel] = []
+    counts: dict[str, int] = {}
+    """By reason; see docs/real-rig.md."""
+    latency: Latency = msgspec.field(default_factory=Latency)
+    """Command received → its line written to the port, since the last status, µs."""
+    last_error: str | None = None
+
+
 class Health(_Message):
     """Estimator health (``lpm/@estimator/<name>/health``, 1 Hz). Counters are since start."""
 
@@ -383,6 +426,7 @@ MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (
     Health,
     RecorderStatus,
     BridgeStatus,
+    HeaterBridgeStatus,
     Status,
 )
 

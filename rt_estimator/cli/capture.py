@@ -48,6 +48,7 @@ def add_capture(sub: Sub) -> None:
 def _run_natnet(args: argparse.Namespace) -> int:
     import msgspec
 
+    from ..ops.sdnotify import Notifier
     from ..rig.bridge import run_bridge
     from ..rig.natnet_source import NatNetOptions, NatNetSource
     from ..rig.rigfile import load_rig
@@ -73,7 +74,8 @@ def _run_natnet(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
     )
     with stop_on_signals() as stop:
-        final = run_bridge(NatNetSource(options), rig, bus_options(args), name=args.name, stop=stop)
+        final = run_bridge(NatNetSource(options), rig, bus_options(args), name=args.name, stop=stop,
+                           notifier=Notifier.from_env())  # fmt: skip
     print(
         f"capture: {final.frames_in} frames in, {final.frames_out} ticks out, "
         f"dropped {final.dropped or 'none'}, markers {final.markers or 'all seen'}",

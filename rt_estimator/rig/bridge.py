@@ -43,6 +43,8 @@ from ..bus.keys import bridge_key, key, rig_key
 from ..bus.messages import BridgeStatus, Latency
 from ..bus.session import BusOptions, open_session
 from ..ops.logs import RateLimitedLog
+from ..ops.sdnotify import Notifier
+from ..ops.watchdog import Heartbeat, Watchdog
 from . import kernels
 from .rigfile import PouchSpec, RigConfig
 from .scene import OCCLUDED, UNLABELED, CaptureSource, SceneFrame, SceneModel, SetLayout
@@ -419,11 +421,14 @@ def run_bridge(
     name: str = "natnet",
     stop: threading.Event | None = None,
     status_period_s: float = STATUS_PERIOD_S,
+    notifier: Notifier | None = None,
 ) -> BridgeStatus:
     """Bridge ``source`` onto the bus until ``stop`` is set; returns the final status.
 
     One thread does it all, packet to put, so nothing queues between them; the source's
     poll wakes at least every :data:`POLL_S` for stop, status and its own housekeeping.
+    Under systemd (``Type=notify``) it says READY once the source is open and pets the
+    watchdog while that loop turns.
     """
     bridge_key(name)  # a bad name is an error before anything opens
     stop = stop or threading.Event()
@@ -431,6 +436,9 @@ def run_bridge(
     started = time.monotonic()
     lat, server_lat = _Window(), _Window()
     rate_log = RateLimitedLog(log)
+    notifier = notifier or Notifier()
+    beat = Heartbeat("capture")
+    watchdog = Watchdog(notifier, (beat,))
 
     def status() -> BridgeStatus:
         dropped = Counter(source.dropped) + bridge.dropped
@@ -475,7 +483,10 @@ def run_bridge(
             # Last: whoever sees the token knows the sockets and publishers are in place.
             token = session.liveliness().declare_token(bridge_key(name))
             log.info("bridging %s onto %s as %r", source.kind, rig_key(rig.rig), name)
+            notifier.ready(f"bridging {source.kind} onto {rig_key(rig.rig)} as {name!r}")
+            watchdog.start()
             while not stop.is_set():
+                beat.busy()  # a polling loop: one turn is one item
                 frame = source.poll(POLL_S)
                 if frame is not None:
                     try:
@@ -504,6 +515,8 @@ def run_bridge(
                     next_status = now + status_period_s
                     status_pub.put(msgspec.json.encode(status()))
         finally:
+            notifier.stopping()
+            watchdog.stop()
             source.close()
             final = status()
             with contextlib.suppress(zenoh.ZError):
