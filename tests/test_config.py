@@ -52,3 +52,52 @@ def test_the_example_config_shows_every_setting_at_its_default():
         assert f"{field} =" in text or f"[{field}" in text, f"{field} is not in the example"
         if field not in marked:
             assert getattr(example, field) == getattr(default, field), field
+
+
+# ---- issue 17: every value in range, every rule between values, the key named ----------------
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("queue = -1", "`queue` = -1: expected `int` >= 1"),
+        ("queue = 0", "`queue` = 0: expected `int` >= 1"),
+        ("health_period_s = 0", "`health_period_s` = 0: expected `float` >= 0.05"),
+        ("max_pouches = 0", "`max_pouches` = 0: expected `int` >= 1"),
+        ("gap_frames = -3", "`gap_frames` = -3: expected `int` >= 0"),
+        ("pose_frames = 0", "`pose_frames` = 0"),
+        ("moved_mm = -1.0", "`moved_mm` = -1.0"),
+        ("latency_budget_ms = 0", "`latency_budget_ms` = 0"),
+        ("[geometry]\nb_mm = -20.0", "`geometry.b_mm` = -20.0: expected `float` > 0"),
+        ("[geometry_by_pouch.L]\nr_mm = -1.0", "`geometry_by_pouch.L.r_mm` = -1.0"),
+        ("pouches = ['ok', 'not ok']", "`pouches[1]` = 'not ok': expected `str` matching"),
+        ("name = 'a/b'", "`name` = 'a/b'"),
+        ("[recording]\nmax_mb = -1", "`recording.max_mb` = -1"),
+        ("[recording]\nkeep_days = 0", "`recording.keep_days` = 0"),
+        ("[bus]\nmode = 'bogus'", "`bus.mode` = 'bogus'"),
+        ("[bus]\nconnect = ['127.0.0.1:7447']", "`bus.connect[0]`: endpoint '127.0.0.1:7447'"),
+        ("[bus]\nlisten = ['tcp/127.0.0.1']", "`bus.listen[0]`"),
+        ("[bus]\nzenoh_config = 'no-such.json5'", "`bus.zenoh_config` = 'no-such.json5'"),
+        ("pouches = ['a', 'b']\nmax_pouches = 1", "`pouches` lists 2 ids but `max_pouches` = 1"),
+        ("pouches = ['a', 'a']", "`pouches` lists a more than once"),
+        ("pouches = ['a']\n[rest_height_mm]\nb = 0.1", "`rest_height_mm` names b, not in"),
+        ("model = ''", "`model` is empty"),
+    ],
+)
+def test_out_of_range_values_and_broken_rules_name_the_key_and_value(tmp_path, text, message):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_config(p)
+    assert str(err.value) == f"{p}: {message}" or message in str(err.value), str(err.value)
+
+
+def test_values_flags_set_are_checked_too():
+    import msgspec
+
+    from rt_estimator.estimation.config import check_config
+
+    c = msgspec.structs.replace(load_config(None), name="bad name")
+    with pytest.raises(ConfigError, match="flags: `name` = 'bad name'"):
+        check_config(c, "flags")
+    assert check_config(load_config(EXAMPLE)) == load_config(EXAMPLE)

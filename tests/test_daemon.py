@@ -108,7 +108,7 @@ def test_hot_reload_swaps_the_model_and_refuses_a_bad_file(sessions, hub, procs,
 
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04 not really a zip")
-    reply = msgspec.json.decode(query_one(bus, "lpm/@estimator/est/reload", str(bad).encode()))
+    reply = msgspec.json.decode(query_one(bus, "lpm/@estimator/est/reload", b"bad.npz"))
     assert reply["ok"] is False and "bad.npz" in reply["error"]
     assert reply["model_id"] == s.model_id
 

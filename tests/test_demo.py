@@ -102,3 +102,33 @@ def test_a_child_that_dies_stops_the_demo_and_the_others(model_file, tmp_path):
     assert "twin" in out and "exited with code -9" in out
     assert all(is_complete(f) for f in tmp_path.glob("*/rec/*.mcap"))
     assert wait_for(lambda: not on_bus(hub), 5), on_bus(hub)
+
+
+def test_the_status_line_shows_no_prediction_while_warming_up(sessions):
+    """A reservoir's first predictions (−321,691 µL once) mean nothing: "warming up" instead."""
+    import zenoh
+
+    from rt_estimator.bus.messages import Estimate, Flags, Prediction, encode
+    from rt_estimator.services.demo import _Live
+
+    live = _Live(sessions(listen=True), zenoh)
+    pub = sessions().declare_publisher("lpm/gripper-L/estimate")
+    ahead = Prediction(horizon_frames=30, horizon_s=0.25, markers=[], height_mm=0.0,
+                       volume_ul=848_943.0)  # fmt: skip
+
+    def send(seq: int, warming: bool) -> None:
+        pub.put(encode(Estimate(pouch="gripper-L", seq=seq, t_ns=time.time_ns(), publish_ns=0,
+                                model_id="m", height_mm=0.0, volume_ul=-321_691.0,
+                                predictions=[ahead], flags=Flags(warming_up=warming))))  # fmt: skip
+
+    def line_after(seq: int, warming: bool) -> str:
+        def arrived():
+            live.poll()
+            return live.pouches["gripper-L"].seq[-1:] == [seq]
+
+        assert wait_for(lambda: (send(seq, warming), arrived())[1], 10)
+        return live.status(1.0)
+
+    warming = line_after(0, True)
+    assert "L: warming up" in warming and "µL" not in warming
+    assert "-321691 µL" in line_after(1, False).replace(",", "")

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from rt_estimator.core.geometry import heights, to_global, to_local
-from rt_estimator.core.model import VERSION, Model, ModelError, load_model, save_model
+from rt_estimator.core.model import (
+    VERSION,
+    Model,
+    ModelError,
+    load_model,
+    model_id_of,
+    save_model,
+)
 from rt_estimator.core.readout import InputEncoding, fit, predict
 from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
 from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM, StreamingModel, readout_bounds_mm
@@ -133,8 +140,10 @@ def test_pickled_arrays_are_refused(tmp_path, model):
     e = entries_of(tmp_path, model)
     e["w_out"] = np.array([{"a": 1}], dtype=object)
     rewrite(tmp_path / "p.npz", **e)
-    with pytest.raises(ModelError, match="not a readable model archive"):
+    with pytest.raises(ModelError, match="holds Python objects") as err:
         load_model(tmp_path / "p.npz")
+    assert "allow_pickle" not in str(err.value)  # numpy's hint to enable pickle is not passed on
+    assert model_id_of(tmp_path / "p.npz") == model.model_id  # the header alone is readable
 
 
 def test_missing_or_invalid_header(tmp_path, model):

@@ -499,3 +499,18 @@ def test_kill9_then_recover_loses_at_most_about_a_second(run, sessions, hub, pro
     lost_s = t_kill - first_lost
     print(f"kill -9 after {kill_after:.2f} s: kept {report.messages}, lost {lost_s:.3f} s")
     assert lost_s <= 1.2
+
+
+def test_a_supervised_recorder_that_stops_cleanly_is_reported_ok(sessions, hub, tmp_path):
+    """Issue 17: summary.json said ``ok: false, error: recorder exited with code 0``."""
+    from rt_estimator.services.recorder import RecorderSupervisor
+
+    bus = sessions(listen=True)
+    sup = RecorderSupervisor(tmp_path / "rec", BusOptions(connect=(hub,)), prefix="sup")
+    sup.start(bus)
+    assert sup.status is not None and sup.status.ok
+    sup.stop()
+    assert sup.status.ok and sup.status.error is None, sup.status
+    assert sup._process.returncode == 0
+    (only,) = sorted((tmp_path / "rec").glob("sup_*.mcap"))
+    assert is_complete(only)

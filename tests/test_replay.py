@@ -170,7 +170,7 @@ def test_bad_key_expressions_are_clear_errors(tmp_path):
     path = tmp_path / "r.mcap"
     replay_file(path, n=3)
     for args, code in (
-        (["replay", str(path), "--key", "/bad"], 1),
+        (["replay", str(path), "--key", "/bad"], 2),
         (["record", str(tmp_path), "--key", "a//b"], 2),
     ):
         out = subprocess.run(

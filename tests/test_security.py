@@ -130,11 +130,11 @@ def test_two_processes_talk_over_tls_with_the_example_config(procs, tmp_path, mo
     assert {(a, port) for _, a, port, state in sockets(r.pid) if state == "LISTEN"} == {
         ("127.0.0.1", int(endpoint.rsplit(":", 1)[1]))
     }
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ValueError, match="cannot connect to a router at"):
         client_session(endpoint.replace("tls/", "tcp/")).close()
     no_cert = tmp_path / "ca-only.json5"
     no_cert.write_text('{transport: {link: {tls: {root_ca_certificate: "certs/ca.pem"}}}}')
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ValueError, match="cannot connect to a router at"):
         client_session(endpoint, no_cert).close()
 
 
@@ -143,7 +143,6 @@ def test_access_control_example_lets_only_the_actuator_drive_heaters(procs, tmp_
                                                                      monkeypatch):  # fmt: skip
     """examples/zenoh-acl.json5 as is: the actuator's heater commands are delivered, the same
     command from another user is not (its frames are), and strangers cannot connect."""
-    import zenoh
 
     from .harness import ROOT
 
@@ -176,5 +175,5 @@ def test_access_control_example_lets_only_the_actuator_drive_heaters(procs, tmp_
             time.sleep(0.01)
         assert wait_for(lambda: heard.count("lpm/a2/markers") == 20, 5)
         assert "lpm/a2/heater" not in heard
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(ValueError, match="cannot connect to a router at"):
         client_session(endpoint).close()  # no credentials

@@ -7,10 +7,14 @@ instant and a command never pays for Numba or Zenoh it does not use.
 from __future__ import annotations
 
 import argparse
+import re
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
-from ..bus.session import DEFAULT_HUB, BusOptions
+from ..bus.messages import NAME_PATTERN
+from ..bus.session import DEFAULT_HUB, MODES, BusOptions, check_endpoint
 
 if TYPE_CHECKING:
     from ..plant.capture_model import CaptureParams
@@ -19,24 +23,90 @@ if TYPE_CHECKING:
 Sub = argparse._SubParsersAction
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, but a bad flag is one ``error: …`` line (exit 2), like every other failure."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+# ---- flag types: a bad value is refused by argparse, with the flag's name ------------------
+
+
+def number(
+    kind: type = float, *, gt: float | None = None, ge: float | None = None
+) -> Callable[[str], float]:
+    """An argparse ``type=`` for a number with a lower bound (``gt`` or ``ge``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            word = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {word}, got {text!r}") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if gt is not None and not value > gt:
+            raise argparse.ArgumentTypeError(f"must be > {gt:g}, got {text}")
+        if ge is not None and not value >= ge:
+            raise argparse.ArgumentTypeError(f"must be >= {ge:g}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+positive = number(float, gt=0)
+non_negative = number(float, ge=0)
+positive_int = number(int, ge=1)
+non_negative_int = number(int, ge=0)
+
+
+def name(text: str) -> str:
+    """A pouch, estimator or recorder name: one key chunk (``bus.messages.NAME_PATTERN``)."""
+    if not re.fullmatch(NAME_PATTERN.strip("^$"), text) or len(text) > 64:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a valid name (1-64 of A-Z a-z 0-9 _ -)")
+    return text
+
+
+def _endpoint(listen: bool) -> Callable[[str], str]:
+    def parse(text: str) -> str:
+        try:
+            return check_endpoint(text, listen=listen)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = "endpoint"
+    return parse
+
+
+def existing_file(text: str) -> str:
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return text
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every bus-facing command shares."""
     g = parser.add_argument_group("bus")
     g.add_argument(
         "--connect",
         action="append",
+        type=_endpoint(listen=False),
         metavar="ENDPOINT",
         help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_HUB})",
     )
     g.add_argument(
         "--listen",
         action="append",
+        type=_endpoint(listen=True),
         metavar="ENDPOINT",
         help="Zenoh endpoint to listen on (default: a free loopback port)",
     )
-    g.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default peer)")
+    g.add_argument("--mode", choices=MODES, help="Zenoh mode (default peer)")
     g.add_argument(
         "--zenoh-config",
+        type=existing_file,
         metavar="FILE",
         help="Zenoh JSON5 config (routers, TLS, access control), used as is",
     )
@@ -62,6 +132,18 @@ def bus_options(args: argparse.Namespace) -> BusOptions:
     )
 
 
+def over_config(base: BusOptions, args: argparse.Namespace) -> BusOptions:
+    """The config file's bus with the flags given on the command line on top, key by key.
+
+    ``--listen`` replaces the file's ``listen`` and nothing else: its ``connect``,
+    ``mode``, ``zenoh_config`` and ``lowlatency`` stay.
+    """
+    flags = bus_options(args)
+    given = {k: getattr(flags, k) for k in flags.explicit}
+    merged = replace(base, **given, config_file=flags.config_file or base.config_file)
+    return replace(merged, explicit=base.explicit | flags.explicit)
+
+
 def add_verbose(parser: argparse.ArgumentParser) -> None:
     """``-v`` and the log flags (``--log-format``, ``--log-level``) of a service."""
     from .ops import add_log_arguments
@@ -79,11 +161,13 @@ def setup_logging(verbose: bool, args: argparse.Namespace | None = None) -> None
 
 def add_schedule_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("schedule (random from --seed and the pouch id, or explicit)")
-    g.add_argument("--pairs", type=int, default=1000, help="random (t_on, t_off) pairs (1000)")
+    g.add_argument("--pairs", type=positive_int, default=1000,
+                   help="random (t_on, t_off) pairs (1000)")  # fmt: skip
     g.add_argument("--schedule", metavar="T_ON:T_OFF,…", help='explicit pairs, e.g. "10:5,20:8"')
     g.add_argument("--schedule-file", type=Path, help="explicit pairs, T_ON:T_OFF per line")
-    g.add_argument("--repeats", type=int, default=5, help="repeats of each pair (5)")
-    g.add_argument("--pause", type=float, default=7.5, help="s off after each pair's repeats")
+    g.add_argument("--repeats", type=positive_int, default=5, help="repeats of each pair (5)")
+    g.add_argument("--pause", type=non_negative, default=7.5,
+                   help="s off after each pair's repeats")  # fmt: skip
 
 
 def schedule_of(args: argparse.Namespace, pouch: str) -> Schedule:
@@ -101,11 +185,13 @@ def schedule_of(args: argparse.Namespace, pouch: str) -> Schedule:
 
 def add_capture_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("capture model (defaults in parentheses)")
-    g.add_argument("--rate", type=float, help="frames per second (120)")
-    g.add_argument("--noise", type=float, metavar="MM", help="noise σ per axis (0.2 mm)")
-    g.add_argument("--jitter-ms", type=float, help="timestamp jitter σ (0.25 ms)")
-    g.add_argument("--occlusion-rate", type=float, metavar="HZ", help="per marker (0.02/s)")
-    g.add_argument("--swap-rate", type=float, metavar="HZ", help="corner label swaps (0.005/s)")
+    g.add_argument("--rate", type=positive, help="frames per second (120)")
+    g.add_argument("--noise", type=non_negative, metavar="MM", help="noise σ per axis (0.2 mm)")
+    g.add_argument("--jitter-ms", type=non_negative, help="timestamp jitter σ (0.25 ms)")
+    g.add_argument("--occlusion-rate", type=non_negative, metavar="HZ",
+                   help="per marker (0.02/s)")  # fmt: skip
+    g.add_argument("--swap-rate", type=non_negative, metavar="HZ",
+                   help="corner label swaps (0.005/s)")  # fmt: skip
     g.add_argument("--clean", action="store_true", help="perfect capture (rates and noise 0)")
 
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 
 from .. import __version__
 from . import capture, heater, models, plant, recordings, serve, tools, view
-from .common import Sub
+from .common import Parser, Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
     tools.add_demo,
@@ -37,7 +38,7 @@ COMMANDS: list[Callable[[Sub], None]] = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="rt-estimator",
         description="Streaming state estimator for liquid phase-change pouch actuators.",
     )
@@ -59,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(handler(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader went away (`info … | head`): stop quietly, as cat does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing left to flush
+        return 141  # 128 + SIGPIPE, what the shell reports for a program stopped by it
     except (OSError, ValueError) as exc:  # bad input or a file that does not load, said plainly
         print(f"error: {exc}", file=sys.stderr)
         return 2

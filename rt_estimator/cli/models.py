@@ -6,7 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import Sub
+from .common import Sub, non_negative, non_negative_int, number, positive, positive_int
+
+_fraction = number(float, ge=0)
 
 
 def add_train(sub: Sub) -> None:
@@ -67,7 +69,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         "(default: try every candidate in one pass)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights (0)")
-    p.add_argument("--washout", type=int, default=100, help="frames left out after a restart")
+    p.add_argument(
+        "--washout", type=non_negative_int, default=100, help="frames left out after a restart"
+    )
     g = p.add_argument_group(
         "hyper-parameters (a comma-separated list tries each; the best on validation wins; "
         "'esn:1/300' gives the ESN 1 and the other variants 300)"
@@ -93,8 +97,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--bias", default=str(d.bias), help=f"esn: bias range ±b ({d.bias})")
     s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
-    s.add_argument("--test-fraction", type=float, default=0.2, help="held out for the test (0.2)")
-    s.add_argument("--val-fraction", type=float, default=0.1, help="to choose β and more (0.1)")
+    s.add_argument(
+        "--test-fraction", type=_fraction, default=0.2, help="held out for the test (0.2)"
+    )
+    s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more (0.1)")
     s.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -178,7 +184,9 @@ def add_evaluate(sub: Sub) -> None:
                    "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
     p.add_argument("--json", type=Path, help="write the full report here")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
-    p.add_argument("--floor", type=float, default=20.0, help="µL below which Eq. 10 skips (20)")
+    p.add_argument(
+        "--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips (20)"
+    )
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -238,12 +246,18 @@ def add_paper_eval(sub: Sub) -> None:
         "reservoir time, pinv readout on 70 %%), then the causal protocol on the same data.",
     )
     p.add_argument("data", type=Path, help="data.npy (rt-estimator dataset -o data.npy)")
-    p.add_argument("--units", type=int, default=1000, help="reservoir size (1000, as published)")
-    p.add_argument("--block-rows", type=int, default=8192, help="rows of W_in drawn at a time")
+    p.add_argument(
+        "--units", type=positive_int, default=1000, help="reservoir size (1000, as published)"
+    )
+    p.add_argument(
+        "--block-rows", type=positive_int, default=8192, help="rows of W_in drawn at a time"
+    )
     p.add_argument("--no-causal", action="store_true", help="only the paper's protocol")
-    p.add_argument("--causal-units", type=int, default=1000, help="causal model's N (1000)")
-    p.add_argument("--causal-scale", type=float, default=300.0, help="its input scale, mm (300)")
-    p.add_argument("--causal-heater-scale", type=float, default=10.0, help="its heater's (10)")
+    p.add_argument(
+        "--causal-units", type=positive_int, default=1000, help="causal model's N (1000)"
+    )
+    p.add_argument("--causal-scale", type=positive, default=300.0, help="its input scale, mm (300)")
+    p.add_argument("--causal-heater-scale", type=positive, default=10.0, help="its heater's (10)")
     p.add_argument("--json", type=Path, help="write both results here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 

@@ -16,6 +16,11 @@ from .common import (
     add_verbose,
     bus_options,
     capture_of,
+    name,
+    non_negative,
+    non_negative_int,
+    positive,
+    positive_int,
     schedule_of,
     setup_logging,
 )
@@ -25,7 +30,7 @@ log = logging.getLogger("rt_estimator.cli")
 
 def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> None:
     g = p.add_argument_group("closed-loop volume control (docs/control.md)")
-    g.add_argument("--target-volume", type=float, metavar="UL", required=grasp,
+    g.add_argument("--target-volume", type=non_negative, metavar="UL", required=grasp,
                    help="hold this volume (µL) from the pouch's estimates instead of a schedule; "
                    "change it at run time with a Target on lpm/<pouch>/target")  # fmt: skip
     g.add_argument(
@@ -34,15 +39,19 @@ def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> N
         default="predictive",
         help="on the predicted volume (default) or bang-bang on the measured",
     )
-    g.add_argument("--min-volume", type=float, metavar="UL", help="reachable range, low (100)")
-    g.add_argument("--max-volume", type=float, metavar="UL", help="reachable range, high (2200)")
-    g.add_argument("--timeout", type=float, metavar="S", help="heater off without estimates (1)")
+    g.add_argument("--min-volume", type=non_negative, metavar="UL",
+                   help="reachable range, low (100)")  # fmt: skip
+    g.add_argument("--max-volume", type=positive, metavar="UL",
+                   help="reachable range, high (2200)")  # fmt: skip
+    g.add_argument("--timeout", type=positive, metavar="S",
+                   help="heater off without estimates (1)")  # fmt: skip
 
 
 def _add_safety_arguments(p: argparse.ArgumentParser, max_on: str) -> None:
-    p.add_argument("--max-on", type=float, help=f"max continuous heating, s ({max_on})")
-    p.add_argument("--cooldown", type=float, default=5.0, help="s off after a max-on trip (5)")
-    p.add_argument("--heartbeat", type=float, default=0.5, help="heartbeat period, s (0.5)")
+    p.add_argument("--max-on", type=positive, help=f"max continuous heating, s ({max_on})")
+    p.add_argument("--cooldown", type=non_negative, default=5.0,
+                   help="s off after a max-on trip (5)")  # fmt: skip
+    p.add_argument("--heartbeat", type=positive, default=0.5, help="heartbeat period, s (0.5)")
 
 
 def _controllers(args: argparse.Namespace, target: float | None) -> list:
@@ -70,7 +79,8 @@ def add_actuate(sub: Sub) -> None:
         "maximum continuous on-time; the last command is always OFF (end, SIGINT, SIGTERM, "
         "error). Random schedule: t_on 1-40 s, t_off 5-15 s, each pair 5 times, then 7.5 s off.",
     )
-    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
+    p.add_argument("--pouch", action="append", type=name, required=True, metavar="ID",
+                   help="(repeatable)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the random schedules (0)")
     _add_safety_arguments(p, "45; control: 300")
     add_verbose(p)
@@ -80,8 +90,14 @@ def add_actuate(sub: Sub) -> None:
     p.set_defaults(handler=_actuate)
 
 
+def _pouches(ids) -> str:
+    ids = list(ids)
+    return ", ".join(ids) if len(ids) <= 4 else f"{len(ids)} pouches ({ids[0]} … {ids[-1]})"
+
+
 def _actuate(args: argparse.Namespace) -> int:
     from ..bus.session import open_session
+    from ..ops import startup
     from ..plant.actuator import Actuator
     from ..plant.schedule import ScheduleSource
     from ..services.actuator import run_actuators
@@ -94,6 +110,9 @@ def _actuate(args: argparse.Namespace) -> int:
         with stop_on_signals() as stop, open_session(bus_options(args)) as session:
             log.info("%s control of %s to %g µL", args.controller,
                      ", ".join(c.pouch for c in controllers), args.target_volume)  # fmt: skip
+            startup.ready("actuate", session, f"{args.controller} control of "
+                          f"{_pouches(c.pouch for c in controllers)} to "
+                          f"{args.target_volume:g} µL on lpm/<pouch>/heater")  # fmt: skip
             run_control(session, controllers, stop, actuator=_safety(args, "control"))
         log.info("heaters off, stopped")
         return 0
@@ -103,6 +122,8 @@ def _actuate(args: argparse.Namespace) -> int:
                  for p in args.pouch]  # fmt: skip
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         log.info("driving %s", ", ".join(a.key for a in actuators))
+        startup.ready("actuate", session, f"driving the heaters of {_pouches(args.pouch)} "
+                      "on the schedule (lpm/<pouch>/heater)")  # fmt: skip
         run_actuators(session, actuators, stop)
     log.info("heaters off, stopped")
     return 0
@@ -118,15 +139,18 @@ def add_simulate(sub: Sub) -> None:
         "--offline: run the schedule (as `actuate` would drive it) as fast as the CPU allows "
         "and write markers, heater and truth to -o run.mcap (or the arrays to run.npz).",
     )
-    p.add_argument("--pouch", action="append", default=[], metavar="ID", help="(repeatable)")
-    p.add_argument("--count", type=int, default=0, metavar="N",
+    p.add_argument("--pouch", action="append", type=name, default=[], metavar="ID",
+                   help="(repeatable)")  # fmt: skip
+    p.add_argument("--count", type=non_negative_int, default=0, metavar="N",
                    help="also N pouches <prefix>0 … <prefix>N-1, all in this process")  # fmt: skip
-    p.add_argument("--prefix", default="pouch-", help="name prefix for --count (pouch-)")
+    p.add_argument("--prefix", type=_prefix, default="pouch-",
+                   help="name prefix for --count (pouch-)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
     p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
-    p.add_argument("--deadman", type=float, default=2.0, help="live: s without commands (2)")
+    p.add_argument("--deadman", type=positive, default=2.0, help="live: s without commands (2)")
     p.add_argument(
         "--rig",
+        type=name,
         default="twin",
         metavar="NAME",
         help="live: publish each tick as one RigFrame on lpm/rig/NAME/markers (twin)",
@@ -136,10 +160,11 @@ def add_simulate(sub: Sub) -> None:
         action="store_true",
         help="live: a MarkerFrame per pouch on lpm/<pouch>/markers instead",
     )
-    p.add_argument("--duration", type=float, help="s to run (live: until stopped)")
+    p.add_argument("--duration", type=positive, help="s to run (live: until stopped)")
     p.add_argument("--offline", action="store_true", help="simulate a schedule run to -o")
     p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
-    p.add_argument("--start-ns", type=int, help="offline: wall-clock ns of the first frame")
+    p.add_argument("--start-ns", type=non_negative_int,
+                   help="offline: wall-clock ns of the first frame")  # fmt: skip
     add_verbose(p)
     add_schedule_arguments(p)
     add_capture_arguments(p)
@@ -168,10 +193,15 @@ def _simulate(args: argparse.Namespace) -> int:
               f"simulated in {time.perf_counter() - start:.1f} s")  # fmt: skip
         return 0
     from ..bus.session import open_session
+    from ..ops import startup
     from ..services.signals import stop_on_signals
     from ..services.twin_live import run_twins
 
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
+        frames = "lpm/<pouch>/markers" if args.per_pouch else f"lpm/rig/{args.rig}/markers"
+        truth = " and lpm/<pouch>/truth" if args.truth else ""
+        startup.ready("simulate", session, f"the twin of {_pouches(pouches)}: {frames}{truth}, "
+                      "following lpm/<pouch>/heater")  # fmt: skip
         run_twins(session, pouches, stop, seed=args.seed, capture=capture_of(args),
                   truth=args.truth, deadman_s=args.deadman, duration_s=args.duration,
                   rig=None if args.per_pouch else args.rig)  # fmt: skip
@@ -188,9 +218,11 @@ def add_dataset(sub: Sub) -> None:
         "sidecar (same name, .json) lists the pairs, pouches and mislabelled experiments.",
     )
     p.add_argument("-o", "--output", type=Path, required=True, help="data.npy")
-    p.add_argument("--experiments", type=int, default=416, help="(416)")
-    p.add_argument("--frames", type=int, default=19588, help="frames per experiment (19588)")
-    p.add_argument("--pouches", type=int, default=8, help="pouches sharing the experiments (8)")
+    p.add_argument("--experiments", type=positive_int, default=416, help="(416)")
+    p.add_argument("--frames", type=positive_int, default=19588,
+                   help="frames per experiment (19588)")  # fmt: skip
+    p.add_argument("--pouches", type=positive_int, default=8,
+                   help="pouches sharing the experiments (8)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--truth", type=Path, metavar="FILE", help="also write true heights (E, F)")
     add_capture_arguments(p)
@@ -219,10 +251,13 @@ def add_grasp(sub: Sub) -> None:
         "predicted and measured volume (and the twin's truth, if published) and heater. "
         "Needs the estimator (and the pouches, or `simulate --truth`) running on the bus.",
     )
-    p.add_argument("--pouch", action="append", metavar="ID", help="(default gripper-L, gripper-R)")
-    p.add_argument("--hold", type=float, default=20.0, help="s to hold the grip (20)")
-    p.add_argument("--close-timeout", type=float, default=90.0, help="s to reach the volume (90)")
-    p.add_argument("--release", type=float, default=15.0, help="s to watch the release (15)")
+    p.add_argument("--pouch", action="append", type=name, metavar="ID",
+                   help="(default gripper-L, gripper-R)")  # fmt: skip
+    p.add_argument("--hold", type=non_negative, default=20.0, help="s to hold the grip (20)")
+    p.add_argument("--close-timeout", type=positive, default=90.0,
+                   help="s to reach the volume (90)")  # fmt: skip
+    p.add_argument("--release", type=non_negative, default=15.0,
+                   help="s to watch the release (15)")  # fmt: skip
     p.add_argument("-o", "--output", type=Path, default=Path("grasp.png"), help="(grasp.png)")
     _add_safety_arguments(p, "300")
     add_verbose(p)
@@ -255,6 +290,14 @@ def _grasp(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prefix(text: str) -> str:
+    return name(f"{text}0")[:-1]  # the names it makes must be valid
+
+
+def _volume(text: str) -> float | None:
+    return None if text == "release" else non_negative(text)
+
+
 def add_target(sub: Sub) -> None:
     p = sub.add_parser(
         "target",
@@ -262,9 +305,11 @@ def add_target(sub: Sub) -> None:
         description="Publish a Target to each pouch's controller and print its answer (the "
         "target taken, or refused and why). VOLUME in µL, or `release` (heater off).",
     )
-    p.add_argument("volume", help="µL, or release")
-    p.add_argument("--pouch", action="append", required=True, metavar="ID", help="(repeatable)")
-    p.add_argument("--wait", type=float, default=3.0, help="s to wait for a controller (3)")
+    p.add_argument("volume", type=_volume, help="µL, or release")
+    p.add_argument("--pouch", action="append", type=name, required=True, metavar="ID",
+                   help="(repeatable)")  # fmt: skip
+    p.add_argument("--wait", type=non_negative, default=3.0,
+                   help="s to wait for a controller (3)")  # fmt: skip
     add_bus_arguments(p)
     p.set_defaults(handler=_target)
 
@@ -273,7 +318,7 @@ def _target(args: argparse.Namespace) -> int:
     from ..bus.session import open_session
     from ..services.controller import send_target
 
-    volume = None if args.volume == "release" else float(args.volume)
+    volume = args.volume
     failed = 0
     with open_session(bus_options(args)) as session:
         for p in args.pouch:

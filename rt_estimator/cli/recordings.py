@@ -6,7 +6,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+from .common import (
+    Sub,
+    add_bus_arguments,
+    add_verbose,
+    bus_options,
+    name,
+    non_negative,
+    positive,
+    positive_int,
+    setup_logging,
+)
 from .ops import add_retention_arguments
 
 
@@ -22,9 +32,10 @@ def add_record(sub: Sub) -> None:
     p.add_argument("dir", type=Path, help="directory of the recording (created if missing)")
     p.add_argument("--key", default="lpm/**", help="key expression to record (default lpm/**)")
     p.add_argument("--prefix", help="file name prefix (default rec-<date>-<time>)")
-    p.add_argument("--max-mb", type=float, help="start a new file after this many MiB")
-    p.add_argument("--max-minutes", type=float, help="start a new file after this many minutes")
-    p.add_argument("--name", default="recorder", help="name in the status key (default recorder)")
+    p.add_argument("--max-mb", type=positive, help="start a new file after this many MiB")
+    p.add_argument("--max-minutes", type=positive, help="start a new file after this many minutes")
+    p.add_argument("--name", type=name, default="recorder",
+                   help="name in the status key (default recorder)")  # fmt: skip
     p.add_argument(
         "--meta",
         action="append",
@@ -32,11 +43,12 @@ def add_record(sub: Sub) -> None:
         metavar="KEY=VALUE",
         help="extra metadata for every file (repeatable)",
     )
-    p.add_argument("--parent", type=int, metavar="PID", help="stop when this parent process dies")
+    p.add_argument("--parent", type=positive_int, metavar="PID",
+                   help="stop when this parent process dies")  # fmt: skip
     p.add_argument(
         "--no-3d", action="store_true", help="without the Foxglove 3D channels (/foxglove/…)"
     )
-    p.add_argument("--scene-hz", type=float, default=30.0, metavar="HZ",
+    p.add_argument("--scene-hz", type=non_negative, default=30.0, metavar="HZ",
                    help="most 3D scenes per pouch and second (30; 0: every message)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
@@ -86,13 +98,16 @@ def add_replay(sub: Sub) -> None:
     )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=1.0, help="time scale (default 1.0)")
+    pace.add_argument("--speed", type=positive, default=1.0, help="time scale (default 1.0)")
     pace.add_argument("--max", action="store_true", help="as fast as possible")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--key", action="append", help="key expression to replay (repeatable)")
     which.add_argument("--all", action="store_true", help="replay every topic")
     p.add_argument(
-        "--wait", type=float, default=2.0, help="seconds to wait for a subscriber (default 2)"
+        "--wait",
+        type=non_negative,
+        default=2.0,
+        help="seconds to wait for a subscriber (default 2)",
     )
     p.add_argument("--keep-time", action="store_true",
                    help="publish the recorded timestamps (default: moved so the first is now, "
@@ -105,24 +120,17 @@ def add_replay(sub: Sub) -> None:
         from ..services.signals import stop_on_signals
 
         setup_logging(args.verbose, args)
-        if not args.max and not args.speed > 0:
-            print("error: --speed must be > 0", file=sys.stderr)
-            return 2
         keys = None if args.all else tuple(args.key or INPUT_KEYS)
-        try:
-            with stop_on_signals() as stop:
-                report = replay(
-                    args.files,
-                    bus_options(args),
-                    keys=keys,
-                    speed=None if args.max else args.speed,
-                    stop=stop,
-                    wait_s=args.wait,
-                    retime=not args.keep_time,
-                )
-        except (OSError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+        with stop_on_signals() as stop:  # a bad file or bus: one `error:` line (cli.main)
+            report = replay(
+                args.files,
+                bus_options(args),
+                keys=keys,
+                speed=None if args.max else args.speed,
+                stop=stop,
+                wait_s=args.wait,
+                retime=not args.keep_time,
+            )
         print(
             f"replayed {report.messages} messages on {len(report.topics)} topics "
             f"in {report.duration_s:.2f} s"
@@ -178,6 +186,8 @@ def add_recover(sub: Sub) -> None:
         if args.output and len(args.files) != 1:
             print("error: -o takes exactly one input file", file=sys.stderr)
             return 2
+        if args.output and args.output.resolve() == args.files[0].resolve():
+            args.output = None  # -o FILE FILE is the default: replace it, keep FILE.crashed
         status = 0
         for path in args.files:
             try:

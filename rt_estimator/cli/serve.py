@@ -6,7 +6,15 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from .common import Sub, add_bus_arguments, add_verbose, bus_options, setup_logging
+from .common import (
+    Sub,
+    add_bus_arguments,
+    add_verbose,
+    bus_options,
+    name,
+    over_config,
+    setup_logging,
+)
 from .ops import add_metrics_argument, add_retention_arguments
 
 
@@ -21,7 +29,7 @@ def add_run(sub: Sub) -> None:
     p.add_argument("--key", help="marker frames to serve (default lpm/*/markers)")
     p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
     p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
-    p.add_argument("--name", help="estimator name on the bus (default: estimator)")
+    p.add_argument("--name", type=name, help="estimator name on the bus (default: estimator)")
     p.add_argument("--take-over", action="store_true",
                    help="if an estimator of this name already serves, stop it and serve instead "
                    "(default: refuse to start)")  # fmt: skip
@@ -35,8 +43,8 @@ def add_run(sub: Sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     import msgspec
 
-    from ..estimation.config import load_config
-    from ..services.daemon import run_daemon
+    from ..bus.session import zenoh_config
+    from ..estimation.config import check_config, load_config
     from .ops import apply_run_arguments
 
     setup_logging(args.verbose, args)
@@ -45,8 +53,11 @@ def _run(args: argparse.Namespace) -> int:
     if args.record:
         over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
     cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)
-    cli_bus = bus_options(args)
-    bus = cli_bus if cli_bus.explicit or args.zenoh_config else cfg.bus.options()
+    cfg = check_config(cfg, "the config with its flags")
+    bus = over_config(cfg.bus.options(), args)  # each flag replaces its key, no more
+    zenoh_config(bus)  # a bad bus is an error now, not after loading and warming the model
+    from ..services.daemon import run_daemon  # Numba and the rest: only once all is well
+
     return run_daemon(cfg, bus, take_over=args.take_over)
 
 
@@ -71,7 +82,6 @@ def _router(args: argparse.Namespace) -> int:
         connect=opts.connect if "connect" in opts.explicit else (),
         explicit=opts.explicit | {"mode", "listen", "connect"},
     )
-    print(f"router listening on {', '.join(opts.listen)}", flush=True)
     with stop_on_signals() as stop:
         serve_router(opts, stop)
     return 0

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import Sub
+from .common import Sub, positive
 
 
 def add_demo(sub: Sub) -> None:
@@ -23,7 +23,7 @@ def add_demo(sub: Sub) -> None:
     )
     p.add_argument("--model", type=Path, default=Path("recordings/model.npz"),
                    help="model to serve (recordings/model.npz)")  # fmt: skip
-    p.add_argument("--seconds", type=float, default=60.0, help="how long to run (60)")
+    p.add_argument("--seconds", type=positive, default=60.0, help="how long to run (60)")
     p.add_argument("--seed", type=int,
                    help="pouches and schedule (default: one where both inflate early)")  # fmt: skip
     p.add_argument(

@@ -10,7 +10,7 @@ implementation serves single frames and whole arrays alike.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import msgspec
 import numba as nb
@@ -38,9 +38,9 @@ _C0, _C1, _C2, _C3 = CORNERS  # 1, 0, 3, 4
 class PouchGeometry(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """Frustum dimensions of one pouch, in mm (paper Eq. 7; defaults give Eq. 8)."""
 
-    b_mm: float = 20.0
-    t_mm: float = 15.0
-    r_mm: float = 2.0
+    b_mm: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 20.0
+    t_mm: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 15.0
+    r_mm: Annotated[float, msgspec.Meta(ge=0, le=1000)] = 2.0
 
 
 PAPER_POUCH = PouchGeometry()

@@ -26,7 +26,7 @@ from .geometry import PAPER_POUCH, PouchGeometry
 from .readout import N_COORDS, InputEncoding, readout_rows
 from .reservoir import Reservoir, ReservoirSpec
 
-__all__ = ["FORMAT", "VERSION", "Model", "ModelError", "load_model", "save_model"]
+__all__ = ["FORMAT", "VERSION", "Model", "ModelError", "load_model", "model_id_of", "save_model"]
 
 FORMAT = "rt-estimator-model"
 
@@ -138,7 +138,12 @@ def load_model(path: str | os.PathLike) -> Model:
     try:
         with np.load(path, allow_pickle=False) as z:
             entries = {k: z[k] for k in ("header", "w_in", "w_out") if k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+    except ValueError as e:  # numpy's texts suggest allow_pickle=True: never passed on
+        if "Object arrays" in str(e):
+            raise ModelError(f"{path}: holds Python objects, which a model file never does") from e
+        why = "not a zip of arrays" if "pickle" in str(e) else str(e)
+        raise ModelError(f"{path}: not a readable model archive ({why})") from e
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as e:
         raise ModelError(f"{path}: not a readable model archive ({e})") from e
     missing = {"header", "w_in", "w_out"} - entries.keys()
     if missing:
@@ -170,6 +175,22 @@ def load_model(path: str | os.PathLike) -> Model:
             f"{path}: content does not match its model_id {hdr.model_id} (edited or corrupted)"
         )
     return model
+
+
+def model_id_of(path: str | os.PathLike) -> str | None:
+    """The model id a model file's header states (unchecked: :func:`load_model` checks), or None.
+
+    Reads the header only, so a directory of models is searched by id cheaply.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = msgspec.json.decode(str(z["header"])) if "header" in z.files else None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, RecursionError):
+        return None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        return None
+    model_id = header.get("model_id")
+    return model_id if isinstance(model_id, str) else None
 
 
 ARRAYS = ("w_in", "w_out")

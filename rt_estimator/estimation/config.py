@@ -3,25 +3,42 @@
 Everything has a safe default, so a daemon runs with no file at all; command-line
 flags win over the file. An example with every key is in
 ``examples/estimator.toml``. Unknown keys are errors: a typo should not silently
-fall back to a default on a rig.
+fall back to a default on a rig. So are values out of range: each field carries its
+range (msgspec ``Meta``), and rules between fields are checked after decoding; the
+error names the key, the value and what is allowed.
 """
 
 from __future__ import annotations
 
+import copy
+import re
 import tomllib
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import msgspec
 
-from ..bus.session import DEFAULT_HUB, BusOptions
+from ..bus.messages import NAME_PATTERN, PouchId
+from ..bus.session import DEFAULT_HUB, MODES, BusOptions, check_endpoint
 from ..core.geometry import PouchGeometry
 from .intake import IntakeOptions
 
-__all__ = ["BusConfig", "ConfigError", "EstimatorConfig", "RecordingConfig", "load_config"]
+__all__ = [
+    "BusConfig",
+    "ConfigError",
+    "EstimatorConfig",
+    "RecordingConfig",
+    "check_config",
+    "load_config",
+]
 
 
 class ConfigError(ValueError):
     """A configuration file that cannot be used; the text says which key and why."""
+
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+Endpoint = Annotated[str, msgspec.Meta(min_length=1, max_length=1024)]
 
 
 class _Section(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -29,9 +46,9 @@ class _Section(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
 
 
 class BusConfig(_Section):
-    mode: str = "peer"
-    connect: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_HUB])
-    listen: list[str] = []
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[Endpoint] = msgspec.field(default_factory=lambda: [DEFAULT_HUB])
+    listen: list[Endpoint] = []
     zenoh_config: str | None = None
     """Path of a Zenoh JSON5 config (routers, TLS, access control), used as is."""
     lowlatency: bool = False
@@ -51,55 +68,58 @@ class RecordingConfig(_Section):
     dir: str | None = None
     """Record every topic on ``key`` into this directory; None turns recording off."""
     key: str = "lpm/**"
-    prefix: str = "estimator"
-    max_mb: float = 512.0
-    max_minutes: float = 30.0
-    keep_gb: float | None = None
+    prefix: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]+$", max_length=128)] = "estimator"
+    max_mb: Positive = 512.0
+    max_minutes: Positive = 30.0
+    keep_gb: Positive | None = None
     """Retention: delete the oldest closed files to stay under this many GiB (None: no limit)."""
-    keep_days: float | None = None
+    keep_days: Positive | None = None
     """Retention: delete closed files older than this many days (None: no limit)."""
     foxglove: bool = True
     """Add the Foxglove 3D channels (scenes, pouch frames, log lines) to every file."""
 
 
 class EstimatorConfig(_Section):
-    name: str = "estimator"
+    name: PouchId = "estimator"
     key: str = "lpm/*/markers"
     """Per-pouch marker frames to serve; shard with narrower keys (``lpm/L-$*/markers``)."""
     rig_key: str = "lpm/rig/*/markers"
     """Rig frames to serve (one message per capture tick for a whole rig); "" for none."""
-    small_rig_pouches: int = 32
+    small_rig_pouches: Annotated[int, msgspec.Meta(ge=0, le=1 << 20)] = 32
     """Rigs up to this size also get a per-pouch Estimate per pouch and frame, and predicted
     markers in their RigEstimate; larger rigs get one RigEstimate per tick with heights and
     volumes (1000 pouches at 120 Hz would otherwise cost 120,000 puts a second)."""
-    estimate_pouches: list[str] = []
+    estimate_pouches: list[PouchId] = []
     """Pouches of large rigs that get per-pouch Estimates anyway (a controller's, say)."""
     model: str | None = None
-    pouches: list[str] = []
+    reload_dirs: list[str] = []
+    """Directories a reload asked for on the bus may load from, by file name or model id
+    (empty: the served model's directory). SIGHUP reloads ``model`` itself."""
+    pouches: list[PouchId] = []
     """Serve only these pouches (empty: any valid id, up to ``max_pouches``)."""
-    max_pouches: int = 1024
-    gap_frames: int = 12
+    max_pouches: Annotated[int, msgspec.Meta(ge=1, le=1 << 20)] = 1024
+    gap_frames: Annotated[int, msgspec.Meta(ge=0, le=1 << 20)] = 12
     """More missing frames than this in a row restart a pouch's state with a washout."""
-    pose_frames: int = 24
+    pose_frames: Annotated[int, msgspec.Meta(ge=1, le=1 << 16)] = 24
     """Frames averaged to calibrate a pouch (local frame, rest pose) when it first appears."""
-    moved_mm: float = 3.0
+    moved_mm: Positive = 3.0
     """After a restart, corners this far from their calibrated places mean: calibrate again."""
-    fill_frames: int = 60
+    fill_frames: Annotated[int, msgspec.Meta(ge=0, le=1 << 20)] = 60
     """An occluded marker is filled from its last good value for at most this many frames."""
-    future_s: float = 1.0
+    future_s: Positive = 1.0
     """Frames stamped more than this ahead of this machine's clock are refused (``future``)."""
-    stale_s: float = 10.0
+    stale_s: Positive = 10.0
     """Frames stamped more than this behind this machine's clock are refused (``stale``)."""
-    latency_budget_ms: float = 5.0
+    latency_budget_ms: Positive = 5.0
     """Estimates later than this after capture are counted as late."""
-    health_period_s: float = 1.0
-    queue: int = 4096
+    health_period_s: Annotated[float, msgspec.Meta(ge=0.05, le=3600)] = 1.0
+    queue: Annotated[int, msgspec.Meta(ge=1, le=1 << 20)] = 4096
     """Frames buffered between Zenoh and the estimating thread."""
     metrics: str | None = None
     """Serve Prometheus metrics on this IP:PORT (e.g. ``127.0.0.1:9464``); None: off."""
     geometry: PouchGeometry = PouchGeometry()
-    geometry_by_pouch: dict[str, PouchGeometry] = {}
-    rest_height_mm: dict[str, float] = {}
+    geometry_by_pouch: dict[PouchId, PouchGeometry] = {}
+    rest_height_mm: dict[PouchId, Annotated[float, msgspec.Meta(ge=-1000, le=1000)]] = {}
     """Per-pouch rest height of the centre marker; default: the model's."""
     bus: BusConfig = msgspec.field(default_factory=BusConfig)
     recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
@@ -133,7 +153,98 @@ def load_config(path: str | Path | None) -> EstimatorConfig:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return _checked(data, str(path))
+
+
+def check_config(config: EstimatorConfig, source: str = "config") -> EstimatorConfig:
+    """``config`` again, every range and rule checked (after flags replaced some values)."""
+    return _checked(msgspec.to_builtins(config), source)
+
+
+def _checked(data: Any, source: str) -> EstimatorConfig:
     try:
-        return msgspec.convert(data, EstimatorConfig)
+        config = msgspec.convert(data, EstimatorConfig)
     except msgspec.ValidationError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise ConfigError(f"{source}: {_explain(str(exc), data)}") from None
+    for problem in _rules(config):
+        raise ConfigError(f"{source}: {problem}")
+    return config
+
+
+def _rules(c: EstimatorConfig) -> list[str]:
+    """What no single field's range can say."""
+    problems = []
+    if not (c.key or c.rig_key):
+        problems.append("`key` and `rig_key` are both empty: there is nothing to serve")
+    if len(c.pouches) > c.max_pouches:
+        problems.append(f"`pouches` lists {len(c.pouches)} ids but `max_pouches` = "
+                        f"{c.max_pouches}: raise max_pouches or list fewer")  # fmt: skip
+    if dup := sorted({p for p in c.pouches if c.pouches.count(p) > 1}):
+        problems.append(f"`pouches` lists {', '.join(dup)} more than once")
+    for table in ("geometry_by_pouch", "rest_height_mm"):
+        stray = sorted(set(getattr(c, table)) - set(c.pouches)) if c.pouches else []
+        if stray:
+            problems.append(f"`{table}` names {', '.join(stray)}, not in `pouches`")
+    for what in ("connect", "listen"):
+        for i, endpoint in enumerate(getattr(c.bus, what)):
+            try:
+                check_endpoint(endpoint, listen=what == "listen")
+            except ValueError as exc:
+                problems.append(f"`bus.{what}[{i}]`: {exc}")
+    if c.bus.zenoh_config and not Path(c.bus.zenoh_config).is_file():
+        problems.append(f"`bus.zenoh_config` = {c.bus.zenoh_config!r}: no such file")
+    for what, value in (
+        ("model", c.model),
+        ("metrics", c.metrics),
+        ("recording.dir", c.recording.dir),
+    ):
+        if value is not None and not value.strip():
+            problems.append(f"`{what}` is empty: leave it out instead")
+    return problems
+
+
+def _explain(message: str, data: Any) -> str:
+    """msgspec's ``Expected `int` >= 1 - at `$.queue``` as ``queue = -1: expected `int` >= 1``.
+
+    msgspec writes a table's entry as ``[...]``; the entry is found by trying each alone.
+    """
+    what, sep, where = message.rpartition(" - at `")
+    if not sep:
+        return message
+    what = what[0].lower() + what[1:]
+    path = where.rstrip("`")
+    key_error = path.startswith("key` in `")  # a table's key, not its value
+    parts = re.findall(r"[^.\[\]]+|\[\d+\]|\[\.\.\.\]", path.split("`")[-1].removeprefix("$"))
+    value, shown, found = data, [], True
+    for part in parts:
+        if part == "[...]" and isinstance(value, dict):
+            part = _culprit(data, shown, value) or part
+        shown.append(part)
+        try:
+            value = value[int(part[1:-1])] if part[0] == "[" else value[part]
+        except (KeyError, IndexError, TypeError, ValueError):
+            found = False
+    dotted = ".".join(shown).replace(".[", "[")
+    if key_error:
+        bad = [k for k in value if not re.match(NAME_PATTERN, k)] if found else []
+        return f"`{dotted}`: key {', '.join(map(repr, bad)) or ''} {what}".replace("  ", " ")
+    shown_value = f" = {value!r}" if found and not isinstance(value, dict | list) else ""
+    if dotted == "bus.mode":
+        what = f"expected one of {', '.join(MODES)}"
+    return f"`{dotted}`{shown_value}: {what}"
+
+
+def _culprit(data: Any, parts: list[str], table: dict) -> str | None:
+    """The entry of ``table`` (at ``parts`` in ``data``) that fails alone."""
+    for key in table:
+        trial = copy.deepcopy(data)
+        node = trial
+        for part in parts:
+            node = node[int(part[1:-1])] if part[0] == "[" else node[part]
+        node.clear()
+        node[key] = table[key]
+        try:
+            msgspec.convert(trial, EstimatorConfig)
+        except msgspec.ValidationError:
+            return key
+    return None

@@ -41,12 +41,14 @@ from ..core.model import ModelError, load_model
 from ..estimation.config import EstimatorConfig
 from ..estimation.estimator import Estimator
 from ..estimation.intake import REJECTIONS, REPAIRS, Rejected
+from ..ops import startup
 from ..ops.logs import RateLimitedLog
 from ..ops.metrics import LatencyHistogram, MetricsServer
 from ..ops.sdnotify import Notifier
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
+from .reload import find_model, public_error, reload_dirs
 from .signals import handle_signals
 
 __all__ = ["DRAIN", "Daemon", "NameTaken", "run_daemon"]
@@ -133,6 +135,7 @@ class Daemon:
             with open_session(self.bus.sibling()) as inputs:
                 workers = self._subscribe(inputs)
                 self.notifier.ready(f"serving {self.config.key} with model {self.model_id}")
+                self._announce(out)
                 self.watchdog.start()
                 self._serve()
                 self.notifier.stopping()
@@ -201,6 +204,17 @@ class Daemon:
         keys = " and ".join(k for k in (c.key, c.rig_key) if k)
         log.info("serving %s with model %s as %r", keys, self.model_id, c.name)
         return workers
+
+    def _announce(self, out: zenoh.Session) -> None:
+        """The start-up line (stderr, any log level), and a warning if no one answers."""
+        c = self.config
+        keys = " and ".join(k for k in (c.key, c.rig_key) if k)
+        serves = f'serving {keys} as "{c.name}" with model {self.model_id}'
+        if c.recording.dir:
+            serves += f", recording {c.recording.key} into {c.recording.dir}"
+        if c.metrics:
+            serves += f", metrics on http://{c.metrics}/metrics"
+        startup.ready("run", out, serves)
 
     def _serve(self) -> None:
         while not self._stopping.wait(0.2):
@@ -354,9 +368,22 @@ class Daemon:
         return msgspec.json.encode({"ok": True, "stopping": self.config.name})
 
     def _answer_reload(self, query: zenoh.Query) -> bytes:
-        raw = query.payload.to_bytes().decode(errors="replace").strip() if query.payload else ""
-        error = self.reload(Path(raw) if raw else None)
-        return msgspec.json.encode({"ok": error is None, "model_id": self.model_id, "error": error})
+        """A reload asked on the bus: a model id or file name from the reload directories.
+
+        Never a path: whoever can reach the bus must not choose what this process reads,
+        nor learn from the answer which files exist elsewhere. Zenoh queries carry no
+        authenticated identity (``source_info`` is what the asker claims, and absent by
+        default), so ``by`` is null: who may ask is the routers' access control's job.
+        """
+        asked = query.payload.to_bytes().decode(errors="replace").strip() if query.payload else ""
+        found = find_model(asked, reload_dirs(self.config)) if asked else Path(self.config.model)
+        error = found if isinstance(found, str) else self.reload(found)
+        if isinstance(found, str):
+            self.last_reload_error = error
+            log.warning("reload refused: %s", error)
+        return msgspec.json.encode({"ok": error is None, "model_id": self.model_id,
+                                    "file": self.model_path.name, "by": None,
+                                    "error": error})  # fmt: skip
 
     def _health_loop(self, pub: zenoh.Publisher) -> None:
         period = self.config.health_period_s
@@ -424,7 +451,7 @@ class Daemon:
     # ---- hot reload -------------------------------------------------------------------------
 
     def reload(self, path: Path | None) -> str | None:
-        """Serve the model at ``path`` (default: the current file again); None or the error.
+        """Serve the model at ``path`` (default: the configured ``model`` file); None or the error.
 
         Loading and warming happen on the calling thread, off the latency path; the
         frames thread is held only for the swap. A file that does not load is
@@ -436,12 +463,12 @@ class Daemon:
         return error
 
     def _reload(self, path: Path | None) -> str | None:
-        path = path or self.model_path
+        path = path or Path(self.config.model)
         try:
             model = load_model(path)
             stream = self.estimator.prepare(model)
         except (ModelError, OSError, ValueError) as exc:
-            self.last_reload_error = f"{path}: {exc}"
+            self.last_reload_error = public_error(exc, path)  # answered on the bus
             log.error("reload refused, still serving %s: %s", self.model_id, exc)
             return self.last_reload_error
         with self._lock:

@@ -118,7 +118,9 @@ class _Live:
             p50, p99 = np.percentile(window, [50, 99]) / 1e6
             line += f" | latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
         for name, p in self.pouches.items():
-            if p.seq:
+            if p.seq and p.warming[-1]:  # the reservoir's washout: its predictions mean nothing
+                line += f" | {name.removeprefix('gripper-')}: warming up"
+            elif p.seq:
                 ahead = f"{self.horizons[-1]:g} s" if self.horizons else "?"
                 line += (f" | {name.removeprefix('gripper-')}: {p.volume[-1]:5.0f} µL, "
                          f"in {ahead} {p.pred_volume[-1][-1]:5.0f} µL")  # fmt: skip

@@ -16,6 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,8 @@ import zenoh
 
 from ..bus.keys import recorder_key, subscription_keys
 from ..bus.messages import MessageError, RecorderStatus, decode, encode
-from ..bus.session import BusOptions, child_argv, open_session
+from ..bus.session import BusOptions, child_argv, listening_on, open_session
+from ..ops import startup
 from ..ops.retention import Retention
 from ..ops.sdnotify import Notifier
 from ..ops.summary import recorder_line
@@ -120,6 +122,8 @@ def record(
                     status.put(encode(rec.status()))
                     if not ready:  # subscribed, and the bus has heard from us
                         notifier.ready(recorder_line(rec.status()))
+                        startup.ready("record", session, f"recording {', '.join(keys)} into "
+                                      f"{directory}/{prefix}_<N>.mcap as \"{name}\"")  # fmt: skip
                         watchdog.start()
                         ready = True
                     elif not watchdog.stalled:
@@ -301,7 +305,16 @@ class RecorderSupervisor:
         self._stopping = False
 
     def start(self, session: zenoh.Session, timeout_s: float = 15.0) -> None:
-        """Start the child and wait for its first status: frames are served once recorded."""
+        """Start the child and wait for its first status: frames are served once recorded.
+
+        The child dials this session's own (free) port too, so it reports even when
+        nothing answers at the hub.
+        """
+        bus: BusOptions = self._args["bus"]
+        if not bus.config_file:
+            here = tuple(e for e in listening_on(session) if e not in bus.connect)
+            self._args["bus"] = replace(bus, connect=(*bus.connect, *here),
+                                        explicit=bus.explicit | {"connect"})  # fmt: skip
         self._process = start_recorder(**self._args)
         self._sub = session.declare_subscriber(
             self._process.status_key, zenoh.handlers.RingChannel(1)

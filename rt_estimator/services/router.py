@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import threading
 
+import zenoh
+
 from ..bus.session import BusOptions, run_router
+from ..ops import startup
 from ..ops.sdnotify import Notifier
 from ..ops.watchdog import Watchdog
 
@@ -16,9 +19,10 @@ def serve_router(opts: BusOptions, stop: threading.Event) -> None:
     notifier = Notifier.from_env()
     watchdog = Watchdog(notifier)  # no worker loop to watch: alive is enough for a router
 
-    def ready() -> None:
+    def ready(session: zenoh.Session) -> None:
         notifier.ready("routing")
         watchdog.start()
+        startup.ready("router", session, "routing for clients and peers")
 
     try:
         run_router(opts, stop, ready)
