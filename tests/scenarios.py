@@ -29,6 +29,8 @@ from rt_estimator.bus.messages import (
     Estimate,
     Flags,
     Health,
+    HeaterBridgeStatus,
+    HeaterChannel,
     HeaterCommand,
     Latency,
     MarkerFrame,
@@ -135,6 +137,24 @@ def sample_messages() -> dict[type, msgspec.Struct]:
             dropped={"malformed": 1},
             markers={"occluded": 3},
             stamps={"mid_exposure": 400},
+        ),
+        HeaterBridgeStatus: HeaterBridgeStatus(
+            name="heater",
+            t_ns=T0,
+            uptime_s=2.0,
+            port="/dev/ttyACM0",
+            connected=True,
+            firmware="lpm-heater-1.0.0",
+            protocol=1,
+            device_channels=2,
+            watchdog_ms=1000,
+            device_state="RUN",
+            channels=[
+                HeaterChannel(
+                    pouch="p1", channel=0, duty=0.5, device_duty=0.5, last_command_age_s=0.1
+                )
+            ],
+            counts={"crc": 1},
         ),
         RigEstimate: RigEstimate(
             rig="rig-1",
