@@ -91,9 +91,8 @@ def test_every_long_running_command_with_a_broken_bus_says_one_error_line(
     runs = [(c, b, *broken[b]) for c in commands for b in broken]
     runs += [(c, b, *in_file[b]) for c in ("run", "simulate") for b in in_file]
     with concurrent.futures.ThreadPoolExecutor(4) as pool:
-        # `run` warms its kernels before it opens the bus: minutes on a cold Numba cache
-        outs = pool.map(lambda r: cli(*commands[r[0]], *r[2], timeout=600 if r[0] == "run" else 60),
-                        runs)  # fmt: skip
+        # `run` opens the bus before it warms its kernels: a bad bus fails at once
+        outs = pool.map(lambda r: cli(*commands[r[0]], *r[2], timeout=60), runs)
         for (command, breakage, _, needle), out in zip(runs, outs, strict=True):
             line = one_error_line(out)
             assert needle in line, (command, breakage, line)

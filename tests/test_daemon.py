@@ -53,6 +53,7 @@ def test_serves_one_estimate_per_frame_and_reports_health(sessions, hub, procs, 
 
     status = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
     assert sorted(status.pouches) == ["p1", "p2"] and status.horizons == [1, 30]
+    assert status.model_path == model_file.name  # no path of this machine on the bus
     assert procs.stop(d, signal.SIGTERM) == 0
 
 

@@ -404,6 +404,7 @@ class Status(_Message):
     key: str
     model_id: str
     model_path: str
+    """The model's file name only: where it lives on the estimator's machine stays there."""
     variant: str
     horizons: list[int]
     pouches: list[str]

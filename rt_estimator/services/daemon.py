@@ -83,7 +83,6 @@ class Daemon:
         self.bus = bus
         self.model_path = Path(config.model)
         self.estimator = Estimator(load_model(self.model_path), config)
-        self.estimator.warm()  # before anything subscribes: the first frame is not the slow one
         self.started = time.monotonic()
         self.frames_in = 0
         self.estimates_out = 0
@@ -130,6 +129,9 @@ class Daemon:
                      signal.SIGHUP: self._reload_asked.set}  # fmt: skip
         metrics = self._serve_metrics()
         with handle_signals(on_signal), open_session(self.bus) as out:
+            # The bus first, so a bad one fails at once; the warm-up (minutes on a cold Numba
+            # cache) before anything subscribes, so the first frame is not the slow one.
+            self.estimator.warm()
             self._claim_name(out)
             health = self._start(out)
             with open_session(self.bus.sibling()) as inputs:
@@ -437,7 +439,7 @@ class Daemon:
             uptime_s=self.uptime,
             key=self.config.key,
             model_id=model.model_id,
-            model_path=str(self.model_path),
+            model_path=self.model_path.name,
             variant=model.spec.variant,
             horizons=list(model.horizons),
             pouches=self.estimator.pouches,
