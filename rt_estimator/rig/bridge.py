@@ -42,6 +42,7 @@ import zenoh
 from ..bus.keys import bridge_key, key, rig_key
 from ..bus.messages import BridgeStatus, Latency
 from ..bus.session import BusOptions, open_session
+from ..ops import startup
 from ..ops.logs import RateLimitedLog
 from ..ops.sdnotify import Notifier
 from ..ops.watchdog import Heartbeat, Watchdog
@@ -483,6 +484,8 @@ def run_bridge(
             # Last: whoever sees the token knows the sockets and publishers are in place.
             token = session.liveliness().declare_token(bridge_key(name))
             log.info("bridging %s onto %s as %r", source.kind, rig_key(rig.rig), name)
+            startup.ready("capture", session, f"bridging {source.kind} onto "
+                          f"{rig_key(rig.rig)} as {name!r}")  # fmt: skip
             notifier.ready(f"bridging {source.kind} onto {rig_key(rig.rig)} as {name!r}")
             watchdog.start()
             while not stop.is_set():

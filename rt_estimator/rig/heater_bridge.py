@@ -49,6 +49,7 @@ from ..bus.messages import (
 )
 from ..bus.session import BusOptions, open_session
 from ..estimation.config import BusConfig, ConfigError
+from ..ops import startup
 from ..ops.logs import RateLimitedLog
 from ..ops.sdnotify import Notifier
 from ..ops.watchdog import Heartbeat, Watchdog
@@ -230,6 +231,8 @@ class HeaterBridge:
             )
             worker.start()
             log.info("heater bridge %r: %s → %s", cfg.name, cfg.key, cfg.port)
+            serves = f"driving {cfg.key} of {', '.join(sorted(cfg.channels))} on {cfg.port}"
+            startup.ready("heater-bridge", session, f"{serves} as {cfg.name!r}")
             notifier.ready(f"heater bridge {cfg.name}: {cfg.key} → {cfg.port}")
             watchdog.start()
             try:
