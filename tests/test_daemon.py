@@ -227,3 +227,95 @@ def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, mo
         assert ticks == late_frames[pouch]
         assert [s for s in recorded[f"lpm/{pouch}/estimate"] if s >= 120] == late_frames[pouch]
         assert recorded[f"lpm/{pouch}/heater"]
+
+
+def _rig_ticks(bus, rig: str, pouches: list[str], ticks: int, seq0: int = 0) -> None:
+    """Publish ``ticks`` RigFrames of twin pouches, paced like a (fast) capture system."""
+    from rt_estimator.bus.keys import rig_key
+    from rt_estimator.bus.messages import RigFrame, RigPouch, encode
+    from rt_estimator.plant.twin import Twin, draw_pouch
+
+    twins = {p: Twin(draw_pouch(i + 1, p), seed=i + 1, pouch=p) for i, p in enumerate(pouches)}
+    pub = bus.declare_publisher(rig_key(rig), congestion_control=zenoh.CongestionControl.BLOCK)
+    for seq in range(seq0, seq0 + ticks):
+        rows = [RigPouch(pouch=p, markers=tw.step(0.0).tolist()) for p, tw in twins.items()]
+        pub.put(encode(RigFrame(rig=rig, seq=seq, t_ns=time.time_ns(), pouches=rows)))
+        time.sleep(0.002)
+
+
+def test_a_large_rig_costs_one_put_a_tick_and_per_pouch_estimates_only_where_named(
+    sessions, hub, procs, model_file, tmp_path
+):
+    from rt_estimator.bus.messages import RigEstimate
+
+    cfg = tmp_path / "est.toml"
+    cfg.write_text('small_rig_pouches = 2\nestimate_pouches = ["r-0"]\n')
+    bus = sessions(listen=True)
+    rig_sub = bus.declare_subscriber("lpm/rig/big/estimate", zenoh.handlers.FifoChannel(1000))
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(1000))
+    d = start_daemon(procs, hub, model_file, "--config", str(cfg))
+    assert wait_alive(bus)
+    pouches = ["r-0", "r-1", "r-2"]
+    _rig_ticks(bus, "big", pouches, 50)
+    rig = [decode(RigEstimate, s.payload.to_bytes()) for s in drain(rig_sub, 1.0)]
+    assert [r.seq for r in rig] == list(range(50))
+    assert all(r.pouches == pouches and len(r.predicted_height_mm) == 3 for r in rig)
+    assert all(r.predicted_markers is None for r in rig)  # a large rig: heights and volumes
+    per_pouch = estimates(drain(est_sub))
+    assert {e.pouch for e in per_pouch} == {"r-0"}  # named in estimate_pouches
+    assert [e.seq for e in per_pouch] == list(range(50))
+    assert procs.stop(d, signal.SIGTERM) == 0
+
+
+def test_a_second_estimator_of_the_same_name_is_refused_unless_it_takes_over(
+    sessions, hub, procs, model_file
+):
+    bus = sessions(listen=True)
+    first = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus)
+    second = start_daemon(procs, hub, model_file)
+    assert second.wait(120) == 2
+    assert "already serves" in second.stdout.read()
+    assert first.poll() is None, "the first one must go on serving"
+    third = start_daemon(procs, hub, model_file, "--take-over")
+    assert first.wait(60) == 0, "taken over: the first one stops cleanly"
+    assert wait_alive(bus)
+    a = Pouch(bus, "p1", 1)
+    sub = bus.declare_subscriber("lpm/p1/estimate", zenoh.handlers.FifoChannel(1000))
+    a.send(20)
+    assert len(estimates(drain(sub))) == 20  # one estimator answers, once per frame
+    assert procs.stop(third, signal.SIGTERM) == 0
+
+
+def test_a_query_with_zenohs_default_timeout_ends_with_its_answer(sessions, hub, procs, model_file):
+    """A reply must finalise its query: a plain get() ends when the answer is in."""
+    bus = sessions(listen=True)
+    d = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus)
+    for key in ("lpm/@estimator/est/status", "lpm/@estimator/est/reload"):
+        t0 = time.monotonic()
+        replies = list(bus.get(key, timeout=60.0))  # ends when the queryable finalises
+        assert len(replies) == 1 and replies[0].ok is not None, key
+        assert time.monotonic() - t0 < 30.0, f"{key}: the query waited for its timeout"
+    assert procs.stop(d, signal.SIGTERM) == 0
+
+
+def test_heater_commands_take_the_key_s_pouch_and_the_rest_is_counted(
+    sessions, hub, procs, model_file
+):
+    from rt_estimator.bus.messages import HeaterCommand, encode
+
+    bus = sessions(listen=True)
+    health = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(4))
+    d = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus)
+    on = HeaterCommand(pouch="p2", seq=0, t_ns=time.time_ns(), on=True)
+    bus.put("lpm/p1/heater", encode(on))  # p2's command on p1's key: p1's heater stays off
+    bus.put("lpm/p1/heater", b"{not json")
+
+    def refused():
+        h = [decode(Health, s.payload.to_bytes()) for s in drain(health, 0.2)]
+        return h and h[-1].heater_refused.get("bad_key") and h[-1].heater_refused.get("malformed")
+
+    assert wait_for(refused, 10), "both refusals are counted in Health"
+    assert procs.stop(d, signal.SIGTERM) == 0

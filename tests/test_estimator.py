@@ -192,3 +192,15 @@ print(before["intake._judge"], min(after.values()), len(est.pouches), counted)
     assert before_clean == 0  # the intake kernel is not compiled by loading the model
     assert compiled_min >= 1  # after warm, every kernel of the path has its signature
     assert pouches == 0 and counted == 0  # scratch state only: the estimator is untouched
+
+
+def test_the_heater_track_is_bounded_whatever_the_flood_of_pouch_ids():
+    track = HeaterTrack(max_pouches=100)
+    track.add("real", 1_000, 1.0)
+    for i in range(10_000):
+        track.add(f"junk-{i}", 2_000 + i, 1.0)
+        if i % 50 == 0:
+            track.add("real", 2_000 + i, 1.0)  # commanded now and then: stays
+    assert len(track) == 100 and track.evicted == 10_000 - 99
+    assert track.at("real", 10**12) == 1.0
+    assert track.at("junk-0", 10**12) == 0.0  # forgotten: no command known

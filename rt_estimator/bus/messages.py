@@ -381,6 +381,8 @@ class Health(_Message):
     """Frames estimated after a repair, by kind (``filled``, ``relabelled``, ``gap``, …)."""
     heater_refused: dict[str, int] = {}
     """Heater commands not taken, by reason (``malformed``, ``bad_key``, ``unknown_pouch``)."""
+    heater_evicted: int = 0
+    """Pouches whose heater commands were forgotten to keep ``max_pouches`` (least recent first)."""
     evicted: int = 0
     """Pouches that gave their slot to a new one (silent, and every slot taken)."""
     expired: int = 0

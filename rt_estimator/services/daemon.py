@@ -421,6 +421,7 @@ class Daemon:
             rejected={r: counts[r] for r in (*REJECTIONS, "internal_error") if counts[r]},
             repaired={r: counts[r] for r in REPAIRS if counts[r]},
             heater_refused={r: n for r, n in self.heater_refused.items() if n},
+            heater_evicted=self.estimator.heater.evicted,
             evicted=counts["evicted"],
             expired=counts["expired"],
             missing=counts["missing"],

@@ -59,6 +59,17 @@ class DaemonCollector:
         for kind in REPAIRS:
             repaired.add_metric([*name, kind], counts[kind])
         yield repaired
+        doc = "Heater commands not taken, by reason (Health.heater_refused)."
+        heater = CounterMetricFamily(p + "heater_refused", doc, labels=[*labels, "reason"])
+        for reason, n in sorted(d.heater_refused.items()):
+            heater.add_metric([*name, reason], n)
+        yield heater
+        yield counter("heater_evicted", "Pouches whose heater commands were forgotten for room "
+                      "(Health.heater_evicted).", d.estimator.heater.evicted)  # fmt: skip
+        yield counter("slots_evicted", "Silent pouches that gave their slot to a new one "
+                      "(Health.evicted).", counts["evicted"])  # fmt: skip
+        yield counter("slots_expired", "Pouches forgotten after a long silence (Health.expired).",
+                      counts["expired"])  # fmt: skip
         yield counter(
             "missing_frames", "Holes in sequence numbers (Health.missing).", counts["missing"]
         )
