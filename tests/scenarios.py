@@ -822,7 +822,9 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
             rss.append((t, rss_mib(d.pid)))
             time.sleep(1.0 - (time.monotonic() - t0) % 1.0)
         assert procs.stop(twin) == 0
-        stats = msgspec.json.decode(twin.stdout.read().rsplit("stopped: ", 1)[1].splitlines()[0])
+        out = twin.stdout.read()
+        assert "stopped: " in out, f"the twin did not report its frames: {out[-3000:]}"
+        stats = msgspec.json.decode(out.rsplit("stopped: ", 1)[1].splitlines()[0])
         reports: list[tuple[float, Health]] = []
 
         def drained() -> bool:
