@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import msgspec
+import numba as nb
 import numpy as np
 
 from ..bus.messages import (
@@ -154,39 +155,50 @@ class Estimator:
         return self.step(batch)
 
     def step(self, batch: Batch) -> Stepped:
-        """Step the reservoir of every accepted frame of ``batch`` and read out its horizons."""
+        """Step the reservoir of every accepted frame of ``batch`` and read out its horizons.
+
+        A rig's tick with nothing to reset or refuse (``batch.events`` 0, the common case)
+        costs a fixed number of array operations, whatever its size: the per-pouch work is
+        in the kernels.
+        """
         rows = batch.accepted
-        slots = batch.slots[rows]
+        every = len(rows) == len(batch.pouches)
+        slots = batch.slots if every else batch.slots[rows]
         pouches = batch.pouches
         stream, intake = self._stream, self.intake
-        for j in np.flatnonzero(batch.has(RESET)[rows]):  # a new pouch, calibration, gap
-            s, pouch = int(slots[j]), pouches[rows[j]]
-            cal = intake.calibration(s)
-            stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
-            self._since_reset[s] = 0
-            self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
-        if self.model.encoding.heater:
-            t_ns = batch.t_ns[rows]
-            heater = np.array(
-                [self.heater.at(pouches[r], int(t)) for r, t in zip(rows, t_ns, strict=True)]
-            )
-        else:
-            heater = np.zeros(len(rows))
-        markers, heights = self._update(slots, batch.markers[rows], heater)
-        since = np.empty(len(rows), dtype=np.int64)
-        for j, s in enumerate(slots):  # in order: a slot may come twice in drained frames
-            self._since_reset[s] += 1
-            since[j] = self._since_reset[s]
+        if batch.events:  # a new pouch, calibration, gap
+            for j in batch.has(RESET)[rows].nonzero()[0].tolist():
+                s, pouch = int(slots[j]), pouches[rows[j]]
+                cal = intake.calibration(s)
+                stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
+                self._since_reset[s] = 0
+                self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
+        markers, heights = self._update(
+            slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
+        )
+        since = _count_frames(self._since_reset, slots)
         rest = stream.rest_heights[slots]
         dv_dh = self._dv_dh[slots]
         h_now = batch.height_mm[rows] - rest
         warming = (since <= self.model.washout) | ~intake.settled_many(slots)
         return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
 
+    def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
+        """Each accepted frame's heater level (0 for every frame until a command is heard)."""
+        if not (self.model.encoding.heater and len(self.heater)):
+            return np.zeros(len(rows))
+        at, pouches = self.heater.at, batch.pouches
+        return np.array([at(pouches[r], t) for r, t in zip(rows.tolist(),
+                                                            batch.t_ns[rows].tolist(),
+                                                            strict=True)])  # fmt: skip
+
     def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
         """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (copies: the
         model's buffers are its next call's)."""
         n = len(slots)
+        if n <= MAX_BATCH:
+            _, m, h = self._stream.update_many(slots, markers, heater)
+            return m.copy(), h.copy()
         n_h = len(self.model.horizons)
         out_m, out_h = np.empty((n, n_h, 5, 3)), np.empty((n, n_h))
         for a in range(0, n, MAX_BATCH):
@@ -236,9 +248,20 @@ class Estimator:
             predicted_height_mm=st.heights.tolist(),
             predicted_volume_ul=(st.heights * st.dv_dh[:, None]).tolist(),
             predicted_markers=st.markers.tolist() if markers else None,
-            warming_up=np.flatnonzero(st.warming_up).tolist(),
-            gap=np.flatnonzero(b.has(GAP)[rows]).tolist(),
-            filled=np.flatnonzero(b.filled[rows]).tolist(),
-            relabelled=np.flatnonzero(b.has(RELABELLED)[rows]).tolist(),
+            warming_up=st.warming_up.nonzero()[0].tolist(),
+            gap=b.has(GAP)[rows].nonzero()[0].tolist() if b.events else [],
+            filled=b.filled[rows].nonzero()[0].tolist(),
+            relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
             refused=refused,
         )  # fmt: skip
+
+
+@nb.njit(cache=True)
+def _count_frames(since_reset: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """Count one more frame for each slot, in order (a slot may come twice in drained
+    frames); each frame's count since its slot's reset."""
+    out = np.empty(slots.shape[0], dtype=np.int64)
+    for j in range(slots.shape[0]):
+        since_reset[slots[j]] += 1
+        out[j] = since_reset[slots[j]]
+    return out

@@ -166,10 +166,15 @@ class Batch:
     filled: np.ndarray
     height_mm: np.ndarray
     rejected: list[Rejected]
+    events: int
+    """Rows that are not plain accepted frames (a rejection, a reset, a calibration): when
+    0, every row is accepted and none needs a reset, the common case of a rig's tick."""
 
     @property
     def accepted(self) -> np.ndarray:
-        return np.flatnonzero(self.code == 0)
+        if not self.events:
+            return np.arange(len(self.code))
+        return (self.code == 0).nonzero()[0]
 
     def has(self, flag: int) -> np.ndarray:
         """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`) set."""
@@ -285,10 +290,11 @@ class Intake:
             return self._reject("malformed", str(exc))
         if parsed != (frame.rig, "markers"):
             return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
-        n = len(frame.pouches)
-        return self.judge_frames([p.pouch for p in frame.pouches], [frame.seq] * n,
-                                 [frame.t_ns] * n, [p.markers for p in frame.pouches],
-                                 now_ns)  # fmt: skip
+        pouches = frame.pouches
+        n = len(pouches)
+        seq, t_ns = np.full(n, frame.seq, dtype=np.int64), np.full(n, frame.t_ns, dtype=np.int64)
+        markers = _marker_array([p.markers for p in pouches])
+        return self._judge_arrays([p.pouch for p in pouches], seq, t_ns, markers, now_ns)
 
     def judge_frames(
         self,
@@ -299,41 +305,46 @@ class Intake:
         now_ns: int = 0,
     ) -> Batch:
         """Judge decoded frames (row i: ``pouches[i]``'s frame ``seq[i]``) in one kernel call."""
+        seq_a, t_a = np.asarray(seq, dtype=np.int64), np.asarray(t_ns, dtype=np.int64)
+        return self._judge_arrays(list(pouches), seq_a, t_a, _marker_array(markers), now_ns)
+
+    def _judge_arrays(
+        self, pouches: list[str], seq: np.ndarray, t_ns: np.ndarray, m: np.ndarray, now_ns: int
+    ) -> Batch:
+        """:meth:`judge_frames` on arrays: a pouch's slot, then the kernel, then what is rare."""
         n = len(pouches)
-        m = np.array(
-            [c for rows in markers for row in rows for c in (_NAN3 if row is None else row)],
-            dtype=np.float64,
-        ).reshape(n, 5, 3)
-        slots = np.empty(n, dtype=np.int64)
         rejected: list[Rejected] = []
         code = np.zeros(n, dtype=np.int64)
         if now_ns and now_ns >= self._sweep_ns:
             self._expire(now_ns)
-        for i, pouch in enumerate(pouches):
-            s = self._slot_of.get(pouch)
-            if s is None:
-                s, why = self._admit(pouch, now_ns)
+        get = self._slot_of.get
+        known = [get(p, -1) for p in pouches]
+        slots = np.array(known, dtype=np.int64)
+        if -1 in known:  # new pouches (in order: one may come twice in drained frames)
+            for i in (slots < 0).nonzero()[0].tolist():
+                s = get(pouches[i])
                 if s is None:
-                    rejected.append(self._reject(why[0], why[1], pouch))
-                    code[i] = REJECTIONS.index(why[0]) + 1
-                    s = -1
-            slots[i] = s
-        seq_a = np.asarray(seq, dtype=np.int64)
-        t_a = np.asarray(t_ns, dtype=np.int64)
+                    s, why = self._admit(pouches[i], now_ns)
+                    if s is None:
+                        rejected.append(self._reject(why[0], why[1], pouches[i]))
+                        code[i] = REJECTIONS.index(why[0]) + 1
+                        s = -1
+                slots[i] = s
         flags = np.zeros(n, dtype=np.int64)
         filled = np.zeros(n, dtype=np.int64)
         heights = np.full(n, np.nan)
         events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
-                        self._rest, slots, seq_a, t_a, m, now_ns, code, flags, filled, heights,
+                        self._rest, slots, seq, t_ns, m, now_ns, code, flags, filled, heights,
                         self._tally)  # fmt: skip
-        batch = Batch(list(pouches), slots, seq_a, t_a, m, code, flags, filled, heights, rejected)
+        events += len(rejected)
+        batch = Batch(pouches, slots, seq, t_ns, m, code, flags, filled, heights, rejected, events)
         if events:  # calibrations to compute, rejections to describe: rare
             for i in np.flatnonzero(flags & _CALIBRATE):
                 self._calibrate(int(slots[i]))
             for i in np.flatnonzero((code > 0) & (slots >= 0)):
                 s = int(slots[i])
                 rejected.append(Rejected(REJECTIONS[code[i] - 1],
-                                         f"seq {seq_a[i]} at {t_a[i]} ns", pouches[i]))  # fmt: skip
+                                         f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
                 if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
                     self._release(pouches[i])
         return batch
@@ -409,6 +420,16 @@ class Intake:
         return Rejected(reason, detail, pouch)
 
 
+def _marker_array(markers: Sequence[Sequence[tuple[float, float, float] | None]]) -> np.ndarray:
+    """Frames' markers (5 rows each, None = occluded) as a (P, 5, 3) array, NaN where occluded.
+
+    One list of every coordinate, then one conversion: measured here the cheapest way
+    from decoded JSON to an array (itertools and ``np.fromiter`` on the rows are slower).
+    """
+    flat = [c for rows in markers for row in rows for c in (_NAN3 if row is None else row)]
+    return np.array(flat, dtype=np.float64).reshape(len(markers), 5, 3)
+
+
 # ---- the kernel ------------------------------------------------------------------------------
 
 _ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N = range(8)
@@ -425,7 +446,7 @@ def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, 
     and ``heights``, repairs ``m`` in place, moves each slot's state on and counts into
     ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
     batch are judged in order. Returns how many frames need Python afterwards (a
-    calibration to compute, a rejection to describe).
+    calibration to compute, a rejection to describe, a slot to reset).
     """
     events = 0
     for i in range(slots.shape[0]):
@@ -446,7 +467,7 @@ def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, 
         tally[_N_RESTART + 1] += (f & _RESTART) != 0
         tally[_N_RELABELLED + 1] += (f & _RELABELLED) != 0
         tally[_N_CLOCK_JUMP + 1] += (f & _CLOCK_JUMP) != 0
-        events += (f & _CALIBRATE) != 0
+        events += (f & (_CALIBRATE | _RESET)) != 0
     return events
 
 

@@ -295,6 +295,13 @@ def step_frame(p, c, duty, dt, nsub, s, cs, rng, true, noisy, aux) -> int:
 
 
 @nb.njit(cache=True)
+def capture_frame(p, c, s, cs, rng, true, noisy, aux) -> int:
+    """The first half of :func:`step_frame`: capture the pouch now; returns jitter ns."""
+    _observe(s, p, true, aux)
+    return cap.capture(true, c, cs, rng, noisy)
+
+
+@nb.njit(cache=True)
 def _run_frames(p, c, heater, dt, nsub, s, cs, rng, noisy, true, aux, jitter) -> None:
     for i in range(heater.shape[0]):
         jitter[i] = step_frame(p, c, heater[i], dt, nsub, s, cs, rng, true[i], noisy[i], aux[i])
@@ -361,6 +368,18 @@ class Twin:
                                 self._cs, self._rng, self.true, self.markers, self.aux)  # fmt: skip
         self.frame += 1
         return self.markers
+
+    def capture_now(self) -> np.ndarray:
+        """:meth:`step` in two halves, the same numbers: capture the frame (this), then
+        :meth:`heat`. A live twin publishes in between, so a frame waits for no physics."""
+        self.jitter_ns = capture_frame(self._p, self._c, self._s, self._cs, self._rng, self.true,
+                                       self.markers, self.aux)  # fmt: skip
+        self.frame += 1
+        return self.markers
+
+    def heat(self, duty: float) -> None:
+        """The second half of :meth:`step`: heat at ``duty`` for one frame period."""
+        _integrate(self._s, self._p, float(duty), self.dt, self._nsub)
 
     height_mm = property(lambda self: float(self.aux[AUX_HEIGHT]))
     volume_ul = property(lambda self: float(self.aux[_V]))

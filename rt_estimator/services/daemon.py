@@ -299,26 +299,35 @@ class Daemon:
         pub = self._rig_publishers.get(rig)
         if pub is None:
             pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
-        msg.publish_ns = time.time_ns()
-        pub.put(encode(msg))
-        self._count_latency(msg.publish_ns - msg.t_ns, len(st))
+        wanted = []
         if small or self._estimate_pouches:
             wanted = self.estimator.estimates(st)
             if not small:
                 wanted = [e for e in wanted if e.pouch in self._estimate_pouches]
-            self._publish_estimates(wanted, count=False)
+        # Everything encoded first, then the puts back to back: a put wakes Zenoh's transmit
+        # thread, which must not then wait for this thread's CPU (2 cores; measured in
+        # BENCHMARKS.md), and a put right after another costs a fraction of the first.
+        msg.publish_ns = now = time.time_ns()
+        out = [(pub, encode(msg))]
+        for e in wanted:
+            e.publish_ns = now
+            out.append((self._publisher(e.pouch), encode(e)))
+        for p, payload in out:
+            p.put(payload)
+        self._count_latency(now - msg.t_ns, len(st))
 
-    def _publish_estimates(self, estimates: list[Estimate], count: bool = True) -> None:
+    def _publisher(self, pouch: str) -> zenoh.Publisher:
+        pub = self._publishers.get(pouch)
+        if pub is None:
+            pub = self._publishers[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
+        return pub
+
+    def _publish_estimates(self, estimates: list[Estimate]) -> None:
         for out in estimates:
-            pub = self._publishers.get(out.pouch)
-            if pub is None:
-                pub = self._publishers[out.pouch] = self._out.declare_publisher(
-                    key(out.pouch, "estimate")
-                )
+            pub = self._publisher(out.pouch)
             out.publish_ns = time.time_ns()
             pub.put(encode(out))
-            if count:
-                self._count_latency(out.publish_ns - out.t_ns, 1)
+            self._count_latency(out.publish_ns - out.t_ns, 1)
 
     def _count_latency(self, latency_ns: int, estimates: int) -> None:
         self.estimates_out += estimates

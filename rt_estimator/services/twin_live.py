@@ -125,24 +125,30 @@ def run_live(
         behind = int(lag / period) if lag > max_lag_s else 0
         now = time.monotonic()
         tick_ns = wall0 + round((k + behind) * period * 1e9)
-        pouches = []
+        seq = k + behind
+        # The frame first (it was determined by the last tick's heating), the physics after
+        # it is out: a capture system's frame is ready at its capture time, too.
+        for p, twin in twins.items():
+            if behind:
+                duty = heat[p].poll(now)
+                for _ in range(behind):
+                    twin.step(duty)
+            twin.capture_now()
+        first = next(iter(twins.values()))
+        if rig_pub is None:
+            for p, twin in twins.items():
+                markers[p].put(encode(marker_frame(p, seq, tick_ns + twin.jitter_ns, twin.markers)))
+        else:
+            pouches = [RigPouch(pouch=p, markers=marker_frame(p, 0, 0, twin.markers).markers)
+                       for p, twin in twins.items()]  # fmt: skip
+            rig_pub.put(encode(RigFrame(rig=rig, seq=seq, t_ns=tick_ns + first.jitter_ns,
+                                        pouches=pouches)))  # fmt: skip
         for p, twin in twins.items():
             duty = heat[p].poll(now)
-            for _ in range(behind):
-                twin.step(duty)
-            twin.step(duty)
-            if rig_pub is None:
-                t_ns = tick_ns + twin.jitter_ns
-                markers[p].put(encode(marker_frame(p, k + behind, t_ns, twin.markers)))
-            else:
-                t_ns = tick_ns + next(iter(twins.values())).jitter_ns
-                pouches.append(
-                    RigPouch(pouch=p, markers=marker_frame(p, 0, 0, twin.markers).markers)
-                )
+            twin.heat(duty)
             if truth:
-                truths[p].put(encode(twin.truth(p, k + behind, t_ns, duty)))
-        if rig_pub is not None:
-            rig_pub.put(encode(RigFrame(rig=rig, seq=k + behind, t_ns=t_ns, pouches=pouches)))
+                t_ns = tick_ns + (twin if rig_pub is None else first).jitter_ns
+                truths[p].put(encode(twin.truth(p, seq, t_ns, duty)))
         late[stats.frames % late.size] = lag
         stats.frames += 1
         stats.skipped += behind
