@@ -45,6 +45,7 @@ from ..ops import startup
 from ..ops.logs import RateLimitedLog
 from ..ops.metrics import LatencyHistogram, MetricsServer
 from ..ops.sdnotify import Notifier
+from ..ops.stages import NullClock, StageClock
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
@@ -61,6 +62,9 @@ log = logging.getLogger("rt_estimator.daemon")
 
 class Daemon:
     """One estimator process: serves ``config.key`` until :meth:`stop`."""
+
+    stage_clock: StageClock | NullClock = NullClock()
+    """Where each rig tick's time goes (a benchmark sets a :class:`StageClock`)."""
 
     def __init__(
         self,
@@ -282,38 +286,45 @@ class Daemon:
         self._publish_estimates(self.estimator.estimates(stepped))
 
     def _rig(self, sample: zenoh.Sample) -> None:
-        key_expr = str(sample.key_expr)
+        clock = self.stage_clock
+        clock.start()
+        key_expr, est = str(sample.key_expr), self.estimator
         with self._lock:
-            st = self.estimator.process_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
-        if isinstance(st, Rejected):
+            batch = est.intake.judge_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
+            clock.lap()
+            st = None if isinstance(batch, Rejected) else est.step(batch)
+        if st is None:
             self.frames_in += 1
-            self._refused(st)
+            self._refused(batch)
             return
-        b = st.batch
-        self.frames_in += len(b.pouches)
-        for r in b.rejected:
+        clock.lap()
+        self.frames_in += len(batch.pouches)
+        for r in batch.rejected:
             self._refused(r)
         rig = parse_rig_key(key_expr)[0]
-        small = len(b.pouches) <= self.config.small_rig_pouches
-        msg = self.estimator.rig_estimate(rig, st, markers=small)
+        small = len(batch.pouches) <= self.config.small_rig_pouches
+        msg = est.rig_estimate(rig, st, markers=small)
         pub = self._rig_publishers.get(rig)
         if pub is None:
             pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
         wanted = []
         if small or self._estimate_pouches:
-            wanted = self.estimator.estimates(st)
+            wanted = est.estimates(st)
             if not small:
                 wanted = [e for e in wanted if e.pouch in self._estimate_pouches]
+        clock.lap()
         # Everything encoded first, then the puts back to back: a put wakes Zenoh's transmit
-        # thread, which must not then wait for this thread's CPU (2 cores; measured in
-        # BENCHMARKS.md), and a put right after another costs a fraction of the first.
+        # thread, which must not then wait for this thread's CPU (2 cores), and a put right
+        # after another costs a fraction of the first (BENCHMARKS.md, the latency breakdown).
         msg.publish_ns = now = time.time_ns()
         out = [(pub, encode(msg))]
         for e in wanted:
             e.publish_ns = now
             out.append((self._publisher(e.pouch), encode(e)))
+        clock.lap()
         for p, payload in out:
             p.put(payload)
+        clock.done(msg.seq, msg.t_ns)
         self._count_latency(now - msg.t_ns, len(st))
 
     def _publisher(self, pouch: str) -> zenoh.Publisher:

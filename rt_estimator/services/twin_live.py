@@ -75,6 +75,9 @@ class LiveStats(msgspec.Struct):
     late_p50_us: float = 0.0
     late_p99_us: float = 0.0
     late_max_us: float = 0.0
+    published_p50_us: float = 0.0
+    """Deadline → the tick's frames put (the wake-up's lateness, the capture, the encoding)."""
+    published_p99_us: float = 0.0
 
 
 def run_live(
@@ -112,7 +115,7 @@ def run_live(
     markers = {} if rig else {p: session.declare_publisher(key(p, "markers")) for p in twins}
     rig_pub = session.declare_publisher(rig_key(rig)) if rig else None
     truths = {p: session.declare_publisher(key(p, "truth")) for p in twins} if truth else {}
-    late = np.zeros(1 << 16)
+    late, published = np.zeros(1 << 16), np.zeros(1 << 16)
     stats = LiveStats()
     wall0, start = time.time_ns(), time.perf_counter()
     k = 0
@@ -143,6 +146,7 @@ def run_live(
                        for p, twin in twins.items()]  # fmt: skip
             rig_pub.put(encode(RigFrame(rig=rig, seq=seq, t_ns=tick_ns + first.jitter_ns,
                                         pouches=pouches)))  # fmt: skip
+        published[stats.frames % published.size] = time.perf_counter() - deadline
         for p, twin in twins.items():
             duty = heat[p].poll(now)
             twin.heat(duty)
@@ -157,12 +161,17 @@ def run_live(
     if lags.size:
         stats.late_p50_us, stats.late_p99_us = np.percentile(lags, [50, 99]).tolist()
         stats.late_max_us = float(lags.max())
+        out = published[: lags.size] * 1e6
+        stats.published_p50_us, stats.published_p99_us = np.percentile(out, [50, 99]).tolist()
     return stats
 
 
 def warm_up() -> None:
     """Load (or compile) the kernels now, so the first live frame is not the slow one."""
-    Twin(PouchParams(), CaptureParams()).step(1.0)
+    twin = Twin(PouchParams(), CaptureParams())
+    twin.step(1.0)
+    twin.capture_now()  # the live loop's two halves of a step
+    twin.heat(1.0)
 
 
 def run_twins(
