@@ -3,11 +3,13 @@
     python bench/bench_soak.py [--minutes 10] [--pouches 100] [--warmup 60]
 
 What ``tests/test_soak.py::test_soak…`` runs for 30 s at 25 pouches, here at
-full size with a full-size model (N = 1000, horizons 1, 30, 60, 120). Goals: the
-daemon's RSS grows by no more than 5 % from the first minute after warm-up to the last;
-the latency percentiles (capture → publish, from the daemon's 1 Hz Health) do not drift
-between those two minutes; no frame is dropped (``Health.missing`` = 0, every frame
-received is answered, and a separate subscriber sees the estimates). Writes
+full size with a full-size model (N = 1000, horizons 1, 30, 60, 120). The twin sends one
+RigFrame a tick (its default), the daemon answers each with one RigEstimate (a rig of
+100 pouches gets no per-pouch Estimates). Goals: the daemon's RSS grows by less than 5 %
+from the first minute after warm-up to the last; p99 stays flat (capture → publish from
+the daemon's 1 Hz Health, and capture → arrival at a separate subscriber of the
+RigEstimates, minute by minute); no frame is lost (``Health.missing`` = 0, none skipped by
+the twin, every frame received is answered, and the subscriber sees every tick). Writes
 ``bench/results/soak.json`` and ``soak.md``. No recording: at 100 pouches that is
 ≈ 8 MB/s of MCAP (the recorder's own rate is in ``bench_record.py``).
 """
@@ -49,37 +51,49 @@ def main() -> int:
     finally:
         procs.close()
     first, last = r["first"], r["last"]
-    drift = {k: last[k] / first[k] for k in ("p50_us", "p99_us")}
+    drift = {k: last[k] / first[k] for k in ("p50_us", "p99_us", "e2e_p99_us")}
+    lost = r["estimates_sent_to_seen"] - r["estimates_seen"]
     checks = {
-        "RSS growth ≤ 5 %": r["rss_growth_pct"] <= 5.0,
-        f"latency drift ≤ {DRIFT}× (p50, p99)": max(drift.values()) <= DRIFT,
-        "no frame missing (Health.missing = 0, none skipped by the twin)":
+        "RSS growth < 5 %": r["rss_growth_pct"] < 5.0,
+        f"p99 flat: last / first minute ≤ {DRIFT}× (publish, arrival)":
+            max(drift.values()) <= DRIFT,
+        "no frame lost (Health.missing = 0, none skipped by the twin)":
             r["missing"] == 0 and r["skipped_by_twin"] == 0,
         "every frame received answered": r["estimates_out"] == r["frames_in"]
             and not r["rejected"],
+        "every tick's RigEstimate seen by the subscriber": lost == 0
+            and r["tick_holes_seen"] == 0,
     }  # fmt: skip
     r["drift"], r["checks"] = drift, checks
-    lost = r["estimates_sent_to_seen"] - r["estimates_seen"]
     rows = [[name, first[k], last[k], round(last[k] / first[k], 3)] for name, k in (
-        ("latency p50 (µs)", "p50_us"), ("latency p99 (µs)", "p99_us"),
-        ("latency max (µs)", "max_us"), ("daemon RSS (MiB)", "rss_mib"))]  # fmt: skip
+        ("capture → publish p50 (µs)", "p50_us"), ("capture → publish p99 (µs)", "p99_us"),
+        ("capture → publish max (µs)", "max_us"), ("capture → arrival p50 (µs)", "e2e_p50_us"),
+        ("capture → arrival p99 (µs)", "e2e_p99_us"), ("daemon RSS (MiB)", "rss_mib"))]  # fmt: skip
+    per_minute = [[f"{m['from_s'] / 60:.0f}–{min(m['from_s'] + 60, r['seconds']) / 60:.0f}",
+                   m["ticks_seen"], m["p50_us"], m["p99_us"], m["e2e_p50_us"], m["e2e_p99_us"],
+                   m["rss_mib"]] for m in r["minutes"]]  # fmt: skip
     body = f"""
-{args.pouches} pouches at 120 Hz from one `rt-estimator simulate` process into one
-`rt-estimator run` for {args.minutes:g} min; model N = 1000, 4 horizons. "First" is the
-{r["window_s"]:g} s after a {args.warmup:g} s warm-up, "last" the final {r["window_s"]:g} s
-(medians of the daemon's per-second Health percentiles; RSS sampled every second from /proc).
-Latency is capture timestamp → publish: it includes the twin sending its pouches' frames
-one after the other each tick.
+{args.pouches} pouches at 120 Hz from one `rt-estimator simulate` process (one RigFrame a
+tick) into one `rt-estimator run` for {args.minutes:g} min; model N = 1000, 4 horizons.
+"First" is the {r["window_s"]:g} s after a {args.warmup:g} s warm-up, "last" the final
+{r["window_s"]:g} s. Capture → publish: medians of the daemon's per-second Health
+percentiles. Capture → arrival: every RigEstimate at a separate subscriber (this script).
+RSS sampled every second from /proc.
 
 {table(["", "first", "last", "last / first"], rows)}
 
+Minute by minute:
+
+{table(["minute", "ticks seen", "publish p50 µs", "publish p99 µs", "arrival p50 µs",
+        "arrival p99 µs", "RSS MiB"], per_minute)}
+
 Frames: {r["frames_sent"]:,} sent by the twin ({r["skipped_by_twin"]} skipped), {r["frames_in"]:,}
 received by the daemon, {r["estimates_out"]:,} answered, {r["missing"]} missing, rejected
-{r["rejected"] or "none"}; {r["late"]:,} estimates later than the 5 ms budget. A separate
-subscriber (this script, one Python callback per estimate, on the first 10 pouches) saw
-{r["estimates_seen"]:,} of their ≈ {r["estimates_sent_to_seen"]:,} ({lost:,} lost: estimates
-are published with Zenoh's "drop" congestion control, so a subscriber that cannot keep up
-loses estimates rather than slowing the estimator).
+{r["rejected"] or "none"}; {r["late"]:,} estimates later than the 5 ms budget. The
+subscriber saw {r["ticks_seen"]:,} RigEstimates with {r["estimates_seen"]:,} pouch-estimates
+({lost:,} not seen, {r["tick_holes_seen"]} ticks missing from its sequence; estimates are
+published with Zenoh's "drop" congestion control: a subscriber that falls behind loses
+estimates rather than slowing the estimator).
 
 {table(["goal", "met"], [[k, "yes" if v else "**no**"] for k, v in checks.items()])}
 """  # fmt: skip

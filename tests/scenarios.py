@@ -786,30 +786,49 @@ def disk_full(bus, procs, hub, model_file, disk: Path, out_dir: Path) -> dict:
     }
 
 
-def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> dict:
-    """One twin process with ``pouches`` pouches at 120 Hz into one daemon for ``seconds``.
+class _RigStamp(msgspec.Struct):
+    """What the soak reads of a RigEstimate (the rest is skipped unparsed)."""
 
-    Samples the daemon's RSS every second and keeps every Health (its latency
-    percentiles cover one second each). Returns the counts (frames sent by the twin,
-    received, answered, missing, rejected; estimates of the first ten pouches seen by a
-    separate subscriber: all of them would cost this process a core) and RSS and latency
-    over the first and the last minute after ``warmup_s``.
+    seq: int
+    t_ns: int
+    pouches: list[str]
+
+
+def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> dict:
+    """One twin process with ``pouches`` pouches at 120 Hz (one RigFrame a tick) into one
+    daemon for ``seconds``.
+
+    Samples the daemon's RSS every second and keeps every Health. A separate subscriber
+    (this process) takes in every RigEstimate — one a tick whatever the rig's size; rigs
+    over 32 pouches get no per-pouch Estimates — and times capture → arrival of each.
+    Returns the counts (frames sent by the twin, received, answered, missing, rejected;
+    pouch-estimates seen in RigEstimates, ticks never seen), RSS and latency over the first
+    and the last minute after ``warmup_s``, and both per minute.
     """
     import zenoh
 
     from rt_estimator.bus.session import BusOptions, open_session
 
     hub = f"tcp/127.0.0.1:{free_port()}"
-    seen = [0]
+    seen = {"estimates": 0, "ticks": 0, "holes": 0, "last": -1}
+    arrivals: list[tuple[int, int]] = []  # (arrival ns, capture ns), one per RigEstimate
     lock = threading.Lock()
+    dec = msgspec.json.Decoder(_RigStamp)
 
-    def count(_sample) -> None:
+    def count(sample) -> None:
+        t = time.time_ns()
+        e = dec.decode(sample.payload.to_bytes())
         with lock:  # uncontended: one link, one receiving thread
-            seen[0] += 1
+            seen["estimates"] += len(e.pouches)
+            seen["ticks"] += 1
+            if seen["last"] >= 0:
+                seen["holes"] += max(0, e.seq - seen["last"] - 1)
+            seen["last"] = e.seq
+            arrivals.append((t, e.t_ns))
 
     names = [f"s{i:03d}" for i in range(pouches)]
     with open_session(BusOptions(listen=(hub,), explicit=frozenset({"listen"}))) as bus:
-        bus.declare_subscriber("lpm/s00$*/estimate", count)  # s000 … s009
+        bus.declare_subscriber("lpm/rig/*/estimate", count)
         health = bus.declare_subscriber("lpm/@estimator/soak/health",
                                         zenoh.handlers.FifoChannel(100_000))  # fmt: skip
         d = start_daemon(procs, hub, model_file, name="soak")
@@ -836,19 +855,28 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
         assert wait_for(drained, 30, 0.2), "the daemon never caught up"
         assert procs.stop(d) == 0
     last = reports[-1][1]
+    with lock:
+        got = np.array(arrivals, dtype=np.int64).reshape(-1, 2)
+    at_s, lat_us = (got[:, 0] - wall0) / 1e9, (got[:, 0] - got[:, 1]) / 1e3
 
     def window(a: float, b: float) -> dict:
         lat = [h.latency for t, h in reports if a <= t < b and h.latency.n]
         mem = [m for t, m in rss if a <= t < b]
+        e2e = lat_us[(at_s >= a) & (at_s < b)]
         return {
             "p50_us": float(np.median([x.p50_us for x in lat])),
             "p99_us": float(np.median([x.p99_us for x in lat])),
             "max_us": float(max(x.max_us for x in lat)),
             "rss_mib": float(np.median(mem)),
+            "ticks_seen": int(e2e.size),
+            "e2e_p50_us": float(np.percentile(e2e, 50)) if e2e.size else math.nan,
+            "e2e_p99_us": float(np.percentile(e2e, 99)) if e2e.size else math.nan,
         }
 
     span = min(60.0, (seconds - warmup_s) / 3)
     first, final = window(warmup_s, warmup_s + span), window(seconds - span, seconds)
+    minutes = [window(a, min(a + 60.0, seconds)) | {"from_s": a}
+               for a in np.arange(warmup_s, seconds - 1.0, 60.0).tolist()]  # fmt: skip
     return {
         "seconds": seconds,
         "pouches": pouches,
@@ -856,14 +884,17 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
         "skipped_by_twin": stats["skipped"] * pouches,
         "frames_in": last.frames_in,
         "estimates_out": last.estimates_out,
-        "estimates_seen": seen[0],
-        "estimates_sent_to_seen": last.estimates_out * min(10, pouches) // pouches,
+        "estimates_seen": seen["estimates"],
+        "estimates_sent_to_seen": last.estimates_out,
+        "ticks_seen": seen["ticks"],
+        "tick_holes_seen": seen["holes"],
         "missing": last.missing,
         "rejected": last.rejected,
         "late": last.late,
         "window_s": span,
         "first": first,
         "last": final,
+        "minutes": minutes,
         "rss_growth_pct": 100 * (final["rss_mib"] / first["rss_mib"] - 1),
         "rss_mib": [round(m, 2) for _, m in rss],
         "latency": [(round(t, 1), h.latency.p50_us, h.latency.p99_us) for t, h in reports],

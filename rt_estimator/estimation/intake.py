@@ -292,7 +292,9 @@ class Intake:
             return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
         pouches = frame.pouches
         n = len(pouches)
-        seq, t_ns = np.full(n, frame.seq, dtype=np.int64), np.full(n, frame.t_ns, dtype=np.int64)
+        seq, t_ns = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        seq.fill(frame.seq)  # np.full's Python costs more, measured here
+        t_ns.fill(frame.t_ns)
         markers = _marker_array([p.markers for p in pouches])
         return self._judge_arrays([p.pouch for p in pouches], seq, t_ns, markers, now_ns)
 
