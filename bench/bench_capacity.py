@@ -2,12 +2,13 @@
 
     python bench/bench_capacity.py [--layout rig|pouch] [--counts 50,100,150,200,250,300,400]
                                    [--seconds 10] [--rig-size 200] [--phase spread|burst]
-                                   [--no-echo] [--lowlatency]
+                                   [--no-echo] [--threads 1] [--lowlatency]
 
-Two layouts. ``pouch``: every pouch its own 120 Hz MarkerFrames on ``lpm/<pouch>/markers``
-and every estimate its own ``lpm/<pouch>/estimate``. ``rig``: N pouches as R rigs of
-``--rig-size`` pouches each (the last one smaller), one RigFrame per rig and tick on
-``lpm/rig/<rig>/markers`` and one RigEstimate back (as a capture system delivers frames).
+Two layouts. ``rig`` (default): N pouches as R rigs of ``--rig-size`` pouches each (the
+last one smaller), one RigFrame per rig and tick on ``lpm/rig/<rig>/markers`` and one
+RigEstimate back, as a capture system delivers frames. ``pouch``: every pouch its own
+120 Hz MarkerFrames on ``lpm/<pouch>/markers`` and every estimate its own
+``lpm/<pouch>/estimate``.
 
 For each count N, on a private loopback bus whose hub is this process:
 
@@ -16,30 +17,30 @@ For each count N, on a private loopback bus whose hub is this process:
 - **publish** (this script, its own process): N pouches at 120 Hz each, replaying
   precomputed twin frames (16 different pouches, 60 s each, one 20 s heater pulse,
   starting and ending at rest; pouch i plays run i mod 16 from its own offset) and
-  stamping ``t_ns`` with the wall clock at the put. ``--phase spread`` (default) gives
-  each pouch its own phase within the 1/120 s period, as independent rigs would;
-  ``burst`` publishes all N frames of a period at once, as one capture system would;
-- **count** (this script, its own process) receives every ``lpm/*/estimate`` (so the
-  estimator sends every one over the bus), and for every tenth pouch checks that the
-  sequence has no hole and stamps arrivals (the others stay inside Zenoh: a Python
-  subscriber taking in 24,000 estimates a second would need a third of this
-  machine's second core).
+  stamping ``t_ns`` with the wall clock at the put, with congestion control "block" (a
+  frame lost is the estimator's doing). ``--phase spread`` (default) spreads the rigs (or
+  pouches) evenly over the 1/120 s period; ``burst`` publishes all of a period at once;
+- **count** (this script, its own process) receives every estimate (so the estimator
+  sends every one over the bus): every RigEstimate in the rig layout, checking each rig's
+  sequence and timing each; in the pouch layout every ``lpm/*/estimate``, of which every
+  tenth pouch's are checked and timed (a Python subscriber taking in 24,000 estimates a
+  second would need a third of this machine's second core).
 
-A count **passes** when every frame sent got its estimate (the estimator published
-as many as were sent, ``Health.missing`` 0, no rejection, and no sequence hole in the
-sampled pouches over the measured seconds, after ``WARMUP_S``) and the p99 of
-capture → estimate received is ≤ 5 ms. The steps stop at
-the first failure. Reported per count: frames, latency percentiles, the estimator's
-CPU (all its threads, from ``/proc/<pid>/stat``) in total and per pouch, and the
-publisher's and counter's CPU (they share the machine).
+A count **passes** when every frame sent got its estimate (the estimator published as
+many as were sent, ``Health.missing`` 0, no rejection, no sequence hole in the checked
+estimates after ``WARMUP_S``), the p99 of capture → estimate received is ≤ 5 ms, and the
+estimator used at most one core. The steps stop at the first failure. Reported per count:
+frames, latency percentiles, the estimator's CPU (all its threads, from
+``/proc/<pid>/stat``) in total and per pouch, and how late the publisher was.
 
-Baselines, measured in the same run: (1) **in-process**: ``Estimator.process`` +
-``encode`` per frame over N pouches, no bus, so 1 / (120 Hz × that) is the pouches
-one core could serve if the bus were free; (2) **bare bus loop**: at the largest
-count that passed, this script's ``echo`` role in place of the estimator — it
-receives the frames, decodes them, and publishes a reply of the Estimate's size,
-with nothing estimated — so its CPU is the bus's share of the estimator's.
-Writes ``bench/results/capacity.json`` and ``capacity.md``.
+Baselines, measured in the same run: (1) **in-process**: the estimator's work and the
+encoding per pouch-frame, no bus (``Estimator.process_rig`` per rig frame, or
+``Estimator.process`` per pouch frame), so 1 / (120 Hz × that) is the pouches one core
+could serve if the bus were free; (2) **the bare bus loop**: this script's ``echo`` role in
+the estimator's place — it receives the frames, decodes them, and publishes a reply of
+the estimate's size, nothing estimated — stepped through the same counts until it fails:
+what the bus and this machine allow at all. Writes ``bench/results/capacity_<layout>.json``
+and ``.md``.
 """
 
 from __future__ import annotations
@@ -111,7 +112,8 @@ def role_publish(args: argparse.Namespace) -> None:
     sent = [0]
 
     def work(s, stop, zenoh) -> None:
-        pubs = [s.declare_publisher(f"lpm/{p}/markers") for p in names]
+        block = zenoh.CongestionControl.BLOCK  # frames lost must be the estimator's doing
+        pubs = [s.declare_publisher(f"lpm/{p}/markers", congestion_control=block) for p in names]
         time.sleep(1.0)  # let the publishers find their subscribers
         token = s.liveliness().declare_token(TOKEN.format("publish"))  # noqa: F841
         start = time.perf_counter()
@@ -153,7 +155,9 @@ def _publish_rigs(args: argparse.Namespace) -> None:
     sent = [0]
 
     def work(s, stop, zenoh) -> None:
-        pubs = [s.declare_publisher(f"lpm/rig/r{r}/markers") for r in range(len(rigs))]
+        block = zenoh.CongestionControl.BLOCK  # frames lost must be the estimator's doing
+        pubs = [s.declare_publisher(f"lpm/rig/r{r}/markers", congestion_control=block)
+                for r in range(len(rigs))]  # fmt: skip
         time.sleep(1.0)
         token = s.liveliness().declare_token(TOKEN.format("publish"))  # noqa: F841
         start = time.perf_counter()
@@ -333,7 +337,10 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
         if echo:
             est = run.start("echo", "--role", "echo", *layout, script=me)
         else:
-            est = run.start("estimator", "run", "--model", str(model), "--name", "cap")
+            conf = d / "estimator.toml"
+            conf.write_text(f"threads = {args.threads}\n")
+            est = run.start("estimator", "run", "--model", str(model), "--name", "cap",
+                            "--config", str(conf))  # fmt: skip
         count_out = str(d / "count.json")
         counter = run.start("count", "--role", "count", *layout, "--out", count_out, script=me)
         run.wait_alive("lpm/@estimator/cap")
@@ -366,6 +373,7 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
         "every_frame_answered": answered_all and got["answered"] == expected and not got["holes"],
         "no_missing_or_rejected": echo or (h is not None and h.missing == 0 and not h.rejected),
         "p99_le_5ms": lat.get("p99_us", np.inf) <= GOAL_P99_US,
+        "cpu_le_1_core": cpu["estimator"] <= 1.0,
     }
     return {
         "count": count,
@@ -458,15 +466,18 @@ def in_process(model: Path, count: int, frames: int = 60) -> dict:
 
 def markdown(r: dict) -> str:
     c = r["config"]
-    heads = ["pouches", "estimates out / frames sent", "sampled: received / sent", "holes",
-             "missing", "p50 (ms)", "p99 (ms)",
-             "p99.9 (ms)", "max (ms)", "estimator CPU %", "CPU % / pouch",
+    rig = c["layout"] == "rig"
+    heads = ["pouches", "rigs × pouches" if rig else "layout", "process",
+             "estimates out / frames sent", "sampled: received / sent", "holes", "missing",
+             "p50 (ms)", "p99 (ms)", "p99.9 (ms)", "max (ms)", "CPU %", "CPU % / pouch",
              "publisher behind p99 (ms)", "passed"]  # fmt: skip
     rows = []
     for s in r["steps"]:
         lat, h = s["latency"], s["health"] or {}
+        shape = (" + ".join(f"{n} × {size}" for size, n in _rig_shape(s["count"], c["rig_size"]))
+                 if rig else "per pouch")  # fmt: skip
         rows.append([
-            f"{s['count']}{' (bare bus loop)' if s['echo'] else ''}",
+            s["count"], shape, "bare bus loop" if s["echo"] else "estimator",
             f"{s['estimates_out'] if s['estimates_out'] is not None else '–'} / "
             f"{s['frames_sent']}", f"{s['frames_answered']} / {s['frames_expected']}", s["holes"],
             h.get("missing", "–"), lat.get("p50_us", np.nan) / 1e3,
@@ -477,32 +488,50 @@ def markdown(r: dict) -> str:
         ])  # fmt: skip
     ip = r["in_process"]
     best = r["capacity"] or f"< {r['steps'][0]['count']}"
-    layout = (f"rig layout: rigs of {c['rig_size']} pouches, one RigFrame per rig and tick, one "
-              "RigEstimate back" if c["layout"] == "rig" else
+    layout = (f"rig layout: R rigs of {c['rig_size']} pouches (the last one smaller), one "
+              "RigFrame per rig and tick, one RigEstimate back" if rig else
               "per-pouch layout: a MarkerFrame per pouch and tick, an Estimate back")  # fmt: skip
+    echo = r.get("echo_capacity")
+    if echo is None:
+        ratio = "The bare bus loop was not run (`--no-echo`)."
+    else:
+        shown = echo or f"< {r['steps'][0]['count']}"
+        times = f" = **{r['capacity'] / echo:.2f}×** its capacity" if echo else ""
+        ratio = (f"The bare bus loop (an echo process in the estimator's place: receive, decode, "
+                 f"publish a reply of the estimate's size, nothing estimated), stepped the "
+                 f"same way in the same run, sustains **{shown} pouches**: the estimator "
+                 f"serves {r['capacity']}{times}.")  # fmt: skip
     return f"""
 **Capacity: {best} pouches** (goal ≥ {GOAL_POUCHES[c["layout"]]}) at {RATE} Hz in one
 estimator process ({layout}; the largest count stepped with every frame answered, none
-missing, and p99 capture → estimate ≤ {GOAL_P99_US / 1e3:g} ms), phase `{c["phase"]}`,
-transport {"lowlatency" if c["lowlatency"] else "default"}, {c["seconds"]:g} s per count
-after {WARMUP_S:g} s of warm-up; model: {c["model"]}.
+missing, p99 capture → estimate ≤ {GOAL_P99_US / 1e3:g} ms and the estimator's CPU ≤ 1 core),
+phase `{c["phase"]}`, transport {"lowlatency" if c["lowlatency"] else "default"},
+{c["threads"]} estimator thread(s) for large batches, {c["seconds"]:g} s per count after
+{WARMUP_S:g} s of warm-up; model: {c["model"]}.
+
+{ratio}
 
 {table(heads, rows)}
 
 Every estimate goes over the bus to a separate subscriber process; the estimator's Health
 counts the estimates it published. The subscriber checks the sequence (holes) and times
-capture → arrival for every estimate of every tenth pouch (`cap-0`, `cap-10`, …), the
-latency columns. CPU = the
-estimator process (all threads) over the measured seconds, in % of one core. "Publisher
-behind" = how late the publisher itself was on its schedule: when it is large, the
-machine, not the estimator, was short of CPU.
+capture → arrival for {"every RigEstimate" if rig else
+"every estimate of every tenth pouch (`cap-0`, `cap-10`, …)"}, the latency columns. CPU =
+the estimator (or echo) process, all threads, over the measured seconds, in % of one core.
+"Publisher behind" = how late the publisher itself was on its schedule: when it is large,
+the machine, not the estimator, was short of CPU. The publisher and the subscriber run on
+the same cores as the estimator.
 
-Baseline, in-process (no bus, same run): the estimator's own work and the encoding take
+In-process (no bus, same run): the estimator's own work and the encoding take
 **{ip["per_frame_us"]:.1f} µs** per pouch-frame over {ip["count"]} pouches, so one core could serve
-{ip["pouches_per_core"]:.0f} pouches if the bus cost nothing. The bare bus loop row (if any)
-is the same step with an echo process (receive, decode, publish an Estimate-sized reply,
-nothing estimated) in place of the estimator.
-"""
+{ip["pouches_per_core"]:.0f} pouches if the bus cost nothing.
+"""  # fmt: skip
+
+
+def _rig_shape(count: int, size: int) -> list[tuple[int, int]]:
+    """(pouches per rig, rigs of that size) for ``count`` pouches in rigs of ``size``."""
+    full, rest = divmod(count, size)
+    return [(size, full)] * bool(full) + [(rest, 1)] * bool(rest)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -532,6 +561,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--rig-size", type=int, default=200,
                     help="pouches per rig in the rig layout (200)")  # fmt: skip
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="the estimator's Numba threads for large batches (1: its default)",
+    )
     from rt_estimator.cli.common import add_bus_arguments
 
     add_bus_arguments(ap)
@@ -549,14 +584,18 @@ def main(argv: list[str] | None = None) -> int:
         for n in counts:
             s = step(n, args, model, Path(tmp))
             steps.append(s)
-            print(f"  {n} pouches: {'pass' if s['passed'] else 'FAIL'} {s['checks']}, "
-                  f"p99 {s['latency'].get('p99_us', 0) / 1e3:.2f} ms, "
-                  f"CPU {100 * s['estimator_cpu_fraction']:.0f} %", flush=True)  # fmt: skip
+            _say(s)
             if not s["passed"]:
                 break
-        passed = [s["count"] for s in steps if s["passed"]]
-        if passed and not args.no_echo:
-            steps.append(step(passed[-1], args, model, Path(tmp), echo=True))
+        if not args.no_echo:  # the bare bus loop, stepped the same way: what the bus allows
+            for n in counts:
+                s = step(n, args, model, Path(tmp), echo=True)
+                steps.append(s)
+                _say(s)
+                if not s["passed"]:
+                    break
+    passed = [s["count"] for s in steps if s["passed"] and not s["echo"]]
+    echo = [s["count"] for s in steps if s["passed"] and s["echo"]]
     result = {
         "config": {
             "counts": counts,
@@ -564,18 +603,31 @@ def main(argv: list[str] | None = None) -> int:
             "phase": args.phase,
             "layout": args.layout,
             "rig_size": args.rig_size if args.layout == "rig" else None,
+            "threads": args.threads,
             "lowlatency": args.lowlatency,
             "rate_hz": RATE,
             "warmup_s": WARMUP_S,
             "model": about,
         },
         "capacity": passed[-1] if passed else 0,
+        "echo_capacity": None if args.no_echo else (echo[-1] if echo else 0),
         "in_process": baseline,
         "steps": steps,
     }
-    write("capacity", "Capacity", result, markdown(result))
+    title = f"Capacity, {args.layout} layout"
+    command = (
+        f"python bench/bench_capacity.py {' '.join(argv if argv is not None else sys.argv[1:])}"
+    )
+    write(f"capacity_{args.layout}", title, result, markdown(result), command=command.strip())
     print(markdown(result))
     return 0
+
+
+def _say(s: dict) -> None:
+    what = "bare bus loop" if s["echo"] else "estimator"
+    print(f"  {s['count']} pouches, {what}: {'pass' if s['passed'] else 'FAIL'} {s['checks']}, "
+          f"p99 {s['latency'].get('p99_us', 0) / 1e3:.2f} ms, "
+          f"CPU {100 * s['estimator_cpu_fraction']:.0f} %", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

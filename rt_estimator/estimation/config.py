@@ -115,6 +115,9 @@ class EstimatorConfig(_Section):
     health_period_s: Annotated[float, msgspec.Meta(ge=0.05, le=3600)] = 1.0
     queue: Annotated[int, msgspec.Meta(ge=1, le=1 << 20)] = 4096
     """Frames buffered between Zenoh and the estimating thread."""
+    threads: Annotated[int, msgspec.Meta(ge=1, le=256)] = 1
+    """Numba threads stepping a batch of 32 pouches or more (a large rig's tick); the same
+    numbers whatever the count. 1: measured best on a shared 2-core machine (BENCHMARKS.md)."""
     metrics: str | None = None
     """Serve Prometheus metrics on this IP:PORT (e.g. ``127.0.0.1:9464``); None: off."""
     geometry: PouchGeometry = PouchGeometry()

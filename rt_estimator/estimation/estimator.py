@@ -89,7 +89,8 @@ class Estimator:
 
     def prepare(self, model: Model) -> StreamingModel:
         """Per-pouch state for ``model``, its kernels compiled and run once (slow only here)."""
-        stream = StreamingModel(model, self.config.max_pouches, max_batch=MAX_BATCH)
+        stream = StreamingModel(model, self.config.max_pouches, max_batch=MAX_BATCH,
+                                threads=self.config.threads)  # fmt: skip
         stream.warm()
         return stream
 

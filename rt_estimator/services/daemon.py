@@ -203,7 +203,9 @@ class Daemon:
         if c.key:
             jobs.append((self._frames_loop, inputs.declare_subscriber(c.key, ring(c.queue))))
         if c.rig_key:
-            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 64)))
+            # A queued sample pins its receive buffer whatever its size; 1/16 of the queue (256
+            # rig frames, 1 s of 2 rigs) rides out stalls that 64 did not (bench_capacity).
+            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 16)))
             jobs.append((self._rigs_loop, rigs))
         self._token = inputs.liveliness().declare_token(estimator_key(c.name))
         workers = _start_threads(*jobs)
