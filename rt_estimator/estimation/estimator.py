@@ -212,22 +212,25 @@ class Estimator:
 
     def estimates(self, st: Stepped) -> list[Estimate]:
         """One :class:`Estimate` per estimated frame (``publish_ns`` 0: the publisher stamps)."""
-        b, out = st.batch, []
+        b, rows, out = st.batch, st.rows, []
         model_id, horizons, horizons_s = self.model.model_id, self.model.horizons, self._horizons_s
+        # One tolist() per column: indexing and float() per value cost more than the readout.
         heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.height_mm.tolist(), st.volume_ul.tolist(), st.dv_dh.tolist()
-        for j, r in enumerate(st.rows.tolist()):
-            k = dv_dh[j]
-            # One tolist() each: indexing and float() per horizon cost more than the readout.
+        seq, t_ns, warming = b.seq[rows].tolist(), b.t_ns[rows].tolist(), st.warming_up.tolist()
+        flags, filled = b.flags[rows].tolist(), b.filled[rows].tolist()
+        for j, r in enumerate(rows.tolist()):
+            k, f, bits = dv_dh[j], flags[j], filled[j]
             preds = [
                 Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * k)
                 for h, hs, m, z in zip(horizons, horizons_s, markers[j], heights[j], strict=True)
             ]
             out.append(Estimate(
-                pouch=b.pouches[r], seq=int(b.seq[r]), t_ns=int(b.t_ns[r]), publish_ns=0,
-                model_id=model_id, height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
-                flags=Flags(warming_up=bool(st.warming_up[j]), gap=b.gap(r),
-                            filled=b.filled_markers(r), relabelled=b.relabelled(r)),
+                pouch=b.pouches[r], seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
+                height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
+                flags=Flags(warming_up=warming[j], gap=bool(f & GAP),
+                            filled=[i for i in range(5) if bits >> i & 1] if bits else [],
+                            relabelled=bool(f & RELABELLED)),
             ))  # fmt: skip
         return out
 
