@@ -553,6 +553,9 @@ def main(argv: list[str] | None = None) -> int:
         help="pouch frames spread over the period (independent rigs) or all at once",
     )
     ap.add_argument("--no-echo", action="store_true", help="skip the bare bus loop baseline")
+    ap.add_argument("--keep-going", action="store_true",
+                    help="step every count, also after a failure (capacity: the largest count "
+                    "below the first failure)")  # fmt: skip
     ap.add_argument(
         "--layout",
         choices=("rig", "pouch"),
@@ -585,20 +588,23 @@ def main(argv: list[str] | None = None) -> int:
             s = step(n, args, model, Path(tmp))
             steps.append(s)
             _say(s)
-            if not s["passed"]:
+            if not s["passed"] and not args.keep_going:
                 break
         if not args.no_echo:  # the bare bus loop, stepped the same way: what the bus allows
             for n in counts:
                 s = step(n, args, model, Path(tmp), echo=True)
                 steps.append(s)
                 _say(s)
-                if not s["passed"]:
+                if not s["passed"] and not args.keep_going:
                     break
-    passed = [s["count"] for s in steps if s["passed"] and not s["echo"]]
-    echo = [s["count"] for s in steps if s["passed"] and s["echo"]]
+    passed, echo = (
+        _capacity([s for s in steps if not s["echo"]]),
+        _capacity([s for s in steps if s["echo"]]),
+    )
     result = {
         "config": {
             "counts": counts,
+            "keep_going": args.keep_going,
             "seconds": args.seconds,
             "phase": args.phase,
             "layout": args.layout,
@@ -609,8 +615,8 @@ def main(argv: list[str] | None = None) -> int:
             "warmup_s": WARMUP_S,
             "model": about,
         },
-        "capacity": passed[-1] if passed else 0,
-        "echo_capacity": None if args.no_echo else (echo[-1] if echo else 0),
+        "capacity": passed,
+        "echo_capacity": None if args.no_echo else echo,
         "in_process": baseline,
         "steps": steps,
     }
@@ -621,6 +627,16 @@ def main(argv: list[str] | None = None) -> int:
     write(f"capacity_{args.layout}", title, result, markdown(result), command=command.strip())
     print(markdown(result))
     return 0
+
+
+def _capacity(steps: list[dict]) -> int:
+    """The largest count stepped before the first failure (0: the first one failed)."""
+    best = 0
+    for s in steps:
+        if not s["passed"]:
+            break
+        best = s["count"]
+    return best
 
 
 def _say(s: dict) -> None:
