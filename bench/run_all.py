@@ -72,22 +72,49 @@ def headline_rows() -> list[list[str]]:
         what = "per-frame compute, N = 1000 (median)"
         rows.append([what, f"{ours:.1f} µs", f"numpy reference {ref:.1f} µs",
                      f"{ref / ours:.1f}× faster", _date(r)])  # fmt: skip
+    if r := _load("step_batch"):
+        b = r["batched"]
+        served = b["served_precision"]
+        for pouches in (1, 200):
+            want = {"P": pouches, "threads": 1, "method": "batched", "precision": served}
+            row = next((x for x in b["rows"] if want.items() <= x.items()), None)
+            if row:
+                rows.append([f"batched compute, P = {pouches}, {served} (median / best round)",
+                             f"{row['us_per_pouch_frame']:.1f} / {row['best_round_us']:.1f} µs "
+                             "per pouch-frame",
+                             f"floor at this core's peak {row['floor_at_peak_us']:.1f} µs",
+                             f"goal ≤ {8 if pouches == 1 else 2} µs", _date(r)])  # fmt: skip
     if r := _load("latency"):
         for run_ in r["runs"]:
-            e2e, floor = run_["capture_to_received"], run_["floor_paced_round_trip"]
+            e2e, floor = run_["capture_to_rig_estimate"], run_["floor_paced_round_trip"]
+            q = run_["capture_to_rig_estimate_ratio"]
             tag = f"{run_['transport']}, recording {'on' if run_['recording'] else 'off'}"
-            rows.append([f"capture → estimate, p50 / p99 ({tag})",
+            rows.append([f"capture → RigEstimate, p50 / p99 ({tag})",
                          f"{e2e['p50_us'] / 1e3:.2f} / {e2e['p99_us'] / 1e3:.2f} ms",
-                         f"bare paced round trip p50 {floor['p50_us'] / 1e3:.2f} ms",
-                         f"{run_['p50_ratio_to_floor']:.2f}× (goal ≤ 1.2×, p99 ≤ 1.5 ms)",
+                         f"bare paced round trip {floor['p50_us'] / 1e3:.2f} / "
+                         f"{floor['p99_us'] / 1e3:.2f} ms",
+                         f"{q['p50']:.2f}× / {q['p99']:.2f}× (goal ≤ 1.2× / ≤ 2×)",
                          _date(r)])  # fmt: skip
-    if r := _load("capacity"):
-        best = [s for s in r["steps"] if s["passed"] and not s["echo"]]
-        cpu = f", {best[-1]['cpu_per_pouch_percent']:.2f} % CPU per pouch" if best else ""
-        ip = r["in_process"]
-        rows.append(["capacity: 120 Hz pouches, one process", f"{r['capacity']}{cpu}",
-                     f"in-process ceiling {ip['pouches_per_core']:.0f} / core "
-                     f"({ip['per_frame_us']:.1f} µs/frame)", "goal ≥ 200", _date(r)])  # fmt: skip
+    for layout, goal in (("rig", 1000), ("pouch", 50)):
+        if r := _load(f"capacity_{layout}"):
+            c, ip = r["config"], r["in_process"]
+            best = [s for s in r["steps"] if s["passed"] and not s["echo"]]
+            cpu = f", {best[-1]['cpu_per_pouch_percent']:.2f} % CPU per pouch" if best else ""
+            shape = f"rigs of {c['rig_size']}" if layout == "rig" else "per-pouch frames"
+            echo = r.get("echo_capacity")
+            vs = f"; bare bus loop {echo}" if echo is not None else ""
+            rows.append([f"capacity at 120 Hz, one process ({shape})", f"{r['capacity']}{cpu}",
+                         f"in-process {ip['per_frame_us']:.1f} µs/pouch-frame "
+                         f"({ip['pouches_per_core']:.0f} / core){vs}",
+                         f"goal ≥ {goal}" + (" and ≥ 0.8× the bare loop" if layout == "pouch"
+                                              else ", ≤ 1 core"), _date(r)])  # fmt: skip
+    if r := _load("soak"):
+        first, last = r["first"], r["last"]
+        rows.append([f"soak, {r['pouches']} pouches × {r['seconds'] / 60:.0f} min (rig frames)",
+                     f"RSS {r['rss_growth_pct']:+.1f} %, {r['missing']} missing, "
+                     f"p99 {first['e2e_p99_us'] / 1e3:.1f} → {last['e2e_p99_us'] / 1e3:.1f} ms",
+                     "first minute after warm-up",
+                     "goal RSS < 5 %, none lost, p99 flat", _date(r)])  # fmt: skip
     if r := _load("train"):
         o = r["ours"]
         rows.append(["training, 399 × 19588 frames, N = 1000",

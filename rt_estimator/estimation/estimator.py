@@ -181,7 +181,7 @@ class Estimator:
         rest = stream.rest_heights[slots]
         dv_dh = self._dv_dh[slots]
         h_now = batch.height_mm[rows] - rest
-        warming = (since <= self.model.washout) | ~intake.settled_many(slots)
+        warming = (since <= self.model.washout) | intake.unsettled_many(slots)
         return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:

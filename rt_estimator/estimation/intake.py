@@ -334,7 +334,8 @@ class Intake:
                 slots[i] = s
         flags = np.zeros(n, dtype=np.int64)
         filled = np.zeros(n, dtype=np.int64)
-        heights = np.full(n, np.nan)
+        heights = np.empty(n)
+        heights.fill(np.nan)
         events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
                         self._rest, slots, seq, t_ns, m, now_ns, code, flags, filled, heights,
                         self._tally)  # fmt: skip
@@ -368,8 +369,9 @@ class Intake:
     def settled(self, slot: int) -> bool:
         return bool(self._ints[slot, _CAL_N] >= self.options.pose_frames)
 
-    def settled_many(self, slots: np.ndarray) -> np.ndarray:
-        return self._ints[slots, _CAL_N] >= self.options.pose_frames
+    def unsettled_many(self, slots: np.ndarray) -> np.ndarray:
+        """Slots whose calibration still lacks frames (their estimates are warming up)."""
+        return self._ints[:, _CAL_N][slots] < self.options.pose_frames
 
     # ---- slots -----------------------------------------------------------------------------
 
