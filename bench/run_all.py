@@ -103,7 +103,8 @@ def headline_rows() -> list[list[str]]:
             shape = f"rigs of {c['rig_size']}" if layout == "rig" else "per-pouch frames"
             echo = r.get("echo_capacity")
             vs = f"; bare bus loop {echo}" if echo is not None else ""
-            rows.append([f"capacity at 120 Hz, one process ({shape})", f"{r['capacity']}{cpu}",
+            got = r["capacity"] or f"< {r['steps'][0]['count']}"
+            rows.append([f"capacity at 120 Hz, one process ({shape})", f"{got}{cpu}",
                          f"in-process {ip['per_frame_us']:.1f} µs/pouch-frame "
                          f"({ip['pouches_per_core']:.0f} / core){vs}",
                          f"goal ≥ {goal}" + (" and ≥ 0.8× the bare loop" if layout == "pouch"
@@ -111,8 +112,9 @@ def headline_rows() -> list[list[str]]:
     if r := _load("soak"):
         first, last = r["first"], r["last"]
         rows.append([f"soak, {r['pouches']} pouches × {r['seconds'] / 60:.0f} min (rig frames)",
-                     f"RSS {r['rss_growth_pct']:+.1f} %, {r['missing']} missing, "
-                     f"p99 {first['e2e_p99_us'] / 1e3:.1f} → {last['e2e_p99_us'] / 1e3:.1f} ms",
+                     f"RSS {r['rss_growth_pct']:+.1f} %, {r['missing']} missing; p99 publish "
+                     f"{first['p99_us'] / 1e3:.1f} → {last['p99_us'] / 1e3:.1f} ms, arrival "
+                     f"{first['e2e_p99_us'] / 1e3:.1f} → {last['e2e_p99_us'] / 1e3:.1f} ms",
                      "first minute after warm-up",
                      "goal RSS < 5 %, none lost, p99 flat", _date(r)])  # fmt: skip
     if r := _load("train"):
