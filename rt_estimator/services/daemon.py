@@ -11,6 +11,7 @@ queued while the output session is still open to publish those last estimates.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import signal
 import threading
@@ -45,6 +46,7 @@ from ..ops import startup
 from ..ops.logs import RateLimitedLog
 from ..ops.metrics import LatencyHistogram, MetricsServer
 from ..ops.sdnotify import Notifier
+from ..ops.stages import NullClock, StageClock
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
@@ -61,6 +63,9 @@ log = logging.getLogger("rt_estimator.daemon")
 
 class Daemon:
     """One estimator process: serves ``config.key`` until :meth:`stop`."""
+
+    stage_clock: StageClock | NullClock = NullClock()
+    """Where each rig tick's time goes (a benchmark sets a :class:`StageClock`)."""
 
     def __init__(
         self,
@@ -132,6 +137,9 @@ class Daemon:
             # The bus first, so a bad one fails at once; the warm-up (minutes on a cold Numba
             # cache) before anything subscribes, so the first frame is not the slow one.
             self.estimator.warm()
+            # Start-up's objects (modules, kernels, the model) out of the cyclic collector's
+            # scans: a collection then takes ≤ 0.2 ms, not up to 9 ms (measured, 200 pouches).
+            gc.freeze()
             self._claim_name(out)
             health = self._start(out)
             with open_session(self.bus.sibling()) as inputs:
@@ -199,7 +207,9 @@ class Daemon:
         if c.key:
             jobs.append((self._frames_loop, inputs.declare_subscriber(c.key, ring(c.queue))))
         if c.rig_key:
-            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 64)))
+            # A queued sample pins its receive buffer whatever its size; 1/16 of the queue (256
+            # rig frames, 1 s of 2 rigs) rides out stalls that 64 did not (bench_capacity).
+            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 16)))
             jobs.append((self._rigs_loop, rigs))
         self._token = inputs.liveliness().declare_token(estimator_key(c.name))
         workers = _start_threads(*jobs)
@@ -282,43 +292,59 @@ class Daemon:
         self._publish_estimates(self.estimator.estimates(stepped))
 
     def _rig(self, sample: zenoh.Sample) -> None:
-        key_expr = str(sample.key_expr)
+        clock = self.stage_clock
+        clock.start()
+        key_expr, est = str(sample.key_expr), self.estimator
         with self._lock:
-            st = self.estimator.process_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
-        if isinstance(st, Rejected):
+            batch = est.intake.judge_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
+            clock.lap()
+            st = None if isinstance(batch, Rejected) else est.step(batch)
+        if st is None:
             self.frames_in += 1
-            self._refused(st)
+            self._refused(batch)
             return
-        b = st.batch
-        self.frames_in += len(b.pouches)
-        for r in b.rejected:
+        clock.lap()
+        self.frames_in += len(batch.pouches)
+        for r in batch.rejected:
             self._refused(r)
         rig = parse_rig_key(key_expr)[0]
-        small = len(b.pouches) <= self.config.small_rig_pouches
-        msg = self.estimator.rig_estimate(rig, st, markers=small)
+        small = len(batch.pouches) <= self.config.small_rig_pouches
+        msg = est.rig_estimate(rig, st, markers=small)
         pub = self._rig_publishers.get(rig)
         if pub is None:
             pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
-        msg.publish_ns = time.time_ns()
-        pub.put(encode(msg))
-        self._count_latency(msg.publish_ns - msg.t_ns, len(st))
+        wanted = []
         if small or self._estimate_pouches:
-            wanted = self.estimator.estimates(st)
+            wanted = est.estimates(st)
             if not small:
                 wanted = [e for e in wanted if e.pouch in self._estimate_pouches]
-            self._publish_estimates(wanted, count=False)
+        clock.lap()
+        # Everything encoded first, then the puts back to back: a put wakes Zenoh's transmit
+        # thread, which must not then wait for this thread's CPU (2 cores), and a put right
+        # after another costs a fraction of the first (BENCHMARKS.md, the latency breakdown).
+        msg.publish_ns = now = time.time_ns()
+        out = [(pub, encode(msg))]
+        for e in wanted:
+            e.publish_ns = now
+            out.append((self._publisher(e.pouch), encode(e)))
+        clock.lap()
+        for p, payload in out:
+            p.put(payload)
+        clock.done(msg.seq, msg.t_ns)
+        self._count_latency(now - msg.t_ns, len(st))
 
-    def _publish_estimates(self, estimates: list[Estimate], count: bool = True) -> None:
+    def _publisher(self, pouch: str) -> zenoh.Publisher:
+        pub = self._publishers.get(pouch)
+        if pub is None:
+            pub = self._publishers[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
+        return pub
+
+    def _publish_estimates(self, estimates: list[Estimate]) -> None:
         for out in estimates:
-            pub = self._publishers.get(out.pouch)
-            if pub is None:
-                pub = self._publishers[out.pouch] = self._out.declare_publisher(
-                    key(out.pouch, "estimate")
-                )
+            pub = self._publisher(out.pouch)
             out.publish_ns = time.time_ns()
             pub.put(encode(out))
-            if count:
-                self._count_latency(out.publish_ns - out.t_ns, 1)
+            self._count_latency(out.publish_ns - out.t_ns, 1)
 
     def _count_latency(self, latency_ns: int, estimates: int) -> None:
         self.estimates_out += estimates

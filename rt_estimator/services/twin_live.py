@@ -75,6 +75,9 @@ class LiveStats(msgspec.Struct):
     late_p50_us: float = 0.0
     late_p99_us: float = 0.0
     late_max_us: float = 0.0
+    published_p50_us: float = 0.0
+    """Deadline → the tick's frames put (the wake-up's lateness, the capture, the encoding)."""
+    published_p99_us: float = 0.0
 
 
 def run_live(
@@ -112,7 +115,7 @@ def run_live(
     markers = {} if rig else {p: session.declare_publisher(key(p, "markers")) for p in twins}
     rig_pub = session.declare_publisher(rig_key(rig)) if rig else None
     truths = {p: session.declare_publisher(key(p, "truth")) for p in twins} if truth else {}
-    late = np.zeros(1 << 16)
+    late, published = np.zeros(1 << 16), np.zeros(1 << 16)
     stats = LiveStats()
     wall0, start = time.time_ns(), time.perf_counter()
     k = 0
@@ -125,24 +128,31 @@ def run_live(
         behind = int(lag / period) if lag > max_lag_s else 0
         now = time.monotonic()
         tick_ns = wall0 + round((k + behind) * period * 1e9)
-        pouches = []
+        seq = k + behind
+        # The frame first (it was determined by the last tick's heating), the physics after
+        # it is out: a capture system's frame is ready at its capture time, too.
+        for p, twin in twins.items():
+            if behind:
+                duty = heat[p].poll(now)
+                for _ in range(behind):
+                    twin.step(duty)
+            twin.capture_now()
+        first = next(iter(twins.values()))
+        if rig_pub is None:
+            for p, twin in twins.items():
+                markers[p].put(encode(marker_frame(p, seq, tick_ns + twin.jitter_ns, twin.markers)))
+        else:
+            pouches = [RigPouch(pouch=p, markers=marker_frame(p, 0, 0, twin.markers).markers)
+                       for p, twin in twins.items()]  # fmt: skip
+            rig_pub.put(encode(RigFrame(rig=rig, seq=seq, t_ns=tick_ns + first.jitter_ns,
+                                        pouches=pouches)))  # fmt: skip
+        published[stats.frames % published.size] = time.perf_counter() - deadline
         for p, twin in twins.items():
             duty = heat[p].poll(now)
-            for _ in range(behind):
-                twin.step(duty)
-            twin.step(duty)
-            if rig_pub is None:
-                t_ns = tick_ns + twin.jitter_ns
-                markers[p].put(encode(marker_frame(p, k + behind, t_ns, twin.markers)))
-            else:
-                t_ns = tick_ns + next(iter(twins.values())).jitter_ns
-                pouches.append(
-                    RigPouch(pouch=p, markers=marker_frame(p, 0, 0, twin.markers).markers)
-                )
+            twin.heat(duty)
             if truth:
-                truths[p].put(encode(twin.truth(p, k + behind, t_ns, duty)))
-        if rig_pub is not None:
-            rig_pub.put(encode(RigFrame(rig=rig, seq=k + behind, t_ns=t_ns, pouches=pouches)))
+                t_ns = tick_ns + (twin if rig_pub is None else first).jitter_ns
+                truths[p].put(encode(twin.truth(p, seq, t_ns, duty)))
         late[stats.frames % late.size] = lag
         stats.frames += 1
         stats.skipped += behind
@@ -151,12 +161,17 @@ def run_live(
     if lags.size:
         stats.late_p50_us, stats.late_p99_us = np.percentile(lags, [50, 99]).tolist()
         stats.late_max_us = float(lags.max())
+        out = published[: lags.size] * 1e6
+        stats.published_p50_us, stats.published_p99_us = np.percentile(out, [50, 99]).tolist()
     return stats
 
 
 def warm_up() -> None:
     """Load (or compile) the kernels now, so the first live frame is not the slow one."""
-    Twin(PouchParams(), CaptureParams()).step(1.0)
+    twin = Twin(PouchParams(), CaptureParams())
+    twin.step(1.0)
+    twin.capture_now()  # the live loop's two halves of a step
+    twin.heat(1.0)
 
 
 def run_twins(
