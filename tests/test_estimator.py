@@ -1,12 +1,14 @@
 """The per-frame path without the bus: calibration, warm-up, restarts, heater lookups."""
 
+from collections import Counter
+
 import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_estimator.bus.messages import Estimate, encode
+from rt_estimator.bus.messages import Estimate, HeaterCommand, encode
 from rt_estimator.core.geometry import volume_per_mm
 from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
@@ -16,6 +18,7 @@ from rt_estimator.plant.capture_model import CLEAN, marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
 
 from .harness import make_model
+from .streams import faulty_stream
 
 T0 = 1_700_000_000_000_000_000
 DT = 1_000_000_000 // 120
@@ -177,8 +180,10 @@ from rt_estimator.core.model import load_model
 from rt_estimator.estimation import intake
 from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
+from rt_estimator.estimation import estimator
 kernels = {"intake._judge": intake._judge, "geometry.height": geometry.height,
-           "streaming._update_many": streaming._update_many}
+           "streaming._update_many": streaming._update_many,
+           "estimator._settle": estimator._settle}
 est = Estimator(load_model(sys.argv[1]), EstimatorConfig(pouches=["only-this-one"]))
 before = {k: len(f.signatures) for k, f in kernels.items()}
 est.warm()
@@ -204,3 +209,47 @@ def test_the_heater_track_is_bounded_whatever_the_flood_of_pouch_ids():
     assert len(track) == 100 and track.evicted == 10_000 - 99
     assert track.at("real", 10**12) == 1.0
     assert track.at("junk-0", 10**12) == 0.0  # forgotten: no command known
+
+
+def _drained(est: Estimator, items, sizes) -> tuple[list[bytes], Counter]:
+    """The daemon's way: frames decoded, then drained batches through ``process_frames``."""
+    out, pending = [], []
+
+    def flush() -> None:
+        frames = [f for f in (est.intake.decode_frame(k, p) for k, p, _ in pending)
+                  if not isinstance(f, Rejected)]  # fmt: skip
+        for stepped in est.process_frames(frames, pending[-1][2]) if frames else []:
+            out.extend(encode(e) for e in est.estimates(stepped))
+        pending.clear()
+
+    for item in items:
+        if item[0].endswith("/heater"):
+            flush()
+            cmd = msgspec.json.decode(item[1], type=HeaterCommand)
+            est.heater.add(cmd.pouch, cmd.t_ns, cmd.level)
+            continue
+        pending.append(item)
+        if len(pending) >= next(sizes):
+            flush()
+    flush()
+    return out, est.intake.counts
+
+
+def test_frames_drained_together_get_the_estimates_they_get_one_by_one(model):
+    """However drains split a faulty stream — a pouch twice in one drain, its calibration, a
+    gap or a restart on the second frame — each estimate is the one its frame gets alone,
+    byte for byte, and every frame is counted the same."""
+    items = faulty_stream(pouches=3, frames=450)
+    one = Estimator(model)
+    alone = []
+    for key, data, now in items:
+        if key.endswith("/heater"):
+            cmd = msgspec.json.decode(data, type=HeaterCommand)
+            one.heater.add(cmd.pouch, cmd.t_ns, cmd.level)
+        elif isinstance(out := one.process(key, data, now), Estimate):
+            alone.append(encode(out))
+    rng = np.random.default_rng(0)
+    together, counts = _drained(Estimator(model), items, iter(lambda: int(rng.integers(1, 9)), 0))
+    assert together == alone
+    assert counts == one.intake.counts
+    assert {"filled", "relabelled", "gap", "restart", "duplicate", "inconsistent"} <= set(counts)

@@ -32,7 +32,7 @@ from ..core.model import Model
 from ..core.streaming import StreamingModel
 from .config import EstimatorConfig
 from .heater import HeaterTrack
-from .intake import GAP, RELABELLED, RESET, Batch, Intake, Rejected
+from .intake import GAP, RELABELLED, RESET, UNSETTLED, Batch, Intake, Rejected
 
 __all__ = ["MAX_BATCH", "Estimator", "Stepped", "intake_for"]
 
@@ -51,19 +51,31 @@ class Stepped:
 
     batch: Batch
     rows: np.ndarray
-    height_mm: np.ndarray
-    """(k,) measured centre heights above each pouch's rest height."""
-    volume_ul: np.ndarray
+    measured: np.ndarray
+    """(3, k): each frame's measured centre height above its pouch's rest height, its
+    volume (µL) and its pouch's µL per mm."""
     markers: np.ndarray
     """(k, n_h, 5, 3) predicted markers, capture coordinates."""
     heights: np.ndarray
     """(k, n_h) predicted centre heights above the rest height."""
-    dv_dh: np.ndarray
-    """(k,) µL per mm of each pouch."""
     warming_up: np.ndarray
+    frames: np.ndarray
+    """(4, k) int64: each frame's seq, t_ns, flags and filled markers (bits)."""
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    @property
+    def height_mm(self) -> np.ndarray:
+        return self.measured[0]
+
+    @property
+    def volume_ul(self) -> np.ndarray:
+        return self.measured[1]
+
+    @property
+    def dv_dh(self) -> np.ndarray:
+        return self.measured[2]
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -81,6 +93,8 @@ class Estimator:
         n = self.config.max_pouches
         self._since_reset = np.zeros(n, dtype=np.int64)
         self._dv_dh = np.zeros(n)
+        self._no_heat = np.zeros(MAX_BATCH)
+        self._no_heat.flags.writeable = False
         self.use(model)
 
     @property
@@ -148,58 +162,65 @@ class Estimator:
         batch = self.intake.judge_rig(key_expr, payload, now_ns)
         return batch if isinstance(batch, Rejected) else self.step(batch)
 
-    def process_frames(self, frames: list[MarkerFrame], now_ns: int = 0) -> Stepped:
-        """Per-pouch frames that arrived together (decoded, keys checked), as one batch."""
-        batch = self.intake.judge_frames([f.pouch for f in frames], [f.seq for f in frames],
-                                         [f.t_ns for f in frames], [f.markers for f in frames],
-                                         now_ns)  # fmt: skip
-        return self.step(batch)
+    def process_frames(self, frames: list[MarkerFrame], now_ns: int = 0) -> list[Stepped]:
+        """Per-pouch frames that arrived together (decoded, keys checked), in as few batches
+        as they allow: a pouch's second frame starts the next batch, since its calibration
+        and a reset take effect frame by frame (so each estimate is the one it gets alone)."""
+        judge, step = self.intake.judge_many, self.step
+        if len(frames) == 1:
+            return [step(judge(frames, now_ns))]
+        out, start, seen = [], 0, set()
+        for i, f in enumerate(frames):
+            if f.pouch in seen:
+                out.append(step(judge(frames[start:i], now_ns)))
+                start, seen = i, set()
+            seen.add(f.pouch)
+        out.append(step(judge(frames[start:], now_ns)))
+        return out
 
     def step(self, batch: Batch) -> Stepped:
         """Step the reservoir of every accepted frame of ``batch`` and read out its horizons.
 
-        A rig's tick with nothing to reset or refuse (``batch.events`` 0, the common case)
-        costs a fixed number of array operations, whatever its size: the per-pouch work is
-        in the kernels.
+        A batch with nothing to reset or refuse (``batch.events`` 0, the common case: a
+        rig's tick, or one pouch's frame) costs a fixed number of array operations,
+        whatever its size: the per-pouch work is in the kernels.
         """
         rows = batch.accepted
         every = len(rows) == len(batch.pouches)
         slots = batch.slots if every else batch.slots[rows]
         pouches = batch.pouches
-        stream, intake = self._stream, self.intake
+        stream = self._stream
         if batch.events:  # a new pouch, calibration, gap
             for j in batch.has(RESET)[rows].nonzero()[0].tolist():
                 s, pouch = int(slots[j]), pouches[rows[j]]
-                cal = intake.calibration(s)
+                cal = self.intake.calibration(s)
                 stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
                 self._since_reset[s] = 0
                 self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
         markers, heights = self._update(
             slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
         )
-        since = _count_frames(self._since_reset, slots)
-        rest = stream.rest_heights[slots]
-        dv_dh = self._dv_dh[slots]
-        h_now = batch.height_mm[rows] - rest
-        warming = (since <= self.model.washout) | intake.unsettled_many(slots)
-        return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
+        return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, slots, rows,
+                                             stream.rest_heights, self._dv_dh, batch.height_mm,
+                                             batch.seq, batch.t_ns, batch.flags, batch.filled,
+                                             markers, heights))  # fmt: skip
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
         if not (self.model.encoding.heater and len(self.heater)):
-            return np.zeros(len(rows))
+            return self._no_heat[: len(rows)] if len(rows) <= MAX_BATCH else np.zeros(len(rows))
         at, pouches = self.heater.at, batch.pouches
         return np.array([at(pouches[r], t) for r, t in zip(rows.tolist(),
                                                             batch.t_ns[rows].tolist(),
                                                             strict=True)])  # fmt: skip
 
     def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
-        """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (copies: the
-        model's buffers are its next call's)."""
+        """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (up to that,
+        views of the model's buffers, which are its next call's: :func:`_settle` copies)."""
         n = len(slots)
         if n <= MAX_BATCH:
             _, m, h = self._stream.update_many(slots, markers, heater)
-            return m.copy(), h.copy()
+            return m, h
         n_h = len(self.model.horizons)
         out_m, out_h = np.empty((n, n_h, 5, 3)), np.empty((n, n_h))
         for a in range(0, n, MAX_BATCH):
@@ -212,21 +233,21 @@ class Estimator:
 
     def estimates(self, st: Stepped) -> list[Estimate]:
         """One :class:`Estimate` per estimated frame (``publish_ns`` 0: the publisher stamps)."""
-        b, rows, out = st.batch, st.rows, []
+        b, out = st.batch, []
         model_id, horizons, horizons_s = self.model.model_id, self.model.horizons, self._horizons_s
-        # One tolist() per column: indexing and float() per value cost more than the readout.
-        heights, markers = st.heights.tolist(), st.markers.tolist()
-        h_now, v_now, dv_dh = st.height_mm.tolist(), st.volume_ul.tolist(), st.dv_dh.tolist()
-        seq, t_ns, warming = b.seq[rows].tolist(), b.t_ns[rows].tolist(), st.warming_up.tolist()
-        flags, filled = b.flags[rows].tolist(), b.filled[rows].tolist()
-        for j, r in enumerate(rows.tolist()):
+        # One tolist() per block: indexing and float() per value cost more than the readout.
+        heights, markers, warming = st.heights.tolist(), st.markers.tolist(), st.warming_up.tolist()
+        h_now, v_now, dv_dh = st.measured.tolist()
+        seq, t_ns, flags, filled = st.frames.tolist()
+        pouches = b.pouches if len(st.rows) == len(b.pouches) else [b.pouches[r] for r in st.rows]
+        for j, pouch in enumerate(pouches):
             k, f, bits = dv_dh[j], flags[j], filled[j]
             preds = [
                 Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * k)
                 for h, hs, m, z in zip(horizons, horizons_s, markers[j], heights[j], strict=True)
             ]
             out.append(Estimate(
-                pouch=b.pouches[r], seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
+                pouch=pouch, seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
                 height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
                 flags=Flags(warming_up=warming[j], gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
@@ -261,11 +282,21 @@ class Estimator:
 
 
 @nb.njit(cache=True)
-def _count_frames(since_reset: np.ndarray, slots: np.ndarray) -> np.ndarray:
-    """Count one more frame for each slot, in order (a slot may come twice in drained
-    frames); each frame's count since its slot's reset."""
-    out = np.empty(slots.shape[0], dtype=np.int64)
-    for j in range(slots.shape[0]):
-        since_reset[slots[j]] += 1
-        out[j] = since_reset[slots[j]]
-    return out
+def _settle(since_reset, washout, slots, rows, rest_heights, dv_dh, height_mm, seq, t_ns, flags,
+            filled, markers, heights):  # fmt: skip
+    """What a batch's estimates need but the model, in one pass over its k estimated frames:
+    (measured (3, k), markers and heights copied out of the model's buffers, warming up
+    (k,), frames (4, k)); each frame counted since its slot's reset, in order (a slot may
+    come twice in one batch)."""
+    k = slots.shape[0]
+    measured, warming = np.empty((3, k)), np.empty(k, dtype=np.bool_)
+    frames = np.empty((4, k), dtype=np.int64)
+    for j in range(k):
+        s, r = slots[j], rows[j]
+        since_reset[s] += 1
+        h = height_mm[r] - rest_heights[s]
+        measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
+        warming[j] = since_reset[s] <= washout or (flags[r] & UNSETTLED) != 0
+        frames[0, j], frames[1, j] = seq[r], t_ns[r]
+        frames[2, j], frames[3, j] = flags[r], filled[r]
+    return measured, markers[:k].copy(), heights[:k].copy(), warming, frames

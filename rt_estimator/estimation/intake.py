@@ -29,6 +29,7 @@ __all__ = [
     "RELABELLED",
     "REPAIRS",
     "RESET",
+    "UNSETTLED",
     "Accepted",
     "Batch",
     "Intake",
@@ -76,8 +77,12 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
 (_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
-_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE = (1 << i for i in range(6))
-RESET, GAP, RELABELLED = _RESET, _GAP, _RELABELLED
+_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED = (
+    1 << i for i in range(7)
+)
+RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
+_KEYS = 4096
+"""Key expressions remembered by :meth:`Intake.decode_frame` (then it starts afresh)."""
 
 
 @dataclass(frozen=True)
@@ -177,7 +182,8 @@ class Batch:
         return (self.code == 0).nonzero()[0]
 
     def has(self, flag: int) -> np.ndarray:
-        """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`) set."""
+        """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`,
+        :data:`UNSETTLED`) set."""
         return (self.flags & flag) != 0
 
     def reset(self, i: int) -> bool:
@@ -223,6 +229,8 @@ class Intake:
             dtype=np.float64,
         )  # fmt: skip
         self._sweep_ns = 0
+        self._key_pouch: dict[str, str | None] = {}
+        """Key expression → the pouch whose markers it carries (None: not a markers key)."""
 
     @property
     def pouches(self) -> list[str]:
@@ -264,8 +272,7 @@ class Intake:
         frame = self.decode_frame(key_expr, payload)
         if isinstance(frame, Rejected):
             return frame
-        return self.judge_frames([frame.pouch], [frame.seq], [frame.t_ns], [frame.markers],
-                                 now_ns)  # fmt: skip
+        return self.judge_many((frame,), now_ns)
 
     def decode_frame(self, key_expr: str, payload: bytes) -> MarkerFrame | Rejected:
         """A per-pouch frame decoded and its key checked, or why not (counted)."""
@@ -273,7 +280,14 @@ class Intake:
             frame = decode(MarkerFrame, payload)
         except MessageError as exc:
             return self._reject("malformed", str(exc))
-        if parse_key(key_expr) != (frame.pouch, "markers"):
+        keys = self._key_pouch
+        pouch = keys.get(key_expr, keys)  # the same few keys, 120 times a second each
+        if pouch is keys:
+            if len(keys) >= _KEYS:
+                keys.clear()
+            parsed = parse_key(key_expr)
+            pouch = keys[key_expr] = parsed[0] if parsed and parsed[1] == "markers" else None
+        if pouch != frame.pouch:
             return self._reject("bad_key", f"frame of {frame.pouch!r} on {key_expr!r}", frame.pouch)
         return frame
 
@@ -298,6 +312,13 @@ class Intake:
         markers = _marker_array([p.markers for p in pouches])
         return self._judge_arrays([p.pouch for p in pouches], seq, t_ns, markers, now_ns)
 
+    def judge_many(self, frames: Sequence[MarkerFrame], now_ns: int = 0) -> Batch:
+        """Decoded per-pouch frames (keys checked) in one kernel call: row i is ``frames[i]``."""
+        seq = np.array([f.seq for f in frames], dtype=np.int64)
+        t_ns = np.array([f.t_ns for f in frames], dtype=np.int64)
+        markers = _marker_array([f.markers for f in frames])
+        return self._judge_arrays([f.pouch for f in frames], seq, t_ns, markers, now_ns)
+
     def judge_frames(
         self,
         pouches: Sequence[str],
@@ -313,15 +334,19 @@ class Intake:
     def _judge_arrays(
         self, pouches: list[str], seq: np.ndarray, t_ns: np.ndarray, m: np.ndarray, now_ns: int
     ) -> Batch:
-        """:meth:`judge_frames` on arrays: a pouch's slot, then the kernel, then what is rare."""
+        """:meth:`judge_frames` on arrays: a pouch's slot, then the kernel, then what is rare.
+
+        A batch of one frame is the common case live: a fixed number of array operations,
+        whatever the batch, and the per-frame work in the kernel.
+        """
         n = len(pouches)
         rejected: list[Rejected] = []
-        code = np.zeros(n, dtype=np.int64)
         if now_ns and now_ns >= self._sweep_ns:
             self._expire(now_ns)
         get = self._slot_of.get
         known = [get(p, -1) for p in pouches]
         slots = np.array(known, dtype=np.int64)
+        code, flags, filled = out = np.zeros((3, n), dtype=np.int64)
         if -1 in known:  # new pouches (in order: one may come twice in drained frames)
             for i in (slots < 0).nonzero()[0].tolist():
                 s = get(pouches[i])
@@ -332,12 +357,9 @@ class Intake:
                         code[i] = REJECTIONS.index(why[0]) + 1
                         s = -1
                 slots[i] = s
-        flags = np.zeros(n, dtype=np.int64)
-        filled = np.zeros(n, dtype=np.int64)
         heights = np.empty(n)
-        heights.fill(np.nan)
         events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
-                        self._rest, slots, seq, t_ns, m, now_ns, code, flags, filled, heights,
+                        self._rest, slots, seq, t_ns, m, now_ns, out, heights,
                         self._tally)  # fmt: skip
         events += len(rejected)
         batch = Batch(pouches, slots, seq, t_ns, m, code, flags, filled, heights, rejected, events)
@@ -359,7 +381,8 @@ class Intake:
             s = int(batch.slots[i])
             out.append(Accepted(batch.pouches[i], int(batch.seq[i]), int(batch.t_ns[i]), s,
                                 batch.markers[i], batch.reset(i), self._calibration[s],
-                                self.settled(s), batch.gap(i), batch.filled_markers(i),
+                                not batch.flags[i] & _UNSETTLED, batch.gap(i),
+                                batch.filled_markers(i),
                                 batch.relabelled(i), float(batch.height_mm[i])))  # fmt: skip
         return out
 
@@ -368,10 +391,6 @@ class Intake:
 
     def settled(self, slot: int) -> bool:
         return bool(self._ints[slot, _CAL_N] >= self.options.pose_frames)
-
-    def unsettled_many(self, slots: np.ndarray) -> np.ndarray:
-        """Slots whose calibration still lacks frames (their estimates are warming up)."""
-        return self._ints[:, _CAL_N][slots] < self.options.pose_frames
 
     # ---- slots -----------------------------------------------------------------------------
 
@@ -442,24 +461,26 @@ _NINT = 8
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, code, flags,
-           filled, heights, tally):  # fmt: skip
+def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, out, heights,
+           tally):  # fmt: skip
     """Judge frame i of pouch slot ``slots[i]`` for every i, in order.
 
-    Writes ``code`` (0 = accepted, else a rejection's code), ``flags``, ``filled`` (bits)
-    and ``heights``, repairs ``m`` in place, moves each slot's state on and counts into
-    ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
-    batch are judged in order. Returns how many frames need Python afterwards (a
-    calibration to compute, a rejection to describe, a slot to reset).
+    Writes ``out`` (3, P) — code (0 = accepted, else a rejection's code), flags, filled
+    markers (bits) — and ``heights`` (NaN unless accepted), repairs ``m`` in place, moves
+    each slot's state on and counts into ``tally``. A slot of −1 (a frame already refused)
+    is skipped. Frames of one slot in one batch are judged in order. Returns how many
+    frames need Python afterwards (a calibration to compute, a rejection to describe, a
+    slot to reset).
     """
     events = 0
     for i in range(slots.shape[0]):
         s = slots[i]
         if s < 0:
+            heights[i] = np.nan
             continue
         c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
                                             rest[s], seq[i], t_ns[i], m[i], now_ns)  # fmt: skip
-        code[i], flags[i], filled[i], heights[i] = c, f, bits, h
+        out[0, i], out[1, i], out[2, i], heights[i] = c, f, bits, h
         tally[_N_MISSING + 1] += missing
         if c:
             tally[c] += 1
@@ -540,6 +561,8 @@ def _judge_one(p, st, last, fill_age, cal_sum, rest, seq, t_ns, m, now_ns):
         st[_CAL_N] += 1
         if st[_CAL_N] == 1 or st[_CAL_N] == pose_frames:
             f |= _CALIBRATE | _RESET
+    if st[_CAL_N] < pose_frames:
+        f |= _UNSETTLED
     return 0, f, bits, h, missing
 
 

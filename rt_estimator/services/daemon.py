@@ -286,10 +286,11 @@ class Daemon:
         if not frames:
             return
         with self._lock:
-            stepped = self.estimator.process_frames(frames, time.time_ns())
-        for r in stepped.batch.rejected:
-            self._refused(r)
-        self._publish_estimates(self.estimator.estimates(stepped))
+            batches = self.estimator.process_frames(frames, time.time_ns())
+        for stepped in batches:
+            for r in stepped.batch.rejected:
+                self._refused(r)
+            self._publish_estimates(self.estimator.estimates(stepped))
 
     def _rig(self, sample: zenoh.Sample) -> None:
         clock = self.stage_clock
