@@ -536,6 +536,7 @@ def _rig_shape(count: int, size: int) -> list[tuple[int, int]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, help="the model to serve (default: the shipped one)")
     ap.add_argument("--role", choices=("main", "publish", "count", "echo"), default="main",
                     help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -581,7 +582,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = [int(c) for c in args.counts.split(",")]
     steps = []
     with tempfile.TemporaryDirectory(prefix="bench-capacity-") as tmp:
-        model, about = bench_model(Path(tmp))
+        model, about = bench_model(Path(tmp), args.model)
         baseline = (in_process_rig(model, max(counts), args.rig_size) if args.layout == "rig"
                     else in_process(model, GOAL_POUCHES["pouch"]))  # fmt: skip
         for n in counts:

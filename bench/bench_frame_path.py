@@ -324,6 +324,7 @@ intake) {ph["judge_us"]:.1f} µs, step {ph["step_us"]:.1f} µs, estimates
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, help="the model to serve (default: the shipped one)")
     ap.add_argument("--ref", default="main", help="git ref of the reference tree (main)")
     ap.add_argument("--counts", default="1,25,50", help="pouch counts for the cost (1,25,50)")
     ap.add_argument("--periods", type=int, default=240, help="measured periods per count (240)")
@@ -331,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     _, sha = reference(args.ref)
     ours, ref = Tree("rt_estimator"), Tree(REF_PACKAGE)
     with tempfile.TemporaryDirectory(prefix="bench-frame-path-") as tmp:
-        model, about = bench_model(Path(tmp))
+        model, about = bench_model(Path(tmp), args.model)
         same, stream = same_estimates(ours, ref, model)
         for s in same:
             print(f"  {s['path']}: {'identical' if s['identical'] else 'DIFFERENT'} {s}",

@@ -95,13 +95,15 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_model(workdir: Path) -> tuple[Path, str]:
+def bench_model(workdir: Path, given: Path | None = None) -> tuple[Path, str]:
     """The model the end-to-end benchmarks serve, and what it is.
 
-    The shipped ``recordings/model.npz`` when it exists (what the demo runs);
-    otherwise a paper-sized stand-in written to ``workdir`` (N = 1000, D = 16,
-    horizons 1/30/60/120, random readout). The cost per frame depends on the
-    readout's precision (the weights' magnitudes decide it), so it is named too.
+    ``given`` when set (``--model``: one fixed model for every run of an A/B, whatever
+    happens to ``recordings/``); else the shipped ``recordings/model.npz`` when it
+    exists (what the demo runs); otherwise a paper-sized stand-in written to
+    ``workdir`` (N = 1000, D = 16, horizons 1/30/60/120, random readout).
+    The cost per frame depends on the readout's precision (the weights' magnitudes
+    decide it), so it is named too.
     """
     from rt_estimator.core.model import Model, load_model, save_model
     from rt_estimator.core.readout import DEFAULT_HORIZONS, InputEncoding, readout_rows
@@ -112,6 +114,8 @@ def bench_model(workdir: Path) -> tuple[Path, str]:
         stream = StreamingModel(load_model(path), 1)
         return path, f"{what}; {stream.precision} readout, {stream.weight_bytes >> 10} KiB/batch"
 
+    if given is not None:
+        return about(Path(given), f"given {Path(given).name}")
     shipped = Path(__file__).resolve().parent.parent / "recordings" / "model.npz"
     if shipped.exists():
         return about(shipped, f"shipped {shipped.relative_to(shipped.parents[1])}")
