@@ -58,24 +58,16 @@ class Stepped:
     """(k, n_h, 5, 3) predicted markers, capture coordinates."""
     heights: np.ndarray
     """(k, n_h) predicted centre heights above the rest height."""
-    warming_up: np.ndarray
     frames: np.ndarray
-    """(4, k) int64: each frame's seq, t_ns, flags and filled markers (bits)."""
+    """(5, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1)."""
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    @property
-    def height_mm(self) -> np.ndarray:
-        return self.measured[0]
-
-    @property
-    def volume_ul(self) -> np.ndarray:
-        return self.measured[1]
-
-    @property
-    def dv_dh(self) -> np.ndarray:
-        return self.measured[2]
+    height_mm = property(lambda self: self.measured[0])
+    volume_ul = property(lambda self: self.measured[1])
+    dv_dh = property(lambda self: self.measured[2])
+    warming_up = property(lambda self: self.frames[4] != 0)
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -93,8 +85,7 @@ class Estimator:
         n = self.config.max_pouches
         self._since_reset = np.zeros(n, dtype=np.int64)
         self._dv_dh = np.zeros(n)
-        self._no_heat = np.zeros(MAX_BATCH)
-        self._no_heat.flags.writeable = False
+        self._no_heat: dict[int, np.ndarray] = {}
         self.use(model)
 
     @property
@@ -112,6 +103,7 @@ class Estimator:
         """Serve ``model`` from the next frame on; every pouch starts again with a washout."""
         self.model, self._stream = model, stream or self.prepare(model)
         self._horizons_s = [h / model.fps for h in model.horizons]
+        self._heated = model.encoding.heater
         self.intake.forget()
 
     def warm(self) -> None:
@@ -185,14 +177,13 @@ class Estimator:
         rig's tick, or one pouch's frame) costs a fixed number of array operations,
         whatever its size: the per-pouch work is in the kernels.
         """
-        rows = batch.accepted
-        every = len(rows) == len(batch.pouches)
-        slots = batch.slots if every else batch.slots[rows]
-        pouches = batch.pouches
+        rows, ints = batch.accepted, batch.ints
+        every = not batch.events or len(rows) == len(batch.pouches)
+        slots = ints[0] if every else ints[0][rows]
         stream = self._stream
         if batch.events:  # a new pouch, calibration, gap
             for j in batch.has(RESET)[rows].nonzero()[0].tolist():
-                s, pouch = int(slots[j]), pouches[rows[j]]
+                s, pouch = int(slots[j]), batch.pouches[rows[j]]
                 cal = self.intake.calibration(s)
                 stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
                 self._since_reset[s] = 0
@@ -200,15 +191,19 @@ class Estimator:
         markers, heights = self._update(
             slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
         )
-        return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, slots, rows,
-                                             stream.rest_heights, self._dv_dh, batch.height_mm,
-                                             batch.seq, batch.t_ns, batch.flags, batch.filled,
-                                             markers, heights))  # fmt: skip
+        return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
+                                             stream.rest_heights, self._dv_dh, ints,
+                                             batch.height_mm, markers, heights))  # fmt: skip
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
-        if not (self.model.encoding.heater and len(self.heater)):
-            return self._no_heat[: len(rows)] if len(rows) <= MAX_BATCH else np.zeros(len(rows))
+        if not (self._heated and len(self.heater)):
+            n = len(rows)
+            zeros = self._no_heat.get(n)
+            if zeros is None:
+                zeros = self._no_heat[n] = np.zeros(n)
+                zeros.flags.writeable = False
+            return zeros
         at, pouches = self.heater.at, batch.pouches
         return np.array([at(pouches[r], t) for r, t in zip(rows.tolist(),
                                                             batch.t_ns[rows].tolist(),
@@ -236,10 +231,11 @@ class Estimator:
         b, out = st.batch, []
         model_id, horizons, horizons_s = self.model.model_id, self.model.horizons, self._horizons_s
         # One tolist() per block: indexing and float() per value cost more than the readout.
-        heights, markers, warming = st.heights.tolist(), st.markers.tolist(), st.warming_up.tolist()
+        heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.measured.tolist()
-        seq, t_ns, flags, filled = st.frames.tolist()
-        pouches = b.pouches if len(st.rows) == len(b.pouches) else [b.pouches[r] for r in st.rows]
+        seq, t_ns, flags, filled, warming = st.frames.tolist()
+        every = not b.events or len(st.rows) == len(b.pouches)
+        pouches = b.pouches if every else [b.pouches[r] for r in st.rows.tolist()]
         for j, pouch in enumerate(pouches):
             k, f, bits = dv_dh[j], flags[j], filled[j]
             preds = [
@@ -249,7 +245,7 @@ class Estimator:
             out.append(Estimate(
                 pouch=pouch, seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
                 height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
-                flags=Flags(warming_up=warming[j], gap=bool(f & GAP),
+                flags=Flags(warming_up=warming[j] == 1, gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
                             relabelled=bool(f & RELABELLED)),
             ))  # fmt: skip
@@ -282,21 +278,20 @@ class Estimator:
 
 
 @nb.njit(cache=True)
-def _settle(since_reset, washout, slots, rows, rest_heights, dv_dh, height_mm, seq, t_ns, flags,
-            filled, markers, heights):  # fmt: skip
-    """What a batch's estimates need but the model, in one pass over its k estimated frames:
-    (measured (3, k), markers and heights copied out of the model's buffers, warming up
-    (k,), frames (4, k)); each frame counted since its slot's reset, in order (a slot may
-    come twice in one batch)."""
-    k = slots.shape[0]
-    measured, warming = np.empty((3, k)), np.empty(k, dtype=np.bool_)
-    frames = np.empty((4, k), dtype=np.int64)
+def _settle(since_reset, washout, rows, rest_heights, dv_dh, ints, height_mm, markers, heights):
+    """What a batch's estimates need but the model, in one pass over its k estimated frames
+    (rows of :attr:`Batch.ints`): (measured (3, k), markers and heights copied out of the
+    model's buffers, frames (5, k)); each frame counted since its slot's reset, in order
+    (a slot may come twice in one batch)."""
+    k = rows.shape[0]
+    measured, frames = np.empty((3, k)), np.empty((5, k), dtype=np.int64)
     for j in range(k):
-        s, r = slots[j], rows[j]
+        r = rows[j]
+        s = ints[0, r]
         since_reset[s] += 1
         h = height_mm[r] - rest_heights[s]
         measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
-        warming[j] = since_reset[s] <= washout or (flags[r] & UNSETTLED) != 0
-        frames[0, j], frames[1, j] = seq[r], t_ns[r]
-        frames[2, j], frames[3, j] = flags[r], filled[r]
-    return measured, markers[:k].copy(), heights[:k].copy(), warming, frames
+        frames[0, j], frames[1, j] = ints[1, r], ints[2, r]  # seq, t_ns
+        frames[2, j], frames[3, j] = ints[4, r], ints[5, r]  # flags, filled
+        frames[4, j] = since_reset[s] <= washout or (ints[4, r] & UNSETTLED) != 0
+    return measured, markers[:k].copy(), heights[:k].copy(), frames

@@ -156,48 +156,67 @@ class Rejected:
 class Batch:
     """Frames judged together (a rig's tick, or per-pouch frames drained at once), as arrays.
 
-    Row i is ``pouches[i]``; ``code[i] == 0`` means accepted, else it is the index + 1 in
+    Column i is ``pouches[i]``; ``code[i] == 0`` means accepted, else it is the index + 1 in
     :data:`REJECTIONS` of the reason. Only the accepted rows are in :attr:`accepted`.
     """
 
     pouches: list[str]
-    slots: np.ndarray
-    seq: np.ndarray
-    t_ns: np.ndarray
+    ints: np.ndarray
+    """(6, P) int64, a column per frame: slot, seq, t_ns, code, flags, filled markers (bits)
+    — one array, so a batch of one frame costs as few array operations as a large one."""
     markers: np.ndarray
     """(P, 5, 3) as repaired (rows of rejected frames are left as they came)."""
-    code: np.ndarray
-    flags: np.ndarray
-    filled: np.ndarray
     height_mm: np.ndarray
     rejected: list[Rejected]
     events: int
     """Rows that are not plain accepted frames (a rejection, a reset, a calibration): when
     0, every row is accepted and none needs a reset, the common case of a rig's tick."""
 
+    slots = property(lambda self: self.ints[0])
+    seq = property(lambda self: self.ints[1])
+    t_ns = property(lambda self: self.ints[2])
+    code = property(lambda self: self.ints[3])
+    flags = property(lambda self: self.ints[4])
+    filled = property(lambda self: self.ints[5])
+
     @property
     def accepted(self) -> np.ndarray:
         if not self.events:
-            return np.arange(len(self.code))
-        return (self.code == 0).nonzero()[0]
+            return _every_row(len(self.pouches))
+        return (self.ints[3] == 0).nonzero()[0]
 
     def has(self, flag: int) -> np.ndarray:
         """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`,
         :data:`UNSETTLED`) set."""
-        return (self.flags & flag) != 0
+        return (self.ints[4] & flag) != 0
 
     def reset(self, i: int) -> bool:
-        return bool(self.flags[i] & _RESET)
+        return bool(self.ints[4, i] & _RESET)
 
     def gap(self, i: int) -> bool:
-        return bool(self.flags[i] & _GAP)
+        return bool(self.ints[4, i] & _GAP)
 
     def relabelled(self, i: int) -> bool:
-        return bool(self.flags[i] & _RELABELLED)
+        return bool(self.ints[4, i] & _RELABELLED)
 
     def filled_markers(self, i: int) -> list[int]:
-        bits = int(self.filled[i])
+        bits = int(self.ints[5, i])
         return [k for k in range(5) if bits >> k & 1] if bits else []
+
+
+_ROWS: dict[int, np.ndarray] = {}
+
+
+def _every_row(n: int) -> np.ndarray:
+    """``arange(n)``, read-only and made once per size (a batch of one needs it 120 times a
+    second per pouch)."""
+    rows = _ROWS.get(n)
+    if rows is None:
+        if len(_ROWS) > 4096:
+            _ROWS.clear()
+        rows = _ROWS[n] = np.arange(n)
+        rows.flags.writeable = False
+    return rows
 
 
 class Intake:
@@ -304,20 +323,23 @@ class Intake:
             return self._reject("malformed", str(exc))
         if parsed != (frame.rig, "markers"):
             return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
-        pouches = frame.pouches
-        n = len(pouches)
-        seq, t_ns = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-        seq.fill(frame.seq)  # np.full's Python costs more, measured here
-        t_ns.fill(frame.t_ns)
-        markers = _marker_array([p.markers for p in pouches])
-        return self._judge_arrays([p.pouch for p in pouches], seq, t_ns, markers, now_ns)
+        self._sweep(now_ns)
+        pouches, get = [p.pouch for p in frame.pouches], self._slot_of.get
+        known = [get(p, -1) for p in pouches]
+        ints = np.zeros((6, len(pouches)), dtype=np.int64)
+        ints[0], ints[1], ints[2] = known, frame.seq, frame.t_ns
+        markers = _marker_array([p.markers for p in frame.pouches])
+        return self._judge_arrays(pouches, known, ints, markers, now_ns)
 
     def judge_many(self, frames: Sequence[MarkerFrame], now_ns: int = 0) -> Batch:
         """Decoded per-pouch frames (keys checked) in one kernel call: row i is ``frames[i]``."""
-        seq = np.array([f.seq for f in frames], dtype=np.int64)
-        t_ns = np.array([f.t_ns for f in frames], dtype=np.int64)
+        self._sweep(now_ns)
+        get = self._slot_of.get
+        pouches = [f.pouch for f in frames]
+        known = [get(p, -1) for p in pouches]
+        ints = _int_columns(known, [f.seq for f in frames], [f.t_ns for f in frames])
         markers = _marker_array([f.markers for f in frames])
-        return self._judge_arrays([f.pouch for f in frames], seq, t_ns, markers, now_ns)
+        return self._judge_arrays(pouches, known, ints, markers, now_ns)
 
     def judge_frames(
         self,
@@ -328,26 +350,24 @@ class Intake:
         now_ns: int = 0,
     ) -> Batch:
         """Judge decoded frames (row i: ``pouches[i]``'s frame ``seq[i]``) in one kernel call."""
-        seq_a, t_a = np.asarray(seq, dtype=np.int64), np.asarray(t_ns, dtype=np.int64)
-        return self._judge_arrays(list(pouches), seq_a, t_a, _marker_array(markers), now_ns)
+        self._sweep(now_ns)
+        pouches, get = list(pouches), self._slot_of.get
+        known = [get(p, -1) for p in pouches]
+        ints = _int_columns(known, list(seq), list(t_ns))
+        return self._judge_arrays(pouches, known, ints, _marker_array(markers), now_ns)
 
     def _judge_arrays(
-        self, pouches: list[str], seq: np.ndarray, t_ns: np.ndarray, m: np.ndarray, now_ns: int
+        self, pouches: list[str], known: list[int], ints: np.ndarray, m: np.ndarray, now_ns: int
     ) -> Batch:
-        """:meth:`judge_frames` on arrays: a pouch's slot, then the kernel, then what is rare.
+        """Frames on arrays: new pouches their slots, then the kernel, then what is rare.
 
-        A batch of one frame is the common case live: a fixed number of array operations,
-        whatever the batch, and the per-frame work in the kernel.
+        ``known``: each frame's slot (−1: none yet), as in ``ints[0]``. A batch of one frame
+        is the common case live: a fixed number of array operations, whatever the batch,
+        and the per-frame work in the kernel.
         """
-        n = len(pouches)
         rejected: list[Rejected] = []
-        if now_ns and now_ns >= self._sweep_ns:
-            self._expire(now_ns)
-        get = self._slot_of.get
-        known = [get(p, -1) for p in pouches]
-        slots = np.array(known, dtype=np.int64)
-        code, flags, filled = out = np.zeros((3, n), dtype=np.int64)
         if -1 in known:  # new pouches (in order: one may come twice in drained frames)
+            slots, code, get = ints[0], ints[3], self._slot_of.get
             for i in (slots < 0).nonzero()[0].tolist():
                 s = get(pouches[i])
                 if s is None:
@@ -357,13 +377,13 @@ class Intake:
                         code[i] = REJECTIONS.index(why[0]) + 1
                         s = -1
                 slots[i] = s
-        heights = np.empty(n)
+        heights = np.empty(len(pouches))
         events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
-                        self._rest, slots, seq, t_ns, m, now_ns, out, heights,
-                        self._tally)  # fmt: skip
+                        self._rest, ints, m, now_ns, heights, self._tally)  # fmt: skip
         events += len(rejected)
-        batch = Batch(pouches, slots, seq, t_ns, m, code, flags, filled, heights, rejected, events)
+        batch = Batch(pouches, ints, m, heights, rejected, events)
         if events:  # calibrations to compute, rejections to describe: rare
+            slots, seq, t_ns, code, flags = ints[:5]
             for i in np.flatnonzero(flags & _CALIBRATE):
                 self._calibrate(int(slots[i]))
             for i in np.flatnonzero((code > 0) & (slots >= 0)):
@@ -422,6 +442,10 @@ class Intake:
         self._calibration[s] = None
         self._free.append(s)
 
+    def _sweep(self, now_ns: int) -> None:
+        if now_ns and now_ns >= self._sweep_ns:
+            self._expire(now_ns)
+
     def _expire(self, now_ns: int) -> None:
         """Forget pouches silent for ``expire_s`` (checked about once a second)."""
         self._sweep_ns = now_ns + 1_000_000_000
@@ -443,6 +467,12 @@ class Intake:
         return Rejected(reason, detail, pouch)
 
 
+def _int_columns(slots: list[int], seq: list[int], t_ns: list[int]) -> np.ndarray:
+    """:attr:`Batch.ints` of frames: slots, sequence numbers and times, the rest 0."""
+    z = [0] * len(slots)
+    return np.array((slots, seq, t_ns, z, z, z), dtype=np.int64)
+
+
 def _marker_array(markers: Sequence[Sequence[tuple[float, float, float] | None]]) -> np.ndarray:
     """Frames' markers (5 rows each, None = occluded) as a (P, 5, 3) array, NaN where occluded.
 
@@ -461,26 +491,26 @@ _NINT = 8
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, out, heights,
-           tally):  # fmt: skip
-    """Judge frame i of pouch slot ``slots[i]`` for every i, in order.
+def _judge(p, ints, last, fill_age, cal_sum, rest, frames, m, now_ns, heights, tally):
+    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order.
 
-    Writes ``out`` (3, P) — code (0 = accepted, else a rejection's code), flags, filled
-    markers (bits) — and ``heights`` (NaN unless accepted), repairs ``m`` in place, moves
-    each slot's state on and counts into ``tally``. A slot of −1 (a frame already refused)
-    is skipped. Frames of one slot in one batch are judged in order. Returns how many
-    frames need Python afterwards (a calibration to compute, a rejection to describe, a
-    slot to reset).
+    ``frames`` is :attr:`Batch.ints` (slot, seq, t_ns; code, flags and filled bits are
+    written here, code 0 = accepted), ``heights`` gets the measured heights (NaN unless
+    accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
+    ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
+    batch are judged in order. Returns how many frames need Python afterwards (a
+    calibration to compute, a rejection to describe, a slot to reset).
     """
     events = 0
-    for i in range(slots.shape[0]):
-        s = slots[i]
+    for i in range(frames.shape[1]):
+        s = frames[0, i]
         if s < 0:
             heights[i] = np.nan
             continue
         c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
-                                            rest[s], seq[i], t_ns[i], m[i], now_ns)  # fmt: skip
-        out[0, i], out[1, i], out[2, i], heights[i] = c, f, bits, h
+                                            rest[s], frames[1, i], frames[2, i], m[i],
+                                            now_ns)  # fmt: skip
+        frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
         tally[_N_MISSING + 1] += missing
         if c:
             tally[c] += 1
