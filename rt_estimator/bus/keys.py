@@ -3,8 +3,10 @@
     lpm/<pouch>/markers | heater | estimate | truth | target | control
     lpm/rig/<rig>/markers | estimate
     lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
-    lpm/@recorder/<name>/status,  lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
+    lpm/@recorder/<name>/status,  liveliness lpm/@recorder/<name>
+    lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
     lpm/@heater/<name>/status,  liveliness lpm/@heater/<name>
+    liveliness lpm/@controller/<pouch>  (its state: lpm/<pouch>/control)
 
 The MCAP topic of a message is its key, so this grammar also names recordings' channels.
 """
@@ -38,6 +40,7 @@ __all__ = [
     "TOPICS",
     "TOPIC_TYPES",
     "bridge_key",
+    "controller_key",
     "estimator_key",
     "heater_bridge_key",
     "key",
@@ -140,9 +143,19 @@ def heater_bridge_key(name: str, what: str | None = None) -> str:
     return f"{base}/{what}" if what else base
 
 
-def recorder_key(name: str) -> str:
-    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz."""
-    return f"{ROOT}/@recorder/{_checked('recorder name', name)}/status"
+def recorder_key(name: str, what: str | None = "status") -> str:
+    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz;
+    ``what=None``: its liveliness token ``lpm/@recorder/<name>``."""
+    base = f"{ROOT}/@recorder/{_checked('recorder name', name)}"
+    return f"{base}/{what}" if what else base
+
+
+def controller_key(pouch: str) -> str:
+    """``lpm/@controller/<pouch>``: the liveliness token of the one controller of a pouch.
+
+    A controller's state is its ControlState on ``lpm/<pouch>/control``.
+    """
+    return f"{ROOT}/@controller/{_checked('pouch id', pouch)}"
 
 
 SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status",

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import capture, heater, models, plant, recordings, serve, tools, view
+from . import capture, heater, introspect, models, plant, recordings, serve, tools, view
 from .common import Parser, Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
@@ -18,6 +18,9 @@ COMMANDS: list[Callable[[Sub], None]] = [
     capture.add_capture,
     heater.add_heater_bridge,
     plant.add_actuate,
+    introspect.add_status,
+    introspect.add_topics,
+    introspect.add_echo,
     recordings.add_record,
     recordings.add_info,
     recordings.add_replay,

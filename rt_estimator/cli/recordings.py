@@ -141,33 +141,103 @@ def add_replay(sub: Sub) -> None:
 
 
 def add_info(sub: Sub) -> None:
-    p = sub.add_parser("info", help="what is in MCAP files: messages per topic, duration")
+    p = sub.add_parser(
+        "info",
+        help="what is in MCAP files, like `ros2 bag info`: span, size, topics and their rates",
+        description="For each MCAP file (directories: every *.mcap below them): start and end "
+        "(wall clock), duration, size, chunk compression, and per topic its messages, rate, "
+        "schema (name/encoding) and message encoding, from the file's summary section. A "
+        "crashed file is read as far as it goes and says why it stops; a file that is not "
+        "MCAP is named with the reason, and the others are still listed. Exit 1 when a "
+        "path holds no MCAP file or a file is damaged or incomplete.",
+    )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     p.add_argument("--json", action="store_true", help="one JSON object per file")
+    p.set_defaults(handler=_info)
 
-    def run(args: argparse.Namespace) -> int:
-        import msgspec
 
-        from ..recording.reader import recording_files, summary
+def _info(args: argparse.Namespace) -> int:
+    import msgspec
 
-        status = 0
-        for path in recording_files(args.files):
+    from ..recording.reader import recording_files, summary
+
+    status = 0
+    done = []
+    for item in args.files:
+        if not item.exists():
+            print(f"{item}: no such file or directory", file=sys.stderr)
+            status = 1
+            continue
+        files = recording_files(item, recursive=True)
+        if not files:
+            print(f"{item}: no MCAP files in this directory", file=sys.stderr)
+            status = 1
+        for path in files:
             try:
                 s = summary(path)
             except (OSError, ValueError) as exc:
-                print(f"error: {exc}", file=sys.stderr)
+                reason = str(exc).removeprefix(f"{path}: ")
+                print(f"{path}: UNREADABLE: {reason}", file=sys.stderr)
                 status = 1
                 continue
-            if args.json:
-                print(msgspec.json.encode(s).decode())
-                continue
-            state = "complete" if s.complete else "NO FOOTER (crashed? run `rt-estimator recover`)"
-            print(f"{path}: {s.messages} messages, {s.duration_s:.1f} s, {state}")
-            for topic, n in sorted(s.topics.items()):
-                print(f"  {n:>9}  {topic}")
-        return status
+            status |= not s.complete
+            done.append(s)
+            print(msgspec.json.encode(s).decode() if args.json else _describe(s), flush=True)
+    if len(done) > 1 and not args.json:
+        print(_total(done))
+    return status
 
-    p.set_defaults(handler=run)
+
+def _describe(s) -> str:
+    """One file as ``info`` prints it: a header, the time span, then a row per topic."""
+    from ..ops.progress import duration
+
+    chunks = ", ".join(f"{n} {c}" for c, n in sorted(s.compression.items())) or "none"
+    state = "complete" if s.complete else (
+        f"INCOMPLETE: {s.stopped}; `rt-estimator recover` makes it a valid file")  # fmt: skip
+    lines = [
+        f"{s.path}: {state}",
+        f"  {s.messages} messages on {len(s.channels)} topics, "
+        f"{s.duration_s:.1f} s ({duration(s.duration_s)}), {_size(s.size_bytes)}, "
+        f"chunks: {chunks}",
+    ]
+    if s.messages:
+        lines.append(f"  start {_wall(s.start_ns)}   end {_wall(s.end_ns)}")
+    if s.channels:
+        rows = sorted(s.channels.items())
+        width = max(len(t) for t, _ in rows)
+        schemas = [f"{t.schema}/{t.schema_encoding}" if t.schema else "-" for _, t in rows]
+        sw = max(len(x) for x in ["SCHEMA", *schemas])
+        lines.append(f"  {'MESSAGES':>9} {'HZ':>8}  {'TOPIC':<{width}}  {'SCHEMA':<{sw}}  ENCODING")
+        for (topic, t), schema in zip(rows, schemas, strict=True):
+            hz = f"{t.messages / s.duration_s:.1f}" if s.duration_s > 0 else "-"
+            lines.append(f"  {t.messages:>9} {hz:>8}  {topic:<{width}}  {schema:<{sw}}  "
+                         f"{t.message_encoding}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def _total(done: list) -> str:
+    start = min(s.start_ns for s in done if s.messages) if any(s.messages for s in done) else 0
+    end = max(s.end_ns for s in done)
+    span = f", {_wall(start)} to {_wall(end)}" if start else ""
+    messages = sum(s.messages for s in done)
+    return (f"{len(done)} files: {messages} messages, "
+            f"{_size(sum(s.size_bytes for s in done))}{span}")  # fmt: skip
+
+
+def _wall(t_ns: int) -> str:
+    """Wall-clock time of a log time, in this machine's zone, to the millisecond."""
+    from datetime import datetime
+
+    return datetime.fromtimestamp(t_ns / 1e9).astimezone().isoformat(" ", "milliseconds")
+
+
+def _size(n: int) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} bytes"
 
 
 def add_recover(sub: Sub) -> None:

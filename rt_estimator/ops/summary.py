@@ -1,10 +1,10 @@
-"""One-line summaries of a service's state, for systemd's ``STATUS=`` (``systemctl status``)."""
+"""One-line summaries of a service's state: systemd's ``STATUS=`` and ``rt-estimator status``."""
 
 from __future__ import annotations
 
-from ..bus.messages import Health, RecorderStatus
+from ..bus.messages import BridgeStatus, ControlState, Health, RecorderStatus
 
-__all__ = ["health_line", "recorder_line"]
+__all__ = ["bridge_line", "control_line", "health_line", "recorder_line"]
 
 
 def health_line(h: Health) -> str:
@@ -27,3 +27,27 @@ def recorder_line(s: RecorderStatus) -> str:
     if s.deleted_files or s.kept_bytes:
         line += f"; {s.kept_bytes / 2**20:.1f} MiB kept, {s.deleted_files} files deleted"
     return line
+
+
+def bridge_line(s: BridgeStatus) -> str:
+    """Is the capture system streaming, are the rig's pouches mapped, is anything dropped."""
+    state = "streaming" if s.connected else "NOT CONNECTED"
+    if not s.connected and s.last_error:
+        state += f": {s.last_error}"
+    line = (
+        f"{s.source} {state}, rig {s.rig}: {s.resolved}/{s.pouches} pouches mapped, "
+        f"{s.frames_in} frames in, {s.frames_out} ticks out, {sum(s.dropped.values())} dropped"
+    )
+    if s.latency.n:
+        line += f", p99 {s.latency.p99_us / 1e3:.2f} ms"
+    return line
+
+
+def control_line(s: ControlState) -> str:
+    """What the controller steers to, what it sees and what it does with the heater."""
+    target = "released" if s.target_ul is None else f"target {s.target_ul:.0f} µL"
+    line = (
+        f"{s.controller} {s.status}, {target}: measured {s.measured_ul:.0f} µL, "
+        f"predicted {s.predicted_ul:.0f} µL, duty {s.duty:.2f}"
+    )
+    return line + (f" ({s.note})" if s.note else "")

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import msgspec
 import zenoh
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Channel, Message, Metadata, Schema
 
 from ..bus.keys import message_type
 from ..bus.messages import MessageError, decode
@@ -27,6 +27,7 @@ from .recover import DAMAGE, RecoverReport, salvage
 __all__ = [
     "RawMessage",
     "RecordingSummary",
+    "TopicSummary",
     "read_messages",
     "read_raw",
     "recording_files",
@@ -49,12 +50,16 @@ class RawMessage(NamedTuple):
     publish_time_ns: int
 
 
-def recording_files(paths: Paths) -> list[Path]:
-    """``paths`` as a list of files; a directory stands for the ``*.mcap`` files in it."""
+def recording_files(paths: Paths, recursive: bool = False) -> list[Path]:
+    """``paths`` as a list of files; a directory stands for the ``*.mcap`` files in it
+    (and, ``recursive``, in every directory below it)."""
     items = [paths] if isinstance(paths, str | os.PathLike) else list(paths)
     files: list[Path] = []
     for item in map(Path, items):
-        files.extend(sorted(item.glob("*.mcap")) if item.is_dir() else [item])
+        if item.is_dir():
+            files.extend(sorted(item.rglob("*.mcap") if recursive else item.glob("*.mcap")))
+        else:
+            files.append(item)
     return files
 
 
@@ -164,6 +169,16 @@ def _salvaged_messages(f, path: Path, match: Callable[[str], bool]) -> Iterator[
         log.warning("%s: read up to byte %d: %s", path, report.readable_bytes, report.stopped)
 
 
+class TopicSummary(msgspec.Struct, kw_only=True):
+    """One topic of a file: how many messages, of which schema, in which encoding."""
+
+    messages: int = 0
+    schema: str | None = None
+    """The schema's name (our message type, or a Foxglove one); None: no schema."""
+    schema_encoding: str | None = None
+    message_encoding: str = ""
+
+
 class RecordingSummary(msgspec.Struct, kw_only=True):
     """What is in one file (``rt-estimator info``)."""
 
@@ -175,6 +190,13 @@ class RecordingSummary(msgspec.Struct, kw_only=True):
     start_ns: int
     end_ns: int
     metadata: dict[str, dict[str, str]]
+    size_bytes: int = 0
+    channels: dict[str, TopicSummary] = {}
+    """Per topic: messages, schema and encodings."""
+    compression: dict[str, int] = {}
+    """Chunks by compression (``zstd``, ``lz4``; ``none``: uncompressed)."""
+    stopped: str | None = None
+    """A crashed file: why it cannot be read further."""
 
     @property
     def duration_s(self) -> float:
@@ -182,7 +204,11 @@ class RecordingSummary(msgspec.Struct, kw_only=True):
 
 
 def summary(path: str | os.PathLike[str]) -> RecordingSummary:
-    """Counts per topic and time span: from the summary section, or by reading a crashed file."""
+    """Counts per topic and time span: from the summary section, or by reading a crashed file.
+
+    A complete file is described by its summary section alone (statistics, schemas,
+    channels, chunk indexes), without reading one message.
+    """
     path = Path(path)
     with open(path, "rb") as f:
         try:
@@ -192,45 +218,71 @@ def summary(path: str | os.PathLike[str]) -> RecordingSummary:
         except DAMAGE:
             stats = None
         if stats is not None:
-            topics: Counter[str] = Counter()
-            for channel_id, n in stats.channel_message_counts.items():
-                topics[info.channels[channel_id].topic] += n
+            channels: dict[str, TopicSummary] = {}
+            for channel_id, channel in info.channels.items():
+                t = _topic(channels, channel, info.schemas.get(channel.schema_id))
+                t.messages += stats.channel_message_counts.get(channel_id, 0)
+            compression = Counter(c.compression or "none" for c in info.chunk_indexes)
             return RecordingSummary(
                 path=str(path),
                 complete=True,
                 messages=stats.message_count,
-                topics=dict(topics),
+                topics={k: t.messages for k, t in channels.items()},
                 start_ns=stats.message_start_time,
                 end_ns=stats.message_end_time,
                 metadata={m.name: dict(m.metadata) for m in reader.iter_metadata()},
+                size_bytes=path.stat().st_size,
+                channels=channels,
+                compression=dict(compression),
             )
         f.seek(0)
         return _count(f, path)
 
 
+def _topic(channels: dict[str, TopicSummary], channel: Channel, schema: Schema | None):
+    """The topic's entry (a topic on two channels counts once, with the first's schema)."""
+    if channel.topic not in channels:
+        channels[channel.topic] = TopicSummary(
+            schema=schema.name if schema is not None else None,
+            schema_encoding=schema.encoding if schema is not None else None,
+            message_encoding=channel.message_encoding,
+        )
+    return channels[channel.topic]
+
+
 def _count(f, path: Path) -> RecordingSummary:
     report = RecoverReport(source=path)
-    channels: dict[int, str] = {}
-    topics: Counter[str] = Counter()
+    schemas: dict[int, Schema] = {}
+    by_id: dict[int, TopicSummary] = {}
+    channels: dict[str, TopicSummary] = {}
+    unknown = TopicSummary()
     metadata: dict[str, dict[str, str]] = {}
     start = end = None
     for record in salvage(f, report):
-        if isinstance(record, Channel):
-            channels[record.id] = record.topic
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            by_id[record.id] = _topic(channels, record, schemas.get(record.schema_id))
         elif isinstance(record, Message):
-            topics[channels.get(record.channel_id, "?")] += 1
+            by_id.get(record.channel_id, unknown).messages += 1
             start = record.log_time if start is None else min(start, record.log_time)
             end = record.log_time if end is None else max(end, record.log_time)
         elif isinstance(record, Metadata):
             metadata[record.name] = dict(record.metadata)
     if not report.records:
         raise ValueError(f"{path}: not an MCAP file ({report.stopped})")
+    if unknown.messages:
+        channels["?"] = unknown
     return RecordingSummary(
         path=str(path),
         complete=False,
-        messages=sum(topics.values()),
-        topics=dict(topics),
+        messages=sum(t.messages for t in channels.values()),
+        topics={k: t.messages for k, t in channels.items()},
         start_ns=start or 0,
         end_ns=end or 0,
         metadata=metadata,
+        size_bytes=path.stat().st_size,
+        channels=channels,
+        compression=dict(report.compression),
+        stopped=report.stopped or "no footer (still being written, or the writer died)",
     )

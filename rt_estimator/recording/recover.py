@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 import struct
 import time
+from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
@@ -55,6 +56,8 @@ class RecoverReport:
     """Why reading stopped before the end of the file (None: it did not)."""
     start_ns: int = 0
     end_ns: int = 0
+    compression: Counter[str] = field(default_factory=Counter)
+    """Chunks read, by compression (``none``: uncompressed)."""
 
     @property
     def duration_s(self) -> float:
@@ -79,6 +82,7 @@ def salvage(stream: BinaryIO, report: RecoverReport) -> Iterator[McapRecord]:
         report.records += 1
         report.readable_bytes = stream.tell()
         if isinstance(record, Chunk):
+            report.compression[record.compression or "none"] += 1
             try:
                 inner = breakup_chunk(record, validate_crc=True)
             except DAMAGE:

@@ -8,6 +8,7 @@ sources, so the safety and the final OFF are the schedule mode's.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -17,7 +18,7 @@ from typing import NamedTuple
 
 import zenoh
 
-from ..bus.keys import key
+from ..bus.keys import controller_key, key
 from ..bus.messages import ControlState, Estimate, MessageError, Target, Truth, decode, encode
 from ..plant.actuator import Actuator
 from ..plant.control import Controller
@@ -126,10 +127,17 @@ def run_control(
             )
     for sub, handle in jobs:
         threading.Thread(target=_receive, args=(sub, handle), daemon=True).start()
+    # One token per pouch (`rt-estimator status` lists them), once its subscriptions are in.
+    tokens = [session.liveliness().declare_token(controller_key(c.pouch)) for c in controllers]
     actuators = [
         Actuator(c.pouch, c, t0_ns=time.time_ns(), **(actuator or {})) for c in controllers
     ]
-    run_actuators(session, actuators, stop, clock)
+    try:
+        run_actuators(session, actuators, stop, clock)
+    finally:
+        for token in tokens:
+            with contextlib.suppress(zenoh.ZError):
+                token.undeclare()
 
 
 class Phase(NamedTuple):

@@ -108,6 +108,8 @@ def record(
     with open_session(bus or BusOptions()) as session:
         subs = [session.declare_subscriber(k, zenoh.handlers.RingChannel(queue)) for k in keys]
         status = session.declare_publisher(recorder_key(name))
+        # Last: whoever sees the token (`rt-estimator status`) knows the subscriptions are in.
+        token = session.liveliness().declare_token(recorder_key(name, None))
         log.info("recording %s into %s/%s_<N>.mcap", ", ".join(keys), directory, prefix)
         next_status = 0.0
         ready = False
@@ -144,6 +146,7 @@ def record(
                 package_log.removeHandler(drawing.logs)
             with contextlib.suppress(zenoh.ZError):
                 status.put(encode(rec.status()))
+                token.undeclare()
     log.info(
         "recorded %d messages in %d file(s); %d lost, %d on unknown topics, %d rejected",
         rec.messages,
