@@ -35,6 +35,7 @@ from .messages import (
 )
 
 __all__ = [
+    "KEY_FAMILIES",
     "NAME_RE",
     "ROOT",
     "TOPICS",
@@ -50,6 +51,7 @@ __all__ = [
     "recorder_key",
     "rig_key",
     "subscription_keys",
+    "typed",
 ]
 
 ROOT = "lpm"
@@ -161,6 +163,19 @@ def controller_key(pouch: str) -> str:
 SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status",
                 "lpm/@heater/*/status")  # fmt: skip
 """Topics under verbatim ``@`` chunks, which Zenoh's ``*`` and ``**`` never match."""
+
+KEY_FAMILIES = (
+    *(f"{ROOT}/*/{t}" for t in TOPICS),
+    *(f"{ROOT}/rig/*/{t}" for t in RIG_TOPIC_TYPES),
+    *SERVICE_KEYS,
+)
+"""Every key that carries a message type (:func:`message_type`), as key expressions."""
+
+
+def typed(key_expr: str) -> bool:
+    """Whether ``key_expr`` can match a key that carries a known message type."""
+    k = zenoh.KeyExpr(key_expr)
+    return any(k.intersects(zenoh.KeyExpr(f)) for f in KEY_FAMILIES)
 
 
 def subscription_keys(key: str) -> list[str]:

@@ -79,7 +79,7 @@ def add_echo(sub: Sub) -> None:
 def _echo(args: argparse.Namespace) -> int:
     import msgspec
 
-    from ..bus.keys import subscription_keys
+    from ..bus.keys import subscription_keys, typed
     from ..bus.session import open_session
     from ..ops.introspect import echo, readable
     from ..services.signals import stop_on_signals
@@ -89,6 +89,9 @@ def _echo(args: argparse.Namespace) -> int:
         print(f"error: --count must be >= 1, got {count}", file=sys.stderr)
         return 2
     subscription_keys(args.key)  # a bad key expression: one line, exit 2, before the bus
+    if not typed(args.key):
+        print(f"note: no message type is known for {args.key} (the key table: README.md); "
+              "showing payload sizes", file=sys.stderr)  # fmt: skip
     n = 0
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         for d in echo(session, args.key, stop, count=count, timeout_s=args.timeout):

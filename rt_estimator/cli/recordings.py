@@ -94,7 +94,11 @@ def add_replay(sub: Sub) -> None:
         description="Publish the messages of MCAP files (or directories of them) on their "
         "topics, with their recorded spacing. By default only the inputs of an estimator "
         "(lpm/*/markers, heater, truth, target), so a live estimator answers them with its "
-        "own estimates; --all or --key replays other topics.",
+        "own estimates; --all or --key replays other topics. --loop and --passes play it "
+        "again: each pass is stamped from now and its sequence numbers continue the last "
+        "pass's, so an estimator takes it as the pouch moving, not as frames it saw (with "
+        "--keep-time it rejects them as duplicates). A progress line goes to stderr (every "
+        "5 s when it is not a terminal).",
     )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     pace = p.add_mutually_exclusive_group()
@@ -112,28 +116,46 @@ def add_replay(sub: Sub) -> None:
     p.add_argument("--keep-time", action="store_true",
                    help="publish the recorded timestamps (default: moved so the first is now, "
                    "as a live estimator checks them against its clock)")  # fmt: skip
+    p.add_argument("--start-offset", type=non_negative, default=0.0, metavar="S",
+                   help="skip the first S seconds of the recording")  # fmt: skip
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--loop", action="store_true",
+                       help="play it again and again until interrupted")  # fmt: skip
+    again.add_argument("--passes", type=positive_int, default=1, metavar="N",
+                       help="play it N times in all")  # fmt: skip
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line on stderr")
     add_verbose(p)
     add_bus_arguments(p)
 
     def run(args: argparse.Namespace) -> int:
+        from ..ops.progress import Progress
         from ..recording.replay import INPUT_KEYS, replay
         from ..services.signals import stop_on_signals
 
         setup_logging(args.verbose, args)
         keys = None if args.all else tuple(args.key or INPUT_KEYS)
-        with stop_on_signals() as stop:  # a bad file or bus: one `error:` line (cli.main)
-            report = replay(
-                args.files,
-                bus_options(args),
-                keys=keys,
-                speed=None if args.max else args.speed,
-                stop=stop,
-                wait_s=args.wait,
-                retime=not args.keep_time,
-            )
+        progress = None if args.quiet else Progress("replay")
+        try:
+            with stop_on_signals() as stop:  # a bad file or bus: one `error:` line (cli.main)
+                report = replay(
+                    args.files,
+                    bus_options(args),
+                    keys=keys,
+                    speed=None if args.max else args.speed,
+                    stop=stop,
+                    wait_s=args.wait,
+                    retime=not args.keep_time,
+                    passes=None if args.loop else args.passes,
+                    start_offset_s=args.start_offset,
+                    progress=progress,
+                )
+        finally:
+            if progress is not None:
+                progress.close()
+        again = f" ({report.passes} passes)" if report.passes > 1 else ""
         print(
             f"replayed {report.messages} messages on {len(report.topics)} topics "
-            f"in {report.duration_s:.2f} s"
+            f"in {report.duration_s:.2f} s{again}"
         )
         return 0
 

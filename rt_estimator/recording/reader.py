@@ -93,10 +93,13 @@ def _is_key(topic: str) -> bool:
     return True
 
 
-def read_raw(paths: Paths, topics: Topics = None) -> Iterator[RawMessage]:
-    """Every recorded message on ``topics`` (key expressions), in log-time order across files."""
+def read_raw(
+    paths: Paths, topics: Topics = None, start_ns: int | None = None
+) -> Iterator[RawMessage]:
+    """Every recorded message on ``topics`` (key expressions), in log-time order across files;
+    from log time ``start_ns`` on (the chunk indexes skip what comes before)."""
     match = topic_filter(topics)
-    per_file = [_file_messages(p, match) for p in recording_files(paths)]
+    per_file = [_file_messages(p, match, start_ns) for p in recording_files(paths)]
     yield from heapq.merge(*per_file, key=lambda m: m.log_time_ns)
 
 
@@ -129,7 +132,9 @@ def read_messages(
         log.warning("skipped %s", dict(skipped))
 
 
-def _file_messages(path: Path, match: Callable[[str], bool]) -> Iterator[RawMessage]:
+def _file_messages(
+    path: Path, match: Callable[[str], bool], start_ns: int | None = None
+) -> Iterator[RawMessage]:
     with open(path, "rb") as f:
         try:
             reader = make_reader(f)
@@ -146,12 +151,14 @@ def _file_messages(path: Path, match: Callable[[str], bool]) -> Iterator[RawMess
                 path,
             )
             f.seek(0)
-            yield from _salvaged_messages(f, path, match)
+            for m in _salvaged_messages(f, path, match):
+                if start_ns is None or m.log_time_ns >= start_ns:
+                    yield m
             return
         topics = [c.topic for c in info.channels.values() if match(c.topic)]
         if not topics:
             return
-        for _, channel, m in reader.iter_messages(topics=topics):
+        for _, channel, m in reader.iter_messages(topics=topics, starting_at=start_ns):
             yield RawMessage(channel.topic, m.data, m.log_time, m.publish_time)
 
 
