@@ -16,6 +16,7 @@ import zenoh
 from rt_estimator.bus.messages import HeaterCommand, MarkerFrame, encode
 from rt_estimator.recording.reader import read_messages, read_raw, summary
 from rt_estimator.recording.writer import RecordingWriter, RotatingRecorder
+from tests.harness import drain
 from tests.test_recorder import estimate, frame
 
 T0 = 1_800_000_000_000_000_000
@@ -177,3 +178,81 @@ def test_bad_key_expressions_are_clear_errors(tmp_path):
             [sys.executable, "-m", "rt_estimator", *args], capture_output=True, text=True
         )
         assert out.returncode == code and "invalid key expression" in out.stderr
+
+
+def test_passes_and_start_offset_continue_the_sequence_from_the_offset(tmp_path, sessions, hub):
+    import io
+
+    from rt_estimator.bus.session import BusOptions
+    from rt_estimator.ops.progress import Progress
+    from rt_estimator.recording.replay import replay
+
+    path = tmp_path / "rec.mcap"
+    replay_file(path)  # 60 frames 20 ms apart from T0, heater commands at frames 0, 15, 30, 45
+    bus_s = sessions(listen=True)
+    sub = bus_s.declare_subscriber("lpm/**", zenoh.handlers.RingChannel(10_000))
+    lines = io.StringIO()
+    report = replay(path, BusOptions(connect=(hub,)), speed=None, passes=2, start_offset_s=0.5,
+                    progress=Progress("replay", lines, every_s=0))  # fmt: skip
+    got = [(str(s.key_expr), msgspec.json.decode(s.payload.to_bytes())) for s in drain(sub)]
+    # From 0.5 s on: frames 25-59 and the heater at 30 and 45, twice; the second pass's
+    # sequence numbers continue the first's, its stamps come after them.
+    frames = [m for k, m in got if k.endswith("markers")]
+    heater = [m for k, m in got if k.endswith("heater")]
+    assert [f["seq"] for f in frames] == list(range(25, 60)) + list(range(60, 95))
+    assert [h["seq"] for h in heater] == [30, 45, 46, 61]
+    assert [f["t_ns"] for f in frames] == sorted(f["t_ns"] for f in frames)
+    assert report.messages == len(got) == 74 and report.passes == 2
+    shown = lines.getvalue().splitlines()
+    assert shown and all(line.startswith("replay: ") and "messages" in line for line in shown)
+    assert "pass 2 of 2" in shown[-1] and " of 0.7 s" in shown[-1]
+
+    with pytest.raises(ValueError, match="past the end of the recording"):
+        replay(path, BusOptions(connect=(hub,)), speed=None, start_offset_s=5.0)
+
+
+@pytest.mark.slow
+def test_loop_replays_until_interrupted(tmp_path, sessions, hub, procs):
+    path = tmp_path / "rec.mcap"
+    replay_file(path, n=30)  # 0.58 s a pass
+    bus_s = sessions(listen=True)
+    sub = bus_s.declare_subscriber("lpm/*/markers", zenoh.handlers.RingChannel(10_000))
+    p = procs.start("replay", str(path), "--loop", "--start-offset", "0.2", "--connect", hub)
+    got: list[dict] = []
+    deadline = time.monotonic() + 30
+    while len(got) < 3 * 20 + 5:  # into a fourth pass
+        assert time.monotonic() < deadline and p.poll() is None, p.stdout.read()
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.01)
+            continue
+        got.append(msgspec.json.decode(s.payload.to_bytes()))
+    assert procs.stop(p, signal.SIGINT) == 0
+    out = p.stdout.read()
+    assert "replayed" in out and "passes)" in out
+    seqs = [m["seq"] for m in got]
+    assert seqs == list(range(10, 10 + len(seqs)))  # frames 10-29, then on without a break
+
+
+def test_progress_redraws_on_a_terminal_and_prints_lines_elsewhere():
+    import io
+
+    from rt_estimator.ops.progress import Progress, duration
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    log, tty = io.StringIO(), Tty()
+    quiet = Progress("x", log)
+    assert not quiet.due() and quiet.every_s == 5.0  # a log: a line every 5 s, not now
+    for stream in (log, tty):
+        p = Progress("x", stream, every_s=0)
+        assert p.due()
+        p.show("1 of 4", 0.25)
+        p.show("2 of 4")
+        p.close()
+    assert log.getvalue().splitlines()[0].startswith("x: 1 of 4, 25 %, ETA ")
+    assert log.getvalue().splitlines()[1] == "x: 2 of 4" and "\r" not in log.getvalue()
+    assert tty.getvalue().startswith("\r\033[Kx: 1 of 4") and tty.getvalue().endswith("\r\033[K")
+    assert (duration(61), duration(3725)) == ("1:01", "1:02:05")

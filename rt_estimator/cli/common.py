@@ -162,10 +162,10 @@ def setup_logging(verbose: bool, args: argparse.Namespace | None = None) -> None
 def add_schedule_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("schedule (random from --seed and the pouch id, or explicit)")
     g.add_argument("--pairs", type=positive_int, default=1000,
-                   help="random (t_on, t_off) pairs (1000)")  # fmt: skip
+                   help="random (t_on, t_off) pairs")  # fmt: skip
     g.add_argument("--schedule", metavar="T_ON:T_OFF,…", help='explicit pairs, e.g. "10:5,20:8"')
     g.add_argument("--schedule-file", type=Path, help="explicit pairs, T_ON:T_OFF per line")
-    g.add_argument("--repeats", type=positive_int, default=5, help="repeats of each pair (5)")
+    g.add_argument("--repeats", type=positive_int, default=5, help="repeats of each pair")
     g.add_argument("--pause", type=non_negative, default=7.5,
                    help="s off after each pair's repeats")  # fmt: skip
 

@@ -76,8 +76,8 @@ def add_heater_bridge(sub: Sub) -> None:
         "the firmware does (watchdog included) and log every change of its outputs.",
     )
     e.add_argument("--link", type=Path, required=True, help="path of the symlink to create")
-    e.add_argument("--channels", type=int, default=4, help="(4)")
-    e.add_argument("--watchdog-ms", type=int, default=1000, help="(1000)")
+    e.add_argument("--channels", type=int, default=4, help="channels of the emulated board")
+    e.add_argument("--watchdog-ms", type=int, default=1000, help="the emulated board's watchdog")
     e.add_argument("--reply-delay", type=float, default=0.0, help="s added to every reply")
     e.add_argument("--silent", action="store_true", help="obey but never answer")
     e.set_defaults(handler=_emulate)

@@ -14,8 +14,9 @@ def add_status(sub: Sub) -> None:
         "status",
         help="every estimator, recorder, bridge and controller on the bus, and its state",
         description="Find the services by their liveliness tokens (lpm/@estimator/<name>, "
-        "lpm/@recorder/<name>, lpm/@bridge/<name>, lpm/@controller/<pouch>) and show what "
-        "each last published: Health, RecorderStatus, BridgeStatus, ControlState. STATE is ok, "
+        "lpm/@recorder/<name>, lpm/@bridge/<name>, lpm/@heater/<name>, "
+        "lpm/@controller/<pouch>) and show what each last published: Health, RecorderStatus, "
+        "BridgeStatus, HeaterBridgeStatus, ControlState. STATE is ok, "
         "degraded (it reports a problem), silent (alive, said nothing yet) or gone (heard, "
         "but its token is gone). Exit 1 when nothing matches or anything is not ok.",
     )

@@ -54,11 +54,11 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, or data.npy")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (.npz)")
-    p.add_argument("--horizons", default="1,30,60,120", help="frames ahead (default 1,30,60,120)")
+    p.add_argument("--horizons", default="1,30,60,120", help="frames ahead")
     p.add_argument(
         "--variant",
         default="physres",
-        help="physres, esn, leaky-physres, a comma list of them, or all (physres)",
+        help="physres, esn, leaky-physres, a comma list of them, or all",
     )
     p.add_argument(
         "--budget",
@@ -68,7 +68,7 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="bound the search: try candidates in passes while time is left "
         "(default: try every candidate in one pass)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights (0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights")
     p.add_argument(
         "--washout", type=non_negative_int, default=100, help="frames left out after a restart"
     )
@@ -76,32 +76,30 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         "hyper-parameters (a comma-separated list tries each; the best on validation wins; "
         "'esn:1/300' gives the ESN 1 and the other variants 300)"
     )
-    g.add_argument("--units", default="1000", help="reservoir size N (1000)")
-    g.add_argument("--scale", default="1", help="input scale, mm per unit of input (1)")
-    g.add_argument("--heater", default="on", help="heater state as an input: on, off (on)")
-    g.add_argument("--heater-scale", default="1", help="the heater input is level / this (1)")
-    g.add_argument("--direct-input", default="off", help="readout of [x, u, 1]: on, off (off)")
-    g.add_argument("--alpha", default="1", help="physres, leaky-physres: sigmoid scaling α (1)")
-    g.add_argument("--lam", default="1", help="physres, leaky-physres: latency λ (1)")
-    g.add_argument("--tau", default="1", help="state delay τ (1)")
+    g.add_argument("--units", default="1000", help="reservoir size N")
+    g.add_argument("--scale", default="1", help="input scale, mm per unit of input")
+    g.add_argument("--heater", default="on", help="heater state as an input: on, off")
+    g.add_argument("--heater-scale", default="1", help="the heater input is level / this")
+    g.add_argument("--direct-input", default="off", help="readout of [x, u, 1]: on, off")
+    g.add_argument("--alpha", default="1", help="physres, leaky-physres: sigmoid scaling α")
+    g.add_argument("--lam", default="1", help="physres, leaky-physres: latency λ")
+    g.add_argument("--tau", default="1", help="state delay τ")
     d = Grid()
-    g.add_argument("--leak", default=str(d.leak), help=f"esn, leaky-physres: leak rate ({d.leak})")
+    g.add_argument("--leak", default=str(d.leak), help="esn, leaky-physres: leak rate")
     g.add_argument("--spectral-radius", default=str(d.spectral_radius),
-                   help=f"esn: ρ of W ({d.spectral_radius})")  # fmt: skip
+                   help="esn: ρ of W")  # fmt: skip
     g.add_argument("--input-scaling", default=str(d.input_scaling),
-                   help=f"esn: W_in range ±s ({d.input_scaling})")  # fmt: skip
+                   help="esn: W_in range ±s")  # fmt: skip
     g.add_argument(
         "--degree",
         default=str(d.degree),
-        help=f"esn: inputs per unit, = units for a dense W ({d.degree})",
+        help="esn: inputs per unit, = units for a dense W",
     )
-    g.add_argument("--bias", default=str(d.bias), help=f"esn: bias range ±b ({d.bias})")
+    g.add_argument("--bias", default=str(d.bias), help="esn: bias range ±b")
     s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
-    s.add_argument(
-        "--test-fraction", type=_fraction, default=0.2, help="held out for the test (0.2)"
-    )
-    s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more (0.1)")
-    s.add_argument("--split-seed", type=int, default=0)
+    s.add_argument("--test-fraction", type=_fraction, default=0.2, help="held out for the test")
+    s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more")
+    s.add_argument("--split-seed", type=int, default=0, help="seed of the split")
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
@@ -184,9 +182,7 @@ def add_evaluate(sub: Sub) -> None:
                    "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
     p.add_argument("--json", type=Path, help="write the full report here")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
-    p.add_argument(
-        "--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips (20)"
-    )
+    p.add_argument("--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips")
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -243,21 +239,17 @@ def add_paper_eval(sub: Sub) -> None:
         help="the paper's offline protocol on a (416, 19588, 16) array, then the causal one",
         description="Reproduce tatung/liquidpouch_reservoir's script exactly (pruned list, NaN "
         "to 0, seed 42, permutation, Fortran-order flattening, half shift, experiment index as "
-        "reservoir time, pinv readout on 70 %%), then the causal protocol on the same data.",
+        "reservoir time, pinv readout on 70 %), then the causal protocol on the same data.",
     )
     p.add_argument("data", type=Path, help="data.npy (rt-estimator dataset -o data.npy)")
-    p.add_argument(
-        "--units", type=positive_int, default=1000, help="reservoir size (1000, as published)"
-    )
+    p.add_argument("--units", type=positive_int, default=1000, help="reservoir size (as published)")
     p.add_argument(
         "--block-rows", type=positive_int, default=8192, help="rows of W_in drawn at a time"
     )
     p.add_argument("--no-causal", action="store_true", help="only the paper's protocol")
-    p.add_argument(
-        "--causal-units", type=positive_int, default=1000, help="causal model's N (1000)"
-    )
-    p.add_argument("--causal-scale", type=positive, default=300.0, help="its input scale, mm (300)")
-    p.add_argument("--causal-heater-scale", type=positive, default=10.0, help="its heater's (10)")
+    p.add_argument("--causal-units", type=positive_int, default=1000, help="causal model's N")
+    p.add_argument("--causal-scale", type=positive, default=300.0, help="its input scale, mm")
+    p.add_argument("--causal-heater-scale", type=positive, default=10.0, help="its heater's")
     p.add_argument("--json", type=Path, help="write both results here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 

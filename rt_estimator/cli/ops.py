@@ -26,7 +26,7 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
         "--log-format",
         choices=FORMATS,
         default=os.environ.get(ENV_FORMAT, "text"),
-        help="text (one line per event) or json (one object per line) (text)",
+        help="text (one line per event) or json (one object per line)",
     )
     g.add_argument(
         "--log-level",

@@ -37,7 +37,7 @@ def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> N
         "--controller",
         choices=("predictive", "thermostat"),
         default="predictive",
-        help="on the predicted volume (default) or bang-bang on the measured",
+        help="on the predicted volume, or bang-bang on the measured",
     )
     g.add_argument("--min-volume", type=non_negative, metavar="UL",
                    help="reachable range, low (100)")  # fmt: skip
@@ -50,8 +50,8 @@ def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> N
 def _add_safety_arguments(p: argparse.ArgumentParser, max_on: str) -> None:
     p.add_argument("--max-on", type=positive, help=f"max continuous heating, s ({max_on})")
     p.add_argument("--cooldown", type=non_negative, default=5.0,
-                   help="s off after a max-on trip (5)")  # fmt: skip
-    p.add_argument("--heartbeat", type=positive, default=0.5, help="heartbeat period, s (0.5)")
+                   help="s off after a max-on trip")  # fmt: skip
+    p.add_argument("--heartbeat", type=positive, default=0.5, help="heartbeat period, s")
 
 
 def _controllers(args: argparse.Namespace, target: float | None) -> list:
@@ -81,7 +81,7 @@ def add_actuate(sub: Sub) -> None:
     )
     p.add_argument("--pouch", action="append", type=name, required=True, metavar="ID",
                    help="(repeatable)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="seed of the random schedules (0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random schedules")
     _add_safety_arguments(p, "45; control: 300")
     add_verbose(p)
     add_schedule_arguments(p)
@@ -144,16 +144,22 @@ def add_simulate(sub: Sub) -> None:
     p.add_argument("--count", type=non_negative_int, default=0, metavar="N",
                    help="also N pouches <prefix>0 … <prefix>N-1, all in this process")  # fmt: skip
     p.add_argument("--prefix", type=_prefix, default="pouch-",
-                   help="name prefix for --count (pouch-)")  # fmt: skip
+                   help="name prefix for --count")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the pouches (and schedules)")
     p.add_argument("--truth", action="store_true", help="live: publish lpm/<pouch>/truth")
-    p.add_argument("--deadman", type=positive, default=2.0, help="live: s without commands (2)")
+    p.add_argument(
+        "--deadman",
+        type=positive,
+        default=2.0,
+        help="live: heater off after S s without commands",
+        metavar="S",
+    )
     p.add_argument(
         "--rig",
         type=name,
         default="twin",
         metavar="NAME",
-        help="live: publish each tick as one RigFrame on lpm/rig/NAME/markers (twin)",
+        help="live: publish each tick as one RigFrame on lpm/rig/NAME/markers",
     )
     p.add_argument(
         "--per-pouch",
@@ -183,11 +189,17 @@ def _simulate(args: argparse.Namespace) -> int:
             print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
             return 2
         from ..offline.simulate import record_offline
+        from ..ops.progress import Progress
 
         start = time.perf_counter()
-        runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
-                              schedules={p: schedule_of(args, p) for p in pouches},
-                              capture=capture_of(args), t0_ns=args.start_ns)  # fmt: skip
+        progress = Progress("simulate")
+        try:
+            runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
+                                  schedules={p: schedule_of(args, p) for p in pouches},
+                                  capture=capture_of(args), t0_ns=args.start_ns,
+                                  progress=progress)  # fmt: skip
+        finally:
+            progress.close()
         frames = sum(len(r.t_ns) for r in runs.values())
         print(f"{args.output}: {len(runs)} pouches, {frames} frames, {args.duration:g} s "
               f"simulated in {time.perf_counter() - start:.1f} s")  # fmt: skip
@@ -218,24 +230,29 @@ def add_dataset(sub: Sub) -> None:
         "sidecar (same name, .json) lists the pairs, pouches and mislabelled experiments.",
     )
     p.add_argument("-o", "--output", type=Path, required=True, help="data.npy")
-    p.add_argument("--experiments", type=positive_int, default=416, help="(416)")
+    p.add_argument("--experiments", type=positive_int, default=416, help="experiments in the set")
     p.add_argument("--frames", type=positive_int, default=19588,
-                   help="frames per experiment (19588)")  # fmt: skip
+                   help="frames per experiment")  # fmt: skip
     p.add_argument("--pouches", type=positive_int, default=8,
-                   help="pouches sharing the experiments (8)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
+                   help="pouches sharing the experiments")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="seed of the pairs, pouches and capture")
     p.add_argument("--truth", type=Path, metavar="FILE", help="also write true heights (E, F)")
     add_capture_arguments(p)
     p.set_defaults(handler=_dataset)
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    from ..ops.progress import Progress
     from ..plant.dataset import make_dataset
 
     start = time.perf_counter()
-    info = make_dataset(args.output, experiments=args.experiments, frames=args.frames,
-                        seed=args.seed, pouches=args.pouches, capture=capture_of(args),
-                        truth_path=args.truth)  # fmt: skip
+    progress = Progress("dataset")
+    try:
+        info = make_dataset(args.output, experiments=args.experiments, frames=args.frames,
+                            seed=args.seed, pouches=args.pouches, capture=capture_of(args),
+                            truth_path=args.truth, progress=progress)  # fmt: skip
+    finally:
+        progress.close()
     took = time.perf_counter() - start
     print(f"{args.output}: {info.shape} {info.dtype} in {took:.1f} s; "
           f"mislabelled {info.mislabelled}; see {args.output.with_suffix('.json')}")  # fmt: skip
@@ -253,12 +270,12 @@ def add_grasp(sub: Sub) -> None:
     )
     p.add_argument("--pouch", action="append", type=name, metavar="ID",
                    help="(default gripper-L, gripper-R)")  # fmt: skip
-    p.add_argument("--hold", type=non_negative, default=20.0, help="s to hold the grip (20)")
+    p.add_argument("--hold", type=non_negative, default=20.0, help="s to hold the grip")
     p.add_argument("--close-timeout", type=positive, default=90.0,
-                   help="s to reach the volume (90)")  # fmt: skip
+                   help="s to reach the volume")  # fmt: skip
     p.add_argument("--release", type=non_negative, default=15.0,
-                   help="s to watch the release (15)")  # fmt: skip
-    p.add_argument("-o", "--output", type=Path, default=Path("grasp.png"), help="(grasp.png)")
+                   help="s to watch the release")  # fmt: skip
+    p.add_argument("-o", "--output", type=Path, default=Path("grasp.png"), help="the plot")
     _add_safety_arguments(p, "300")
     add_verbose(p)
     _add_control_arguments(p, grasp=True)
@@ -309,7 +326,7 @@ def add_target(sub: Sub) -> None:
     p.add_argument("--pouch", action="append", type=name, required=True, metavar="ID",
                    help="(repeatable)")  # fmt: skip
     p.add_argument("--wait", type=non_negative, default=3.0,
-                   help="s to wait for a controller (3)")  # fmt: skip
+                   help="s to wait for a controller")  # fmt: skip
     add_bus_arguments(p)
     p.set_defaults(handler=_target)
 

@@ -30,12 +30,12 @@ def add_record(sub: Sub) -> None:
         "unwritable disk is reported there and recording resumes when it works again.",
     )
     p.add_argument("dir", type=Path, help="directory of the recording (created if missing)")
-    p.add_argument("--key", default="lpm/**", help="key expression to record (default lpm/**)")
+    p.add_argument("--key", default="lpm/**", help="key expression to record")
     p.add_argument("--prefix", help="file name prefix (default rec-<date>-<time>)")
     p.add_argument("--max-mb", type=positive, help="start a new file after this many MiB")
     p.add_argument("--max-minutes", type=positive, help="start a new file after this many minutes")
     p.add_argument("--name", type=name, default="recorder",
-                   help="name in the status key (default recorder)")  # fmt: skip
+                   help="name in the status key")  # fmt: skip
     p.add_argument(
         "--meta",
         action="append",
@@ -49,7 +49,7 @@ def add_record(sub: Sub) -> None:
         "--no-3d", action="store_true", help="without the Foxglove 3D channels (/foxglove/…)"
     )
     p.add_argument("--scene-hz", type=non_negative, default=30.0, metavar="HZ",
-                   help="most 3D scenes per pouch and second (30; 0: every message)")  # fmt: skip
+                   help="most 3D scenes per pouch and second (0: every message)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
     add_retention_arguments(p)
@@ -102,7 +102,7 @@ def add_replay(sub: Sub) -> None:
     )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=positive, default=1.0, help="time scale (default 1.0)")
+    pace.add_argument("--speed", type=positive, default=1.0, help="time scale")
     pace.add_argument("--max", action="store_true", help="as fast as possible")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--key", action="append", help="key expression to replay (repeatable)")
@@ -111,7 +111,7 @@ def add_replay(sub: Sub) -> None:
         "--wait",
         type=non_negative,
         default=2.0,
-        help="seconds to wait for a subscriber (default 2)",
+        help="seconds to wait for a subscriber",
     )
     p.add_argument("--keep-time", action="store_true",
                    help="publish the recorded timestamps (default: moved so the first is now, "
@@ -273,6 +273,7 @@ def add_recover(sub: Sub) -> None:
     p.add_argument("-o", "--output", type=Path, help="write here instead (one input file only)")
 
     def run(args: argparse.Namespace) -> int:
+        from ..ops.progress import Progress
         from ..recording.recover import recover
 
         if args.output and len(args.files) != 1:
@@ -282,12 +283,15 @@ def add_recover(sub: Sub) -> None:
             args.output = None  # -o FILE FILE is the default: replace it, keep FILE.crashed
         status = 0
         for path in args.files:
+            progress = Progress("recover")
             try:
-                r = recover(path, args.output)
+                r = recover(path, args.output, progress)
             except (OSError, ValueError) as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 status = 1
                 continue
+            finally:
+                progress.close()
             if r.already_valid:
                 print(f"{path}: already complete, left as is")
                 continue

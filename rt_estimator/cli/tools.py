@@ -22,15 +22,15 @@ def add_demo(sub: Sub) -> None:
         "truth, and write the recording, a plot and summary.json under --out.",
     )
     p.add_argument("--model", type=Path, default=Path("recordings/model.npz"),
-                   help="model to serve (recordings/model.npz)")  # fmt: skip
-    p.add_argument("--seconds", type=positive, default=60.0, help="how long to run (60)")
+                   help="model to serve")  # fmt: skip
+    p.add_argument("--seconds", type=positive, default=60.0, help="how long to run, s")
     p.add_argument("--seed", type=int,
                    help="pouches and schedule (default: one where both inflate early)")  # fmt: skip
     p.add_argument(
         "--out",
         type=Path,
         default=Path("recordings/demo"),
-        help="each run writes a new <date>-<time> directory here (recordings/demo)",
+        help="each run writes a new <date>-<time> directory here",
     )
     p.add_argument("--no-plot", action="store_true", help="skip the PNG")  # fmt: skip
     p.set_defaults(handler=_demo)
@@ -76,7 +76,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 def add_schemas(sub: Sub) -> None:
     p = sub.add_parser("schemas", help="write (or --check) the JSON Schemas under schemas/")
-    p.add_argument("--out", type=Path, default=Path("schemas"), help="directory (default schemas/)")
+    p.add_argument("--out", type=Path, default=Path("schemas"), help="directory")
     p.add_argument("--check", action="store_true", help="fail if the files differ from the code")
     p.set_defaults(handler=_schemas)
 

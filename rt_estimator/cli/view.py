@@ -20,11 +20,11 @@ def add_view(sub: Sub) -> None:
         "ws://HOST:PORT, then import examples/foxglove-layout.json. Its own process and "
         "Zenoh session: the estimator never waits for it.",
     )
-    p.add_argument("--key", default="lpm/**", help="key expression to serve (default lpm/**)")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1)")
-    p.add_argument("--port", type=int, default=8765, help="WebSocket port (8765; 0: any free)")
+    p.add_argument("--key", default="lpm/**", help="key expression to serve")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (0: any free)")
     p.add_argument("--scene-hz", type=float, default=30.0, metavar="HZ",
-                   help="most 3D scenes per pouch and second (30; 0: every message)")  # fmt: skip
+                   help="most 3D scenes per pouch and second (0: every message)")  # fmt: skip
     p.add_argument("--no-3d", action="store_true", help="only the JSON topics")
     add_verbose(p)
     add_bus_arguments(p)

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..bus.keys import key
 from ..bus.messages import HeaterCommand, encode
+from ..ops.progress import Progress
 from ..plant.actuator import Actuator
 from ..plant.capture_model import CaptureParams, marker_frame
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
@@ -43,6 +44,7 @@ def record_offline(
     capture: CaptureParams | None = None,
     truth: bool = True,
     t0_ns: int | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
 
@@ -69,6 +71,8 @@ def record_offline(
         heater = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
         runs[p] = simulate_offline(draw_pouch(seed, p), heater, capture=capture, seed=seed,
                                    pouch=p, t0_ns=t0_ns)  # fmt: skip
+        if progress is not None and progress.due():
+            progress.show(f"simulated {len(runs)} of {len(pouches)} pouches")
     if path.suffix == ".npz":
         save_runs(path, runs)
         return runs
@@ -86,7 +90,9 @@ def record_offline(
     }
     keys = {(p, t): key(p, t) for p in pouches for t in ("heater", "markers", "truth")}
     with RecordingWriter(path, metadata=meta) as w:
-        for t_ns, _, p, kind, i in events:
+        for n, (t_ns, _, p, kind, i) in enumerate(events):
+            if progress is not None and progress.due():
+                progress.show(f"writing {path.name}: {n} of {len(events)} events", n / len(events))
             if kind == "heater":
                 w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
                 continue

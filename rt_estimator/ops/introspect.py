@@ -27,11 +27,12 @@ from ..bus.messages import (
     BridgeStatus,
     ControlState,
     Health,
+    HeaterBridgeStatus,
     MessageError,
     RecorderStatus,
     decode,
 )
-from .summary import bridge_line, control_line, health_line, recorder_line
+from .summary import bridge_line, control_line, health_line, heater_line, recorder_line
 
 __all__ = [
     "SERVICE_KINDS",
@@ -72,6 +73,8 @@ SERVICE_KINDS = (
                 recorder_line, lambda s: s.ok),
     ServiceKind("bridge", "lpm/@bridge/*", "lpm/@bridge/*/status", 2, BridgeStatus,
                 bridge_line, lambda s: s.connected),
+    ServiceKind("heater", "lpm/@heater/*", "lpm/@heater/*/status", 2, HeaterBridgeStatus,
+                heater_line, lambda s: s.connected and s.device_state != "TRIP"),
     ServiceKind("controller", "lpm/@controller/*", "lpm/*/control", 1, ControlState,
                 control_line, lambda s: s.status not in ("invalid", "over_volume")),
 )  # fmt: skip
@@ -87,7 +90,7 @@ class Service:
     alive: bool = False
     """Its liveliness token is declared: the process runs."""
     status: Any = None
-    """The last state it published (Health, RecorderStatus, BridgeStatus, ControlState)."""
+    """The last state it published (Health, RecorderStatus, BridgeStatus, …)."""
     error: str | None = None
     """Why its last state did not decode."""
 

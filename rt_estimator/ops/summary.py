@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from ..bus.messages import BridgeStatus, ControlState, Health, RecorderStatus
+from ..bus.messages import BridgeStatus, ControlState, Health, HeaterBridgeStatus, RecorderStatus
 
-__all__ = ["bridge_line", "control_line", "health_line", "recorder_line"]
+__all__ = ["bridge_line", "control_line", "health_line", "heater_line", "recorder_line"]
 
 
 def health_line(h: Health) -> str:
@@ -51,3 +51,17 @@ def control_line(s: ControlState) -> str:
         f"predicted {s.predicted_ul:.0f} µL, duty {s.duty:.2f}"
     )
     return line + (f" ({s.note})" if s.note else "")
+
+
+def heater_line(s: HeaterBridgeStatus) -> str:
+    """Is the board driven, did its watchdog trip, which heaters are on."""
+    state = f"driving {s.port}" if s.connected else f"NOT CONNECTED to {s.port}"
+    if s.device_state:
+        state += f" ({s.device_state})"
+    on = [c.pouch for c in s.channels if c.duty > 0]
+    line = f"{state}: {len(s.channels)} channels, on: {', '.join(on) or 'none'}"
+    if s.device_faults:
+        line += f"; faults: {', '.join(s.device_faults)}"
+    if not s.connected and s.last_error:
+        line += f"; {s.last_error}"
+    return line

@@ -16,6 +16,7 @@ import numba as nb
 import numpy as np
 
 from ..core.seeds import derive_rng
+from ..ops.progress import Progress
 from . import capture_model as cap
 from .capture_model import CaptureParams
 from .schedule import Schedule
@@ -62,22 +63,25 @@ COLUMNS = [f"m{m}{ax}" for m in range(5) for ax in "xyz"] + ["heater"]
 
 
 @nb.njit(parallel=True, cache=True)
-def _dataset(P, c, chains, heater, offsets, swap_from, swap_a, swap_b, dt, nsub, seeds, out, hts):
+def _dataset(P, c, chains, heater, offsets, swap_from, swap_a, swap_b, dt, nsub, S, CS, rngs,
+             out, hts, r0, r1):  # fmt: skip
+    """Experiments ``r0 … r1-1`` of every pouch's chain, one pouch per thread; each pouch's
+    state (``S``, ``CS``, ``rngs``) carries on from the previous call."""
     n_frames = out.shape[1]
     for k in nb.prange(P.shape[0]):
         p = P[k]
-        s = np.empty(3)
-        rest_state(p, s)
-        cs = np.zeros(cap.STATE_SIZE, dtype=np.int64)
-        rng = seeds[k : k + 1].copy()
-        longest = 0
-        for e in range(chains[k], chains[k + 1]):
+        s = S[k]
+        cs = CS[k]
+        rng = rngs[k : k + 1]
+        first, last = chains[k] + r0, min(chains[k] + r1, chains[k + 1])
+        longest = 1
+        for e in range(first, last):
             longest = max(longest, offsets[e + 1] - offsets[e])
         noisy = np.empty((longest, 5, 3))
         hbuf = np.empty(longest)
         true = np.empty((5, 3))
         aux = np.empty(N_AUX)
-        for e in range(chains[k], chains[k + 1]):
+        for e in range(first, last):
             n = offsets[e + 1] - offsets[e]
             duty = heater[offsets[e] : offsets[e + 1]]
             for i in range(n):
@@ -123,6 +127,7 @@ def make_dataset(
     pouches: int = 8,
     capture: CaptureParams | None = None,
     truth_path: str | Path | None = None,
+    progress: Progress | None = None,
 ) -> DatasetInfo:
     """Write a paper-shaped data set (experiments, frames, 16) of float32 to ``path`` (.npy).
 
@@ -158,11 +163,22 @@ def make_dataset(
     hts = (np.lib.format.open_memmap(truth_path, mode="w+", dtype=np.float32,
                                      shape=(experiments, frames))
            if truth_path else np.empty((0, frames), np.float32))  # fmt: skip
-    seeds = np.concatenate([cap.new_rng(seed, zlib.crc32(b"dataset"), k) for k in range(pouches)])
-    dt = 1.0 / capture.rate_hz
-    _dataset(np.stack([p.vector() for p in params]), capture.vector(), chains,
-             np.concatenate(series), offsets, swap_from, swap_a, swap_b, dt,
-             max(1, math.ceil(dt / MAX_SUBSTEP_S)), seeds, out, hts)  # fmt: skip
+    rngs = np.concatenate([cap.new_rng(seed, zlib.crc32(b"dataset"), k) for k in range(pouches)])
+    P = np.stack([p.vector() for p in params])
+    S = np.empty((pouches, 3))
+    for k in range(pouches):
+        rest_state(P[k], S[k])
+    CS = np.zeros((pouches, cap.STATE_SIZE), dtype=np.int64)
+    dt, heater = 1.0 / capture.rate_hz, np.concatenate(series)
+    rounds = int(np.diff(chains).max())
+    step = max(1, math.ceil(rounds / 25))  # a progress line between calls; few barriers
+    for r0 in range(0, rounds, step):
+        _dataset(P, capture.vector(), chains, heater, offsets, swap_from, swap_a, swap_b, dt,
+                 max(1, math.ceil(dt / MAX_SUBSTEP_S)), S, CS, rngs, out, hts, r0,
+                 r0 + step)  # fmt: skip
+        if progress is not None and progress.due():
+            done = int(np.minimum(np.diff(chains), r0 + step).sum())
+            progress.show(f"{done} of {experiments} experiments", done / experiments)
     out.flush()
     del out
     if truth_path:

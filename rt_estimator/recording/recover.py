@@ -24,6 +24,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .. import __version__
+from ..ops.progress import Progress
 from ..ops.retention import hold
 from .writer import metadata_strings
 
@@ -109,7 +110,9 @@ def is_complete(path: str | os.PathLike[str]) -> bool:
 
 
 def recover(
-    source: str | os.PathLike[str], output: str | os.PathLike[str] | None = None
+    source: str | os.PathLike[str],
+    output: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
 ) -> RecoverReport:
     """Rewrite a crashed MCAP file into a valid one, keeping every readable record.
 
@@ -132,7 +135,8 @@ def recover(
         with open(source, "rb") as f, open(tmp, "wb") as out:
             hold(f)  # being recovered: no retention budget deletes it meanwhile
             hold(out)
-            _rewrite(salvage(f, report), Writer(out, compression=CompressionType.ZSTD), report)
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            _rewrite(salvage(f, report), writer, report, progress)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -143,11 +147,16 @@ def recover(
     return report
 
 
-def _rewrite(records: Iterator[McapRecord], w: Writer, report: RecoverReport) -> None:
+def _rewrite(
+    records: Iterator[McapRecord], w: Writer, report: RecoverReport, progress: Progress | None
+) -> None:
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     started = False
     for record in records:
+        if progress is not None and progress.due():
+            done = report.readable_bytes / max(report.size, 1)
+            progress.show(f"{report.source.name}: {report.messages} messages", done)
         if isinstance(record, Header):
             w.start(profile=record.profile, library=record.library)
             started = True
