@@ -7,6 +7,7 @@ processes, as a user types them.
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import subprocess
@@ -92,10 +93,16 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
     assert topics["lpm/rig/twin/markers"][3:] == ["RigFrame/jsonschema", "json"]
     assert topics["lpm/@estimator/est/health"][3] == "Health/jsonschema"
     assert int(topics["lpm/rig/twin/markers"][0]) > 100
+    first = sorted(rec.glob("*.mcap"))[0]
+    (rec / "torn.mcap").write_bytes(first.read_bytes()[: first.stat().st_size // 2])
     (rec / "broken.mcap").write_bytes(b"not an mcap file")
     out = cli("info", str(rec))
     assert out.returncode == 1 and ": complete" in out.stdout
     assert f"{rec / 'broken.mcap'}: UNREADABLE: not an MCAP file" in out.stderr
+    torn = out.stdout.split(f"{rec / 'torn.mcap'}: NO FOOTER: ")[1].splitlines()
+    assert "the file ends inside a record" in torn[0] and "recover" in torn[0]
+    rows = [line.split() for line in itertools.takewhile(lambda x: x.startswith("  "), torn[1:])]
+    assert ["lpm/rig/twin/markers", "RigFrame/jsonschema", "json"] in [r[2:] for r in rows]
     (tmp_path / "empty").mkdir()
     out = cli("info", str(tmp_path / "empty"))
     assert out.returncode == 1 and not out.stdout and "no MCAP files" in out.stderr

@@ -171,7 +171,7 @@ def add_info(sub: Sub) -> None:
         "schema (name/encoding) and message encoding, from the file's summary section. A "
         "crashed file is read as far as it goes and says why it stops; a file that is not "
         "MCAP is named with the reason, and the others are still listed. Exit 1 when a "
-        "path holds no MCAP file or a file is damaged or incomplete.",
+        "path holds no MCAP file or a file cannot be read at all.",
     )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     p.add_argument("--json", action="store_true", help="one JSON object per file")
@@ -202,7 +202,6 @@ def _info(args: argparse.Namespace) -> int:
                 print(f"{path}: UNREADABLE: {reason}", file=sys.stderr)
                 status = 1
                 continue
-            status |= not s.complete
             done.append(s)
             print(msgspec.json.encode(s).decode() if args.json else _describe(s), flush=True)
     if len(done) > 1 and not args.json:
@@ -216,7 +215,7 @@ def _describe(s) -> str:
 
     chunks = ", ".join(f"{n} {c}" for c, n in sorted(s.compression.items())) or "none"
     state = "complete" if s.complete else (
-        f"INCOMPLETE: {s.stopped}; `rt-estimator recover` makes it a valid file")  # fmt: skip
+        f"NO FOOTER: {s.stopped}; `rt-estimator recover` makes it a valid file")  # fmt: skip
     lines = [
         f"{s.path}: {state}",
         f"  {s.messages} messages on {len(s.channels)} topics, "
