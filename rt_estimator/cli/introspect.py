@@ -138,7 +138,7 @@ def _topics(args: argparse.Namespace) -> int:
         return 2
     subscription_keys(args.key)  # a bad key expression: one line, exit 2, before the bus
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
-        wait_connected(session)
+        connected = wait_connected(session)
         seen = listen_topics(session, args.key, args.seconds, stop)
     if args.json:
         for t in seen:
@@ -152,6 +152,7 @@ def _topics(args: argparse.Namespace) -> int:
             print(f"{t.key:<{width}}  {t.type or '?':<{kinds}}  {t.count:>7}  {hz:>8}  "
                   f"{t.mean_bytes:>7.0f}")  # fmt: skip
     if not seen:
-        print(f"nothing heard on {args.key} in {args.seconds:g} s", file=sys.stderr)
+        where = "" if connected else " (no peer or router reached: is --connect right?)"
+        print(f"nothing heard on {args.key} in {args.seconds:g} s{where}", file=sys.stderr)
         return 1
     return 0
