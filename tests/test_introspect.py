@@ -98,11 +98,13 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
     (rec / "broken.mcap").write_bytes(b"not an mcap file")
     out = cli("info", str(rec))
     assert out.returncode == 1 and ": complete" in out.stdout
-    assert f"{rec / 'broken.mcap'}: UNREADABLE: not an MCAP file" in out.stderr
+    assert out.stderr.splitlines() == [f"error: {rec / 'broken.mcap'}: not an MCAP file "
+                                       "(it does not start with MCAP's magic bytes)"]  # fmt: skip
     torn = out.stdout.split(f"{rec / 'torn.mcap'}: NO FOOTER: ")[1].splitlines()
     assert "the file ends inside a record" in torn[0] and "recover" in torn[0]
     rows = [line.split() for line in itertools.takewhile(lambda x: x.startswith("  "), torn[1:])]
     assert ["lpm/rig/twin/markers", "RigFrame/jsonschema", "json"] in [r[2:] for r in rows]
     (tmp_path / "empty").mkdir()
     out = cli("info", str(tmp_path / "empty"))
-    assert out.returncode == 1 and not out.stdout and "no MCAP files" in out.stderr
+    assert out.returncode == 1 and not out.stdout
+    assert out.stderr == f"error: {tmp_path / 'empty'}: no MCAP files in this directory\n"

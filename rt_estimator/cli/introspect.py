@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-from .common import Sub, add_bus_arguments, bus_options
+from .common import Sub, add_bus_arguments, bus_options, non_negative, positive, positive_int
 
 
 def add_status(sub: Sub) -> None:
@@ -22,7 +21,7 @@ def add_status(sub: Sub) -> None:
     )
     p.add_argument("name", nargs="?", default="*",
                    help="only these: a name or shell glob, or KIND/NAME (estimator/*)")  # fmt: skip
-    p.add_argument("--wait", type=float, default=1.5, metavar="S",
+    p.add_argument("--wait", type=non_negative, default=1.5, metavar="S",
                    help="listen at most this long for their once-a-second status")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object per service")
     add_bus_arguments(p)
@@ -37,7 +36,7 @@ def _status(args: argparse.Namespace) -> int:
 
     with open_session(bus_options(args)) as session:
         connected = wait_connected(session)
-        found = survey(session, wait_s=max(args.wait, 0.0), pattern=args.name)
+        found = survey(session, wait_s=args.wait, pattern=args.name)
     if args.json:
         for s in found:
             print(msgspec.json.encode(s.to_builtins()).decode())
@@ -68,8 +67,8 @@ def add_echo(sub: Sub) -> None:
     p.add_argument("key", help="key expression, e.g. lpm/p1/estimate or 'lpm/*/heater'")
     n = p.add_mutually_exclusive_group()
     n.add_argument("--once", action="store_true", help="the first message, then exit")
-    n.add_argument("--count", type=int, metavar="N", help="N messages, then exit")
-    p.add_argument("--timeout", type=float, metavar="S",
+    n.add_argument("--count", type=positive_int, metavar="N", help="N messages, then exit")
+    p.add_argument("--timeout", type=positive, metavar="S",
                    help="give up after S s (exit 1 if fewer than asked arrived; "
                    "default: wait until interrupted)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object per line (full floats)")
@@ -86,10 +85,7 @@ def _echo(args: argparse.Namespace) -> int:
     from ..services.signals import stop_on_signals
 
     count = 1 if args.once else args.count
-    if count is not None and count < 1:
-        print(f"error: --count must be >= 1, got {count}", file=sys.stderr)
-        return 2
-    subscription_keys(args.key)  # a bad key expression: one line, exit 2, before the bus
+    subscription_keys(args.key)  # a bad key expression: one `error:` line (cli.main), no bus
     if not typed(args.key):
         print(f"note: no message type is known for {args.key} (the key table: README.md); "
               "showing payload sizes", file=sys.stderr)  # fmt: skip
@@ -98,11 +94,7 @@ def _echo(args: argparse.Namespace) -> int:
         for d in echo(session, args.key, stop, count=count, timeout_s=args.timeout):
             n += 1
             line = msgspec.json.encode(d.to_builtins()).decode() if args.json else readable(d)
-            try:
-                print(line, flush=True)
-            except BrokenPipeError:  # `| head -3` has what it wanted
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-                return 0
+            print(line, flush=True)  # `| head -3`: a BrokenPipeError, quiet (cli.main)
     if count is not None and n < count:
         print(f"{n} of {count} messages on {args.key} within {args.timeout:g} s", file=sys.stderr)
         return 1
@@ -119,7 +111,7 @@ def add_topics(sub: Sub) -> None:
         "nothing was heard.",
     )
     p.add_argument("--key", default="lpm/**", help="key expression to listen to")
-    p.add_argument("--seconds", type=float, default=2.0, metavar="S", help="how long to listen")
+    p.add_argument("--seconds", type=positive, default=2.0, metavar="S", help="how long to listen")
     p.add_argument("--json", action="store_true", help="one JSON object per key")
     add_bus_arguments(p)
     p.set_defaults(handler=_topics)
@@ -133,10 +125,7 @@ def _topics(args: argparse.Namespace) -> int:
     from ..ops.introspect import listen_topics, wait_connected
     from ..services.signals import stop_on_signals
 
-    if not args.seconds > 0:
-        print(f"error: --seconds must be > 0, got {args.seconds}", file=sys.stderr)
-        return 2
-    subscription_keys(args.key)  # a bad key expression: one line, exit 2, before the bus
+    subscription_keys(args.key)  # a bad key expression: one `error:` line (cli.main), no bus
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         connected = wait_connected(session)
         seen = listen_topics(session, args.key, args.seconds, stop)

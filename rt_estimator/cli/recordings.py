@@ -187,19 +187,19 @@ def _info(args: argparse.Namespace) -> int:
     done = []
     for item in args.files:
         if not item.exists():
-            print(f"{item}: no such file or directory", file=sys.stderr)
+            print(f"error: {item}: no such file or directory", file=sys.stderr)
             status = 1
             continue
         files = recording_files(item, recursive=True)
         if not files:
-            print(f"{item}: no MCAP files in this directory", file=sys.stderr)
+            print(f"error: {item}: no MCAP files in this directory", file=sys.stderr)
             status = 1
         for path in files:
             try:
                 s = summary(path)
             except (OSError, ValueError) as exc:
                 reason = str(exc).removeprefix(f"{path}: ")
-                print(f"{path}: UNREADABLE: {reason}", file=sys.stderr)
+                print(f"error: {path}: {reason}", file=sys.stderr)
                 status = 1
                 continue
             done.append(s)

@@ -37,6 +37,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+MAGIC = b"\x89MCAP0\r\n"
+"""The first bytes of every MCAP file."""
+
 Paths = str | os.PathLike[str] | Iterable[str | os.PathLike[str]]
 
 
@@ -218,6 +221,11 @@ def summary(path: str | os.PathLike[str]) -> RecordingSummary:
     """
     path = Path(path)
     with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+        if head != MAGIC:
+            why = "it is empty" if not head else "it does not start with MCAP's magic bytes"
+            raise ValueError(f"{path}: not an MCAP file ({why})")
+        f.seek(0)
         try:
             reader = make_reader(f)
             info = reader.get_summary()
