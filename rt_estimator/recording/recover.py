@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 import struct
 import time
+from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
@@ -23,6 +24,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .. import __version__
+from ..ops.progress import Progress
 from ..ops.retention import hold
 from .writer import metadata_strings
 
@@ -55,6 +57,8 @@ class RecoverReport:
     """Why reading stopped before the end of the file (None: it did not)."""
     start_ns: int = 0
     end_ns: int = 0
+    compression: Counter[str] = field(default_factory=Counter)
+    """Chunks read, by compression (``none``: uncompressed)."""
 
     @property
     def duration_s(self) -> float:
@@ -79,6 +83,7 @@ def salvage(stream: BinaryIO, report: RecoverReport) -> Iterator[McapRecord]:
         report.records += 1
         report.readable_bytes = stream.tell()
         if isinstance(record, Chunk):
+            report.compression[record.compression or "none"] += 1
             try:
                 inner = breakup_chunk(record, validate_crc=True)
             except DAMAGE:
@@ -105,7 +110,9 @@ def is_complete(path: str | os.PathLike[str]) -> bool:
 
 
 def recover(
-    source: str | os.PathLike[str], output: str | os.PathLike[str] | None = None
+    source: str | os.PathLike[str],
+    output: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
 ) -> RecoverReport:
     """Rewrite a crashed MCAP file into a valid one, keeping every readable record.
 
@@ -128,7 +135,8 @@ def recover(
         with open(source, "rb") as f, open(tmp, "wb") as out:
             hold(f)  # being recovered: no retention budget deletes it meanwhile
             hold(out)
-            _rewrite(salvage(f, report), Writer(out, compression=CompressionType.ZSTD), report)
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            _rewrite(salvage(f, report), writer, report, progress)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -139,11 +147,16 @@ def recover(
     return report
 
 
-def _rewrite(records: Iterator[McapRecord], w: Writer, report: RecoverReport) -> None:
+def _rewrite(
+    records: Iterator[McapRecord], w: Writer, report: RecoverReport, progress: Progress | None
+) -> None:
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     started = False
     for record in records:
+        if progress is not None and progress.due():
+            done = report.readable_bytes / max(report.size, 1)
+            progress.show(f"{report.source.name}: {report.messages} messages", done)
         if isinstance(record, Header):
             w.start(profile=record.profile, library=record.library)
             started = True
