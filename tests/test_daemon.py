@@ -282,8 +282,16 @@ def test_a_second_estimator_of_the_same_name_is_refused_unless_it_takes_over(
     assert wait_alive(bus)
     a = Pouch(bus, "p1", 1)
     sub = bus.declare_subscriber("lpm/p1/estimate", zenoh.handlers.FifoChannel(1000))
+
+    def answered() -> bool:  # the routes to the new estimator are in place
+        a.send(1)
+        return bool(drain(sub, 0.1))
+
+    assert wait_for(answered, 30)
+    drain(sub)
     a.send(20)
-    assert len(estimates(drain(sub))) == 20  # one estimator answers, once per frame
+    seqs = [e.seq for e in estimates(drain(sub))]
+    assert seqs == list(range(a.seq - 20, a.seq))  # one estimator answers, once per frame
     assert procs.stop(third, signal.SIGTERM) == 0
 
 

@@ -2,10 +2,11 @@
 
 Three phases — start (outputs, recorder, control threads), serve (inputs, then the
 liveliness token; SIGHUP reloads), stop (close the inputs, drain, final Health) — and
-threads that each do one thing, none inside a Zenoh callback: **frames** (the latency
-path: receive, estimate, publish), **heater**, **control** (status and reload queries),
-**health**. Closing the input session is how it stops: the frames thread drains what is
-queued while the output session is still open to publish those last estimates.
+threads that each do one thing, none inside a Zenoh callback: **frames** and **rigs** (the
+latency path: receive, take the heater commands waiting, estimate, publish), **control**
+(status and reload queries), **health**. Closing the input session is how it stops: the
+frames thread drains what is queued while the output session is still open to publish
+those last estimates.
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ class Daemon:
         self._latencies: list[float] = []
         self._budget_ns = int(config.latency_budget_ms * 1e6)
         self._rig_publishers: dict[str, zenoh.Publisher] = {}
+        self._heater_sub: zenoh.Subscriber | None = None
         self._estimate_pouches = frozenset(config.estimate_pouches)
         self.heater_refused: Counter = Counter()
         self.take_over = take_over
@@ -202,8 +204,11 @@ class Daemon:
         """Inputs, then the liveliness token: whoever sees it knows the subscriptions are in."""
         ring = zenoh.handlers.RingChannel
         c = self.config
-        heater = inputs.declare_subscriber("lpm/*/heater", ring(1024))
-        jobs: list[tuple] = [(self._heater_loop, heater)]
+        # Heater commands are taken by whichever thread estimates next (and by Health), under
+        # the estimator's lock: a command that arrived before a frame is in force for it, which
+        # a thread of their own, lagging under load, did not guarantee (replay = offline).
+        self._heater_sub = inputs.declare_subscriber("lpm/*/heater", ring(4096))
+        jobs: list[tuple] = []
         if c.key:
             jobs.append((self._frames_loop, inputs.declare_subscriber(c.key, ring(c.queue))))
         if c.rig_key:
@@ -286,6 +291,7 @@ class Daemon:
         if not frames:
             return
         with self._lock:
+            self._take_heater_commands()
             stepped = self.estimator.process_frames(frames, time.time_ns())
         for r in stepped.batch.rejected:
             self._refused(r)
@@ -296,6 +302,7 @@ class Daemon:
         clock.start()
         key_expr, est = str(sample.key_expr), self.estimator
         with self._lock:
+            self._take_heater_commands()
             batch = est.intake.judge_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
             clock.lap()
             st = None if isinstance(batch, Rejected) else est.step(batch)
@@ -357,23 +364,30 @@ class Daemon:
 
     # ---- the other threads ------------------------------------------------------------------
 
-    def _heater_loop(self, sub: zenoh.Subscriber) -> None:
-        """Heater commands into the heater track: the pouch is the key's, and must be served."""
+    def _take_heater_commands(self) -> None:
+        """Heater commands waiting, into the heater track (the lock held): the pouch is the
+        key's, and must be served."""
+        sub = self._heater_sub
+        if sub is None:
+            return
         track, allow = self.estimator.heater, frozenset(self.config.pouches)
-        for sample in sub:
-            key_expr = str(sample.key_expr)
-            try:
-                cmd = decode(HeaterCommand, sample.payload.to_bytes())
-            except MessageError as exc:
-                self._heater_refused("malformed", str(exc))
-                continue
-            if parse_key(key_expr) != (cmd.pouch, "heater"):
-                self._heater_refused("bad_key", f"command for {cmd.pouch!r} on {key_expr!r}")
-                continue
-            if allow and cmd.pouch not in allow:
-                self._heater_refused("unknown_pouch", f"{cmd.pouch!r} is not served here")
-                continue
-            track.add(cmd.pouch, cmd.t_ns, cmd.level)
+        try:
+            while (sample := sub.try_recv()) is not None:
+                key_expr = str(sample.key_expr)
+                try:
+                    cmd = decode(HeaterCommand, sample.payload.to_bytes())
+                except MessageError as exc:
+                    self._heater_refused("malformed", str(exc))
+                    continue
+                if parse_key(key_expr) != (cmd.pouch, "heater"):
+                    self._heater_refused("bad_key", f"command for {cmd.pouch!r} on {key_expr!r}")
+                    continue
+                if allow and cmd.pouch not in allow:
+                    self._heater_refused("unknown_pouch", f"{cmd.pouch!r} is not served here")
+                    continue
+                track.add(cmd.pouch, cmd.t_ns, cmd.level)
+        except zenoh.ZError:  # the input session closed
+            self._heater_sub = None
 
     def _heater_refused(self, reason: str, detail: str) -> None:
         self.heater_refused[reason] += 1
@@ -420,6 +434,8 @@ class Daemon:
             next_t += period
             if self._recorder is not None:
                 self._recorder.poll()
+            with self._lock:  # commands heard while no frames come are counted too
+                self._take_heater_commands()
             self._publish_health(pub)
 
     def _publish_health(self, pub: zenoh.Publisher) -> None:
