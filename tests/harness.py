@@ -69,11 +69,16 @@ class Procs:
         if p.poll() is None:
             p.send_signal(sig)
         try:
-            return p.wait(timeout)
+            rc = p.wait(timeout)
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
             raise
+        if rc < 0 and p.stdout is not None and not p.stdout.closed:
+            # Died of a signal it was not sent to stop with (an abort): show why, on failure.
+            print(f"{p.args[3:]} died of signal {-rc}:\n{p.stdout.read()[-4000:]}",
+                  file=sys.stderr)  # fmt: skip
+        return rc
 
     def close(self) -> None:
         for p in self.procs:
