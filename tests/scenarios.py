@@ -835,13 +835,22 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
         assert wait_alive(bus, "soak"), "the daemon did not start"
         twin = procs.start("simulate", *(a for p in names for a in ("--pouch", p)), "-v",
                            "--connect", hub)  # fmt: skip
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(twin.stdout), daemon=True)
+        reader.start()
+        # The clock starts when the twin streams: a cold Numba cache (a fresh clone) can
+        # keep a loaded machine compiling for longer than the soak itself.
+        assert wait_for(lambda: any("publishing" in x for x in lines), 180, 0.1), (
+            f"the twin never started streaming: {''.join(lines)[-3000:]}"
+        )
         t0, wall0 = time.monotonic(), time.time_ns()
         rss = []
         while (t := time.monotonic() - t0) < seconds:
             rss.append((t, rss_mib(d.pid)))
             time.sleep(1.0 - (time.monotonic() - t0) % 1.0)
         assert procs.stop(twin) == 0
-        out = twin.stdout.read()
+        reader.join(10)
+        out = "".join(lines)
         assert "stopped: " in out, f"the twin did not report its frames: {out[-3000:]}"
         stats = msgspec.json.decode(out.rsplit("stopped: ", 1)[1].splitlines()[0])
         reports: list[tuple[float, Health]] = []

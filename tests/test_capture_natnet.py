@@ -289,9 +289,14 @@ def test_bridge_survives_a_rig(version, hub, sessions):
             assert st.missing_frames == 2 and st.restarts == 1 and st.model_changes >= 2
             assert st.stamps["mid_exposure"] == st.frames_out
             assert st.resolved == st.pouches == 6 and not st.unresolved
-            assert (
-                server.requests[NAT_KEEPALIVE] >= 1 and server.requests[NAT_REQUEST_MODELDEF] >= 1
-            )
+            # The restarted server has forgotten its counts; the next keep-alive is 0.2 s away.
+            assert wait_for(
+                lambda: (
+                    server.requests[NAT_KEEPALIVE] >= 1
+                    and server.requests[NAT_REQUEST_MODELDEF] >= 1
+                ),
+                5,
+            ), f"no keep-alive or model request since the restart: {server.requests}"
         final = result["status"]
         assert final.frames_out >= st.frames_out and final.restarts == 1
     assert not wait_for(listener.alive, 0.5), "the liveliness token outlived the bridge"

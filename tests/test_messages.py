@@ -132,3 +132,12 @@ def test_decoders_are_built_once():
         decode(MarkerFrame, frame_bytes())
     assert messages._decoders == before and all(messages._decoders[t] is before[t] for t in before)
     assert not math.isnan(decode(MarkerFrame, frame_bytes()).markers[0][0])
+
+
+def test_sequence_numbers_and_stamps_beyond_int64_are_malformed():
+    """They would overflow the intake's int64 arrays: refused at the decoder instead."""
+    for field in ("seq", "t_ns"):
+        frame = {"pouch": "p", "seq": 1, "t_ns": 1, "markers": [[0.0, 0.0, 0.0]] * 5}
+        frame[field] = 1 << 63
+        with pytest.raises(MessageError, match=field):
+            decode(MarkerFrame, msgspec.json.encode(frame))

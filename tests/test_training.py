@@ -51,6 +51,7 @@ def test_segments_are_what_the_daemon_sees(recording):
         mine = [s for s in segs if s.pouch == pouch]
         # Cut at every heater cycle (then the OFF that ends the schedule), nowhere else.
         assert [s.cycle for s in mine] == [0, 1, 2, 3, None]
+        assert [s.repeat for s in mine] == [0, 0, 0, 0, None]
         assert [s.index for s in mine] == list(range(5))
         seq = np.concatenate([s.seq for s in mine])
         assert np.array_equal(seq, np.arange(23, len(runs[pouch].t_ns)))  # from calibration on
@@ -73,6 +74,19 @@ def test_segments_are_what_the_daemon_sees(recording):
     # Without cycle cuts: one segment per pouch, as the daemon's reservoir runs.
     whole = list(read_segments(path, split_cycles=False))
     assert sorted((s.pouch, len(s)) for s in whole) == [(p, len(runs[p].t_ns) - 23) for p in "ab"]
+
+
+def test_a_repeated_cycle_is_cut_at_every_heating(tmp_path):
+    # One pair heated three times: three segments to split, not one (a short recording,
+    # like the shipped sample, still has validation and test segments).
+    path = tmp_path / "repeats.mcap"
+    again = Schedule(pairs=((6, 3),), repeats=3, pause_s=2.0)
+    record_offline(path, ["a"], 30.0, seed=3, t0_ns=T0, schedules={"a": again})
+    segs = list(read_segments(path))
+    assert [(s.cycle, s.repeat) for s in segs] == [(0, 0), (0, 1), (0, 2), (None, None)]
+    # Each starts where its heating's command is in force.
+    for s in segs[1:3]:
+        assert s.heater[0] == 1.0
 
 
 def write_frames(path, pouch, markers, seqs, t0=T0):
@@ -105,7 +119,8 @@ def test_a_gap_ends_a_segment_and_a_moved_pouch_is_calibrated_again(tmp_path):
 
 
 def fake_segment(index: int, pouch="p", source="x.mcap") -> Segment:
-    return Segment(source, pouch, index, None, None, np.arange(1), np.arange(1), None, None, None)
+    return Segment(source, pouch, index, None, None, None, np.arange(1), np.arange(1), None, None,
+                   None)  # fmt: skip
 
 
 def test_the_split_deals_each_block_of_ten_by_the_seed():

@@ -198,7 +198,8 @@ def synthetic_segment(index: int, n: int = 3000) -> Segment:
     local = rest + rng.normal(0, 0.02, size=(n, 5, 3))
     local[:, 2, 2] += 3.0 * rise + 0.5 * np.sin(t / 90 + index)
     cal = calibrate(rest)
-    return Segment(source="synthetic", pouch="p", index=index, cycle=index, calibration=cal,
+    return Segment(source="synthetic", pouch="p", index=index, cycle=index, repeat=None,
+                   calibration=cal,
                    seq=t, t_ns=t * 8_333_333, local=local,
                    height_mm=heights(local) - cal.rest_height_mm, heater=heater)  # fmt: skip
 

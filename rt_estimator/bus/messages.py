@@ -49,8 +49,11 @@ NAME_PATTERN = r"^[A-Za-z0-9_-]+$"
 PouchId = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN, min_length=1, max_length=64)]
 Coord = Annotated[float, msgspec.Meta(ge=-1e6, le=1e6, description="mm")]
 Marker = tuple[Coord, Coord, Coord]
-Seq = Annotated[int, msgspec.Meta(ge=0)]
-TimeNs = Annotated[int, msgspec.Meta(ge=0, description="wall-clock time, integer ns")]
+_INT64_MAX = (1 << 63) - 1  # what a sequence number or timestamp must fit (int64 arrays)
+Seq = Annotated[int, msgspec.Meta(ge=0, le=_INT64_MAX)]
+TimeNs = Annotated[
+    int, msgspec.Meta(ge=0, le=_INT64_MAX, description="wall-clock time, integer ns")
+]
 Duty = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Finite = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12)]
 
@@ -141,6 +144,9 @@ class Flags(_Message):
     """Markers that were occluded and filled from their last good value."""
     relabelled: bool = False
     """Corner labels were swapped by the capture system and put back in order."""
+    orientation_pending: bool = False
+    """The height sign still rests on a prior (rest height or corner winding): the pouch has
+    not inflated since it was first calibrated (docs/intake.md, the height sign)."""
 
 
 class Prediction(_Message):
@@ -201,6 +207,8 @@ class RigEstimate(_Message):
     filled: list[int] = []
     """Indices of pouches with occluded markers filled from their last good value."""
     relabelled: list[int] = []
+    orientation_pending: list[int] = []
+    """Indices of pouches whose height sign still rests on a prior (see ``Flags``)."""
     refused: dict[str, list[PouchId]] = {}
 
 

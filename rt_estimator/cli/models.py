@@ -26,76 +26,74 @@ def add_train(sub: Sub) -> None:
     p.set_defaults(handler=_train)
 
 
-def _grid(args: argparse.Namespace):
-    from ..offline.grid import Grid
+_HYPER = ("variant", "units", "scale", "heater", "heater_scale", "direct_input", "alpha", "lam",
+          "tau", "leak", "spectral_radius", "input_scaling", "degree", "bias")  # fmt: skip
 
-    names = (
-        "variant",
-        "units",
-        "scale",
-        "heater",
-        "heater_scale",
-        "direct_input",
-        "alpha",
-        "lam",
-        "tau",
-        "leak",
-        "spectral_radius",
-        "input_scaling",
-        "degree",
-        "bias",
-        "seed",
-    )
-    return Grid(**{n: getattr(args, n) for n in names})  # fmt: skip
+
+def _candidates(args: argparse.Namespace) -> tuple[list, float | None]:
+    """What ``train`` tries, and for how long: the built-in search when no hyper-parameter is
+    given (``--units`` only sizes it), else the grid the flags spell out."""
+    from ..offline.grid import DEFAULT_BUDGET_S, Grid
+    from ..offline.training import candidate_grid
+
+    given = {n: getattr(args, n) for n in _HYPER if getattr(args, n) is not None}
+    if set(given) <= {"units"} and "," not in given.get("units", ""):
+        from ..offline.search import default_candidates
+
+        n_units = int(given.get("units", Grid().units))
+        budget = args.budget if args.budget is not None else DEFAULT_BUDGET_S
+        return default_candidates(n_units=n_units, seed=args.seed), budget
+    grid = Grid(**given, seed=args.seed)
+    return candidate_grid(grid, budgeted=args.budget is not None), args.budget
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    from ..offline.grid import Grid
+    from ..offline.grid import DEFAULT_BUDGET_S, Grid
 
     p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, or data.npy")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (.npz)")
     p.add_argument("--horizons", default="1,30,60,120", help="frames ahead")
     p.add_argument(
         "--variant",
-        default="physres",
-        help="physres, esn, leaky-physres, a comma list of them, or all",
+        help="physres, esn, leaky-physres, a comma list of them, or all; with no "
+        "hyper-parameter given, train runs its built-in search of leaky-physres and esn "
+        "candidates under --budget (docs/training.md)",
     )
     p.add_argument(
         "--budget",
         type=float,
-        default=None,
         metavar="SECONDS",
-        help="bound the search: try candidates in passes while time is left "
-        "(default: try every candidate in one pass)",
+        help="bound the search: try candidates in passes while time is left (default: "
+        f"{DEFAULT_BUDGET_S:g} for the built-in search; every candidate in one pass for a grid)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights")
     p.add_argument(
         "--washout", type=non_negative_int, default=100, help="frames left out after a restart"
     )
-    g = p.add_argument_group(
-        "hyper-parameters (a comma-separated list tries each; the best on validation wins; "
-        "'esn:1/300' gives the ESN 1 and the other variants 300)"
-    )
-    g.add_argument("--units", default="1000", help="reservoir size N")
-    g.add_argument("--scale", default="1", help="input scale, mm per unit of input")
-    g.add_argument("--heater", default="on", help="heater state as an input: on, off")
-    g.add_argument("--heater-scale", default="1", help="the heater input is level / this")
-    g.add_argument("--direct-input", default="off", help="readout of [x, u, 1]: on, off")
-    g.add_argument("--alpha", default="1", help="physres, leaky-physres: sigmoid scaling α")
-    g.add_argument("--lam", default="1", help="physres, leaky-physres: latency λ")
-    g.add_argument("--tau", default="1", help="state delay τ")
     d = Grid()
-    g.add_argument("--leak", default=str(d.leak), help="esn, leaky-physres: leak rate")
-    g.add_argument("--spectral-radius", default=str(d.spectral_radius),
-                   help="esn: ρ of W")  # fmt: skip
-    g.add_argument("--input-scaling", default=str(d.input_scaling),
-                   help="esn: W_in range ±s")  # fmt: skip
-    g.add_argument(
-        "--degree",
-        default=str(d.degree),
-        help="esn: inputs per unit, = units for a dense W",
+    g = p.add_argument_group(
+        "hyper-parameters (any of these, or --variant, trains that grid instead of the "
+        f"built-in search, --variant {d.variant} unless given; a comma list tries each; "
+        "'esn:1/300' gives the ESN 1, the others 300)"
     )
-    g.add_argument("--bias", default=str(d.bias), help="esn: bias range ±b")
+
+    def hyper(flag: str, help: str) -> None:
+        dest = flag[2:].replace("-", "_")
+        g.add_argument(flag, help=f"{help} (grid default: {getattr(d, dest)})")
+
+    hyper("--units", "reservoir size N; alone, sizes the built-in search")
+    hyper("--scale", "input scale, mm per unit of input")
+    hyper("--heater", "heater state as an input: on, off")
+    hyper("--heater-scale", "the heater input is level / this")
+    hyper("--direct-input", "readout of [x, u, 1]: on, off")
+    hyper("--alpha", "physres, leaky-physres: sigmoid scaling α")
+    hyper("--lam", "physres, leaky-physres: latency λ")
+    hyper("--tau", "state delay τ")
+    hyper("--leak", "esn, leaky-physres: leak rate")
+    hyper("--spectral-radius", "esn: ρ of W")
+    hyper("--input-scaling", "esn: W_in range ±s")
+    hyper("--degree", "esn: inputs per unit, = units for a dense W")
+    hyper("--bias", "esn: bias range ±b")
     s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
     s.add_argument("--test-fraction", type=_fraction, default=0.2, help="held out for the test")
     s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more")
@@ -113,21 +111,22 @@ def _train(args: argparse.Namespace) -> int:
     from ..estimation.config import load_config
     from ..offline.evaluation import ArxFit, evaluate, format_table
     from ..offline.segments import read_segments
-    from ..offline.training import Split, candidate_grid, train
+    from ..offline.training import Split, train
 
     horizons = [int(h) for h in args.horizons.split(",")]
     config = load_config(args.config)
     split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
     arx = ArxFit(horizons, args.washout)
+    candidates, budget = _candidates(args)
     result = train(
         args.files,
-        candidate_grid(_grid(args), budgeted=args.budget is not None),
+        candidates,
         horizons=horizons,
         washout=args.washout,
         split=split,
         config=config,
         progress=not args.quiet,
-        budget_s=args.budget,
+        budget_s=budget,
         observe=arx.add,
     )
     model = result.model

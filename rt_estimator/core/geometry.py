@@ -153,13 +153,19 @@ def heights(frames: np.ndarray, rest: float = 0.0) -> np.ndarray:
     return out.reshape(lead)
 
 
-def pouch_frame(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pouch_frame(frames: np.ndarray, orientation: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The pouch's local frame ``(R, origin)`` from one (5, 3) frame or the mean of many.
 
     Rows of ``R`` are the local x, y, z axes in capture coordinates, so
     ``local = (p - origin) @ R.T``. Average several rest frames (NaN-free) for a
-    frame that does not wobble with the capture noise.
+    frame that does not wobble with the capture noise. ``orientation`` −1 flips z: the
+    corners' winding is a labelling convention, and with the mirror-image labelling it
+    points into the pouch (:mod:`.orientation` decides from how the pouch inflates); z
+    is then the inflation side while x and y still follow the labels, so a mirrored
+    pouch has a paper-labelled one's local coordinates (the frame is then a reflection).
     """
+    if orientation not in (1, -1):
+        raise ValueError(f"orientation must be +1 or -1, got {orientation!r}")
     m = np.asarray(frames, dtype=np.float64).reshape(-1, 5, 3).mean(axis=0)
     cx, cy, cz, nx, ny, nz = _corner_plane(m)
     z = np.array([nx, ny, nz])
@@ -168,7 +174,7 @@ def pouch_frame(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x = (m[0] + m[3]) / 2 - (m[1] + m[4]) / 2  # left edge → right edge
     x -= (x @ z) * z
     x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z]), np.array([cx, cy, cz])
+    return np.stack([x, np.cross(z, x), orientation * z]), np.array([cx, cy, cz])
 
 
 def to_local(frames: np.ndarray, rot: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -194,15 +200,17 @@ class Calibration(NamedTuple):
     """Centre height above the corner plane at rest: heights are measured from here."""
 
 
-def calibrate(frames: np.ndarray) -> Calibration:
+def calibrate(frames: np.ndarray, orientation: int = 1) -> Calibration:
     """Calibrate a pouch from frames taken at rest (..., 5, 3), occluded (NaN) values ignored.
 
     The estimator and the trainer both calibrate each pouch this way, from the first
     frames they see of it, so a model never depends on where a pouch sits in the
-    capture volume, or on where exactly its markers were stuck.
+    capture volume, or on where exactly its markers were stuck. ``orientation``: see
+    :func:`pouch_frame`; the rest height is then measured along the flipped z too.
     """
     mean = np.nanmean(np.asarray(frames, dtype=np.float64).reshape(-1, 5, 3), axis=0)
     if not np.all(np.isfinite(mean)):
         raise ValueError("every marker must be seen at least once to calibrate")
-    rot, origin = pouch_frame(mean)
-    return Calibration(rot, origin, to_local(mean, rot, origin), float(height(mean, 0.0)))
+    rot, origin = pouch_frame(mean, orientation)
+    rest_h = orientation * float(height(mean, 0.0))
+    return Calibration(rot, origin, to_local(mean, rot, origin), rest_h)

@@ -129,13 +129,16 @@ def _decode_one(y, scale, pose, rest_l, rest_h, slot, out_m, out_h):
     for h in range(out_h.shape[0]):
         m = out_m[h]
         for k in range(5):
-            for c in range(3):
-                s = org[c]
-                for a in range(3):
-                    e = 3 * k + a
-                    s += (y[N_COORDS * h + e] * scale[e] + rest_l[slot, e]) * rot[a, c]
-                m[k, c] = s
+            for a in range(3):
+                e = 3 * k + a
+                m[k, a] = y[N_COORDS * h + e] * scale[e] + rest_l[slot, e]
+        # The height in the local frame, whose z is the inflation side whatever the corners'
+        # winding (a mirrored pouch's frame is a reflection): its sign follows the pouch.
         out_h[h] = height(m, rest_h[slot])
+        for k in range(5):
+            l0, l1, l2 = m[k, 0], m[k, 1], m[k, 2]
+            for c in range(3):
+                m[k, c] = org[c] + l0 * rot[0, c] + l1 * rot[1, c] + l2 * rot[2, c]
 
 
 @nb.njit(cache=True, error_model="numpy")

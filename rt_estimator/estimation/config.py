@@ -79,6 +79,9 @@ class RecordingConfig(_Section):
     """Add the Foxglove 3D channels (scenes, pouch frames, log lines) to every file."""
 
 
+Orientation = Literal["auto", "+1", "-1"]
+
+
 class EstimatorConfig(_Section):
     name: PouchId = "estimator"
     key: str = "lpm/*/markers"
@@ -124,6 +127,10 @@ class EstimatorConfig(_Section):
     geometry_by_pouch: dict[PouchId, PouchGeometry] = {}
     rest_height_mm: dict[PouchId, Annotated[float, msgspec.Meta(ge=-1000, le=1000)]] = {}
     """Per-pouch rest height of the centre marker; default: the model's."""
+    orientation: Orientation = "auto"
+    """The height sign: learnt from each pouch's first inflation ("auto"), or fixed: "+1" the
+    paper's corner winding (clockwise seen from the inflated side), "-1" its mirror image."""
+    orientation_by_pouch: dict[PouchId, Orientation] = {}
     bus: BusConfig = msgspec.field(default_factory=BusConfig)
     recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
 
@@ -143,6 +150,8 @@ class EstimatorConfig(_Section):
             fill_frames=self.fill_frames,
             future_s=self.future_s,
             stale_s=self.stale_s,
+            orientation=self.orientation,
+            orientation_by_pouch=dict(self.orientation_by_pouch),
         )
 
 

@@ -61,6 +61,8 @@ class Stepped:
     dv_dh: np.ndarray
     """(k,) µL per mm of each pouch."""
     warming_up: np.ndarray
+    orientation_pending: np.ndarray
+    """(k,) the pouch's height sign still rests on a prior (it has not inflated yet)."""
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -182,7 +184,9 @@ class Estimator:
         dv_dh = self._dv_dh[slots]
         h_now = batch.height_mm[rows] - rest
         warming = (since <= self.model.washout) | intake.unsettled_many(slots)
-        return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming)
+        pending = intake.orientation_pending_many(slots)
+        return Stepped(batch, rows, h_now, h_now * dv_dh, markers, heights, dv_dh, warming,
+                       pending)  # fmt: skip
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
@@ -218,6 +222,7 @@ class Estimator:
         heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.height_mm.tolist(), st.volume_ul.tolist(), st.dv_dh.tolist()
         seq, t_ns, warming = b.seq[rows].tolist(), b.t_ns[rows].tolist(), st.warming_up.tolist()
+        pending = st.orientation_pending.tolist()
         flags, filled = b.flags[rows].tolist(), b.filled[rows].tolist()
         for j, r in enumerate(rows.tolist()):
             k, f, bits = dv_dh[j], flags[j], filled[j]
@@ -230,7 +235,7 @@ class Estimator:
                 height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
                 flags=Flags(warming_up=warming[j], gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
-                            relabelled=bool(f & RELABELLED)),
+                            relabelled=bool(f & RELABELLED), orientation_pending=pending[j]),
             ))  # fmt: skip
         return out
 
@@ -256,6 +261,7 @@ class Estimator:
             gap=b.has(GAP)[rows].nonzero()[0].tolist() if b.events else [],
             filled=b.filled[rows].nonzero()[0].tolist(),
             relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
+            orientation_pending=st.orientation_pending.nonzero()[0].tolist(),
             refused=refused,
         )  # fmt: skip
 

@@ -17,7 +17,10 @@ HEATER_LAG_NS = 20_000_000
 
 
 class HeaterTrack:
-    """The latest heater commands per pouch, ``(t_ns, level, cycle)`` oldest first, bounded.
+    """The latest heater commands per pouch, ``(t_ns, level, tag)`` oldest first, bounded.
+
+    The tag is the caller's (the offline reader's: the schedule's cycle and repeat, where
+    it cuts segments); the live estimator needs the level only.
 
     At most ``max_pouches`` pouches are kept (the one least recently commanded goes first)
     and ``depth`` commands each: a flood of made-up pouch ids cannot grow it. Written by
@@ -26,13 +29,13 @@ class HeaterTrack:
 
     def __init__(self, max_pouches: int = 1024, depth: int = 16) -> None:
         self._max, self._depth = max_pouches, depth
-        self._by_pouch: OrderedDict[str, deque[tuple[int, float, int | None]]] = OrderedDict()
+        self._by_pouch: OrderedDict[str, deque[tuple[int, float, object]]] = OrderedDict()
         self.evicted = 0
 
     def __len__(self) -> int:
         return len(self._by_pouch)
 
-    def add(self, pouch: str, t_ns: int, level: float, cycle: int | None = None) -> None:
+    def add(self, pouch: str, t_ns: int, level: float, tag: object = None) -> None:
         q = self._by_pouch.get(pouch)
         if q is None:
             while len(self._by_pouch) >= self._max:
@@ -41,9 +44,9 @@ class HeaterTrack:
             q = self._by_pouch[pouch] = deque(maxlen=self._depth)
         else:
             self._by_pouch.move_to_end(pouch)
-        q.append((t_ns, level, cycle))
+        q.append((t_ns, level, tag))
 
-    def command_at(self, pouch: str, t_ns: int) -> tuple[int, float, int | None] | None:
+    def command_at(self, pouch: str, t_ns: int) -> tuple[int, float, object] | None:
         """The command in force for a frame captured at ``t_ns`` (None: none known yet)."""
         q = self._by_pouch.get(pouch)
         if q:

@@ -12,7 +12,7 @@ through the same kernel (:func:`_judge`); nothing here does I/O.
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -22,6 +22,7 @@ import numpy as np
 from ..bus.keys import parse_key, parse_rig_key
 from ..bus.messages import CORNERS, MarkerFrame, MessageError, RigFrame, decode
 from ..core.geometry import Calibration, calibrate, height, to_global
+from ..core.orientation import Orientation, OrientationOptions, flip
 
 __all__ = [
     "GAP",
@@ -54,7 +55,7 @@ REJECTIONS = (
     "degenerate",
 )
 """Reasons a frame gets no estimate."""
-REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump")
+REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump", "reoriented")
 """Things put right on frames that still get an estimate."""
 
 _CORNERS = np.array(CORNERS)
@@ -73,7 +74,7 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
     _OCCLUDED,
     _DEGENERATE,
 ) = (REJECTIONS.index(r) + 1 for r in REJECTIONS[4:])
-(_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_ACCEPTED,
+(_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_REORIENTED, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
 _RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE = (1 << i for i in range(6))
@@ -110,6 +111,10 @@ class IntakeOptions:
     the estimator sets it, offline readers do not)."""
     stale_s: float | None = None
     """Frames stamped more than this behind the receiver's clock are refused (None: no check)."""
+    orientation: str = "auto"
+    """The height sign: learnt from each pouch's first inflation ("auto"), or fixed ("+1":
+    the paper's corner winding, "-1": its mirror image); :mod:`..core.orientation`."""
+    orientation_by_pouch: Mapping[str, str] = field(default_factory=dict)
     idle_s: float = 2.0
     """A pouch silent this long gives its slot to a new one when all slots are taken."""
     expire_s: float = 60.0
@@ -211,6 +216,17 @@ class Intake:
         self._last = np.zeros((n, 5, 3))
         self._fill_age = np.zeros((n, 5), dtype=np.int64)
         self._cal_sum = np.zeros((n, 5, 3))
+        self._cal_frames = np.zeros((n, opts.pose_frames, 5, 3))
+        """The calibration's rest frames (the height sign's noise is measured on them)."""
+        self._orientation: list[Orientation | None] = [None] * n
+        self._sign = np.ones(n)
+        """Each slot's height sign (+1, −1): the winding's heights times this."""
+        self._pending = np.zeros(n, dtype=bool)
+        self._watch = np.zeros(n, dtype=bool)
+        """Slots whose sign the next frames may still decide (settled, auto, undecided)."""
+        self._decided: OrderedDict[str, int] = OrderedDict()
+        """Signs learnt of pouches no longer in a slot (bounded: ``max_pouches``)."""
+        self._orientation_options = OrientationOptions(fps=opts.fps)
         self._rest = np.full((n, 5, 3), np.nan)
         """Each slot's calibrated markers at rest, in capture coordinates (the moved test)."""
         self._calibration: list[Calibration | None] = [None] * n
@@ -337,8 +353,8 @@ class Intake:
         heights = np.empty(n)
         heights.fill(np.nan)
         events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
-                        self._rest, slots, seq, t_ns, m, now_ns, code, flags, filled, heights,
-                        self._tally)  # fmt: skip
+                        self._cal_frames, self._rest, slots, seq, t_ns, m, now_ns, code, flags,
+                        filled, heights, self._tally)  # fmt: skip
         events += len(rejected)
         batch = Batch(pouches, slots, seq, t_ns, m, code, flags, filled, heights, rejected, events)
         if events:  # calibrations to compute, rejections to describe: rare
@@ -350,6 +366,9 @@ class Intake:
                                          f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
                 if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
                     self._release(pouches[i])
+        if self._watch.any():  # pouches that have not inflated yet: does this frame decide?
+            batch.events += self._watch_orientation(batch)
+        heights *= self._sign[slots]  # the winding's heights, turned by each pouch's sign
         return batch
 
     def accepted(self, batch: Batch) -> list[Accepted]:
@@ -373,6 +392,32 @@ class Intake:
         """Slots whose calibration still lacks frames (their estimates are warming up)."""
         return self._ints[:, _CAL_N][slots] < self.options.pose_frames
 
+    def orientation_pending_many(self, slots: np.ndarray) -> np.ndarray:
+        """Slots whose height sign still rests on a prior (the pouch has not inflated yet)."""
+        return self._pending[slots]
+
+    def orientation(self, slot: int) -> Orientation:
+        return self._orientation[slot]
+
+    def _watch_orientation(self, batch: Batch) -> int:
+        """Feed the watched slots' accepted frames to their :class:`Orientation`; a frame that
+        overturns the prior flips the calibration and restarts the slot (RESET). Returns how
+        many did."""
+        turned = 0
+        ok = (batch.code == 0) & (batch.slots >= 0) & ((batch.flags & _CALIBRATE) == 0)
+        for i in np.flatnonzero(ok & self._watch[np.maximum(batch.slots, 0)]).tolist():
+            s = int(batch.slots[i])
+            o = self._orientation[s]
+            if o.update(batch.markers[i]):
+                self._set_calibration(s, flip(self._calibration[s]))
+                batch.flags[i] |= _RESET
+                self._tally[_N_REORIENTED + 1] += 1
+                turned += 1
+            if not o.watching:
+                self._watch[s], self._pending[s] = False, o.pending
+                self._sign[s] = o.sign
+        return turned
+
     # ---- slots -----------------------------------------------------------------------------
 
     def _admit(self, pouch: str, now_ns: int) -> tuple[int | None, tuple[str, str]]:
@@ -394,13 +439,26 @@ class Intake:
         self._pouch_of[s] = pouch
         self._ints[s] = 0
         self._ints[s, _SEEN] = now_ns
+        mode = opts.orientation_by_pouch.get(pouch, opts.orientation)
+        known = self._decided.pop(pouch, None) if mode == "auto" else None
+        o = (Orientation(mode, self._orientation_options) if known is None
+             else Orientation.decided_as(known, self._orientation_options))  # fmt: skip
+        self._orientation[s] = o
+        self._sign[s], self._pending[s], self._watch[s] = o.sign, o.pending, False
         return s, ("", "")
 
     def _release(self, pouch: str) -> None:
         s = self._slot_of.pop(pouch)
+        o = self._orientation[s]
+        if o is not None and o.mode == "auto" and o.decided:  # the sign is the labelling's
+            self._decided[pouch] = o.sign
+            while len(self._decided) > self.options.max_pouches:
+                self._decided.popitem(last=False)
         self._pouch_of[s] = None
         self._ints[s] = 0
         self._calibration[s] = None
+        self._orientation[s] = None
+        self._watch[s] = False
         self._free.append(s)
 
     def _expire(self, now_ns: int) -> None:
@@ -413,8 +471,17 @@ class Intake:
             self._release(self._pouch_of[s])
 
     def _calibrate(self, s: int) -> None:
-        """The calibration from the frames summed so far (the kernel asked for it)."""
-        cal = calibrate(self._cal_sum[s] / self._ints[s, _CAL_N])
+        """The calibration from the frames summed so far (the kernel asked for it): once
+        settled, with the height sign's prior, and the sign's watch begins."""
+        n, o = int(self._ints[s, _CAL_N]), self._orientation[s]
+        settled = n >= self.options.pose_frames
+        if settled:
+            o.settle(self._cal_frames[s, :n])
+        self._watch[s] = settled and o.watching
+        self._sign[s], self._pending[s] = o.sign, o.pending
+        self._set_calibration(s, calibrate(self._cal_sum[s] / n, o.sign))
+
+    def _set_calibration(self, s: int, cal: Calibration) -> None:
         rest = self.options.rest_height_mm.get(self._pouch_of[s])
         self._calibration[s] = cal if rest is None else cal._replace(rest_height_mm=rest)
         self._rest[s] = to_global(cal.rest_local, cal.rot, cal.origin)
@@ -442,8 +509,8 @@ _NINT = 8
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, code, flags,
-           filled, heights, tally):  # fmt: skip
+def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, slots, seq, t_ns, m, now_ns,
+           code, flags, filled, heights, tally):  # fmt: skip
     """Judge frame i of pouch slot ``slots[i]`` for every i, in order.
 
     Writes ``code`` (0 = accepted, else a rejection's code), ``flags``, ``filled`` (bits)
@@ -458,7 +525,8 @@ def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, 
         if s < 0:
             continue
         c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
-                                            rest[s], seq[i], t_ns[i], m[i], now_ns)  # fmt: skip
+                                            cal_frames[s], rest[s], seq[i], t_ns[i], m[i],
+                                            now_ns)  # fmt: skip
         code[i], flags[i], filled[i], heights[i] = c, f, bits, h
         tally[_N_MISSING + 1] += missing
         if c:
@@ -476,7 +544,7 @@ def _judge(p, ints, last, fill_age, cal_sum, rest, slots, seq, t_ns, m, now_ns, 
 
 
 @nb.njit(cache=True)
-def _judge_one(p, st, last, fill_age, cal_sum, rest, seq, t_ns, m, now_ns):
+def _judge_one(p, st, last, fill_age, cal_sum, cal_frames, rest, seq, t_ns, m, now_ns):
     """One frame of one slot (its state ``st``): (code, flags, filled bits, height, missing)."""
     gap_frames, restart_after, restart_frames, clock_jump = p[0], p[1], p[2], p[3]
     fps, margin, fill_frames, pose_frames, moved, future, stale = p[4:11]
@@ -537,6 +605,7 @@ def _judge_one(p, st, last, fill_age, cal_sum, rest, seq, t_ns, m, now_ns):
         cal_sum[:] = 0.0
     if st[_CAL_N] < pose_frames:
         cal_sum += m
+        cal_frames[st[_CAL_N]] = m
         st[_CAL_N] += 1
         if st[_CAL_N] == 1 or st[_CAL_N] == pose_frames:
             f |= _CALIBRATE | _RESET

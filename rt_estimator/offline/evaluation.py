@@ -37,6 +37,7 @@ __all__ = [
     "fit_arx",
     "format_table",
     "predict",
+    "skill",
 ]
 
 PERSISTENCE = "persistence"
@@ -218,6 +219,9 @@ class HorizonResult(msgspec.Struct, kw_only=True):
     """Frames scored against each reference."""
     scores: dict[str, dict[str, Score]]
     """reference → predictor → score."""
+    skill: dict[str, float] = {}
+    """predictor → skill against the measured heights, where truth gives a floor
+    (:func:`skill`)."""
 
 
 class Report(msgspec.Struct, kw_only=True):
@@ -361,14 +365,14 @@ def evaluate(
     results = []
     for k, h in enumerate(horizons):
         scores = {r: acc[r, k].scores(main.geometry, floor_ul) for r in REFERENCES}
-        results.append(
-            HorizonResult(
-                frames=h,
-                seconds=h / main.fps,
-                scored={r: acc[r, k].n for r in REFERENCES},
-                scores={r: s for r, s in scores.items() if s},
-            )
+        result = HorizonResult(
+            frames=h,
+            seconds=h / main.fps,
+            scored={r: acc[r, k].n for r in REFERENCES},
+            scores={r: s for r, s in scores.items() if s},
         )
+        result.skill = skill(result)
+        results.append(result)
     report = Report(
         frames=frames,
         segments=n_seg,
@@ -432,6 +436,21 @@ def _describe(m: Model) -> dict[str, Any]:
     }
 
 
+def skill(h: HorizonResult) -> dict[str, float]:
+    """Per model and baseline, the share of what persistence leaves above the noise floor
+    that it removes: (persistence − model) / (persistence − floor), against the measured
+    heights. 1 is as good as a noiseless measurement allows; 0 is persistence. Empty
+    without truth (no floor to measure)."""
+    s = h.scores.get("measured", {})
+    if NOISE_FLOOR not in s or PERSISTENCE not in s:
+        return {}
+    p, f = s[PERSISTENCE].nrmse_height, s[NOISE_FLOOR].nrmse_height
+    if not p > f:
+        return {}
+    return {c: (p - v.nrmse_height) / (p - f) for c, v in s.items()
+            if c not in (PERSISTENCE, NOISE_FLOOR)}  # fmt: skip
+
+
 def format_table(report: Report, title: str = "") -> str:
     """The terminal table: centre-height NRMSE per horizon, ratio to persistence, volumes."""
     names = [*report.models, *report.baselines, PERSISTENCE]
@@ -457,6 +476,15 @@ def format_table(report: Report, title: str = "") -> str:
                 v = s[c].nrmse_height if c in s else float("nan")
                 ratio = f" (×{v / base:.2f})" if c != PERSISTENCE else ""
                 cells.append(f"{v:.4f}{ratio}")
+            lines.append(
+                f"  {h.frames:>4} {h.seconds:6.3f} s  " + "".join(f"{c:>20}" for c in cells)
+            )
+    rows = [(h, h.skill) for h in report.horizons]
+    if any(k for _, k in rows):
+        lines.append("skill vs measured, (persistence − model) / (persistence − noise floor):")
+        lines.append("  horizon         " + "".join(f"{c:>20}" for c in names[:-1]))
+        for h, k in rows:
+            cells = [f"{k[c]:.2f}" if c in k else "" for c in names[:-1]]
             lines.append(
                 f"  {h.frames:>4} {h.seconds:6.3f} s  " + "".join(f"{c:>20}" for c in cells)
             )

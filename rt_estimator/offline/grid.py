@@ -8,7 +8,12 @@ from __future__ import annotations
 
 import msgspec
 
-__all__ = ["Grid"]
+__all__ = ["DEFAULT_BUDGET_S", "Grid"]
+
+DEFAULT_BUDGET_S = 540.0
+"""The built-in search's budget (:mod:`.search`): nine minutes, so that with the pass that
+may overrun it and the reading, a paper-scale data set (399 × 19588 frames) trains in about
+ten on 2 cores; there it runs the first round only, on an hour of recordings all of it."""
 
 
 class Grid(msgspec.Struct, kw_only=True, frozen=True):

@@ -4,7 +4,8 @@ A **segment** is a stretch of one pouch's frames over which a reservoir runs wit
 restart. Every frame goes through the estimator's own intake (hygiene, calibration)
 and heater lookup; a segment starts when the pouch's calibration settles and ends at a
 gap or a source restart. For training, segments are also cut where the heater
-schedule starts a new cycle (so whole cycles can be held out) and after
+schedule starts a new heating (a new cycle or a repeat of one: so whole heatings can be
+held out, and a few minutes of recording make enough segments to split) and after
 :data:`MAX_SEGMENT_S`. Paper-shaped ``.npy`` data sets read as one segment per experiment.
 """
 
@@ -47,6 +48,8 @@ class Segment:
     """Its number among this pouch's segments in this source (0, 1, …)."""
     cycle: int | None
     """Heater-schedule cycle in force at its first frame (None: not known)."""
+    repeat: int | None
+    """Which repeat of that cycle (None: not known)."""
     calibration: Calibration
     seq: np.ndarray
     """(T,) sequence numbers."""
@@ -119,8 +122,10 @@ def read_segments(
 class _Open:
     """The frames of a segment still being read, in arrays that grow by doubling."""
 
-    def __init__(self, index: int, cycle: int | None, calibration: Calibration) -> None:
-        self.index, self.cycle, self.calibration, self.n = index, cycle, calibration, 0
+    def __init__(
+        self, index: int, heating: tuple[int | None, int | None], calibration: Calibration
+    ) -> None:
+        self.index, self.heating, self.calibration, self.n = index, heating, calibration, 0
         self.seq = np.empty(0, dtype=np.int64)
         self.t_ns = np.empty(0, dtype=np.int64)
         self.markers = np.empty((0, 5, 3))
@@ -202,7 +207,7 @@ class _Reader:
                 self.counts[f"invalid_{kind}"] += 1
                 continue
             if kind == "heater":
-                self.heater.add(msg.pouch, msg.t_ns, msg.level, msg.cycle)
+                self.heater.add(msg.pouch, msg.t_ns, msg.level, (msg.cycle, msg.repeat))
             else:
                 self._truth(self.pouches.setdefault(msg.pouch, _Pouch()), msg)
         for name, p in self.pouches.items():
@@ -230,12 +235,12 @@ class _Reader:
         if not a.settled:
             return  # the daemon's estimates of these frames are all warming up
         cmd = self.heater.command_at(a.pouch, a.t_ns)
-        level, cycle = (0.0, None) if cmd is None else (cmd[1], cmd[2])
+        level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])
         s = p.segment
-        if s is not None and self.split and (cycle != s.cycle or s.n >= self.max_frames):
+        if s is not None and self.split and (heating != s.heating or s.n >= self.max_frames):
             yield self._close(a.pouch, p)
         if p.segment is None:
-            p.segment = _Open(p.next_index, cycle, a.calibration)
+            p.segment = _Open(p.next_index, heating, a.calibration)
             p.next_index += 1
         p.segment.append(a, a.height_mm - a.calibration.rest_height_mm, level, truth)
 
@@ -247,7 +252,8 @@ class _Reader:
             source=self.source,
             pouch=pouch,
             index=s.index,
-            cycle=s.cycle,
+            cycle=s.heating[0],
+            repeat=s.heating[1],
             calibration=cal,
             seq=s.seq[:n].copy(),
             t_ns=s.t_ns[:n].copy(),
@@ -305,6 +311,7 @@ def _npy_segments(path: Path, config: EstimatorConfig, fps: float) -> Iterator[S
             pouch=f"experiment-{e}",
             index=e,
             cycle=e,
+            repeat=None,
             calibration=cal,
             seq=seq[rest],
             t_ns=t_ns[rest],

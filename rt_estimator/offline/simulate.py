@@ -2,7 +2,8 @@
 
 :func:`record_offline` drives each pouch with the commands its actuator would publish
 (schedule or any decision source, heartbeats and safety included) and writes markers,
-heater (and truth) on their keys, log time = capture time, as fast as the CPU allows.
+heater (and truth) on their keys, log time = capture time, as fast as the CPU allows;
+:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`).
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from ..plant.actuator import Actuator
 from ..plant.capture_model import CaptureParams, marker_frame
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
 from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
+from ..plant.variants import VARIANTS, Variant, VariantRun, simulate_variant
 from ..recording.writer import RecordingWriter
 
-__all__ = ["record_offline"]
+__all__ = ["record_offline", "record_variant"]
 
 
 def _commands(actuator: Actuator, duration_s: float) -> list[HeaterCommand]:
@@ -104,4 +106,71 @@ def record_offline(
                     p, i, t_ns, r.true_markers[i], float(r.heater[i]), *map(float, row)
                 )
                 w.write(keys[p, "truth"], encode(truth_i), t_ns)
+    return runs
+
+
+def record_variant(
+    path: str | Path,
+    variant: Variant | str,
+    pouches: list[str],
+    duration_s: float,
+    seed: int = 0,
+    *,
+    schedules: dict[str, Schedule | DecisionSource] | None = None,
+    capture: CaptureParams | None = None,
+    truth: bool = True,
+    t0_ns: int | None = None,
+) -> dict[str, VariantRun]:
+    """Simulate ``pouches`` of ``variant`` on their schedules; record them as the live system would.
+
+    As :func:`record_offline`: each pouch follows its schedule (default: the paper's
+    random one of ``(seed, pouch)``), the heater follows the actuator's commands, and the
+    MCAP file gets markers, heater and truth on their key expressions with log time =
+    capture time; frames the capture dropped are not written (their sequence numbers
+    are skipped, as a capture system's are).
+    """
+    v = VARIANTS[variant] if isinstance(variant, str) else variant
+    path = Path(path)
+    if path.suffix != ".mcap":
+        raise ValueError(f"{path}: a variant records a .mcap file")
+    t0_ns = time.time_ns() if t0_ns is None else t0_ns
+    capture = capture or CaptureParams()
+    n = round(duration_s * capture.rate_hz)
+    runs, cmds = {}, {}
+    frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)
+    for p in pouches:
+        sched = (schedules or {}).get(p) or Schedule.random(seed, p)
+        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
+        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
+        t_cmd = np.array([c.t_ns for c in cmds[p]])
+        duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
+        heater = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
+        runs[p] = simulate_variant(v, heater, seed=seed, pouch=p, capture=capture, t0_ns=t0_ns)
+    events = []  # (log time, order, pouch, kind, index): heater first at equal times
+    for p in pouches:
+        events += [(c.t_ns, 0, p, "heater", i) for i, c in enumerate(cmds[p])]
+        events += [(int(runs[p].t_ns[i]), 1, p, "markers", int(i))
+                   for i in np.flatnonzero(runs[p].delivered)]  # fmt: skip
+    events.sort()
+    meta = {
+        "source": "twin-variant",
+        "variant": msgspec.json.encode(v).decode(),
+        "seed": str(seed),
+        "pouches": ",".join(pouches),
+        "duration_s": str(duration_s),
+        "capture": msgspec.json.encode(capture).decode(),
+    }
+    keys = {(p, t): key(p, t) for p in pouches for t in ("heater", "markers", "truth")}
+    with RecordingWriter(path, metadata=meta) as w:
+        for t_ns, _, p, kind, i in events:
+            if kind == "heater":
+                w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
+                continue
+            r = runs[p]
+            w.write(keys[p, kind], encode(marker_frame(p, i, t_ns, r.markers[i])), t_ns)
+            if truth:
+                row = (r.heater[i], r.height_mm[i], r.volume_ul[i], r.plate_c[i], r.liquid_c[i],
+                       r.vapour_ul[i])  # fmt: skip
+                msg = truth_message(p, i, t_ns, r.true_markers[i], *map(float, row))
+                w.write(keys[p, "truth"], encode(msg), t_ns)
     return runs

@@ -92,11 +92,14 @@ PLACEMENT_MM = 0.3
 POSE_RANGE_MM = 200.0
 
 
-(_TA, _PH, _CP, _GPA, _GPL, _CL, _GLA, _NL, _NA, _VS, _DV, _PF, _GE, _GC, _HMAX, _KV,
- _DRAW) = range(17)  # fmt: skip
+# The layout of a pouch's parameter vector (PouchParams.vector()): ambient, heater power,
+# heat capacities, conductances, amounts, …, then the marker layout, the pose's rotation and
+# origin. Public so that plant variants (.variants) build on the same physics.
+(TA, PH, CP, GPA, GPL, CL, GLA, NL, NA, VS, DV, PF, GE, GC, HMAX, KV,
+ DRAW) = range(17)  # fmt: skip
 
 
-_LAYOUT, _ROT, _ORIGIN, _NPARAM = 17, 32, 41, 44
+LAYOUT, ROT, ORIGIN, NPARAM = 17, 32, 41, 44
 
 
 AUX_HEIGHT, _V, _TPC, _TLC, _VAP = range(5)
@@ -173,14 +176,14 @@ class PouchParams(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fiel
         """The parameters in SI, as the kernels take them."""
         t_a = self.room_c + 273.15
         fill_kg = self.fill_ml * LIQUID_G_PER_ML * 1e-3
-        p_air = P_ATM - _psat(t_a)
+        p_air = P_ATM - vapour_pressure(t_a)
         kv = volume_per_mm(self.geometry)
         half = self.geometry.b_mm / 2
         layout = np.array([(half, half), (-half, half), (0.0, 0.0), (half, -half), (-half, -half)])
         layout = np.c_[layout + np.array(self.placement_mm), np.zeros(5)]
         layout[CENTRE, 2] = self.rest_mm
-        v = np.empty(_NPARAM)
-        v[:_LAYOUT] = (
+        v = np.empty(NPARAM)
+        v[:LAYOUT] = (
             t_a,
             self.heater_w,
             self.plate_j_per_k,
@@ -199,9 +202,9 @@ class PouchParams(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fiel
             kv,
             self.draw_in / self.geometry.b_mm,
         )
-        v[_LAYOUT:_ROT] = layout.ravel()
-        v[_ROT:_ORIGIN] = self.rotation
-        v[_ORIGIN:] = self.origin_mm
+        v[LAYOUT:ROT] = layout.ravel()
+        v[ROT:ORIGIN] = self.rotation
+        v[ORIGIN:] = self.origin_mm
         return v
 
 
@@ -211,15 +214,15 @@ def draw_pouch(seed: int, pouch: str) -> PouchParams:
 
 
 @nb.njit(cache=True)
-def _psat(t: float) -> float:
+def vapour_pressure(t: float) -> float:
     return math.exp(22.415 - 3641.9 / t)
 
 
 @nb.njit(cache=True)
-def _gas(n: float, t: float, p: np.ndarray) -> tuple[float, float, float]:
+def gas_state(n: float, t: float, p: np.ndarray) -> tuple[float, float, float]:
     """Bulge fraction u, gas volume V (m³) and pressure P (Pa) of n mol of gas at t K."""
     a = n * R_GAS * t
-    vs, dv, pf = p[_VS], p[_DV], p[_PF]
+    vs, dv, pf = p[VS], p[DV], p[PF]
     if a <= vs * P_ATM:
         return 0.0, a / P_ATM, P_ATM
     # (vs + u dv)(P_atm (1 − u) + pf u) = a (1 − u): the root in (0, 1), in its stable form.
@@ -233,28 +236,28 @@ def _gas(n: float, t: float, p: np.ndarray) -> tuple[float, float, float]:
 @nb.njit(cache=True)
 def rest_state(p: np.ndarray, s: np.ndarray) -> None:
     """The state at rest: everything at room temperature, vapour saturated, film flat."""
-    t_a = p[_TA]
+    t_a = p[TA]
     s[0] = t_a
     s[1] = t_a
-    s[2] = p[_NA] * _psat(t_a) / (P_ATM - _psat(t_a))
+    s[2] = p[NA] * vapour_pressure(t_a) / (P_ATM - vapour_pressure(t_a))
 
 
 @nb.njit(cache=True)
 def _integrate(s: np.ndarray, p: np.ndarray, duty: float, dt: float, nsub: int) -> None:
     t_p, t_l, n_v = s[0], s[1], s[2]
-    t_a, n_a, n_fill = p[_TA], p[_NA], p[_NL]
+    t_a, n_a, n_fill = p[TA], p[NA], p[NL]
     h = dt / nsub
     for _ in range(nsub):
         n = n_a + n_v
-        _, _, pressure = _gas(n, t_l, p)
-        drive = _psat(t_l) - pressure * n_v / n
+        _, _, pressure = gas_state(n, t_l, p)
+        drive = vapour_pressure(t_l) - pressure * n_v / n
         if drive > 0.0:
-            rate = p[_GE] * drive * min(1.0, (n_fill - n_v) / (0.1 * n_fill))
+            rate = p[GE] * drive * min(1.0, (n_fill - n_v) / (0.1 * n_fill))
         else:
-            rate = p[_GC] * drive
-        q_pl = p[_GPL] * (t_p - t_l)
-        t_p += h * (duty * p[_PH] - p[_GPA] * (t_p - t_a) - q_pl) / p[_CP]
-        t_l += h * (q_pl - p[_GLA] * (t_l - t_a) - LATENT_J_PER_MOL * rate) / p[_CL]
+            rate = p[GC] * drive
+        q_pl = p[GPL] * (t_p - t_l)
+        t_p += h * (duty * p[PH] - p[GPA] * (t_p - t_a) - q_pl) / p[CP]
+        t_l += h * (q_pl - p[GLA] * (t_l - t_a) - LATENT_J_PER_MOL * rate) / p[CL]
         n_v = min(n_fill, max(0.0, n_v + h * rate))
     s[0], s[1], s[2] = t_p, t_l, n_v
 
@@ -262,24 +265,24 @@ def _integrate(s: np.ndarray, p: np.ndarray, duty: float, dt: float, nsub: int) 
 @nb.njit(cache=True)
 def _observe(s: np.ndarray, p: np.ndarray, true: np.ndarray, aux: np.ndarray) -> None:
     """True markers (5, 3) in capture coordinates and the observables of state ``s``."""
-    n = p[_NA] + s[2]
-    u, v, _ = _gas(n, s[1], p)
-    h = u * p[_HMAX]
-    d = p[_DRAW] * h * h
+    n = p[NA] + s[2]
+    u, v, _ = gas_state(n, s[1], p)
+    h = u * p[HMAX]
+    d = p[DRAW] * h * h
     for i in range(5):
-        x = p[_LAYOUT + 3 * i]
-        y = p[_LAYOUT + 3 * i + 1]
-        z = p[_LAYOUT + 3 * i + 2]
+        x = p[LAYOUT + 3 * i]
+        y = p[LAYOUT + 3 * i + 1]
+        z = p[LAYOUT + 3 * i + 2]
         if i == CENTRE:
             z += h
         else:
             x -= math.copysign(d, x)
             y -= math.copysign(d, y)
         for j in range(3):
-            r = _ROT + 3 * j
-            true[i, j] = p[r] * x + p[r + 1] * y + p[r + 2] * z + p[_ORIGIN + j]
+            r = ROT + 3 * j
+            true[i, j] = p[r] * x + p[r + 1] * y + p[r + 2] * z + p[ORIGIN + j]
     aux[AUX_HEIGHT] = h
-    aux[_V] = h * p[_KV]
+    aux[_V] = h * p[KV]
     aux[_TPC] = s[0] - 273.15
     aux[_TLC] = s[1] - 273.15
     aux[_VAP] = v * s[2] / n * 1e9

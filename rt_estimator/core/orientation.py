@@ -1,0 +1,210 @@
+"""Which way is up: a pouch's height sign from how it inflates, not from how it is labelled.
+
+:func:`.geometry.height` orients the corner plane by the winding of the corners
+1, 0, 3, 4 (clockwise seen from above in the paper). That is a labelling
+convention: the mirror-image labelling, or a left-handed capture frame, turns it
+around and every height and volume comes out negative. Rotating the labels, a Y-up
+capture frame, a pouch upside down or on its side change nothing (they are
+rotations, and the winding rotates with the pouch).
+
+So the sign is a per-pouch fact to be learnt once: **s = +1** if the winding normal
+points out of the inflating side, **−1** if it points into the pouch. It is
+measured on the centre marker, the one thing that moves when the film bulges::
+
+    d(t) = (c(t) − mean of the corners(t)) · n₀ − d_rest
+
+n₀ the winding normal of the calibration (mean rest frame). d needs no plane fit
+and does not depend on the corners' labels at all (the corners' mean is symmetric
+in them), so a swap that the intake has not undone, an occluded corner or a
+heavy-tailed outlier on one corner cannot tip it. The pouch is known to be at rest
+while it is calibrated (the estimator's rest pose and rest height rest on the same
+assumption), so the first sustained departure from rest is an inflation:
+
+- **decision**: s = sign(d) once |d| > T for ``hold_s`` in a row (consecutive
+  accepted frames; any frame below T, or of the other sign, starts the count
+  again), with T = max(``k_sigma`` · σ, ``min_mm``) and σ the robust (MAD) spread
+  of d over the calibration frames. One-frame spikes, short bursts and white
+  noise never hold that long; a real inflation does.
+- **before it** (the prior): the sign of the rest height d_rest, when it stands
+  clear of the noise (the centre marker sits on the film, outward of the corners,
+  as on the paper's pouches and the twin's), else the winding (+1, the paper's
+  convention). Estimates are flagged ``orientation_pending`` until the decision;
+  if the decision overturns the prior, the caller flips the calibration
+  (:func:`flip`) and restarts the reservoir (a new segment offline), once.
+- **override**: ``"+1"`` or ``"-1"`` per pouch (config / rig file) fixes s and
+  skips all of the above; ``"auto"`` (the default) learns it.
+
+The decision is kept when the pouch is calibrated again (moved): s belongs to the
+labelling, which a move does not change. Everything here is arithmetic on arrays
+handed in: the estimator and the offline reader call the same object frame by
+frame, so they decide on the same frame.
+
+Why not a sign-agnostic model instead (learn whatever the winding gives)? The
+model would be consistent, but its heights and volumes would still be negative
+for the user, and a model trained on paper-labelled pouches would see a mirrored
+pouch's centre move the other way. With z = inflation and x, y from the labels
+(:func:`.geometry.pouch_frame` with ``orientation=-1``), every labelling, pose and
+axis convention gives the same local coordinates, so models transfer as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numba as nb
+import numpy as np
+
+from ..bus.messages import CENTRE, CORNERS
+from .geometry import Calibration, pouch_frame
+
+__all__ = ["MODES", "Orientation", "OrientationOptions", "flip", "lift"]
+
+Mode = Literal["auto", "+1", "-1"]
+MODES: tuple[str, ...] = ("auto", "+1", "-1")
+_C = np.array(CORNERS, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class OrientationOptions:
+    """Thresholds of the decision (defaults: 120 Hz capture, ≈ 0.2 mm noise, mm heights)."""
+
+    k_sigma: float = 3.0
+    """The threshold in robust standard deviations of d at rest."""
+    min_mm: float = 0.2
+    """… and never below this (a clean capture has σ = 0)."""
+    hold_s: float = 0.2
+    """How long d must stay beyond the threshold, on one side."""
+    fps: float = 120.0
+    prior_k: float = 4.0
+    """The rest height is a prior when it is this many standard errors from zero …"""
+    prior_min_mm: float = 0.1
+    """… and at least this large."""
+
+    def __post_init__(self) -> None:
+        if not (self.k_sigma >= 0 and self.min_mm > 0 and self.hold_s >= 0 and self.fps > 0
+                and self.prior_k >= 0 and self.prior_min_mm > 0):  # fmt: skip
+            raise ValueError("orientation thresholds must be ≥ 0 (min_mm, fps > 0)")
+
+    @property
+    def hold_frames(self) -> int:
+        return max(1, math.ceil(self.hold_s * self.fps - 1e-9))
+
+
+@nb.njit(cache=True)
+def lift(markers: np.ndarray, normal: np.ndarray) -> float:
+    """(centre − mean of the corners) · normal, for one (5, 3) frame: d without d_rest."""
+    s = 0.0
+    for j in range(3):
+        mean = 0.0
+        for k in _C:
+            mean += markers[k, j]
+        s += (markers[CENTRE, j] - 0.25 * mean) * normal[j]
+    return s
+
+
+@nb.njit(cache=True)
+def _step(markers: np.ndarray, normal: np.ndarray, run: np.ndarray) -> int:
+    """One frame of the decision; run = [d_rest, threshold, hold, side, count]. Returns the
+    side decided (±1) on the frame the count reaches ``hold``, else 0."""
+    d = lift(markers, normal) - run[0]
+    side = 1.0 if d > run[1] else -1.0 if d < -run[1] else 0.0
+    if side == 0.0 or side != run[3]:
+        run[3], run[4] = side, 1.0 if side != 0.0 else 0.0
+    else:
+        run[4] += 1.0
+    return int(side) if run[4] >= run[2] else 0
+
+
+def flip(cal: Calibration) -> Calibration:
+    """The same calibration with local z the other way (what orientation −1 gives)."""
+    rot = cal.rot.copy()
+    rot[2] = -rot[2]
+    rest = cal.rest_local.copy()
+    rest[:, 2] = -rest[:, 2]
+    return Calibration(rot, cal.origin.copy(), rest, -cal.rest_height_mm)
+
+
+class Orientation:
+    """One pouch's height sign s, relative to its corner winding, learnt as it inflates.
+
+    :meth:`settle` with the calibration's rest frames (capture coordinates, occlusions
+    filled) returns the s to calibrate with; then :meth:`update` with every later frame
+    returns True on the one frame where s changes (flip the calibration, restart the
+    reservoir). Multiply heights measured by the winding (:func:`.geometry.height`) by
+    :attr:`sign`.
+    """
+
+    def __init__(self, mode: Mode = "auto", options: OrientationOptions | None = None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"orientation must be one of {', '.join(MODES)}, got {mode!r}")
+        self.mode = mode
+        self.options = options or OrientationOptions()
+        self.sign = -1 if mode == "-1" else 1
+        self.source = "config" if mode != "auto" else "winding"
+        """Where :attr:`sign` comes from: config, motion (decided), rest or winding (priors)."""
+        self.decided_at: int | None = None
+        """Frames seen after calibration when the motion decided (None: not yet)."""
+        self._normal: np.ndarray | None = None
+        self._run = np.array([0.0, self.options.min_mm, self.options.hold_frames, 0.0, 0.0])
+        self.watching = False
+        """Frames are being watched: settled in auto mode, not decided yet (the hot path)."""
+        self._frames = 0
+
+    @classmethod
+    def decided_as(cls, sign: int, options: OrientationOptions | None = None) -> Orientation:
+        """A sign learnt before (the pouch was forgotten, or the model reloaded): kept."""
+        o = cls("+1" if sign > 0 else "-1", options)
+        o.source = "motion"
+        return o
+
+    @property
+    def decided(self) -> bool:
+        """The sign is settled (by the config or by an inflation): no more changes."""
+        return self.source in ("config", "motion")
+
+    @property
+    def pending(self) -> bool:
+        """The sign still rests on a prior: what the ``orientation_pending`` flag says."""
+        return not self.decided
+
+    @property
+    def threshold_mm(self) -> float:
+        return float(self._run[1])
+
+    def settle(self, rest_frames: np.ndarray) -> int:
+        """The calibration is taken from ``rest_frames`` (k, 5, 3): set the threshold and
+        the prior; returns the sign."""
+        if self.decided:
+            return self.sign
+        frames = np.asarray(rest_frames, dtype=np.float64).reshape(-1, 5, 3)
+        if not len(frames):
+            raise ValueError("settle() needs the calibration's rest frames")
+        rot, _ = pouch_frame(frames)
+        self._normal = np.ascontiguousarray(rot[2])
+        d = np.array([lift(f, self._normal) for f in frames])
+        d_rest = float(np.mean(d))
+        o = self.options
+        sigma = 1.4826 * float(np.median(np.abs(d - np.median(d))))
+        self._run[:] = (d_rest, max(o.k_sigma * sigma, o.min_mm), o.hold_frames, 0.0, 0.0)
+        clear = max(o.prior_k * sigma / math.sqrt(len(d)), o.prior_min_mm)
+        if abs(d_rest) >= clear:
+            self.sign, self.source = (1 if d_rest > 0 else -1), "rest"
+        else:
+            self.sign, self.source = 1, "winding"
+        self._frames, self.watching = 0, True
+        return self.sign
+
+    def update(self, markers: np.ndarray) -> bool:
+        """One frame after the calibration; True if the sign just changed."""
+        if not self.watching:
+            return False
+        self._frames += 1
+        side = _step(markers, self._normal, self._run)
+        if not side:
+            return False
+        changed = side != self.sign
+        self.sign, self.source, self.decided_at = side, "motion", self._frames
+        self.watching = False
+        return changed
