@@ -4,7 +4,9 @@ A ``.npz`` archive holding the arrays plainly and one ``header`` entry of JSON (
 version, model id and every other field of :class:`Model`). It loads with
 ``allow_pickle=False``; anything that cannot be used raises :class:`ModelError` saying
 which file and why. Files are written to a temporary name and renamed, so a reader
-never sees half a model.
+never sees half a model. :func:`write_archive`, :func:`read_archive` and
+:func:`content_id` are the file family's common part: a generic model
+(:mod:`.generic`) is stored the same way, with its ``kind`` in the header.
 """
 
 from __future__ import annotations
@@ -26,7 +28,19 @@ from .geometry import PAPER_POUCH, PouchGeometry
 from .readout import N_COORDS, InputEncoding, readout_rows
 from .reservoir import Reservoir, ReservoirSpec
 
-__all__ = ["FORMAT", "VERSION", "Model", "ModelError", "load_model", "model_id_of", "save_model"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "Model",
+    "ModelError",
+    "content_id",
+    "header_type",
+    "load_model",
+    "model_id_of",
+    "read_archive",
+    "save_model",
+    "write_archive",
+]
 
 FORMAT = "rt-estimator-model"
 
@@ -121,23 +135,35 @@ class Model:
 
 def save_model(path: str | os.PathLike, model: Model) -> Path:
     """Write ``model`` to ``path`` (a ``.npz``), atomically; return the path."""
+    header = {**_preamble(model.model_id), **model.header()}
+    return write_archive(path, header, {"w_in": model.w_in, "w_out": model.w_out})
+
+
+def write_archive(path: str | os.PathLike, header: dict[str, Any], arrays: dict) -> Path:
+    """An ``.npz`` of the arrays and the JSON ``header``, written atomically; return the path."""
     path = Path(path)
-    header = msgspec.json.encode({**_preamble(model.model_id), **model.header()}).decode()
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as f:
-        np.savez(f, header=np.array(header), w_in=model.w_in, w_out=model.w_out)
+        np.savez(f, header=np.array(msgspec.json.encode(header).decode()), **arrays)
     os.replace(tmp, path)
     return path
 
 
-def load_model(path: str | os.PathLike) -> Model:
-    """Read a model file; raise :class:`ModelError` saying what is wrong if it cannot be used."""
+def read_archive(
+    path: str | os.PathLike, arrays: tuple[str, ...], kind: str = "pouch"
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(header as JSON, arrays) of a model file of ``kind``, or :class:`ModelError` saying why.
+
+    Checks what every model file shares: a readable archive without pickles, the
+    entries, the format, the version and the kind (files without one are pouch models).
+    """
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"{path}: not a file")
+    names = ("header", *arrays)
     try:
         with np.load(path, allow_pickle=False) as z:
-            entries = {k: z[k] for k in ("header", "w_in", "w_out") if k in z.files}
+            entries = {k: z[k] for k in names if k in z.files}
     except ValueError as e:  # numpy's texts suggest allow_pickle=True: never passed on
         if "Object arrays" in str(e):
             raise ModelError(f"{path}: holds Python objects, which a model file never does") from e
@@ -145,11 +171,11 @@ def load_model(path: str | os.PathLike) -> Model:
         raise ModelError(f"{path}: not a readable model archive ({why})") from e
     except (OSError, EOFError, zipfile.BadZipFile, KeyError) as e:
         raise ModelError(f"{path}: not a readable model archive ({e})") from e
-    missing = {"header", "w_in", "w_out"} - entries.keys()
+    missing = set(names) - entries.keys()
     if missing:
         raise ModelError(f"{path}: missing {', '.join(sorted(missing))}")
     try:
-        raw = msgspec.json.decode(str(entries["header"]))
+        raw = msgspec.json.decode(str(entries.pop("header")))
     except (msgspec.DecodeError, ValueError, RecursionError) as e:
         raise ModelError(f"{path}: header is not JSON ({e})") from e
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
@@ -159,6 +185,16 @@ def load_model(path: str | os.PathLike) -> Model:
             f"{path}: model format version {raw.get('version')!r}; this rt_estimator reads "
             f"version {VERSION}"
         )
+    found = raw.get("kind", "pouch")
+    if found != kind:
+        raise ModelError(f"{path}: a {found!r} model, not a {kind!r} one")
+    return raw, entries
+
+
+def load_model(path: str | os.PathLike) -> Model:
+    """Read a model file; raise :class:`ModelError` saying what is wrong if it cannot be used."""
+    path = Path(path)
+    raw, entries = read_archive(path, ARRAYS)
     try:
         hdr = msgspec.convert(raw, _header_type())
     except (msgspec.ValidationError, ValueError) as e:
@@ -202,9 +238,14 @@ def _preamble(model_id: str) -> dict[str, Any]:
 
 
 def _model_id(header: dict[str, Any], w_in: np.ndarray, w_out: np.ndarray) -> str:
-    predictor = {**_preamble(""), **header, "provenance": {}, "metrics": {}}
+    return content_id({**_preamble(""), **header, "provenance": {}, "metrics": {}}, (w_in, w_out))
+
+
+def content_id(predictor: dict[str, Any], arrays: tuple[np.ndarray, ...]) -> str:
+    """Short hash of a model's values: its header as JSON (notes left out by the caller), then
+    the arrays' bytes. Value-based, so the same model saved twice has the same id."""
     h = hashlib.sha256(msgspec.json.encode(predictor))
-    for a in (w_in, w_out):
+    for a in arrays:
         h.update(a.tobytes())
     return h.hexdigest()[:12]
 
@@ -216,7 +257,14 @@ def _header_fields() -> list[str]:
 @functools.cache
 def _header_type() -> type[msgspec.Struct]:
     """The header's Struct, derived from :class:`Model`'s fields, so each is written once."""
-    hints = typing.get_type_hints(Model)
-    fields = [(name, type(value)) for name, value in _preamble("").items()]
-    return msgspec.defstruct("ModelHeader", fields + [(n, hints[n]) for n in _header_fields()],
-                             kw_only=True, frozen=True)  # fmt: skip
+    return header_type("ModelHeader", Model, _preamble(""), ARRAYS)
+
+
+def header_type(
+    name: str, cls: type, preamble: dict[str, Any], arrays: tuple[str, ...]
+) -> type[msgspec.Struct]:
+    """A Struct of the preamble's fields and every field of the dataclass ``cls`` but its arrays."""
+    hints = typing.get_type_hints(cls)
+    fields = [(k, type(v)) for k, v in preamble.items()]
+    fields += [(f.name, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in arrays]
+    return msgspec.defstruct(name, fields, kw_only=True, frozen=True)

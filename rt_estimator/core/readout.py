@@ -3,14 +3,18 @@
 :class:`InputEncoding` turns a pouch's 15 local coordinates (and the heater) into the
 reservoir's input; :func:`targets` are the coordinates H frames ahead, one block per
 horizon; :class:`RidgeAccumulator` is streaming ridge regression (memory constant in the
-frames, every β from one eigendecomposition, β = 0 is the reference's pinv); :func:`fit`
-runs segments → reservoir → features → accumulate → solve.
+frames, every β from one eigendecomposition, β = 0 is the reference's pinv; accumulators
+of disjoint data merge); :func:`select_beta` gives each output the β that validates best,
+whatever the outputs are; :func:`fit` runs segments → reservoir → features → accumulate →
+solve.
 """
 
 from __future__ import annotations
 
+import copy
+import logging
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import numpy as np
@@ -19,22 +23,30 @@ from tqdm import tqdm
 from .reservoir import Reservoir
 
 __all__ = [
+    "DEFAULT_BETAS",
     "DEFAULT_HORIZONS",
     "N_COORDS",
+    "BetaChoice",
     "InputEncoding",
     "RidgeAccumulator",
     "accumulate",
     "fit",
     "predict",
     "readout_rows",
+    "select_beta",
     "targets",
 ]
+
+log = logging.getLogger(__name__)
 
 N_COORDS = 15
 """5 markers × (x, y, z)."""
 
 DEFAULT_HORIZONS = (1, 30, 60, 120)
 """Prediction horizons in frames (at 120 Hz: 8 ms, 0.25 s, 0.5 s, 1 s)."""
+
+DEFAULT_BETAS = (0.0, *np.logspace(-8, 4, 13).tolist())
+"""Ridge parameters tried on validation (β = 0 is the reference's pinv)."""
 
 
 class InputEncoding(msgspec.Struct, kw_only=True, frozen=True):
@@ -142,6 +154,10 @@ class RidgeAccumulator:
 
     def __init__(self, n_features: int, n_outputs: int) -> None:
         self.n_rows = 0
+        self.n_segments = 0
+        """Segments :func:`accumulate` fed in, with rows or not."""
+        self.skipped = 0
+        """Segments :func:`accumulate` left out: too short for the washout and the horizons."""
         self.gram = np.zeros((n_features, n_features))
         self.cross = np.zeros((n_features, n_outputs))
         self._sum_f = np.zeros(n_features)
@@ -183,6 +199,46 @@ class RidgeAccumulator:
         self.n_rows += len(f)
         self._eig = None
 
+    def merge(self, other: RidgeAccumulator) -> RidgeAccumulator:
+        """Add ``other``'s rows (disjoint data, e.g. validation into training); return self.
+
+        The sums are re-centred on this accumulator's shift, exactly: a refit on
+        train + validation needs no third pass over the data.
+        """
+        if other.gram.shape != self.gram.shape or other.cross.shape != self.cross.shape:
+            raise ValueError(
+                f"cannot merge a {other.cross.shape} accumulator into a {self.cross.shape} one"
+            )
+        self.n_segments += other.n_segments
+        self.skipped += other.skipped
+        if other.n_rows == 0:
+            return self
+        if self.n_rows == 0:
+            for name in ("gram", "cross", "_sum_f", "_sum_y", "_sum_yy", "_shift_f", "_shift_y"):
+                setattr(self, name, getattr(other, name).copy())
+            self.n_rows, self._eig = other.n_rows, None
+            return self
+        # Rows of `other` are (f − c') + δ about this shift c, with δ = c' − c (ε for y).
+        d, e, n = other._shift_f - self._shift_f, other._shift_y - self._shift_y, other.n_rows
+        sf, sy = other._sum_f, other._sum_y
+        self.gram += other.gram + np.outer(sf, d) + np.outer(d, sf) + n * np.outer(d, d)
+        self.cross += other.cross + np.outer(sf, e) + np.outer(d, sy) + n * np.outer(d, e)
+        self._sum_f += sf + n * d
+        self._sum_y += sy + n * e
+        self._sum_yy += other._sum_yy + 2.0 * e * sy + n * e * e
+        self.n_rows += n
+        self._eig = None
+        return self
+
+    def __add__(self, other: RidgeAccumulator) -> RidgeAccumulator:
+        """A new accumulator holding the rows of both (neither is changed)."""
+        out = copy.copy(self)
+        for name in ("gram", "cross", "_sum_f", "_sum_y", "_sum_yy"):
+            setattr(out, name, getattr(self, name).copy())
+        out._scratch = np.empty((0, self._scratch.shape[1]))
+        out._joint = np.empty_like(self._joint)
+        return out.merge(other)
+
     def errors(self, w_out: np.ndarray) -> np.ndarray:
         """Sum of squared residuals (K,) of the readout ``w_out`` (F + 1, K) on the rows added.
 
@@ -212,6 +268,15 @@ class RidgeAccumulator:
     def solve(self, beta: float = 0.0, rcond: float | None = None) -> np.ndarray:
         """W_out (F + 1, K), bias last, for ridge β ≥ 0; β = 0 is least squares (pinv)."""
         return self.solve_many([beta], rcond)[0]
+
+    def solve_each(self, betas: Sequence[float], rcond: float | None = None) -> np.ndarray:
+        """W_out (F + 1, K) with output k solved for its own ridge ``betas[k]``."""
+        betas = np.asarray(betas, dtype=np.float64)
+        if betas.shape != (self.cross.shape[1],):
+            raise ValueError(f"need one β per output ({self.cross.shape[1]}), got {betas.shape}")
+        unique, which = np.unique(betas, return_inverse=True)
+        ws = self.solve_many(unique.tolist(), rcond)
+        return ws[which, :, np.arange(len(betas))].T
 
     def solve_many(self, betas: Sequence[float], rcond: float | None = None) -> np.ndarray:
         """W_out for each β, (n_β, F + 1, K), from one eigendecomposition.
@@ -243,6 +308,37 @@ class RidgeAccumulator:
         return np.stack(out)
 
 
+class BetaChoice(NamedTuple):
+    """What :func:`select_beta` chose: the readout, each output's β and its validation score."""
+
+    w_out: np.ndarray
+    """(F + 1, K), bias last: each column solved with its own β."""
+    beta: np.ndarray
+    """(K,) the β of each output."""
+    nrmse: np.ndarray
+    """(K,) each output's validation NRMSE (RMSE over the validation targets' std)."""
+
+
+def select_beta(
+    train: RidgeAccumulator, val: RidgeAccumulator, betas: Sequence[float] = DEFAULT_BETAS
+) -> BetaChoice:
+    """Each output's readout at the β with the least validation error, for any outputs.
+
+    The outputs of a ridge readout are independent columns, so each keeps its own β;
+    every β comes from one eigendecomposition of the training sums, every validation
+    error from the validation sums alone (:meth:`RidgeAccumulator.errors`).
+    """
+    if not len(betas):
+        raise ValueError("no β to choose from")
+    ws = train.solve_many(betas)
+    sse = np.stack([val.errors(w) for w in ws])  # (n_β, K)
+    pick = np.argmin(sse, axis=0)
+    cols = np.arange(ws.shape[2])
+    w_out = ws[pick, :, cols].T
+    nrmse = np.sqrt(sse[pick, cols] / val.n_rows / np.maximum(val.target_var, 1e-300))
+    return BetaChoice(w_out, np.asarray(betas, dtype=np.float64)[pick], nrmse)
+
+
 def accumulate(
     reservoir: Reservoir,
     segments: Iterable[tuple[np.ndarray, np.ndarray]],
@@ -262,7 +358,9 @@ def accumulate(
     [z(t + H) for H in horizons]. Segments may come from a generator, so a data set
     of any size streams through in chunks of ``chunk_frames``; ``total_frames`` then
     gives the progress bar its end. ``into`` continues an accumulator (e.g. one per
-    data split, fed segment by segment) instead of starting a new one.
+    data split, fed segment by segment) instead of starting a new one. A segment too
+    short to give a row (washout + max(H) frames or fewer) is logged as a warning and
+    counted in the accumulator's ``skipped``.
     """
     n, d = reservoir.n_units, reservoir.n_inputs
     width = readout_rows(n, d, direct_input) - 1
@@ -278,8 +376,15 @@ def accumulate(
                 raise ValueError(f"z must be (T, K) with T = {len(u)}, got {z.shape}")
             if acc is None:
                 acc = RidgeAccumulator(width, z.shape[1] * len(horizons))
+            acc.n_segments += 1
             states = reservoir.new_states(1)
             stop = len(u) - max(horizons)
+            if stop <= washout:
+                acc.skipped += 1
+                log.warning("segment %d skipped: %d frames, fewer than washout %d + horizon %d "
+                            "+ 1", acc.n_segments - 1, len(u), washout, max(horizons))  # fmt: skip
+                bar.update(len(u))
+                continue
             for a in range(0, max(stop, 0), chunk_frames):
                 b = min(a + chunk_frames, stop)
                 f = buf[: b - a]

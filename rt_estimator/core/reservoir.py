@@ -21,7 +21,15 @@ import msgspec
 import numba as nb
 import numpy as np
 
-__all__ = ["Reservoir", "ReservoirSpec", "States", "advance", "copy_into", "input_weights"]
+__all__ = [
+    "Reservoir",
+    "ReservoirSpec",
+    "States",
+    "advance",
+    "copy_into",
+    "input_weights",
+    "leak_for",
+]
 
 
 class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
@@ -79,6 +87,18 @@ class ReservoirSpec(msgspec.Struct, kw_only=True, frozen=True):
 
 
 _DEFAULT_SPEC = ReservoirSpec()
+
+
+def leak_for(memory_s: float, fps: float) -> float:
+    """The leak rate whose low-pass memory is ``memory_s`` seconds at ``fps`` frames per second.
+
+    A leak a keeps exp(−1) of a unit's state after 1 / −ln(1 − a) frames, so a memory
+    chosen in seconds gives the same dynamics at any capture rate: the spec's default
+    leak 0.02 is 0.41 s at 120 Hz, but 4.1 s at 12 Hz (1 − exp(−1 / (memory · fps))).
+    """
+    if not (memory_s > 0 and fps > 0 and np.isfinite(memory_s * fps)):
+        raise ValueError(f"memory and frame rate must be finite and > 0, got {memory_s}, {fps}")
+    return float(-np.expm1(-1.0 / (memory_s * fps)))
 
 
 def input_weights(spec: ReservoirSpec, n_inputs: int) -> np.ndarray:

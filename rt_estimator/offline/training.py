@@ -27,11 +27,13 @@ from tqdm import tqdm
 from ..bus.messages import CENTRE
 from ..core.model import Model
 from ..core.readout import (
+    DEFAULT_BETAS,
     DEFAULT_HORIZONS,
     N_COORDS,
     InputEncoding,
     RidgeAccumulator,
     accumulate,
+    select_beta,
 )
 from ..core.reservoir import Reservoir, ReservoirSpec, input_weights
 from ..core.seeds import derive_rng
@@ -49,10 +51,6 @@ __all__ = [
     "choose_beta",
     "train",
 ]
-
-DEFAULT_BETAS = (0.0, *np.logspace(-8, 4, 13).tolist())
-"""Ridge parameters tried on validation (β = 0 is the reference's pinv)."""
-
 
 ROLES = ("train", "val", "test")
 
@@ -297,15 +295,9 @@ def choose_beta(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """W_out with each output's β chosen on validation, those β, and the validation NRMSE of
     the centre marker's height coordinate per horizon (outputs are independent columns of a
-    ridge readout, so each keeps its own β)."""
-    ws = train_acc.solve_many(betas)
-    sse = np.stack([val_acc.errors(w) for w in ws])  # (n_β, K)
-    pick = np.argmin(sse, axis=0)
-    cols = np.arange(ws.shape[2])
-    w_out = ws[pick, :, cols].T
-    nrmse = np.sqrt(sse[pick, cols] / val_acc.n_rows / np.maximum(val_acc.target_var, 1e-300))
-    centre = nrmse.reshape(n_h, N_COORDS)[:, _CENTRE_Z]
-    return w_out, np.asarray(betas)[pick], centre
+    ridge readout, so each keeps its own β: :func:`..core.readout.select_beta`)."""
+    w_out, beta, nrmse = select_beta(train_acc, val_acc, betas)
+    return w_out, beta, nrmse.reshape(n_h, N_COORDS)[:, _CENTRE_Z]
 
 
 VARIANTS = ("physres", "esn", "leaky-physres")
