@@ -243,17 +243,19 @@ def test_validation_given_and_no_refit(arm):
 # --- the file family and the pouch model ---------------------------------------------------
 
 
-def pouch_model(n_units: int = 48) -> Model:
+def pouch_model(n_units: int = 48, direct_input: bool = False) -> Model:
     spec = ReservoirSpec(n_units=n_units, seed=4)
     rest = tuple(map(float, np.linspace(-10, 10, 15)))
     enc = InputEncoding(rest=rest, scale=(2.0,) * 15 + (10.0,))
-    w_out = np.random.default_rng(4).normal(0, 0.05, (readout_rows(n_units, 16), 30))
+    rows = readout_rows(n_units, 16, direct_input)
+    w_out = np.random.default_rng(4).normal(0, 0.05, (rows, 30))
     return Model(spec=spec, w_in=input_weights(spec, 16), encoding=enc, horizons=(1, 30),
-                 w_out=w_out, washout=30, rest_height_mm=0.5)  # fmt: skip
+                 w_out=w_out, washout=30, direct_input=direct_input)  # fmt: skip
 
 
-def test_the_pouch_model_is_one_use_of_the_generic_model():
-    pouch = pouch_model()
+@pytest.mark.parametrize("direct_input", [False, True])
+def test_the_pouch_model_is_one_use_of_the_generic_model(direct_input):
+    pouch = pouch_model(direct_input=direct_input)
     view = GenericModel.from_pouch(pouch)
     rng = np.random.default_rng(5)
     markers = np.reshape(pouch.encoding.rest, (5, 3)) + rng.normal(0, 0.5, (80, 5, 3))

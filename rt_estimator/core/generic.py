@@ -385,15 +385,15 @@ def fit(
         res = Reservoir(s, w_in)
         width = feature_rows(s.n_units, d, direct_input) - 1
         acc = {r: RidgeAccumulator(width, k * len(horizons)) for r in ("train", "val")}
+        run = (res, horizons, washout, direct_input, s is specs[0])  # warn once, not per spec
         if val_n is None:
             for u, y in train_n:
-                _feed(res, u, y, horizons, washout, direct_input, acc["train"], acc["val"],
-                      val_fraction)  # fmt: skip
+                _feed(*run, u, y, acc["train"], acc["val"], val_fraction)
         else:
             for u, y in train_n:
-                _feed(res, u, y, horizons, washout, direct_input, acc["train"])
+                _feed(*run, u, y, acc["train"])
             for u, y in val_n:
-                _feed(res, u, y, horizons, washout, direct_input, acc["val"])
+                _feed(*run, u, y, acc["val"])
         for r in ("train", "val"):
             if not acc[r].n_rows:
                 raise ValueError(
@@ -449,16 +449,22 @@ def _segments(inputs: Any, outputs: Any, what: str) -> list[tuple[np.ndarray, np
 
 
 def _standard(a: np.ndarray, scale: float | Sequence[float] | None) -> tuple[tuple, tuple]:
-    """(mean, std) per column, std 1 for a constant column; or the given scale."""
+    """(mean, std) per column, std 1 for a constant column; or (mean, the given scale)."""
     mean = a.mean(axis=0)
-    std = a.std(axis=0) if scale is None else np.broadcast_to(np.asarray(scale, float), mean.shape)
-    if scale is not None and not np.all((std > 0) & np.isfinite(std)):
-        raise ValueError(f"input_scale must be finite and > 0, got {scale}")
-    std = np.where(std > 1e-12 * np.maximum(np.abs(mean), 1.0), std, 1.0)
+    if scale is None:
+        std = a.std(axis=0)
+        std = np.where(std > 1e-12 * np.maximum(np.abs(mean), 1.0), std, 1.0)
+    else:
+        try:
+            std = np.broadcast_to(np.asarray(scale, dtype=np.float64), mean.shape)
+        except ValueError as e:
+            raise ValueError(f"input_scale: one value or one per input ({len(mean)})") from e
+        if not np.all((std > 0) & np.isfinite(std)):
+            raise ValueError(f"input_scale must be finite and > 0, got {scale}")
     return tuple(map(float, mean)), tuple(map(float, std))
 
 
-def _feed(res, u, y, horizons, washout, direct_input, train, val=None, val_fraction=0.0):
+def _feed(res, horizons, washout, direct_input, warn, u, y, train, val=None, val_fraction=0.0):
     """One segment from x0 into the accumulators: rows washout … T − max(H), the last
     ``val_fraction`` of them into ``val`` (after a gap of max(H) rows, whose targets
     would be validation frames)."""
@@ -467,8 +473,9 @@ def _feed(res, u, y, horizons, washout, direct_input, train, val=None, val_fract
     train.n_segments += 1
     if stop <= washout:
         train.skipped += 1
-        log.warning("segment %d skipped: %d frames, fewer than washout %d + horizon %d + 1",
-                    train.n_segments - 1, len(u), washout, h)  # fmt: skip
+        if warn:
+            log.warning("segment %d skipped: %d frames, fewer than washout %d + horizon %d "
+                        "+ 1", train.n_segments - 1, len(u), washout, h)  # fmt: skip
         return
     cut = stop if val is None else washout + int((stop - washout) * (1.0 - val_fraction))
     parts = [(train, washout, cut - (0 if val is None else h))]
