@@ -3,8 +3,10 @@
     lpm/<pouch>/markers | heater | estimate | truth | target | control
     lpm/rig/<rig>/markers | estimate
     lpm/@estimator/<name>/health | status | reload,  liveliness lpm/@estimator/<name>
-    lpm/@recorder/<name>/status,  lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
+    lpm/@recorder/<name>/status,  liveliness lpm/@recorder/<name>
+    lpm/@bridge/<name>/status,  liveliness lpm/@bridge/<name>
     lpm/@heater/<name>/status,  liveliness lpm/@heater/<name>
+    liveliness lpm/@controller/<pouch>  (its state: lpm/<pouch>/control)
 
 The MCAP topic of a message is its key, so this grammar also names recordings' channels.
 """
@@ -33,11 +35,13 @@ from .messages import (
 )
 
 __all__ = [
+    "KEY_FAMILIES",
     "NAME_RE",
     "ROOT",
     "TOPICS",
     "TOPIC_TYPES",
     "bridge_key",
+    "controller_key",
     "estimator_key",
     "heater_bridge_key",
     "key",
@@ -47,6 +51,7 @@ __all__ = [
     "recorder_key",
     "rig_key",
     "subscription_keys",
+    "typed",
 ]
 
 ROOT = "lpm"
@@ -140,14 +145,37 @@ def heater_bridge_key(name: str, what: str | None = None) -> str:
     return f"{base}/{what}" if what else base
 
 
-def recorder_key(name: str) -> str:
-    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz."""
-    return f"{ROOT}/@recorder/{_checked('recorder name', name)}/status"
+def recorder_key(name: str, what: str | None = "status") -> str:
+    """``lpm/@recorder/<name>/status``, where a recorder publishes its RecorderStatus at 1 Hz;
+    ``what=None``: its liveliness token ``lpm/@recorder/<name>``."""
+    base = f"{ROOT}/@recorder/{_checked('recorder name', name)}"
+    return f"{base}/{what}" if what else base
+
+
+def controller_key(pouch: str) -> str:
+    """``lpm/@controller/<pouch>``: the liveliness token of the one controller of a pouch.
+
+    A controller's state is its ControlState on ``lpm/<pouch>/control``.
+    """
+    return f"{ROOT}/@controller/{_checked('pouch id', pouch)}"
 
 
 SERVICE_KEYS = ("lpm/@estimator/*/health", "lpm/@recorder/*/status", "lpm/@bridge/*/status",
                 "lpm/@heater/*/status")  # fmt: skip
 """Topics under verbatim ``@`` chunks, which Zenoh's ``*`` and ``**`` never match."""
+
+KEY_FAMILIES = (
+    *(f"{ROOT}/*/{t}" for t in TOPICS),
+    *(f"{ROOT}/rig/*/{t}" for t in RIG_TOPIC_TYPES),
+    *SERVICE_KEYS,
+)
+"""Every key that carries a message type (:func:`message_type`), as key expressions."""
+
+
+def typed(key_expr: str) -> bool:
+    """Whether ``key_expr`` can match a key that carries a known message type."""
+    k = zenoh.KeyExpr(key_expr)
+    return any(k.intersects(zenoh.KeyExpr(f)) for f in KEY_FAMILIES)
 
 
 def subscription_keys(key: str) -> list[str]:

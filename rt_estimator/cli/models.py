@@ -26,82 +26,78 @@ def add_train(sub: Sub) -> None:
     p.set_defaults(handler=_train)
 
 
-def _grid(args: argparse.Namespace):
-    from ..offline.grid import Grid
+_HYPER = ("variant", "units", "scale", "heater", "heater_scale", "direct_input", "alpha", "lam",
+          "tau", "leak", "spectral_radius", "input_scaling", "degree", "bias")  # fmt: skip
 
-    names = (
-        "variant",
-        "units",
-        "scale",
-        "heater",
-        "heater_scale",
-        "direct_input",
-        "alpha",
-        "lam",
-        "tau",
-        "leak",
-        "spectral_radius",
-        "input_scaling",
-        "degree",
-        "bias",
-        "seed",
-    )
-    return Grid(**{n: getattr(args, n) for n in names})  # fmt: skip
+
+def _candidates(args: argparse.Namespace) -> tuple[list, float | None]:
+    """What ``train`` tries, and for how long: the built-in search when no hyper-parameter is
+    given (``--units`` only sizes it), else the grid the flags spell out."""
+    from ..offline.grid import DEFAULT_BUDGET_S, Grid
+    from ..offline.training import candidate_grid
+
+    given = {n: getattr(args, n) for n in _HYPER if getattr(args, n) is not None}
+    if set(given) <= {"units"} and "," not in given.get("units", ""):
+        from ..offline.search import default_candidates
+
+        n_units = int(given.get("units", Grid().units))
+        budget = args.budget if args.budget is not None else DEFAULT_BUDGET_S
+        return default_candidates(n_units=n_units, seed=args.seed), budget
+    grid = Grid(**given, seed=args.seed)
+    return candidate_grid(grid, budgeted=args.budget is not None), args.budget
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    from ..offline.grid import Grid
+    from ..offline.grid import DEFAULT_BUDGET_S, Grid
 
     p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, or data.npy")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (.npz)")
-    p.add_argument("--horizons", default="1,30,60,120", help="frames ahead (default 1,30,60,120)")
+    p.add_argument("--horizons", default="1,30,60,120", help="frames ahead")
     p.add_argument(
         "--variant",
-        default="physres",
-        help="physres, esn, leaky-physres, a comma list of them, or all (physres)",
+        help="physres, esn, leaky-physres, a comma list of them, or all; with no "
+        "hyper-parameter given, train runs its built-in search of leaky-physres and esn "
+        "candidates under --budget (docs/training.md)",
     )
     p.add_argument(
         "--budget",
         type=float,
-        default=None,
         metavar="SECONDS",
-        help="bound the search: try candidates in passes while time is left "
-        "(default: try every candidate in one pass)",
+        help="bound the search: try candidates in passes while time is left (default: "
+        f"{DEFAULT_BUDGET_S:g} for the built-in search; every candidate in one pass for a grid)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights (0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the reservoir weights")
     p.add_argument(
         "--washout", type=non_negative_int, default=100, help="frames left out after a restart"
     )
-    g = p.add_argument_group(
-        "hyper-parameters (a comma-separated list tries each; the best on validation wins; "
-        "'esn:1/300' gives the ESN 1 and the other variants 300)"
-    )
-    g.add_argument("--units", default="1000", help="reservoir size N (1000)")
-    g.add_argument("--scale", default="1", help="input scale, mm per unit of input (1)")
-    g.add_argument("--heater", default="on", help="heater state as an input: on, off (on)")
-    g.add_argument("--heater-scale", default="1", help="the heater input is level / this (1)")
-    g.add_argument("--direct-input", default="off", help="readout of [x, u, 1]: on, off (off)")
-    g.add_argument("--alpha", default="1", help="physres, leaky-physres: sigmoid scaling α (1)")
-    g.add_argument("--lam", default="1", help="physres, leaky-physres: latency λ (1)")
-    g.add_argument("--tau", default="1", help="state delay τ (1)")
     d = Grid()
-    g.add_argument("--leak", default=str(d.leak), help=f"esn, leaky-physres: leak rate ({d.leak})")
-    g.add_argument("--spectral-radius", default=str(d.spectral_radius),
-                   help=f"esn: ρ of W ({d.spectral_radius})")  # fmt: skip
-    g.add_argument("--input-scaling", default=str(d.input_scaling),
-                   help=f"esn: W_in range ±s ({d.input_scaling})")  # fmt: skip
-    g.add_argument(
-        "--degree",
-        default=str(d.degree),
-        help=f"esn: inputs per unit, = units for a dense W ({d.degree})",
+    g = p.add_argument_group(
+        "hyper-parameters (any of these, or --variant, trains that grid instead of the "
+        f"built-in search, --variant {d.variant} unless given; a comma list tries each; "
+        "'esn:1/300' gives the ESN 1, the others 300)"
     )
-    g.add_argument("--bias", default=str(d.bias), help=f"esn: bias range ±b ({d.bias})")
+
+    def hyper(flag: str, help: str) -> None:
+        dest = flag[2:].replace("-", "_")
+        g.add_argument(flag, help=f"{help} (grid default: {getattr(d, dest)})")
+
+    hyper("--units", "reservoir size N; alone, sizes the built-in search")
+    hyper("--scale", "input scale, mm per unit of input")
+    hyper("--heater", "heater state as an input: on, off")
+    hyper("--heater-scale", "the heater input is level / this")
+    hyper("--direct-input", "readout of [x, u, 1]: on, off")
+    hyper("--alpha", "physres, leaky-physres: sigmoid scaling α")
+    hyper("--lam", "physres, leaky-physres: latency λ")
+    hyper("--tau", "state delay τ")
+    hyper("--leak", "esn, leaky-physres: leak rate")
+    hyper("--spectral-radius", "esn: ρ of W")
+    hyper("--input-scaling", "esn: W_in range ±s")
+    hyper("--degree", "esn: inputs per unit, = units for a dense W")
+    hyper("--bias", "esn: bias range ±b")
     s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
-    s.add_argument(
-        "--test-fraction", type=_fraction, default=0.2, help="held out for the test (0.2)"
-    )
-    s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more (0.1)")
-    s.add_argument("--split-seed", type=int, default=0)
+    s.add_argument("--test-fraction", type=_fraction, default=0.2, help="held out for the test")
+    s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more")
+    s.add_argument("--split-seed", type=int, default=0, help="seed of the split")
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
@@ -115,21 +111,22 @@ def _train(args: argparse.Namespace) -> int:
     from ..estimation.config import load_config
     from ..offline.evaluation import ArxFit, evaluate, format_table
     from ..offline.segments import read_segments
-    from ..offline.training import Split, candidate_grid, train
+    from ..offline.training import Split, train
 
     horizons = [int(h) for h in args.horizons.split(",")]
     config = load_config(args.config)
     split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
     arx = ArxFit(horizons, args.washout)
+    candidates, budget = _candidates(args)
     result = train(
         args.files,
-        candidate_grid(_grid(args), budgeted=args.budget is not None),
+        candidates,
         horizons=horizons,
         washout=args.washout,
         split=split,
         config=config,
         progress=not args.quiet,
-        budget_s=args.budget,
+        budget_s=budget,
         observe=arx.add,
     )
     model = result.model
@@ -184,9 +181,7 @@ def add_evaluate(sub: Sub) -> None:
                    "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
     p.add_argument("--json", type=Path, help="write the full report here")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
-    p.add_argument(
-        "--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips (20)"
-    )
+    p.add_argument("--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips")
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -243,21 +238,17 @@ def add_paper_eval(sub: Sub) -> None:
         help="the paper's offline protocol on a (416, 19588, 16) array, then the causal one",
         description="Reproduce tatung/liquidpouch_reservoir's script exactly (pruned list, NaN "
         "to 0, seed 42, permutation, Fortran-order flattening, half shift, experiment index as "
-        "reservoir time, pinv readout on 70 %%), then the causal protocol on the same data.",
+        "reservoir time, pinv readout on 70 %), then the causal protocol on the same data.",
     )
     p.add_argument("data", type=Path, help="data.npy (rt-estimator dataset -o data.npy)")
-    p.add_argument(
-        "--units", type=positive_int, default=1000, help="reservoir size (1000, as published)"
-    )
+    p.add_argument("--units", type=positive_int, default=1000, help="reservoir size (as published)")
     p.add_argument(
         "--block-rows", type=positive_int, default=8192, help="rows of W_in drawn at a time"
     )
     p.add_argument("--no-causal", action="store_true", help="only the paper's protocol")
-    p.add_argument(
-        "--causal-units", type=positive_int, default=1000, help="causal model's N (1000)"
-    )
-    p.add_argument("--causal-scale", type=positive, default=300.0, help="its input scale, mm (300)")
-    p.add_argument("--causal-heater-scale", type=positive, default=10.0, help="its heater's (10)")
+    p.add_argument("--causal-units", type=positive_int, default=1000, help="causal model's N")
+    p.add_argument("--causal-scale", type=positive, default=300.0, help="its input scale, mm")
+    p.add_argument("--causal-heater-scale", type=positive, default=10.0, help="its heater's")
     p.add_argument("--json", type=Path, help="write both results here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 

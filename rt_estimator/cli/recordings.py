@@ -30,12 +30,12 @@ def add_record(sub: Sub) -> None:
         "unwritable disk is reported there and recording resumes when it works again.",
     )
     p.add_argument("dir", type=Path, help="directory of the recording (created if missing)")
-    p.add_argument("--key", default="lpm/**", help="key expression to record (default lpm/**)")
+    p.add_argument("--key", default="lpm/**", help="key expression to record")
     p.add_argument("--prefix", help="file name prefix (default rec-<date>-<time>)")
     p.add_argument("--max-mb", type=positive, help="start a new file after this many MiB")
     p.add_argument("--max-minutes", type=positive, help="start a new file after this many minutes")
     p.add_argument("--name", type=name, default="recorder",
-                   help="name in the status key (default recorder)")  # fmt: skip
+                   help="name in the status key")  # fmt: skip
     p.add_argument(
         "--meta",
         action="append",
@@ -49,7 +49,7 @@ def add_record(sub: Sub) -> None:
         "--no-3d", action="store_true", help="without the Foxglove 3D channels (/foxglove/…)"
     )
     p.add_argument("--scene-hz", type=non_negative, default=30.0, metavar="HZ",
-                   help="most 3D scenes per pouch and second (30; 0: every message)")  # fmt: skip
+                   help="most 3D scenes per pouch and second (0: every message)")  # fmt: skip
     add_verbose(p)
     add_bus_arguments(p)
     add_retention_arguments(p)
@@ -94,11 +94,15 @@ def add_replay(sub: Sub) -> None:
         description="Publish the messages of MCAP files (or directories of them) on their "
         "topics, with their recorded spacing. By default only the inputs of an estimator "
         "(lpm/*/markers, heater, truth, target), so a live estimator answers them with its "
-        "own estimates; --all or --key replays other topics.",
+        "own estimates; --all or --key replays other topics. --loop and --passes play it "
+        "again: each pass is stamped from now and its sequence numbers continue the last "
+        "pass's, so an estimator takes it as the pouch moving, not as frames it saw (with "
+        "--keep-time it rejects them as duplicates). A progress line goes to stderr (every "
+        "5 s when it is not a terminal).",
     )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=positive, default=1.0, help="time scale (default 1.0)")
+    pace.add_argument("--speed", type=positive, default=1.0, help="time scale")
     pace.add_argument("--max", action="store_true", help="as fast as possible")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--key", action="append", help="key expression to replay (repeatable)")
@@ -107,33 +111,51 @@ def add_replay(sub: Sub) -> None:
         "--wait",
         type=non_negative,
         default=2.0,
-        help="seconds to wait for a subscriber (default 2)",
+        help="seconds to wait for a subscriber",
     )
     p.add_argument("--keep-time", action="store_true",
                    help="publish the recorded timestamps (default: moved so the first is now, "
                    "as a live estimator checks them against its clock)")  # fmt: skip
+    p.add_argument("--start-offset", type=non_negative, default=0.0, metavar="S",
+                   help="skip the first S seconds of the recording")  # fmt: skip
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--loop", action="store_true",
+                       help="play it again and again until interrupted")  # fmt: skip
+    again.add_argument("--passes", type=positive_int, default=1, metavar="N",
+                       help="play it N times in all")  # fmt: skip
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line on stderr")
     add_verbose(p)
     add_bus_arguments(p)
 
     def run(args: argparse.Namespace) -> int:
+        from ..ops.progress import Progress
         from ..recording.replay import INPUT_KEYS, replay
         from ..services.signals import stop_on_signals
 
         setup_logging(args.verbose, args)
         keys = None if args.all else tuple(args.key or INPUT_KEYS)
-        with stop_on_signals() as stop:  # a bad file or bus: one `error:` line (cli.main)
-            report = replay(
-                args.files,
-                bus_options(args),
-                keys=keys,
-                speed=None if args.max else args.speed,
-                stop=stop,
-                wait_s=args.wait,
-                retime=not args.keep_time,
-            )
+        progress = None if args.quiet else Progress("replay")
+        try:
+            with stop_on_signals() as stop:  # a bad file or bus: one `error:` line (cli.main)
+                report = replay(
+                    args.files,
+                    bus_options(args),
+                    keys=keys,
+                    speed=None if args.max else args.speed,
+                    stop=stop,
+                    wait_s=args.wait,
+                    retime=not args.keep_time,
+                    passes=None if args.loop else args.passes,
+                    start_offset_s=args.start_offset,
+                    progress=progress,
+                )
+        finally:
+            if progress is not None:
+                progress.close()
+        again = f" ({report.passes} passes)" if report.passes > 1 else ""
         print(
             f"replayed {report.messages} messages on {len(report.topics)} topics "
-            f"in {report.duration_s:.2f} s"
+            f"in {report.duration_s:.2f} s{again}"
         )
         return 0
 
@@ -141,33 +163,102 @@ def add_replay(sub: Sub) -> None:
 
 
 def add_info(sub: Sub) -> None:
-    p = sub.add_parser("info", help="what is in MCAP files: messages per topic, duration")
+    p = sub.add_parser(
+        "info",
+        help="what is in MCAP files, like `ros2 bag info`: span, size, topics and their rates",
+        description="For each MCAP file (directories: every *.mcap below them): start and end "
+        "(wall clock), duration, size, chunk compression, and per topic its messages, rate, "
+        "schema (name/encoding) and message encoding, from the file's summary section. A "
+        "crashed file is read as far as it goes and says why it stops; a file that is not "
+        "MCAP is named with the reason, and the others are still listed. Exit 1 when a "
+        "path holds no MCAP file or a file cannot be read at all.",
+    )
     p.add_argument("files", nargs="+", type=Path, help="MCAP files or directories")
     p.add_argument("--json", action="store_true", help="one JSON object per file")
+    p.set_defaults(handler=_info)
 
-    def run(args: argparse.Namespace) -> int:
-        import msgspec
 
-        from ..recording.reader import recording_files, summary
+def _info(args: argparse.Namespace) -> int:
+    import msgspec
 
-        status = 0
-        for path in recording_files(args.files):
+    from ..recording.reader import recording_files, summary
+
+    status = 0
+    done = []
+    for item in args.files:
+        if not item.exists():
+            print(f"error: {item}: no such file or directory", file=sys.stderr)
+            status = 1
+            continue
+        files = recording_files(item, recursive=True)
+        if not files:
+            print(f"error: {item}: no MCAP files in this directory", file=sys.stderr)
+            status = 1
+        for path in files:
             try:
                 s = summary(path)
             except (OSError, ValueError) as exc:
-                print(f"error: {exc}", file=sys.stderr)
+                reason = str(exc).removeprefix(f"{path}: ")
+                print(f"error: {path}: {reason}", file=sys.stderr)
                 status = 1
                 continue
-            if args.json:
-                print(msgspec.json.encode(s).decode())
-                continue
-            state = "complete" if s.complete else "NO FOOTER (crashed? run `rt-estimator recover`)"
-            print(f"{path}: {s.messages} messages, {s.duration_s:.1f} s, {state}")
-            for topic, n in sorted(s.topics.items()):
-                print(f"  {n:>9}  {topic}")
-        return status
+            done.append(s)
+            print(msgspec.json.encode(s).decode() if args.json else _describe(s), flush=True)
+    if len(done) > 1 and not args.json:
+        print(_total(done))
+    return status
 
-    p.set_defaults(handler=run)
+
+def _describe(s) -> str:
+    """One file as ``info`` prints it: a header, the time span, then a row per topic."""
+    from ..ops.progress import duration
+
+    chunks = ", ".join(f"{n} {c}" for c, n in sorted(s.compression.items())) or "none"
+    state = "complete" if s.complete else (
+        f"NO FOOTER: {s.stopped}; `rt-estimator recover` makes it a valid file")  # fmt: skip
+    lines = [
+        f"{s.path}: {state}",
+        f"  {s.messages} messages on {len(s.channels)} topics, "
+        f"{s.duration_s:.1f} s ({duration(s.duration_s)}), {_size(s.size_bytes)}, "
+        f"chunks: {chunks}",
+    ]
+    if s.messages:
+        lines.append(f"  start {_wall(s.start_ns)}   end {_wall(s.end_ns)}")
+    if s.channels:
+        rows = sorted(s.channels.items())
+        width = max(len(t) for t, _ in rows)
+        schemas = [f"{t.schema}/{t.schema_encoding}" if t.schema else "-" for _, t in rows]
+        sw = max(len(x) for x in ["SCHEMA", *schemas])
+        lines.append(f"  {'MESSAGES':>9} {'HZ':>8}  {'TOPIC':<{width}}  {'SCHEMA':<{sw}}  ENCODING")
+        for (topic, t), schema in zip(rows, schemas, strict=True):
+            hz = f"{t.messages / s.duration_s:.1f}" if s.duration_s > 0 else "-"
+            lines.append(f"  {t.messages:>9} {hz:>8}  {topic:<{width}}  {schema:<{sw}}  "
+                         f"{t.message_encoding}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def _total(done: list) -> str:
+    start = min(s.start_ns for s in done if s.messages) if any(s.messages for s in done) else 0
+    end = max(s.end_ns for s in done)
+    span = f", {_wall(start)} to {_wall(end)}" if start else ""
+    messages = sum(s.messages for s in done)
+    return (f"{len(done)} files: {messages} messages, "
+            f"{_size(sum(s.size_bytes for s in done))}{span}")  # fmt: skip
+
+
+def _wall(t_ns: int) -> str:
+    """Wall-clock time of a log time, in this machine's zone, to the millisecond."""
+    from datetime import datetime
+
+    return datetime.fromtimestamp(t_ns / 1e9).astimezone().isoformat(" ", "milliseconds")
+
+
+def _size(n: int) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} bytes"
 
 
 def add_recover(sub: Sub) -> None:
@@ -181,6 +272,7 @@ def add_recover(sub: Sub) -> None:
     p.add_argument("-o", "--output", type=Path, help="write here instead (one input file only)")
 
     def run(args: argparse.Namespace) -> int:
+        from ..ops.progress import Progress
         from ..recording.recover import recover
 
         if args.output and len(args.files) != 1:
@@ -190,12 +282,15 @@ def add_recover(sub: Sub) -> None:
             args.output = None  # -o FILE FILE is the default: replace it, keep FILE.crashed
         status = 0
         for path in args.files:
+            progress = Progress("recover")
             try:
-                r = recover(path, args.output)
+                r = recover(path, args.output, progress)
             except (OSError, ValueError) as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 status = 1
                 continue
+            finally:
+                progress.close()
             if r.already_valid:
                 print(f"{path}: already complete, left as is")
                 continue

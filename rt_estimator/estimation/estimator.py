@@ -59,7 +59,8 @@ class Stepped:
     heights: np.ndarray
     """(k, n_h) predicted centre heights above the rest height."""
     frames: np.ndarray
-    """(5, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1)."""
+    """(6, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1),
+    orientation pending (0/1: the pouch's height sign still rests on a prior)."""
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -68,6 +69,7 @@ class Stepped:
     volume_ul = property(lambda self: self.measured[1])
     dv_dh = property(lambda self: self.measured[2])
     warming_up = property(lambda self: self.frames[4] != 0)
+    orientation_pending = property(lambda self: self.frames[5] != 0)
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -192,7 +194,8 @@ class Estimator:
             slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
         )
         return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
-                                             stream.rest_heights, self._dv_dh, ints,
+                                             stream.rest_heights, self._dv_dh,
+                                             self.intake.orientation_pending, ints,
                                              batch.height_mm, markers, heights))  # fmt: skip
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
@@ -233,7 +236,7 @@ class Estimator:
         # One tolist() per block: indexing and float() per value cost more than the readout.
         heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.measured.tolist()
-        seq, t_ns, flags, filled, warming = st.frames.tolist()
+        seq, t_ns, flags, filled, warming, pending = st.frames.tolist()
         every = not b.events or len(st.rows) == len(b.pouches)
         pouches = b.pouches if every else [b.pouches[r] for r in st.rows.tolist()]
         for j, pouch in enumerate(pouches):
@@ -247,7 +250,8 @@ class Estimator:
                 height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
                 flags=Flags(warming_up=warming[j] == 1, gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
-                            relabelled=bool(f & RELABELLED)),
+                            relabelled=bool(f & RELABELLED),
+                            orientation_pending=pending[j] == 1),
             ))  # fmt: skip
         return out
 
@@ -273,18 +277,20 @@ class Estimator:
             gap=b.has(GAP)[rows].nonzero()[0].tolist() if b.events else [],
             filled=b.filled[rows].nonzero()[0].tolist(),
             relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
+            orientation_pending=st.orientation_pending.nonzero()[0].tolist(),
             refused=refused,
         )  # fmt: skip
 
 
 @nb.njit(cache=True)
-def _settle(since_reset, washout, rows, rest_heights, dv_dh, ints, height_mm, markers, heights):
+def _settle(since_reset, washout, rows, rest_heights, dv_dh, pending, ints, height_mm, markers,
+            heights):  # fmt: skip
     """What a batch's estimates need but the model, in one pass over its k estimated frames
     (rows of :attr:`Batch.ints`): (measured (3, k), markers and heights copied out of the
-    model's buffers, frames (5, k)); each frame counted since its slot's reset, in order
+    model's buffers, frames (6, k)); each frame counted since its slot's reset, in order
     (a slot may come twice in one batch)."""
     k = rows.shape[0]
-    measured, frames = np.empty((3, k)), np.empty((5, k), dtype=np.int64)
+    measured, frames = np.empty((3, k)), np.empty((6, k), dtype=np.int64)
     for j in range(k):
         r = rows[j]
         s = ints[0, r]
@@ -294,4 +300,5 @@ def _settle(since_reset, washout, rows, rest_heights, dv_dh, ints, height_mm, ma
         frames[0, j], frames[1, j] = ints[1, r], ints[2, r]  # seq, t_ns
         frames[2, j], frames[3, j] = ints[4, r], ints[5, r]  # flags, filled
         frames[4, j] = since_reset[s] <= washout or (ints[4, r] & UNSETTLED) != 0
+        frames[5, j] = pending[s]
     return measured, markers[:k].copy(), heights[:k].copy(), frames
