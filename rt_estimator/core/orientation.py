@@ -59,7 +59,7 @@ import numpy as np
 from ..bus.messages import CENTRE, CORNERS
 from .geometry import Calibration, pouch_frame
 
-__all__ = ["MODES", "Orientation", "OrientationOptions", "flip", "lift"]
+__all__ = ["MODES", "STATE", "Orientation", "OrientationOptions", "decide_step", "flip", "lift"]
 
 Mode = Literal["auto", "+1", "-1"]
 MODES: tuple[str, ...] = ("auto", "+1", "-1")
@@ -104,17 +104,24 @@ def lift(markers: np.ndarray, normal: np.ndarray) -> float:
     return s
 
 
+STATE = 9
+"""Floats of one decision's state (:attr:`Orientation.state`): d_rest, threshold, hold,
+side, count, frames watched, the winding's normal (3)."""
+
+
 @nb.njit(cache=True)
-def _step(markers: np.ndarray, normal: np.ndarray, run: np.ndarray) -> int:
-    """One frame of the decision; run = [d_rest, threshold, hold, side, count]. Returns the
-    side decided (±1) on the frame the count reaches ``hold``, else 0."""
-    d = lift(markers, normal) - run[0]
-    side = 1.0 if d > run[1] else -1.0 if d < -run[1] else 0.0
-    if side == 0.0 or side != run[3]:
-        run[3], run[4] = side, 1.0 if side != 0.0 else 0.0
+def decide_step(markers: np.ndarray, state: np.ndarray) -> int:
+    """One frame of the decision, on :attr:`Orientation.state` (so a kernel over many
+    pouches steps it too). Returns the side decided (±1) on the frame the count reaches
+    ``hold``, else 0."""
+    state[5] += 1.0
+    d = lift(markers, state[6:9]) - state[0]
+    side = 1.0 if d > state[1] else -1.0 if d < -state[1] else 0.0
+    if side == 0.0 or side != state[3]:
+        state[3], state[4] = side, 1.0 if side != 0.0 else 0.0
     else:
-        run[4] += 1.0
-    return int(side) if run[4] >= run[2] else 0
+        state[4] += 1.0
+    return int(side) if state[4] >= state[2] else 0
 
 
 def flip(cal: Calibration) -> Calibration:
@@ -136,7 +143,8 @@ class Orientation:
     :attr:`sign`.
     """
 
-    def __init__(self, mode: Mode = "auto", options: OrientationOptions | None = None) -> None:
+    def __init__(self, mode: Mode = "auto", options: OrientationOptions | None = None,
+                 state: np.ndarray | None = None) -> None:  # fmt: skip
         if mode not in MODES:
             raise ValueError(f"orientation must be one of {', '.join(MODES)}, got {mode!r}")
         self.mode = mode
@@ -146,11 +154,11 @@ class Orientation:
         """Where :attr:`sign` comes from: config, motion (decided), rest or winding (priors)."""
         self.decided_at: int | None = None
         """Frames seen after calibration when the motion decided (None: not yet)."""
-        self._normal: np.ndarray | None = None
-        self._run = np.array([0.0, self.options.min_mm, self.options.hold_frames, 0.0, 0.0])
+        self.state = np.zeros(STATE) if state is None else state
+        """The decision's numbers (:data:`STATE`; ``state``: a row of a caller's array)."""
+        self.state[:] = (0.0, self.options.min_mm, self.options.hold_frames, 0, 0, 0, 0, 0, 0)
         self.watching = False
         """Frames are being watched: settled in auto mode, not decided yet (the hot path)."""
-        self._frames = 0
 
     @classmethod
     def decided_as(cls, sign: int, options: OrientationOptions | None = None) -> Orientation:
@@ -171,7 +179,7 @@ class Orientation:
 
     @property
     def threshold_mm(self) -> float:
-        return float(self._run[1])
+        return float(self.state[1])
 
     def settle(self, rest_frames: np.ndarray) -> int:
         """The calibration is taken from ``rest_frames`` (k, 5, 3): set the threshold and
@@ -182,29 +190,32 @@ class Orientation:
         if not len(frames):
             raise ValueError("settle() needs the calibration's rest frames")
         rot, _ = pouch_frame(frames)
-        self._normal = np.ascontiguousarray(rot[2])
-        d = np.array([lift(f, self._normal) for f in frames])
+        normal = np.ascontiguousarray(rot[2])
+        d = np.array([lift(f, normal) for f in frames])
         d_rest = float(np.mean(d))
         o = self.options
         sigma = 1.4826 * float(np.median(np.abs(d - np.median(d))))
-        self._run[:] = (d_rest, max(o.k_sigma * sigma, o.min_mm), o.hold_frames, 0.0, 0.0)
+        self.state[:6] = (d_rest, max(o.k_sigma * sigma, o.min_mm), o.hold_frames, 0.0, 0.0, 0.0)
+        self.state[6:] = normal
         clear = max(o.prior_k * sigma / math.sqrt(len(d)), o.prior_min_mm)
         if abs(d_rest) >= clear:
             self.sign, self.source = (1 if d_rest > 0 else -1), "rest"
         else:
             self.sign, self.source = 1, "winding"
-        self._frames, self.watching = 0, True
+        self.watching = True
         return self.sign
 
     def update(self, markers: np.ndarray) -> bool:
         """One frame after the calibration; True if the sign just changed."""
         if not self.watching:
             return False
-        self._frames += 1
-        side = _step(markers, self._normal, self._run)
-        if not side:
-            return False
+        side = decide_step(markers, self.state)
+        return self.conclude(side) if side else False
+
+    def conclude(self, side: int) -> bool:
+        """The motion decided ``side`` (:func:`decide_step` said so, here or in a caller's
+        kernel): the sign is settled; True if it changed."""
         changed = side != self.sign
-        self.sign, self.source, self.decided_at = side, "motion", self._frames
+        self.sign, self.source, self.decided_at = side, "motion", int(self.state[5])
         self.watching = False
         return changed

@@ -22,7 +22,7 @@ import numpy as np
 from ..bus.keys import parse_key, parse_rig_key
 from ..bus.messages import CORNERS, MarkerFrame, MessageError, RigFrame, decode
 from ..core.geometry import Calibration, calibrate, height, to_global
-from ..core.orientation import Orientation, OrientationOptions, flip
+from ..core.orientation import STATE, Orientation, OrientationOptions, decide_step, flip
 
 __all__ = [
     "GAP",
@@ -78,8 +78,8 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
 (_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_REORIENTED, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
-_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED = (
-    1 << i for i in range(7)
+_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _DECIDED = (
+    1 << i for i in range(8)
 )
 RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
 _KEYS = 4096
@@ -251,6 +251,8 @@ class Intake:
         self._pending_view.flags.writeable = False
         self._watch = np.zeros(n, dtype=bool)
         """Slots whose sign the next frames may still decide (settled, auto, undecided)."""
+        self._orient = np.zeros((n, STATE))
+        """Each slot's :attr:`Orientation.state`, which the kernel steps while it watches."""
         self._decided: OrderedDict[str, int] = OrderedDict()
         """Signs learnt of pouches no longer in a slot (bounded: ``max_pouches``)."""
         self._orientation_options = OrientationOptions(fps=opts.fps)
@@ -396,24 +398,31 @@ class Intake:
                         s = -1
                 slots[i] = s
         heights = np.empty(len(pouches))
-        events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
-                        self._cal_frames, self._rest, ints, m, now_ns, heights,
-                        self._tally)  # fmt: skip
+        events, calibrated = _judge(self._params, self._ints, self._last, self._fill_age,
+                                    self._cal_sum, self._cal_frames, self._rest, self._watch,
+                                    self._orient, self._sign, self._pending, ints, m, now_ns,
+                                    heights, self._tally)  # fmt: skip
         events += len(rejected)
         batch = Batch(pouches, ints, m, heights, rejected, events)
-        if events:  # calibrations to compute, rejections to describe: rare
+        if events:  # calibrations to compute, rejections to describe, signs decided: rare
             slots, seq, t_ns, code, flags = ints[:5]
             for i in np.flatnonzero(flags & _CALIBRATE):
                 self._calibrate(int(slots[i]))
+            for i in np.flatnonzero(flags & _DECIDED).tolist():  # by the kernel's watch
+                flags[i] &= ~_DECIDED
+                batch.events += self._decided_sign(
+                    i, int(slots[i]), int(self._sign[slots[i]]), flags
+                )
             for i in np.flatnonzero((code > 0) & (slots >= 0)):
                 s = int(slots[i])
                 rejected.append(Rejected(REJECTIONS[code[i] - 1],
                                          f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
                 if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
                     self._release(pouches[i])
-        if self._watch.any():  # pouches that have not inflated yet: does this frame decide?
-            batch.events += self._watch_orientation(batch)
-        heights *= self._sign[ints[0]]  # the winding's heights, turned by each pouch's sign
+        if calibrated:  # the kernel left the watch and the signs to Python (as the rare case)
+            if self._watch.any():  # pouches that have not inflated yet: does this frame decide?
+                batch.events += self._watch_orientation(batch)
+            heights *= self._sign[ints[0]]  # the winding's heights, turned by each pouch's sign
         return batch
 
     def accepted(self, batch: Batch) -> list[Accepted]:
@@ -456,14 +465,23 @@ class Intake:
             s = int(batch.slots[i])
             o = self._orientation[s]
             if o.update(batch.markers[i]):
-                self._set_calibration(s, flip(self._calibration[s]))
-                batch.flags[i] |= _RESET
-                self._tally[_N_REORIENTED + 1] += 1
-                turned += 1
+                turned += self._turn(i, s, batch.flags)
             if not o.watching:
                 self._watch[s], self._pending[s] = False, o.pending
                 self._sign[s] = o.sign
         return turned
+
+    def _decided_sign(self, i: int, s: int, side: int, flags: np.ndarray) -> int:
+        """Row ``i`` decided slot ``s``'s sign in the kernel's watch (which set the slot's
+        sign, pending and watch already): its :class:`Orientation` settles; 1 if it turned."""
+        return self._turn(i, s, flags) if self._orientation[s].conclude(side) else 0
+
+    def _turn(self, i: int, s: int, flags: np.ndarray) -> int:
+        """The sign turned on row ``i``: the calibration flips, the slot restarts."""
+        self._set_calibration(s, flip(self._calibration[s]))
+        flags[i] |= _RESET
+        self._tally[_N_REORIENTED + 1] += 1
+        return 1
 
     # ---- slots -----------------------------------------------------------------------------
 
@@ -488,7 +506,7 @@ class Intake:
         self._ints[s, _SEEN] = now_ns
         mode = opts.orientation_by_pouch.get(pouch, opts.orientation)
         known = self._decided.pop(pouch, None) if mode == "auto" else None
-        o = (Orientation(mode, self._orientation_options) if known is None
+        o = (Orientation(mode, self._orientation_options, self._orient[s]) if known is None
              else Orientation.decided_as(known, self._orientation_options))  # fmt: skip
         self._orientation[s] = o
         self._sign[s], self._pending[s], self._watch[s] = o.sign, o.pending, False
@@ -566,17 +584,21 @@ _NINT = 8
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, frames, m, now_ns, heights, tally):
-    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order.
+def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, sign, pending,
+           frames, m, now_ns, heights, tally):  # fmt: skip
+    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order; then, unless a
+    frame asks for a calibration, watch the height signs and turn the heights by them.
 
     ``frames`` is :attr:`Batch.ints` (slot, seq, t_ns; code, flags and filled bits are
     written here, code 0 = accepted), ``heights`` gets the measured heights (NaN unless
     accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
     ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
     batch are judged in order. Returns how many frames need Python afterwards (a
-    calibration to compute, a rejection to describe, a slot to reset).
+    calibration to compute, a rejection to describe, a slot to reset, a sign decided:
+    :data:`_DECIDED`), and whether a calibration left the watch and the signs to Python
+    (:meth:`Intake._watch_orientation`: a calibration starts a watch).
     """
-    events = 0
+    events, calibrated = 0, False
     for i in range(frames.shape[1]):
         s = frames[0, i]
         if s < 0:
@@ -598,7 +620,22 @@ def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, frames, m, now_ns
         tally[_N_RELABELLED + 1] += (f & _RELABELLED) != 0
         tally[_N_CLOCK_JUMP + 1] += (f & _CLOCK_JUMP) != 0
         events += (f & (_CALIBRATE | _RESET)) != 0
-    return events
+        calibrated |= (f & _CALIBRATE) != 0
+    if calibrated:
+        return events, True
+    for i in range(frames.shape[1]):  # after the judging, in order, as Python would
+        s = frames[0, i]
+        if s >= 0 and frames[3, i] == 0 and watch[s]:
+            side = decide_step(m[i], orient[s])
+            if side != 0:
+                watch[s], pending[s], sign[s] = False, False, side
+                frames[4, i] |= _DECIDED
+                events += 1
+    for i in range(frames.shape[1]):
+        s = frames[0, i]
+        if s >= 0:
+            heights[i] *= sign[s]
+    return events, False
 
 
 @nb.njit(cache=True)
