@@ -10,9 +10,11 @@ estimates bit for bit, and what each costs per frame.
    commands) goes through the reference's ``Estimator.process`` frame by frame, and
    through this tree's: frame by frame, in drained batches of 1–8 (``process_frames``,
    as the daemon drains its queue), and as rig frames (``process_rig``, ``rig_estimate``
-   with markers, ``estimates``). Every Estimate's and RigEstimate's JSON must be the
-   reference's byte for byte, every rejection the same reason, the intake's counts the
-   same. The reference is ``git archive <ref>`` imported as a second package.
+   with markers, ``estimates``); and pouches whose height sign the first inflation
+   decides (``flipping_stream``: mirrored pouches flipped and restarted). Every
+   Estimate's and RigEstimate's JSON must be the reference's byte for byte, every
+   rejection the same reason, the intake's counts the same. The reference is
+   ``git archive <ref>`` imported as a second package.
 2. **The cost.** ``Estimator.process`` + ``encode`` per frame (each frame its own batch,
    the per-pouch layout at 120 Hz), over N pouches of the capacity benchmark's twin
    frames, the two trees interleaved period by period in one process; and frames
@@ -165,21 +167,27 @@ def compare(name: str, got, want, ordered: bool = True) -> dict:
 
 
 def same_estimates(ours: Tree, ref: Tree, model: Path) -> tuple[list[dict], dict]:
-    from tests.streams import faulty_stream
+    from tests.streams import faulty_stream, flipping_stream
 
-    items, rig_items = faulty_stream(), faulty_stream(rig=True)
-    want = one_by_one(ref, model, items)
+    items, rig_items, flips = faulty_stream(), faulty_stream(rig=True), flipping_stream()
+    want, want_flips = one_by_one(ref, model, items), one_by_one(ref, model, flips)
     rows = [
         compare("process, frame by frame", one_by_one(ours, model, items), want),
         compare("process_frames, drained 1–8", drained(ours, model, items), want, ordered=False),
         compare("process_rig + rig_estimate + estimates", rigs(ours, model, rig_items),
                 rigs(ref, model, rig_items)),
+        compare("signs decided: process, frame by frame", one_by_one(ours, model, flips),
+                want_flips),
+        compare("signs decided: process_frames, drained 1–8", drained(ours, model, flips),
+                want_flips, ordered=False),
     ]  # fmt: skip
     reasons = Counter(want[1])
     stream = {"items": len(items), "rig_items": len(rig_items), "estimates": len(want[0]),
               "rejected": dict(reasons.most_common()),
               "repaired": {k: want[2][k] for k in ("filled", "relabelled", "gap", "restart",
-                                                    "clock_jump") if want[2][k]}}  # fmt: skip
+                                                    "clock_jump") if want[2][k]},
+              "flip_items": len(flips), "flip_estimates": len(want_flips[0]),
+              "reoriented": want_flips[2]["reoriented"]}  # fmt: skip
     return rows, stream
 
 
@@ -307,7 +315,9 @@ Reference: `{r["ref"]}` ({r["ref_sha"][:10]}); model: {r["model"]}.
 **Same estimates** on the faulty stream ({s["items"]} items, {s["estimates"]} estimates;
 rejected {", ".join(f"{k} {v}" for k, v in s["rejected"].items())}; repaired
 {", ".join(f"{k} {v}" for k, v in s["repaired"].items())}) and its rig form ({s["rig_items"]}
-rig frames):
+rig frames); and pouches whose height sign the first inflation decides
+(`tests/streams.py` `flipping_stream`: {s["flip_items"]} items, {s["flip_estimates"]}
+estimates, {s["reoriented"]} signs flipped, one pouch calibrated again while others are watched):
 
 {same}
 

@@ -157,3 +157,40 @@ def _edit(payload: bytes, **add: int) -> bytes:
     for name, delta in add.items():
         doc[name] += delta
     return msgspec.json.encode(doc)
+
+
+def flipping_stream(seconds: float = 14.0, seed: int = 3) -> list[Item]:
+    """Pouches whose height sign the first inflation decides, interleaved tick by tick with
+    their heater commands: two mirrored ones level with their corners at rest (no prior:
+    the decision flips the sign and restarts them), a paper-labelled one of the same kind
+    (decided, not flipped) and two of any pose (a prior from the rest height), one of
+    which is silent for a second at 10 s and comes back moved 5 mm (calibrated again while
+    the others are watched)."""
+    from rt_estimator.plant.schedule import Schedule
+    from rt_estimator.plant.variants import Variant, simulate_variant
+
+    heater = Schedule(pairs=((22.0, 8.0),), repeats=1, pause_s=2.0).heater(120.0)
+    kinds = [("mirrored", "on-side", (0.0, 0.0)), ("paper", "on-side", (0.0, 0.0)),
+             ("mirrored", "upside-down", (0.0, 0.0)), ("mirrored", "random", None),
+             ("paper", "random", None)]  # fmt: skip
+    busy = CaptureParams(occlusion_rate_hz=0.3, swap_rate_hz=0.05)
+    runs = {}
+    for j, (labels, pose, rest) in enumerate(kinds):
+        v = Variant(name=f"{labels}-{pose}", labels=labels, pose=pose,
+                    **({} if rest is None else {"rest_mm": rest}))  # fmt: skip
+        runs[f"f{j}"] = simulate_variant(v, heater, seed=seed + j, pouch=f"f{j}", capture=busy)
+    n = min(round(seconds * 120), *(len(r.delivered) for r in runs.values()))
+    items: list[Item] = []
+    on: dict[str, float] = {}
+    for i in range(n):
+        t = T0 + i * DT
+        for p, r in runs.items():
+            if r.heater[i] != on.get(p):
+                on[p] = r.heater[i]
+                cmd = HeaterCommand(pouch=p, seq=i, t_ns=t - 30_000_000, on=bool(on[p]))
+                items.append((f"lpm/{p}/heater", encode(cmd), t))
+            moved = p == "f3" and i >= 1200
+            if r.delivered[i] and not (moved and i < 1320):
+                frame = marker_frame(p, i, t, r.markers[i] + (5.0 if moved else 0.0))
+                items.append((f"lpm/{p}/markers", encode(frame), t + 300_000))
+    return items

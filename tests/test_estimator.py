@@ -18,7 +18,7 @@ from rt_estimator.plant.capture_model import CLEAN, marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
 
 from .harness import make_model
-from .streams import faulty_stream
+from .streams import faulty_stream, flipping_stream
 
 T0 = 1_700_000_000_000_000_000
 DT = 1_000_000_000 // 120
@@ -235,11 +235,13 @@ def _drained(est: Estimator, items, sizes) -> tuple[list[bytes], Counter]:
     return out, est.intake.counts
 
 
-def test_frames_drained_together_get_the_estimates_they_get_one_by_one(model):
+@pytest.mark.parametrize("stream", ["faulty", "flipping"])
+def test_frames_drained_together_get_the_estimates_they_get_one_by_one(model, stream):
     """However drains split a faulty stream — a pouch twice in one drain, its calibration, a
-    gap or a restart on the second frame — each estimate is the one its frame gets alone,
+    gap or a restart on the second frame — or pouches whose height sign their inflation
+    decides (watched, flipped, restarted), each estimate is the one its frame gets alone,
     byte for byte, and every frame is counted the same."""
-    items = faulty_stream(pouches=3, frames=450)
+    items = faulty_stream(pouches=3, frames=450) if stream == "faulty" else flipping_stream()
     one = Estimator(model)
     alone = []
     for key, data, now in items:
@@ -252,4 +254,6 @@ def test_frames_drained_together_get_the_estimates_they_get_one_by_one(model):
     together, counts = _drained(Estimator(model), items, iter(lambda: int(rng.integers(1, 9)), 0))
     assert together == alone
     assert counts == one.intake.counts
-    assert {"filled", "relabelled", "gap", "restart", "duplicate", "inconsistent"} <= set(counts)
+    seen = {"faulty": {"filled", "relabelled", "gap", "restart", "duplicate", "inconsistent"},
+            "flipping": {"reoriented", "gap", "filled"}}  # fmt: skip
+    assert seen[stream] <= set(counts)
