@@ -25,8 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_defaults import HORIZONS, ROOT, variant_recordings
 from common import table, write
 
-from rt_estimator.core.reservoir import ReservoirSpec
-from rt_estimator.offline.search import leak_for
+from rt_estimator.core.reservoir import ReservoirSpec, leak_for
 from rt_estimator.offline.training import Candidate, train
 
 FPS = 120.0

@@ -191,7 +191,8 @@ def profile_whole(n_pouch: int) -> str:
     pstats.Stats(pr, stream=text).sort_stats("tottime").print_stats(10)
     lines = text.getvalue().splitlines()
     start = next(i for i, line in enumerate(lines) if "ncalls" in line)
-    return "\n".join(line.rstrip() for line in lines[start : start + 11])
+    root = str(ROOT) + "/"  # paths as the repository names them, not as this machine does
+    return "\n".join(line.rstrip().replace(root, "") for line in lines[start : start + 11])
 
 
 def in_process(pouches: list[int], repeats: int, cold: int) -> tuple[dict, str]:

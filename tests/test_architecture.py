@@ -1,4 +1,5 @@
-"""The package's shape: rooms by role, imports only downward, argparse only in the CLI.
+"""The package's shape: rooms by role, imports only downward, argparse only in the CLI; and
+no path of this machine anywhere in the repository.
 
 Every import counts, at module level and inside functions, relative or absolute.
 """
@@ -6,11 +7,14 @@ Every import counts, at module level and inside functions, relative or absolute.
 from __future__ import annotations
 
 import ast
+import re
+import subprocess
 from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parent.parent / "rt_estimator"
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGE = ROOT / "rt_estimator"
 RANKS = {
     "": 0,  # rt_estimator/__init__.py: the version
     "bus": 1,
@@ -146,3 +150,29 @@ def test_argparse_only_in_the_cli(name):
         assert "argparse" not in names, f"{name} imports argparse: parse flags in cli/ only"
         if isinstance(node, ast.Attribute) and node.attr == "Namespace":
             pytest.fail(f"{name} uses an argparse Namespace: take typed parameters")
+
+
+# Home and work directories of the machines this was written on, and this checkout's own.
+_MACHINE_PATHS = re.compile(r"(?<![\w.])/(?:work|home|root|Users|tmp/pytest-of-\w+)/")
+
+
+def test_no_path_of_this_machine_in_the_repository():
+    """Code, docs and committed results name paths relative to the repository."""
+    try:
+        files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout.split()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    found = []
+    for name in files:
+        path = ROOT / name
+        if "node_modules" in name or path.suffix in {".npz", ".mcap", ".png", ".npy"}:
+            continue
+        try:
+            text = path.read_text()
+        except (UnicodeDecodeError, OSError):
+            continue
+        for n, line in enumerate(text.splitlines(), 1):
+            if str(ROOT) in line or _MACHINE_PATHS.search(line):
+                found.append(f"{name}:{n}: {line.strip()[:120]}")
+    assert not found, "\n".join(found)

@@ -13,8 +13,9 @@ import math
 import numpy as np
 import pytest
 
+from rt_estimator.core.reservoir import leak_for
 from rt_estimator.offline.evaluation import evaluate, predict
-from rt_estimator.offline.search import default_candidates, leak_for
+from rt_estimator.offline.search import default_candidates
 from rt_estimator.offline.simulate import record_variant
 from rt_estimator.offline.training import train
 from rt_estimator.plant.schedule import Schedule

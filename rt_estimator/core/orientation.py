@@ -1,50 +1,12 @@
 """Which way is up: a pouch's height sign from how it inflates, not from how it is labelled.
 
-:func:`.geometry.height` orients the corner plane by the winding of the corners
-1, 0, 3, 4 (clockwise seen from above in the paper). That is a labelling
-convention: the mirror-image labelling, or a left-handed capture frame, turns it
-around and every height and volume comes out negative. Rotating the labels, a Y-up
-capture frame, a pouch upside down or on its side change nothing (they are
-rotations, and the winding rotates with the pouch).
-
-So the sign is a per-pouch fact to be learnt once: **s = +1** if the winding normal
-points out of the inflating side, **−1** if it points into the pouch. It is
-measured on the centre marker, the one thing that moves when the film bulges::
-
-    d(t) = (c(t) − mean of the corners(t)) · n₀ − d_rest
-
-n₀ the winding normal of the calibration (mean rest frame). d needs no plane fit
-and does not depend on the corners' labels at all (the corners' mean is symmetric
-in them), so a swap that the intake has not undone, an occluded corner or a
-heavy-tailed outlier on one corner cannot tip it. The pouch is known to be at rest
-while it is calibrated (the estimator's rest pose and rest height rest on the same
-assumption), so the first sustained departure from rest is an inflation:
-
-- **decision**: s = sign(d) once |d| > T for ``hold_s`` in a row (consecutive
-  accepted frames; any frame below T, or of the other sign, starts the count
-  again), with T = max(``k_sigma`` · σ, ``min_mm``) and σ the robust (MAD) spread
-  of d over the calibration frames. One-frame spikes, short bursts and white
-  noise never hold that long; a real inflation does.
-- **before it** (the prior): the sign of the rest height d_rest, when it stands
-  clear of the noise (the centre marker sits on the film, outward of the corners,
-  as on the paper's pouches and the twin's), else the winding (+1, the paper's
-  convention). Estimates are flagged ``orientation_pending`` until the decision;
-  if the decision overturns the prior, the caller flips the calibration
-  (:func:`flip`) and restarts the reservoir (a new segment offline), once.
-- **override**: ``"+1"`` or ``"-1"`` per pouch (config / rig file) fixes s and
-  skips all of the above; ``"auto"`` (the default) learns it.
-
-The decision is kept when the pouch is calibrated again (moved): s belongs to the
-labelling, which a move does not change. Everything here is arithmetic on arrays
-handed in: the estimator and the offline reader call the same object frame by
-frame, so they decide on the same frame.
-
-Why not a sign-agnostic model instead (learn whatever the winding gives)? The
-model would be consistent, but its heights and volumes would still be negative
-for the user, and a model trained on paper-labelled pouches would see a mirrored
-pouch's centre move the other way. With z = inflation and x, y from the labels
-(:func:`.geometry.pouch_frame` with ``orientation=-1``), every labelling, pose and
-axis convention gives the same local coordinates, so models transfer as they are.
+The corner winding that orients :func:`.geometry.height` is a labelling convention: the
+mirror-image labelling or a left-handed capture frame turns every height negative. So the
+sign is learnt per pouch, once, from the centre marker's first sustained departure from
+rest along the winding normal (a pouch is at rest while it is calibrated), with a prior
+and an explicit override. The rules and the reasons: docs/intake.md, "Which way is up".
+Arithmetic on arrays handed in only: the estimator and the offline reader call the same
+object frame by frame, so they decide on the same frame.
 """
 
 from __future__ import annotations
