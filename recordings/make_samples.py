@@ -6,10 +6,10 @@
    work directory that is not committed: 8 training pouches (seed 101) and 4
    held-out pouches (seed 202), 30 min each on the paper's random schedule.
 2. ``rt-estimator train`` on the training pouches only: ``recordings/model.npz``
-   (PhysRes, N = 1000), ``recordings/esn.npz`` (the ESN baseline of the same size)
-   and ``recordings/hybrid.npz`` (the leaky-PhysRes hybrid), each choosing its
-   candidates and β on validation segments; and, for the tables only, PhysRes with
-   the published encoding.
+   (``train`` with no flags: whatever its built-in search finds), ``recordings/esn.npz``
+   (the ESN baseline of the same size) and ``recordings/hybrid.npz`` (the leaky-PhysRes
+   hybrid), each choosing its candidates and β on validation segments; and, for the
+   tables only, PhysRes with our encoding and with the published one.
 3. ``recordings/sample.mcap``: the first 150 s of what ``make demo`` runs — its two
    pouches (``gripper-L``, ``gripper-R``) in its world and on its random schedule
    (seed 14) — with truth, coordinates rounded to 1 µm so it stays a few MB. Neither
@@ -53,8 +53,10 @@ MINUTES = 30
 SAMPLE_POUCHES = ["gripper-L", "gripper-R"]
 SAMPLE_S = 150.0
 
-# The choices, from the searches in recordings/README.md (validation segments only). Each
-# list is searched again here, so the command shows its own choice.
+DEFAULT: list[str] = []
+"""``train`` as a user runs it: no hyper-parameters, the built-in search."""
+# The baselines' choices, from the searches in recordings/README.md (validation segments
+# only). Each list is searched again here, so the command shows its own choice.
 PHYSRES = ["--units", "1000", "--scale", "300", "--heater-scale", "10,30", "--heater", "on",
            "--direct-input", "off"]  # fmt: skip
 ESN = ["--variant", "esn", "--units", "1000", "--leak", "0.02,0.03", "--spectral-radius", "0.9",
@@ -143,10 +145,11 @@ def main() -> int:
     if not (a.reuse_models and sample.exists()):
         sample_recording(sample, a.work)
     model, esn, hybrid = rec / "model.npz", rec / "esn.npz", rec / "hybrid.npz"
-    published = a.work / "physres-published.npz"
+    physres, published = a.work / "physres.npz", a.work / "physres-published.npz"
     files = [rel(p) for p in train]
     log = {}
-    for path, flags in ((model, PHYSRES), (esn, ESN), (hybrid, HYBRID), (published, PUBLISHED)):
+    for path, flags in ((model, DEFAULT), (esn, ESN), (hybrid, HYBRID), (physres, PHYSRES),
+                        (published, PUBLISHED)):  # fmt: skip
         if not (a.reuse_models and path.exists()):
             log[f"train {path.name}"] = run(["train", *files, "-o", rel(path), *flags, "-q"])
     tables = {}
@@ -155,7 +158,7 @@ def main() -> int:
         out = a.work / f"eval-{name.split()[0]}.json"
         args = ["evaluate", rel(model), *map(rel, data), "--json", rel(out),
                 "--baseline", rel(esn), "--baseline", rel(hybrid),
-                "--baseline", rel(published)]  # fmt: skip
+                "--baseline", rel(physres), "--baseline", rel(published)]  # fmt: skip
         tables[name] = run([*args, *(["--plots", rel(plots)] if plots else []), "-q"])
         log[name] = json.loads(out.read_text())
     if a.paper:

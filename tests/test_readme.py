@@ -72,7 +72,7 @@ class Shell:
 
     def stop_all(self) -> dict[str, int]:
         codes = {}
-        for line, p, out in reversed(self.services):
+        for line, p, _ in reversed(self.services):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
             try:
