@@ -125,7 +125,7 @@ def live_garbage(n: int, rng) -> dict:
         frames = tb.declare_subscriber("lpm/h1/markers", zenoh.handlers.RingChannel(1))
         try:
             d = start_daemon(procs, hub, model, "--config", str(config))
-            twin = procs.start("simulate", "--pouch", "h1", "--connect", twin_hub)
+            twin = procs.start("simulate", "--pouch", "h1", "--per-pouch", "--connect", twin_hub)
             assert wait_alive(bus) and wait(frames.try_recv, 30)
             p1, p2 = Pouch(bus, "p1", 1), Pouch(bus, "p2", 2)
             for p in (p1, p2):
@@ -141,6 +141,8 @@ def live_garbage(n: int, rng) -> dict:
                     bus.put("lpm/p1/heater", payload)
                     tb.put("lpm/h1/heater", payload)
                     heater += 2
+                for p in (p1, p2):  # good frames keep coming, so none resent is 10 s old
+                    p.send(5)
                 print(f"  live: {i + 1000} sent", flush=True)
             seconds = time.monotonic() - t0
             for p in (p1, p2):

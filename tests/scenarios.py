@@ -527,8 +527,8 @@ def garbage_case(rng: np.random.Generator, p1, huge_rows: int = 100_000) -> tupl
         return pick(keys), last, "bad_key" if case == "bad_key" else case
     if case == "duplicate":
         return "lpm/p1/markers", last, "duplicate"
-    if case == "out_of_order":
-        return "lpm/p1/markers", pick(p1.sent[:-1]), "out_of_order"
+    if case == "out_of_order":  # a recent one: a frame over 10 s old is `stale` first
+        return "lpm/p1/markers", pick(p1.sent[-30:-1]), "out_of_order"
     pouch = f"c{rng.integers(1000)}"
     return f"lpm/{pouch}/markers", last.replace(b'"p1"', f'"{pouch}"'.encode()), "capacity"
 

@@ -178,6 +178,8 @@ def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_pat
     held = sum(s["frames"] for s in prov["segments"] if s["role"] == "test")
     assert test["frames"] == held and [h["frames"] for h in test["horizons"]] == [1, 12]
     assert "persistence" in test["horizons"][0]["scores"]["measured"]
+    assert not test["per_segment"]  # the plots' rows stay out of the file (a row per heating)
+    assert out.stat().st_size < 1.5 * (model.w_in.nbytes + model.w_out.nbytes) + 200_000
     text = capsys.readouterr().out
     assert "centre-height NRMSE vs truth" in text and model.model_id in text
 

@@ -156,7 +156,10 @@ def _train(args: argparse.Namespace) -> int:
         if all(arx.frames.values())
         else None,  # segments too short for its washout and horizons: no ARX column
     )
-    model = model.replace(metrics={"test": msgspec.to_builtins(report)})
+    # Per-segment errors are for plots (evaluate --json): in the file they would outweigh the
+    # weights, one row per heating.
+    summary = msgspec.structs.replace(report, per_segment={})
+    model = model.replace(metrics={"test": msgspec.to_builtins(summary)})
     save_model(args.output, model)
     print(format_table(report, title=f"held-out segments ({report.frames} frames)"))
     print(f"{args.output}: model {model.model_id}, {model.spec.variant} N={model.spec.n_units}, "
