@@ -206,6 +206,23 @@ def test_construction_checks_dimensions(model):
         model.replace(w_out=np.full_like(model.w_out, np.nan))
 
 
+def test_a_reduced_rank_readout_is_stated_and_checked(tmp_path, model):
+    low = low_rank(model, 4)
+    w = low.w_out
+    back = load_model(save_model(tmp_path / "low.npz", low))
+    assert back.readout_rank == 4 and back.model_id == low.model_id
+    assert low.model_id != low.replace(readout_rank=0).model_id  # served another way
+    left, right = back.readout_factors
+    assert left.shape == (len(w), 5) and right.shape == (5, w.shape[1])
+    # A full readout's header does not name the rank: files from before it keep their ids.
+    with np.load(save_model(tmp_path / "full.npz", model)) as z:
+        assert "readout_rank" not in json.loads(str(z["header"]))
+    with pytest.raises(ModelError, match="rank above 3"):
+        model.replace(w_out=w, readout_rank=3)
+    with pytest.raises(ModelError, match="readout_rank"):
+        model.replace(readout_rank=-1)
+
+
 # --- the per-frame estimator ---------------------------------------------------------------
 
 
@@ -228,9 +245,19 @@ def stream(est, slot, frames, heater):
     return np.array(markers), np.array(hs)
 
 
+def low_rank(model: Model, rank: int) -> Model:
+    """``model`` with its readout truncated to ``rank`` (its SVD), served through the modes."""
+    u, sv, vt = np.linalg.svd(model.w_out[:-1], full_matrices=False)
+    w = model.w_out.copy()
+    w[:-1] = (u[:, :rank] * sv[:rank]) @ vt[:rank]
+    return model.replace(w_out=w, readout_rank=rank)
+
+
+@pytest.mark.parametrize("rank", [0, 4])
 @pytest.mark.parametrize("direct_input", [False, True])
-def test_streaming_equals_the_batch_path(direct_input):
+def test_streaming_equals_the_batch_path(direct_input, rank):
     model = make_model(direct_input=direct_input)
+    model = low_rank(model, rank) if rank else model
     rot, origin = rotation(5), np.array([120.0, -40.0, 300.0])
     frames = to_global(motion(300, 9), rot, origin)
     heater = (np.arange(300) // 40 % 2).astype(float)

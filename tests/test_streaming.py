@@ -4,6 +4,8 @@ numpy readout)."""
 
 from __future__ import annotations
 
+import itertools
+
 import numba as nb
 import numpy as np
 import pytest
@@ -32,20 +34,28 @@ def rotation(seed: int) -> np.ndarray:
     return q if np.linalg.det(q) > 0 else -q
 
 
-def make_model(spec: ReservoirSpec, horizons=(1, 5, 12), identity=False, direct_input=False):
+def make_model(
+    spec: ReservoirSpec, horizons=(1, 5, 12), identity=False, direct_input=False, rank=0
+):  # fmt: skip
     """A model with a random readout: what matters here is the arithmetic, not the fit.
 
     ``identity``: rest 0 and scale 1, so with the capture frame as the pouch's frame
-    the reservoir's inputs are the frames themselves.
+    the reservoir's inputs are the frames themselves. ``rank``: a readout of that rank,
+    served through its modes.
     """
     if identity:
         enc = InputEncoding(rest=(0.0,) * 15, scale=(1.0,) * 15, heater=True)
     else:
         enc = InputEncoding(rest=tuple(flat_pouch().ravel()), scale=(2.0,) * 15 + (4.0,))
     rows = spec.n_units + 1 + (16 if direct_input else 0)
-    w_out = np.random.default_rng(spec.seed).normal(0, 0.05, (rows, 15 * len(horizons)))
+    rng = np.random.default_rng(spec.seed)
+    w_out = rng.normal(0, 0.05, (rows, 15 * len(horizons)))
+    if rank:
+        modes = rng.normal(0, 0.05, (rows - 1, rank)) @ rng.normal(0, 1, (rank, w_out.shape[1]))
+        w_out[:-1] = modes
     return Model(spec=spec, w_in=input_weights(spec, 16), encoding=enc, horizons=horizons,
-                 w_out=w_out, direct_input=direct_input, rest_height_mm=0.5)  # fmt: skip
+                 w_out=w_out, direct_input=direct_input, rest_height_mm=0.5,
+                 readout_rank=rank)  # fmt: skip
 
 
 def frames(n_pouches: int, t: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +104,8 @@ def test_states_are_reservoir_run_bit_for_bit_whatever_the_batch(spec):
 # --- a pouch's estimate does not depend on its batch -----------------------------------------
 
 N_POUCHES, N_FRAMES = 9, 8
+RANKS = (0, 3)
+"""The full readout, and one of rank 3 served through its modes."""
 
 
 def corrupt(pouch: int, k: int) -> bool:
@@ -103,8 +115,10 @@ def corrupt(pouch: int, k: int) -> bool:
 
 @pytest.fixture(scope="module")
 def scene():
-    """A model with K = 45 outputs, pouches at random poses, and each pouch's answers alone."""
-    model = make_model(ReservoirSpec(n_units=61, lam=1, tau=2, seed=9))
+    """Models with K = 45 outputs (each rank), pouches at random poses, and each pouch's
+    answers alone."""
+    models = {r: make_model(ReservoirSpec(n_units=61, lam=1, tau=2, seed=9), rank=r)
+              for r in RANKS}  # fmt: skip
     local, heater = frames(N_POUCHES, N_FRAMES, seed=3)
     poses = [(rotation(s), np.array([30.0 * s, -5.0, 100.0 + s])) for s in range(N_POUCHES)]
     captured = np.stack([to_global(local[s], *poses[s]) for s in range(N_POUCHES)])
@@ -113,16 +127,16 @@ def scene():
             if corrupt(s, k):
                 captured[s, k, k % 5, s % 3] = np.nan if k % 2 else np.inf
     alone = {}
-    for prec in PRECISIONS:
-        est = StreamingModel(model, N_POUCHES, precision=prec)
+    for rank, prec in itertools.product(RANKS, PRECISIONS):
+        est = StreamingModel(models[rank], N_POUCHES, precision=prec)
         for s, (rot, origin) in enumerate(poses):
             est.reset(s, rot, origin, rest_height_mm=0.1 * s)
             for k in range(N_FRAMES):
                 ok, m, h = est.update_many(
                     np.array([s]), captured[s, k : k + 1], heater[s, k : k + 1]
                 )
-                alone[prec, s, k] = (ok[0], m[0].copy(), h[0].copy())
-    return model, poses, captured, heater, alone
+                alone[rank, prec, s, k] = (ok[0], m[0].copy(), h[0].copy())
+    return models, poses, captured, heater, alone
 
 
 batches = st.lists(
@@ -132,14 +146,15 @@ batches = st.lists(
 )
 
 
+@pytest.mark.parametrize("rank", RANKS)
 @pytest.mark.parametrize("precision", PRECISIONS)
 @settings(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(ticks=batches)
-def test_estimates_do_not_depend_on_the_batch_bit_for_bit(scene, precision, ticks):
-    model, poses, captured, heater, alone = scene
-    est = StreamingModel(model, N_POUCHES, precision=precision)
+def test_estimates_do_not_depend_on_the_batch_bit_for_bit(scene, precision, rank, ticks):
+    models, poses, captured, heater, alone = scene
+    est = StreamingModel(models[rank], N_POUCHES, precision=precision)
     for s, (rot, origin) in enumerate(poses):
         est.reset(s, rot, origin, rest_height_mm=0.1 * s)
     seen = np.zeros(N_POUCHES, dtype=int)
@@ -148,7 +163,7 @@ def test_estimates_do_not_depend_on_the_batch_bit_for_bit(scene, precision, tick
         k = seen[slots]
         ok, m, h = est.update_many(slots, captured[slots, k], heater[slots, k])
         for i, (s, f) in enumerate(zip(slots, k, strict=True)):
-            want_ok, want_m, want_h = alone[precision, s, f]
+            want_ok, want_m, want_h = alone[rank, precision, s, f]
             assert ok[i] == want_ok == (not corrupt(s, f))
             assert np.array_equal(m[i], want_m, equal_nan=True)
             assert np.array_equal(h[i], want_h, equal_nan=True)
@@ -158,9 +173,25 @@ def test_estimates_do_not_depend_on_the_batch_bit_for_bit(scene, precision, tick
     ]
 
 
+def test_a_reduced_rank_readout_is_its_full_readout_through_the_modes():
+    model = make_model(ReservoirSpec(n_units=70, seed=6), (1, 30, 60, 120), rank=5)
+    dense = model.replace(readout_rank=0)  # the same W_out, as one product
+    local, heater = frames(4, 12, seed=8)
+    through, whole = (StreamingModel(m, 4, precision="float64") for m in (model, dense))
+    assert through.weight_bytes < whole.weight_bytes
+    slots = np.arange(4)
+    for k in range(12):
+        want = [a.copy() for a in whole.update_many(slots, local[:, k], heater[:, k])]
+        got = through.update_many(slots, local[:, k], heater[:, k])
+        assert got[0].all() and np.allclose(got[1], want[1], rtol=0, atol=1e-9)
+        assert np.allclose(got[2], want[2], rtol=0, atol=1e-9)
+    assert np.array_equal(through.states.ring, whole.states.ring)
+
+
+@pytest.mark.parametrize("rank", RANKS)
 @pytest.mark.parametrize("precision", ["float32", "mixed"])
-def test_reduced_precision_stays_within_its_bound(precision):
-    model = make_model(ReservoirSpec(n_units=80, seed=7), (1, 30, 60, 120))
+def test_reduced_precision_stays_within_its_bound(precision, rank):
+    model = make_model(ReservoirSpec(n_units=80, seed=7), (1, 30, 60, 120), rank=rank)
     local, heater = frames(5, 20, seed=1)
     exact = StreamingModel(model, 5, precision="float64")
     fast = StreamingModel(model, 5, precision=precision)
@@ -263,10 +294,11 @@ def test_warm_leaves_every_slot_alone_and_update_is_a_batch_of_one():
 
 @pytest.mark.slow
 @pytest.mark.skipif(nb.config.NUMBA_NUM_THREADS < 2, reason="one core")
-def test_two_threads_give_the_single_threads_bits(scene, monkeypatch):
+@pytest.mark.parametrize("rank", RANKS)
+def test_two_threads_give_the_single_threads_bits(scene, monkeypatch, rank):
     monkeypatch.setattr(streaming, "_PARALLEL_FROM", 2)  # every batch of two or more in parallel
-    model, poses, captured, heater, alone = scene
-    est = StreamingModel(model, N_POUCHES, precision="float64", threads=2)
+    models, poses, captured, heater, alone = scene
+    est = StreamingModel(models[rank], N_POUCHES, precision="float64", threads=2)
     for s, (rot, origin) in enumerate(poses):
         est.reset(s, rot, origin, rest_height_mm=0.1 * s)
     rng = np.random.default_rng(4)
@@ -274,7 +306,7 @@ def test_two_threads_give_the_single_threads_bits(scene, monkeypatch):
         slots = rng.permutation(N_POUCHES)
         ok, m, h = est.update_many(slots, captured[slots, k], heater[slots, k])
         for i, s in enumerate(slots):
-            want_ok, want_m, want_h = alone["float64", s, k]
+            want_ok, want_m, want_h = alone[rank, "float64", s, k]
             assert ok[i] == want_ok
             assert np.array_equal(m[i], want_m, equal_nan=True)
             assert np.array_equal(h[i], want_h, equal_nan=True)

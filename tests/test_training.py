@@ -10,6 +10,7 @@ import pytest
 from rt_estimator.bus.messages import HeaterCommand, encode
 from rt_estimator.cli.main import main
 from rt_estimator.core.geometry import heights, to_global
+from rt_estimator.core.lowrank import RANK_TOLERANCE
 from rt_estimator.core.model import load_model
 from rt_estimator.core.readout import RidgeAccumulator
 from rt_estimator.core.reservoir import ReservoirSpec
@@ -161,6 +162,23 @@ def test_train_keeps_the_best_candidate_and_each_outputs_best_beta(recording):
     assert set(model.provenance["beta_per_output"]) <= set(betas)
     assert model.provenance["frames"] == {"train": 10777, "val": 10777}
     assert len(result.segments) == 10 and model.w_out.shape == (41, 30)
+
+
+def test_a_reduced_rank_readout_is_scored_as_served(recording):
+    path, _ = recording
+    cands = [Candidate(ReservoirSpec(n_units=40), scale_mm=30.0)]
+    kw = {"horizons": (1, 30), "progress": False,
+          "role": lambda s: "train" if s.pouch == "a" else "val"}  # fmt: skip
+    full = train([path], cands, **kw).search[0]["val_nrmse_centre_z"]
+    two = train([path], cands, rank=2, **kw)
+    row = two.search[0]
+    assert two.model.readout_rank == row["readout_rank"] == 2
+    assert row["val_nrmse_full_rank"] == full and row["val_nrmse_centre_z"] != full
+    assert np.linalg.matrix_rank(two.model.w_out[:-1]) == 2
+    auto = train([path], cands, rank="auto", **kw)
+    got = np.array(auto.search[0]["val_nrmse_centre_z"])
+    assert auto.model.readout_rank == auto.search[0]["readout_rank"]
+    assert np.all(got <= (1 + RANK_TOLERANCE) * np.array(full))
 
 
 def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_path, capsys):

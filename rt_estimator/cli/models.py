@@ -11,6 +11,14 @@ from .common import Sub, non_negative, non_negative_int, number, positive, posit
 _fraction = number(float, ge=0)
 
 
+def _rank(text: str) -> int | str:
+    """``--rank``: auto, or a whole number ≥ 0."""
+    return "auto" if text.strip().lower() == "auto" else non_negative_int(text)
+
+
+_rank.__name__ = "rank"
+
+
 def add_train(sub: Sub) -> None:
     p = sub.add_parser(
         "train",
@@ -70,6 +78,14 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--washout", type=non_negative_int, default=100, help="frames left out after a restart"
     )
+    p.add_argument(
+        "--rank",
+        type=_rank,
+        default="auto",
+        help="reduced-rank readout, fewer multiply-adds per frame: a rank, 0 for the full "
+        "readout, or auto: the smallest within 0.5 %% of the full one on validation, for "
+        "the built-in search and grids alike",
+    )
     d = Grid()
     g = p.add_argument_group(
         "hyper-parameters (any of these, or --variant, trains that grid instead of the "
@@ -128,6 +144,7 @@ def _train(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         budget_s=budget,
         observe=arx.add,
+        rank=args.rank,
     )
     model = result.model
     if len(result.search) > 1:
@@ -162,8 +179,9 @@ def _train(args: argparse.Namespace) -> int:
     model = model.replace(metrics={"test": msgspec.to_builtins(summary)})
     save_model(args.output, model)
     print(format_table(report, title=f"held-out segments ({report.frames} frames)"))
-    print(f"{args.output}: model {model.model_id}, {model.spec.variant} N={model.spec.n_units}, "
-          f"trained on {model.provenance['frames'].get('train', 0)} frames")  # fmt: skip
+    rank = f", readout rank {model.readout_rank}" if model.readout_rank else ""
+    print(f"{args.output}: model {model.model_id}, {model.spec.variant} N={model.spec.n_units}"
+          f"{rank}, trained on {model.provenance['frames'].get('train', 0)} frames")  # fmt: skip
     return 0
 
 

@@ -25,7 +25,8 @@ import msgspec
 import numpy as np
 
 from .geometry import PAPER_POUCH, PouchGeometry
-from .readout import N_COORDS, InputEncoding, readout_rows
+from .lowrank import factors
+from .readout import N_COORDS, InputEncoding, predict, readout_rows
 from .reservoir import Reservoir, ReservoirSpec
 
 __all__ = [
@@ -68,11 +69,19 @@ class Model:
     washout: int = 100
     """Frames after a reset before the estimates count (as in training)."""
     direct_input: bool = False
+    readout_rank: int = 0
+    """0, or the rank r of the readout (:mod:`.lowrank`): it is then served as its two thin
+    factors, [x, 1] into r modes and [modes, 1] into the outputs."""
     rest_height_mm: float = 0.0
     geometry: PouchGeometry = PAPER_POUCH
     provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Recordings, frame counts, date: where the training data came from."""
     metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    readout_factors: tuple[np.ndarray, np.ndarray] | None = dataclasses.field(
+        default=None, repr=False
+    )
+    """With a rank: (left (F, r + 1), right (r + 1, 15·n_h)), what is stored and served;
+    ``w_out`` is then their product. None: factorised from ``w_out`` (:func:`.lowrank.factors`)."""
 
     def __post_init__(self) -> None:
         # A model is immutable: keep read-only float64 copies of the weights.
@@ -106,11 +115,55 @@ class Model:
             raise ModelError(f"horizons must be ≥ 0 frames, got {self.horizons}")
         if not (self.fps > 0 and self.washout >= 0 and np.isfinite(self.rest_height_mm)):
             raise ModelError("fps must be > 0, washout ≥ 0 and rest_height_mm finite")
+        if not (self.readout_rank == int(self.readout_rank) and self.readout_rank >= 0):
+            raise ModelError(f"readout_rank must be a whole number ≥ 0, got {self.readout_rank}")
+        object.__setattr__(self, "readout_rank", int(self.readout_rank))
+        if not self.readout_rank:
+            object.__setattr__(self, "readout_factors", None)
+            return
+        pair = self.readout_factors
+        try:
+            if pair is None:
+                pair = factors(self.w_out, self.readout_rank)
+            left, right = (np.array(a, dtype=np.float64) for a in pair)
+        except (TypeError, ValueError) as e:
+            raise ModelError(f"readout factors: {e}") from e
+        r1 = self.readout_rank + 1
+        if left.shape != (len(w_out), r1) or right.shape != (r1, w_out.shape[1]):
+            raise ModelError(
+                f"readout factors are {left.shape} and {right.shape}, expected "
+                f"{(len(w_out), r1)} and {(r1, w_out.shape[1])} for rank {r1 - 1}"
+            )
+        if not (np.all(np.isfinite(left)) and np.all(np.isfinite(right))):
+            raise ModelError("readout factors have non-finite values")
+        if not np.array_equal(left[:, -1], np.eye(len(left))[-1]):
+            raise ModelError("the left readout factor's last column must carry the constant 1")
+        for a in (left, right):
+            a.setflags(write=False)
+        w = left @ right
+        w.setflags(write=False)
+        object.__setattr__(self, "readout_factors", (left, right))
+        object.__setattr__(self, "w_out", w)
 
     @cached_property
     def model_id(self) -> str:
-        """Short hash of the values that determine the estimates (not provenance, metrics)."""
-        return _model_id(self.header(), self.w_in, self.w_out)
+        """Short hash of the values that determine the estimates (not provenance, metrics):
+        a reduced-rank readout by its factors, as it is stored and served."""
+        return _model_id(self.header(), self.w_in, *self._readout_arrays().values())
+
+    def _readout_arrays(self) -> dict[str, np.ndarray]:
+        if self.readout_factors is None:
+            return {"w_out": self.w_out}
+        return dict(zip(FACTORS, self.readout_factors, strict=True))
+
+    def predict(self, states: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
+        """Outputs (T, 15·n_h) of reservoir states (T, N) (and inputs u with ``direct_input``)
+        in encoded units, through the readout as it is served: a reduced-rank one through its
+        modes, so the offline path scores what the daemon serves (to rounding)."""
+        if self.readout_factors is None:
+            return predict(states, self.w_out, u)
+        left, right = self.readout_factors
+        return predict(states, left, u) @ right  # its last column is the constant 1
 
     @property
     def horizons_s(self) -> tuple[float, ...]:
@@ -121,13 +174,19 @@ class Model:
         return Reservoir(self.spec, self.w_in)
 
     def replace(self, **changes: Any) -> Model:
-        """A copy with some fields changed (e.g. ``metrics`` after an evaluation)."""
+        """A copy with some fields changed (e.g. ``metrics`` after an evaluation); a new
+        ``w_out`` or ``readout_rank`` is factorised anew."""
+        if changes.keys() & {"w_out", "readout_rank"}:
+            changes.setdefault("readout_factors", None)
         return dataclasses.replace(self, **changes)
 
     def header(self) -> dict[str, Any]:
         """Everything but the arrays, as the file's JSON header stores it (values only)."""
         out = {
-            f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ARRAYS
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name not in NOT_IN_HEADER
+            and not (f.name in LATER and getattr(self, f.name) == f.default)
         }
         out["spec"] = self.spec.to_dict()
         return out
@@ -136,7 +195,7 @@ class Model:
 def save_model(path: str | os.PathLike, model: Model) -> Path:
     """Write ``model`` to ``path`` (a ``.npz``), atomically; return the path."""
     header = {**_preamble(model.model_id), **model.header()}
-    return write_archive(path, header, {"w_in": model.w_in, "w_out": model.w_out})
+    return write_archive(path, header, {"w_in": model.w_in, **model._readout_arrays()})
 
 
 def write_archive(path: str | os.PathLike, header: dict[str, Any], arrays: dict) -> Path:
@@ -150,7 +209,10 @@ def write_archive(path: str | os.PathLike, header: dict[str, Any], arrays: dict)
 
 
 def read_archive(
-    path: str | os.PathLike, arrays: tuple[str, ...], kind: str = "pouch"
+    path: str | os.PathLike,
+    arrays: tuple[str, ...],
+    kind: str = "pouch",
+    optional: tuple[str, ...] = (),
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(header as JSON, arrays) of a model file of ``kind``, or :class:`ModelError` saying why.
 
@@ -163,7 +225,7 @@ def read_archive(
     names = ("header", *arrays)
     try:
         with np.load(path, allow_pickle=False) as z:
-            entries = {k: z[k] for k in names if k in z.files}
+            entries = {k: z[k] for k in (*names, *optional) if k in z.files}
     except ValueError as e:  # numpy's texts suggest allow_pickle=True: never passed on
         if "Object arrays" in str(e):
             raise ModelError(f"{path}: holds Python objects, which a model file never does") from e
@@ -194,19 +256,32 @@ def read_archive(
 def load_model(path: str | os.PathLike) -> Model:
     """Read a model file; raise :class:`ModelError` saying what is wrong if it cannot be used."""
     path = Path(path)
-    raw, entries = read_archive(path, ARRAYS)
+    raw, entries = read_archive(path, ("w_in",), optional=("w_out", *FACTORS))
     try:
         hdr = msgspec.convert(raw, _header_type())
     except (msgspec.ValidationError, ValueError) as e:
         raise ModelError(f"{path}: invalid header ({e})") from e
+    want = FACTORS if hdr.readout_rank else ("w_out",)
+    missing = [k for k in want if k not in entries]
+    if missing:
+        raise ModelError(f"{path}: missing {', '.join(missing)}")
     try:
         fields = {name: getattr(hdr, name) for name in _header_fields()}
-        model = Model(**fields, w_in=entries["w_in"], w_out=entries["w_out"])
+        if hdr.readout_rank:  # w_out is the factors' product
+            fields["readout_factors"] = pair = (entries["w_left"], entries["w_right"])
+            try:
+                w_out = np.matmul(*pair)
+            except (TypeError, ValueError) as e:
+                raise ModelError(f"readout factors do not multiply ({e})") from e
+        else:
+            w_out = entries["w_out"]
+        model = Model(**fields, w_in=entries["w_in"], w_out=w_out)
     except ModelError as e:
         raise ModelError(f"{path}: {e}") from e
     # Files written before 0.2 may list spec fields at their default values: same model.
     legacy = {k: raw[k] for k in _header_fields() if k in raw}
-    if hdr.model_id not in (model.model_id, _model_id(legacy, model.w_in, model.w_out)):
+    arrays = model._readout_arrays().values()
+    if hdr.model_id not in (model.model_id, _model_id(legacy, model.w_in, *arrays)):
         raise ModelError(
             f"{path}: content does not match its model_id {hdr.model_id} (edited or corrupted)"
         )
@@ -230,15 +305,28 @@ def model_id_of(path: str | os.PathLike) -> str | None:
 
 
 ARRAYS = ("w_in", "w_out")
-"""The fields stored as arrays; every other field of :class:`Model` is in the header."""
+"""The fields stored as arrays (a reduced-rank readout: w_in and its :data:`FACTORS`)."""
+
+
+FACTORS = ("w_left", "w_right")
+"""A reduced-rank readout's arrays in the file, in place of ``w_out``."""
+
+
+NOT_IN_HEADER = (*ARRAYS, "readout_factors")
+"""Every other field of :class:`Model` is in the header."""
+
+
+LATER = ("readout_rank",)
+"""Fields added since version 1: in the header only when not at their default, so a file
+written before them reads back with the same model id."""
 
 
 def _preamble(model_id: str) -> dict[str, Any]:
     return {"format": FORMAT, "version": VERSION, "model_id": model_id}
 
 
-def _model_id(header: dict[str, Any], w_in: np.ndarray, w_out: np.ndarray) -> str:
-    return content_id({**_preamble(""), **header, "provenance": {}, "metrics": {}}, (w_in, w_out))
+def _model_id(header: dict[str, Any], *arrays: np.ndarray) -> str:
+    return content_id({**_preamble(""), **header, "provenance": {}, "metrics": {}}, arrays)
 
 
 def content_id(predictor: dict[str, Any], arrays: tuple[np.ndarray, ...]) -> str:
@@ -251,20 +339,30 @@ def content_id(predictor: dict[str, Any], arrays: tuple[np.ndarray, ...]) -> str
 
 
 def _header_fields() -> list[str]:
-    return [f.name for f in dataclasses.fields(Model) if f.name not in ARRAYS]
+    return [f.name for f in dataclasses.fields(Model) if f.name not in NOT_IN_HEADER]
 
 
 @functools.cache
 def _header_type() -> type[msgspec.Struct]:
     """The header's Struct, derived from :class:`Model`'s fields, so each is written once."""
-    return header_type("ModelHeader", Model, _preamble(""), ARRAYS)
+    return header_type("ModelHeader", Model, _preamble(""), NOT_IN_HEADER, LATER)
 
 
 def header_type(
-    name: str, cls: type, preamble: dict[str, Any], arrays: tuple[str, ...]
+    name: str,
+    cls: type,
+    preamble: dict[str, Any],
+    arrays: tuple[str, ...],
+    later: tuple[str, ...] = (),
 ) -> type[msgspec.Struct]:
-    """A Struct of the preamble's fields and every field of the dataclass ``cls`` but its arrays."""
+    """A Struct of the preamble's fields and every field of the dataclass ``cls`` but its arrays.
+
+    Fields in ``later`` (added since a format's first files) take their defaults when absent.
+    """
     hints = typing.get_type_hints(cls)
-    fields = [(k, type(v)) for k, v in preamble.items()]
-    fields += [(f.name, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in arrays]
+    fields: list[tuple] = [(k, type(v)) for k, v in preamble.items()]
+    for f in dataclasses.fields(cls):
+        if f.name not in arrays:
+            fields.append((f.name, hints[f.name], f.default) if f.name in later
+                          else (f.name, hints[f.name]))  # fmt: skip
     return msgspec.defstruct(name, fields, kw_only=True, frozen=True)

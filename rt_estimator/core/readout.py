@@ -265,6 +265,17 @@ class RidgeAccumulator:
         mean = self._sum_y / self.n_rows
         return self._sum_yy / self.n_rows - mean * mean
 
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (F,) and covariance (F, F) of the features over the rows added.
+
+        Wᵀ · covariance · W is then the covariance of a readout's outputs (reduced-rank
+        readouts, :mod:`.lowrank`).
+        """
+        if self.n_rows == 0:
+            raise ValueError("no rows accumulated")
+        d = self._sum_f / self.n_rows
+        return self._shift_f + d, self.gram / self.n_rows - np.outer(d, d)
+
     def solve(self, beta: float = 0.0, rcond: float | None = None) -> np.ndarray:
         """W_out (F + 1, K), bias last, for ridge β ≥ 0; β = 0 is least squares (pinv)."""
         return self.solve_many([beta], rcond)[0]

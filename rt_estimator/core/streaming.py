@@ -5,7 +5,8 @@ arrays and, for a batch of P frames (a rig's tick, or frames that arrived togeth
 frame is a batch of one), runs three phases: per pouch, to its local frame, encode and
 step the reservoir with the very kernel ``Reservoir.run`` uses (so the states are bit for
 bit the batch path's); the readout of the whole batch (:mod:`.fma`: W_out read once per
-tile of pouches, each output the same chain of operations whatever the batch); per pouch,
+tile of pouches, each output the same chain of operations whatever the batch; a
+reduced-rank readout is two such products, through its modes); per pouch,
 decode back to capture coordinates and heights. A pouch's estimate does not depend on the
 batch it is in, bit for bit, so live, replay and offline agree.
 """
@@ -47,9 +48,9 @@ def readout_bounds_mm(model: Model) -> dict[str, float]:
     per output, Σ|w − w̃| from rounding W_out to w̃ plus (u + γ_F) Σ|w̃| from rounding
     the states and summing F terms (γ_F = F·u / (1 − F·u), u the unit roundoff),
     times the output's scale, times √3 for the rotation back to capture coordinates.
+    A reduced-rank readout's two products: :func:`_factored_errors`.
     A direct-input readout's inputs are unbounded, so only "float64" is safe for it.
     """
-    w = model.w_out
     scale = np.tile(model.encoding.scale[:N_COORDS], len(model.horizons))
     bounds = {}
     for name, (store, arith) in _DTYPES.items():
@@ -60,11 +61,34 @@ def readout_bounds_mm(model: Model) -> dict[str, float]:
             bounds[name] = float("inf")
             continue
         u = np.finfo(arith).eps / 2
-        gamma = len(w) * u / (1 - len(w) * u)
-        w_t = w.astype(store).astype(np.float64)
-        err = np.abs(w - w_t).sum(axis=0) + (u + gamma) * np.abs(w_t).sum(axis=0)
+        if model.readout_rank:
+            err = _factored_errors(*model.readout_factors, store, u)
+        else:
+            err = _product_errors(model.w_out, store, u)
         bounds[name] = float(np.sqrt(3.0) * np.max(err * scale))
     return bounds
+
+
+def _product_errors(w: np.ndarray, store: type, u: float) -> np.ndarray:
+    """Error bound per column of features (|f| ≤ 1) · w, w stored in ``store``, roundoff u."""
+    gamma = len(w) * u / (1 - len(w) * u)
+    w_t = w.astype(store).astype(np.float64)
+    return np.abs(w - w_t).sum(axis=0) + (u + gamma) * np.abs(w_t).sum(axis=0)
+
+
+def _factored_errors(left: np.ndarray, right: np.ndarray, store: type, u: float) -> np.ndarray:
+    """The bound of :func:`readout_bounds_mm` through the modes: h = f · left, y = h · right.
+
+    |h_k| ≤ a_k = Σ|left_k| with error e_k (:func:`_product_errors`); then per output
+    Σ e_k |r̃_k| + Σ a_k |r_k − r̃_k| + γ_m Σ (a_k + e_k) |r̃_k| over the m rows of right
+    (h is already in the arithmetic's precision: nothing more to round).
+    """
+    e = _product_errors(left, store, u)
+    a = np.abs(left).sum(axis=0)
+    m = len(right)
+    gamma = m * u / (1 - m * u)
+    r_t = right.astype(store).astype(np.float64)
+    return e @ np.abs(r_t) + a @ np.abs(right - r_t) + gamma * (a + e) @ np.abs(r_t)
 
 
 _PARALLEL_FROM = 32
@@ -141,10 +165,31 @@ def _decode_one(y, scale, pose, rest_l, rest_h, slot, out_m, out_h):
                 m[k, c] = org[c] + l0 * rot[0, c] + l1 * rot[1, c] + l2 * rot[2, c]
 
 
+@nb.njit(cache=True)
+def _readout(x, w_out, right, h, y, n):
+    """y[:n] ← x[:n] · w_out; through the modes when ``right`` has rows (a reduced-rank
+    readout: w_out is its left factor, h ← x · w_out, y ← h · right)."""
+    if right.shape[0] == 0:
+        readout_rows(x, w_out, y, n)
+    else:
+        readout_rows(x, w_out, h, n)
+        readout_rows(h, right, y, n)
+
+
+@nb.njit(cache=True)
+def _readout_parallel(x, w_out, right, h, y, n):
+    """:func:`_readout` on the threads."""
+    if right.shape[0] == 0:
+        readout_rows_parallel(x, w_out, y, n)
+    else:
+        readout_rows_parallel(x, w_out, h, n)
+        readout_rows_parallel(h, right, y, n)
+
+
 @nb.njit(cache=True, error_model="numpy")
 def _update_many(
-    kind, w_in, aux, params, w_out, scale, ring, t, pose, rest_l, rest_h, z, u, x, y, rows,
-    slots, markers, heater, ok, out_m, out_h,
+    kind, w_in, aux, params, w_out, right, scale, ring, t, pose, rest_l, rest_h, z, u, x, h, y,
+    rows, slots, markers, heater, ok, out_m, out_h,
 ):  # fmt: skip
     """P = len(slots) frames, one per slot (a slot twice: two frames, in order).
 
@@ -152,7 +197,8 @@ def _update_many(
     Refused frames (a coordinate or the heater not finite) get ok False and NaN outputs
     and leave their slot as it was. Per pouch the same arithmetic whatever the batch, for
     the readout's summation order (:func:`_fma_tile`). Scratch: z (N,), u (D,), x (≥ P, F)
-    features in the readout's dtype, y (≥ P, K padded), rows (≥ P,) int64.
+    features in the readout's dtype, h (≥ P, modes padded; no columns for a full
+    readout), y (≥ P, K padded), rows (≥ P,) int64.
     """
     bad = _first_bad_slot(slots, t.shape[0])
     if bad >= 0:
@@ -162,7 +208,7 @@ def _update_many(
         p = rows[i]
         _step_one(kind, w_in, aux, params, scale, ring, t, pose, rest_l, slots[p], markers[p],
                   heater[p], u, z, x[i])  # fmt: skip
-    readout_rows(x, w_out, y, q)
+    _readout(x, w_out, right, h, y, q)
     for i in range(q):
         p = rows[i]
         _decode_one(y[i], scale, pose, rest_l, rest_h, slots[p], out_m[p], out_h[p])
@@ -171,8 +217,8 @@ def _update_many(
 
 @nb.njit(cache=True, error_model="numpy", parallel=True)
 def _update_many_parallel(
-    kind, w_in, aux, params, w_out, scale, ring, t, pose, rest_l, rest_h, z, u, x, y, rows,
-    slots, markers, heater, ok, out_m, out_h,
+    kind, w_in, aux, params, w_out, right, scale, ring, t, pose, rest_l, rest_h, z, u, x, h, y,
+    rows, slots, markers, heater, ok, out_m, out_h,
 ):  # fmt: skip
     """:func:`_update_many` on len(z) threads; z (threads, N) and u (threads, D).
 
@@ -190,7 +236,7 @@ def _update_many_parallel(
             if slots[p] % lanes == lane:
                 _step_one(kind, w_in, aux, params, scale, ring, t, pose, rest_l, slots[p],
                           markers[p], heater[p], u[lane], z[lane], x[i])  # fmt: skip
-    readout_rows_parallel(x, w_out, y, q)
+    _readout_parallel(x, w_out, right, h, y, q)
     for i in nb.prange(q):
         p = rows[i]
         _decode_one(y[i], scale, pose, rest_l, rest_h, slots[p], out_m[p], out_h[p])
@@ -259,8 +305,18 @@ class StreamingModel:
         store, arith = _DTYPES[precision]
         n_f, k = model.w_out.shape
         width = tile_width(arith)
-        self._w_out = _aligned((n_f, -(-k // width) * width), store)
-        self._w_out[:, :k] = model.w_out
+        kp = -(-k // width) * width
+        if model.readout_rank:  # the left factor in W_out's place, then [modes, 1] · right
+            left, right = model.readout_factors
+            mp = -(-len(right) // width) * width
+            self._w_out = _aligned((n_f, mp), store)
+            self._w_out[:, : len(right)] = left
+            self._right = _aligned((mp, kp), store)
+            self._right[: len(right), :k] = right
+        else:
+            self._w_out = _aligned((n_f, kp), store)
+            self._w_out[:, :k] = model.w_out
+            self._right = _aligned((0, kp), store)
         enc = model.encoding
         self._scale = np.asarray([*enc.scale[:N_COORDS], enc.heater_scale], dtype=np.float64)
         n_h = len(model.horizons)
@@ -269,9 +325,9 @@ class StreamingModel:
                          np.full((self.max_batch, n_h), np.nan))  # fmt: skip
         """ok, predicted markers in capture coordinates, heights above the rest height."""
         self._views: dict[int, tuple[np.ndarray, ...]] = {}
-        self.weight_bytes = res.w_kernel.nbytes + self._w_out.nbytes
+        self.weight_bytes = res.w_kernel.nbytes + self._w_out.nbytes + self._right.nbytes
         """Bytes of W_in and W_out (padded) a batch reads from memory, whatever its size."""
-        self._model_args = (*res.kernel_args, self._w_out, self._scale)
+        self._model_args = (*res.kernel_args, self._w_out, self._right, self._scale)
         self._serial, self._parallel = self._bind(
             self.states, self.poses, self.rest_locals, self.rest_heights, self.max_batch
         )
@@ -280,14 +336,14 @@ class StreamingModel:
     def _bind(self, states, poses, rest_l, rest_h, rows: int) -> tuple[tuple, tuple]:
         """The kernels' arguments but the frames: for one thread, and for ``threads``.
 
-        Scratch: z (N,) and u (D,) per thread, features (rows, F), outputs (rows, K
-        padded), row map (rows,).
+        Scratch: z (N,) and u (D,) per thread, features (rows, F), modes (rows, modes
+        padded), outputs (rows, K padded), row map (rows,).
         """
-        res, (n_f, kp) = self.model.reservoir, self._w_out.shape
+        res, n_f, (modes, kp) = self.model.reservoir, len(self._w_out), self._right.shape
         arith = _DTYPES[self.precision][1]
         z, u = np.zeros((self.threads, res.n_units)), np.zeros((self.threads, res.n_inputs))
-        rest = (_aligned((rows, n_f), arith), _aligned((rows, kp), arith),
-                np.zeros(rows, dtype=np.int64))  # fmt: skip
+        rest = (_aligned((rows, n_f), arith), _aligned((rows, modes), arith),
+                _aligned((rows, kp), arith), np.zeros(rows, dtype=np.int64))  # fmt: skip
         bound = (*self._model_args, states.ring, states.t, poses, rest_l, rest_h)
         return (*bound, z[0], u[0], *rest), (*bound, z, u, *rest)
 

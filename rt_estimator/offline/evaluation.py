@@ -23,7 +23,6 @@ from ..core.geometry import PouchGeometry, heights, volume
 from ..core.metrics import DEFAULT_VOLUME_FLOOR_UL, abs_volume_error, nrmse, summary, volume_ape
 from ..core.model import Model
 from ..core.readout import DEFAULT_HORIZONS, N_COORDS, RidgeAccumulator, targets
-from ..core.readout import predict as readout_predict
 from .segments import Segment, encode_segment, read_segments
 from .training import DEFAULT_BETAS, Split, choose_beta
 
@@ -68,7 +67,7 @@ def predict(
     for a in range(0, t, chunk_frames):
         b = min(a + chunk_frames, t)
         states_ab = res.run(u[a:b], states, 0, out=x[: b - a])
-        y[a:b] = readout_predict(states_ab, model.w_out, u[a:b] if model.direct_input else None)
+        y[a:b] = model.predict(states_ab, u[a:b] if model.direct_input else None)
     disp = y.reshape(t, n_h, N_COORDS) * np.asarray(model.encoding.scale[:N_COORDS])
     local = disp + segment.calibration.rest_local.reshape(N_COORDS)
     h = heights(local.reshape(t, n_h, 5, 3)) - segment.calibration.rest_height_mm

@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..bus.messages import CENTRE
+from ..core.lowrank import Rank, factors, fit_rank, output_weights
 from ..core.model import Model
 from ..core.readout import (
     DEFAULT_BETAS,
@@ -143,6 +144,7 @@ def train(
     role: Callable[[Segment], str] | None = None,
     budget_s: float | None = None,
     observe: Callable[[Segment, str], None] | None = None,
+    rank: Rank = 0,
 ) -> TrainResult:
     """Fit the readout of every candidate on the training segments; keep the best on validation.
 
@@ -154,7 +156,8 @@ def train(
     of reading measured so far. At least one candidate is always tried; the ones left
     are recorded as skipped. Only training and validation segments are run.
     ``observe(segment, role)`` sees every segment of the first pass (the ARX baseline
-    fits on the same frames this way).
+    fits on the same frames this way). ``rank``: a reduced-rank readout
+    (:func:`..core.lowrank.fit_rank`), for every candidate, before it is scored.
     """
     if not candidates:
         raise ValueError("no candidates to train")
@@ -181,12 +184,21 @@ def train(
         for fit, seconds in zip(fits, cost, strict=True):
             w_out, beta, score = choose_beta(fit.acc["train"], fit.acc["val"], betas,
                                               len(horizons))  # fmt: skip
+            k, pair, reduced = 0, None, {}
+            if rank:
+                weights = output_weights(fit.encoding.scale, len(horizons))
+                k, w_out = fit_rank(w_out, fit.acc["train"], fit.acc["val"], weights, rank)
+                if k:  # scored as served: the product of the factors the model keeps
+                    pair = factors(w_out, k)
+                    w_out = pair[0] @ pair[1]
+                reduced = {"readout_rank": k, "val_nrmse_full_rank": score.tolist()}
+                score = centre_nrmse(w_out, fit.acc["val"], len(horizons))
             search.append({**fit.candidate.describe(), "val_nrmse_centre_z": score.tolist(),
                            "score": float(score.mean()), "pass": len(passes) + 1,
-                           "seconds": round(seconds, 3)})  # fmt: skip
+                           "seconds": round(seconds, 3), **reduced})  # fmt: skip
             if best is None or score.mean() < best[0]:
                 rows = {r: fit.acc[r].n_rows for r in ("train", "val")}
-                best = (score.mean(), fit, w_out, beta, rows)
+                best = (score.mean(), fit, w_out, beta, rows, k, pair)
             fit.acc = {}  # the next pass needs the memory, not these sums
         elapsed = time.monotonic() - t_pass
         passes.append({"candidates": len(fits), "seconds": round(elapsed, 3)})
@@ -199,7 +211,7 @@ def train(
     for c in candidates[done:]:
         search.append({**c.describe(), "skipped": "budget"})
     seen, rests, rest_heights, counts = first
-    _, fit, w_out, beta, rows = best
+    _, fit, w_out, beta, rows, readout_rank, pair = best
     c = fit.candidate
     enc = msgspec.structs.replace(
         fit.encoding, rest=tuple(map(float, np.mean(rests, axis=0).ravel()))
@@ -216,6 +228,8 @@ def train(
         fps=fps,
         washout=washout,
         direct_input=c.direct_input,
+        readout_rank=readout_rank,
+        readout_factors=pair,
         rest_height_mm=float(np.mean(rest_heights)),
         provenance={
             "recordings": [str(s) for s in sources],
@@ -298,6 +312,13 @@ def choose_beta(
     ridge readout, so each keeps its own β: :func:`..core.readout.select_beta`)."""
     w_out, beta, nrmse = select_beta(train_acc, val_acc, betas)
     return w_out, beta, nrmse.reshape(n_h, N_COORDS)[:, _CENTRE_Z]
+
+
+def centre_nrmse(w_out: np.ndarray, val_acc: RidgeAccumulator, n_h: int) -> np.ndarray:
+    """The validation NRMSE of the centre marker's height coordinate per horizon, from the sums."""
+    sse = val_acc.errors(w_out)
+    nrmse = np.sqrt(sse / val_acc.n_rows / np.maximum(val_acc.target_var, 1e-300))
+    return nrmse.reshape(n_h, N_COORDS)[:, _CENTRE_Z]
 
 
 VARIANTS = ("physres", "esn", "leaky-physres")

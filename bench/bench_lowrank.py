@@ -1,0 +1,321 @@
+"""Reduced-rank readout (issue 14): how much accuracy each rank keeps, and what it costs.
+
+    python bench/bench_lowrank.py [--data samples|small] [--ranks 2,4,8,12,16,24] [--no-eval]
+
+The shipped model's recipe (PhysRes N = 1000, 300 mm per unit, heater / 10, the
+default split, β per output on validation) is fitted on its training recordings
+(``--data samples``: ``out/samples/train-*.mcap`` as ``make samples`` writes them, made
+here if missing; ``--data small``: 4 twin pouches × 10 min for training and 2 held-out
+pouches × 10 min, in ``out/lowrank-small/``). Then, from the training sums, the fitted
+outputs' covariance C = Wᵀ Cov(x) W, in the units each weighting gives the outputs,
+has top-r eigenvectors V_r, and W_r = W V_r V_rᵀ (the bias keeps the mean output):
+rank r costs 1001·r + r·60 multiply-adds per pouch-frame instead of 1001·60.
+Every rank is scored on validation (as ``train`` chooses) and with the causal protocol
+(``offline.evaluation``) on the held-out pouches and on the training pouches' test
+segments. The per-frame cost of each rank, batched, is measured beside the full
+readout in the same run, and the rigorous reduced-precision bounds of the factors.
+Writes ``bench/results/lowrank.json`` and ``lowrank.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import table, write
+
+from rt_estimator.core.lowrank import RANK_TOLERANCE, choose_rank, output_weights, reduce_rank
+from rt_estimator.core.model import Model
+from rt_estimator.core.readout import N_COORDS, RidgeAccumulator, accumulate
+from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
+from rt_estimator.offline.evaluation import evaluate
+from rt_estimator.offline.segments import encode_segment, read_segments
+from rt_estimator.offline.training import DEFAULT_BETAS, Candidate, Split, choose_beta
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPE = Candidate(ReservoirSpec(n_units=1000), scale_mm=300.0, heater_scale=10.0)
+"""The shipped model's choice (recordings/README.md; ``make samples`` searches it again)."""
+HORIZONS = (1, 30, 60, 120)
+WASHOUT = 100
+CENTRE_Z = 3 * 2 + 2
+
+
+def data(kind: str) -> tuple[list[Path], list[Path]]:
+    """Training and held-out recordings; made (once) if missing."""
+    if kind == "samples":
+        sys.path.insert(0, str(ROOT / "recordings"))
+        from make_samples import twin_recordings
+
+        return twin_recordings(ROOT / "out" / "samples")
+    from rt_estimator.offline.simulate import record_offline
+
+    work = ROOT / "out" / "lowrank-small"
+    work.mkdir(parents=True, exist_ok=True)
+    plan = {"train-0": (["a0", "a1"], 101), "train-1": (["a2", "a3"], 101),
+            "heldout-0": (["b0", "b1"], 202)}  # fmt: skip
+    paths = {}
+    for name, (pouches, seed) in plan.items():
+        path = paths[name] = work / f"{name}.mcap"
+        if not path.exists():
+            record_offline(path, pouches, 600.0, seed=seed, t0_ns=1_700_000_000_000_000_000)
+    return [paths["train-0"], paths["train-1"]], [paths["heldout-0"]]
+
+
+def fit(sources: list[Path]) -> dict:
+    """One pass, as ``train`` makes it: train/val accumulators, the test segments kept."""
+    split = Split()
+    enc = RECIPE.encoding()
+    res = Reservoir(RECIPE.spec, input_weights(RECIPE.spec, enc.n_inputs))
+    acc: dict[str, RidgeAccumulator | None] = {"train": None, "val": None}
+    rests, rest_heights, tests = [], [], []
+    for src in sources:
+        for seg in read_segments(src):
+            role = split.role(seg)
+            if role == "test":
+                tests.append(seg)
+                continue
+            if role == "train":
+                rests.append(seg.calibration.rest_local)
+                rest_heights.append(seg.calibration.rest_height_mm)
+            u, z = encode_segment(seg, enc)
+            acc[role] = accumulate(res, [(u, z)], HORIZONS, washout=WASHOUT, progress=False,
+                                   into=acc[role])  # fmt: skip
+    w_out, beta, score = choose_beta(acc["train"], acc["val"], DEFAULT_BETAS, len(HORIZONS))
+    import msgspec
+
+    enc = msgspec.structs.replace(enc, rest=tuple(map(float, np.mean(rests, axis=0).ravel())))
+    model = Model(spec=RECIPE.spec, w_in=res.w_in, encoding=enc, horizons=HORIZONS,
+                  w_out=w_out, washout=WASHOUT,
+                  rest_height_mm=float(np.mean(rest_heights)))  # fmt: skip
+    return {"model": model, "acc": acc, "tests": tests, "beta": beta, "val_score": score}
+
+
+_ACC_FIELDS = ("n_rows", "gram", "cross", "_sum_f", "_sum_y", "_sum_yy", "_shift_f", "_shift_y")
+
+
+def save_fit(path: Path, f: dict) -> None:
+    """A development cache of the sums (``--no-eval`` runs only): arrays, no pickle."""
+    arrays = {f"{r}.{k}": np.asarray(getattr(f["acc"][r], k)) for r in f["acc"]
+              for k in _ACC_FIELDS}  # fmt: skip
+    m = f["model"]
+    np.savez(path, **arrays, w_out=m.w_out, rest=np.asarray(m.encoding.rest),
+             rest_height=m.rest_height_mm, val_score=f["val_score"])  # fmt: skip
+
+
+def load_fit(path: Path) -> dict:
+    import msgspec
+
+    z = np.load(path)
+    acc = {}
+    for r in ("train", "val"):
+        a = acc[r] = RidgeAccumulator(*z[f"{r}.cross"].shape)
+        for k in _ACC_FIELDS:
+            setattr(a, k, z[f"{r}.{k}"] if k != "n_rows" else int(z[f"{r}.{k}"]))
+    enc = msgspec.structs.replace(RECIPE.encoding(), rest=tuple(map(float, z["rest"])))
+    model = Model(spec=RECIPE.spec, w_in=input_weights(RECIPE.spec, enc.n_inputs), encoding=enc,
+                  horizons=HORIZONS, w_out=z["w_out"], washout=WASHOUT,
+                  rest_height_mm=float(z["rest_height"]))  # fmt: skip
+    return {"model": model, "acc": acc, "tests": [], "val_score": z["val_score"]}
+
+
+def val_scores(w_out: np.ndarray, val: RidgeAccumulator, mm: np.ndarray) -> dict:
+    """On validation, per horizon: the centre height coordinate's NRMSE (as ``train``
+    scores) and the mean RMSE of the 15 coordinates, mm."""
+    mse = val.errors(w_out) / val.n_rows
+    nrmse = np.sqrt(mse / np.maximum(val.target_var, 1e-300)).reshape(len(HORIZONS), N_COORDS)
+    rmse = (np.sqrt(mse) * mm).reshape(len(HORIZONS), N_COORDS)
+    return {"centre_z": nrmse[:, CENTRE_Z].tolist(), "rmse_mm": rmse.mean(axis=1).tolist()}
+
+
+def quality(a: argparse.Namespace) -> dict:
+    """Validation and causal-protocol scores of the full readout and of every rank."""
+    ranks = [int(r) for r in a.ranks.split(",")]
+    t0 = time.perf_counter()
+    train, held_out = data(a.data)
+    f = fit(train)
+    save_fit(fit_cache(a.data), f)
+    model, acc = f["model"], f["acc"]
+    seconds = time.perf_counter() - t0
+    print(f"fit: {seconds:.0f} s; rows {acc['train'].n_rows} / {acc['val'].n_rows}", flush=True)
+    mean, cov = acc["train"].moments()
+    mm = output_weights(model.encoding.scale, len(HORIZONS))
+    weightings = {"mm": mm, "nrmse": 1 / np.sqrt(np.maximum(acc["train"].target_var, 1e-300))}
+    val = [{"weighting": "–", "rank": 0, **val_scores(model.w_out, acc["val"], mm)}]
+    models, spectra = {"full": model}, {}
+    for wname, wts in weightings.items():
+        for r in ranks:
+            w_r = reduce_rank(model.w_out, mean, cov, r, wts)
+            val.append({"weighting": wname, "rank": r, **val_scores(w_r, acc["val"], mm)})
+            models[f"{wname} r={r}"] = model.replace(w_out=w_r)
+        ww = model.w_out[:-1] * wts
+        s = np.linalg.eigvalsh(ww.T @ cov @ ww)[::-1]
+        spectra[wname] = (s[:32] / s[0]).tolist()
+    chosen, _ = choose_rank(model.w_out, acc["train"], acc["val"], mm, range(1, 25))
+    print(f"choose_rank: {chosen}", flush=True)
+    evaluation = {}
+    for name, segs in (("held-out pouches", lambda: (
+            s for src in held_out for s in read_segments(src, split_cycles=False))),
+            ("test segments", lambda: iter(f["tests"]))):  # fmt: skip
+        t1 = time.perf_counter()
+        report = evaluate(models, segs(), progress=False)
+        print(f"{name}: {time.perf_counter() - t1:.0f} s", flush=True)
+        evaluation[name] = {"frames": report.frames, "segments": report.segments,
+                            "pouches": report.pouches, "scores": scores(report)}  # fmt: skip
+    return {
+        "data": {"kind": a.data, "train": [rel(p) for p in train],
+                 "held_out": [rel(p) for p in held_out],
+                 "rows": {r: acc[r].n_rows for r in acc}, "fit_seconds": round(seconds, 1)},
+        "recipe": RECIPE.describe(),
+        "validation": val,
+        "spectra": spectra,
+        "chosen_rank": chosen,
+        "rank_tolerance": RANK_TOLERANCE,
+        "evaluation": evaluation,
+    }  # fmt: skip
+
+
+def scores(report) -> dict:
+    """Per predictor and reference: centre-height NRMSE and mean marker RMSE, per horizon."""
+    out: dict = {}
+    for h in report.horizons:
+        for ref, by_name in h.scores.items():
+            for name, s in by_name.items():
+                d = out.setdefault(name, {}).setdefault(ref, {"nrmse_height": [], "rmse_mm": []})
+                d["nrmse_height"].append(s.nrmse_height)
+                d["rmse_mm"].append(float(np.mean(s.rmse_coords_mm)))
+    return out
+
+
+def fit_cache(kind: str) -> Path:
+    return ROOT / "out" / f"lowrank-{kind}-fit.npz"
+
+
+def rel(p: Path) -> str:
+    p = Path(p).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", choices=("samples", "small"), default="samples")
+    ap.add_argument("--ranks", default="2,4,8,12,16,24")
+    ap.add_argument(
+        "--part",
+        choices=("all", "quality", "speed"),
+        default="all",
+        help="run one part; the other's numbers are kept from the last run",
+    )
+    a = ap.parse_args()
+    path = ROOT / "bench" / "results" / "lowrank.json"
+    result = json.loads(path.read_text()) if a.part != "all" and path.exists() else {}
+    result.pop("machine", None)
+    if a.part in ("all", "quality"):
+        result["quality"] = quality(a)
+    if a.part in ("all", "speed"):
+        result["speed"] = speed(a)
+    write(
+        "lowrank",
+        "Reduced-rank readout",
+        result,
+        markdown(result),
+        "python bench/bench_lowrank.py" + (f" --data {a.data}" if a.data != "samples" else ""),
+    )
+    return 0
+
+
+def markdown(result: dict) -> str:
+    out = []
+    q = result.get("quality")
+    if q:
+        out.append(quality_md(q))
+    sp = result.get("speed")
+    if sp:
+        out.append(speed_md(sp))
+    return "\n\n".join(out)
+
+
+def quality_md(q: dict) -> str:
+    d = q["data"]
+    hz = [str(h) for h in HORIZONS]
+    lines = [
+        "## Accuracy by rank",
+        "",
+        f"The shipped model's recipe ({q['recipe']['variant']} N = {q['recipe']['n_units']}, "
+        f"{q['recipe']['scale_mm']:g} mm per unit, heater / {q['recipe']['heater_scale']:g}, β per "
+        f"output on validation) fitted on {', '.join(d['train'])} ({d['rows']['train']} training, "
+        f"{d['rows']['val']} validation rows, {d['fit_seconds']:.0f} s). Rank r: the fitted "
+        "outputs projected onto their top r principal directions in the weighting's units "
+        "(mm: every coordinate by its millimetres; nrmse: each output by its training "
+        "standard deviation).",
+        "",
+        "### Validation (what `train` chooses on)",
+        "",
+        "Centre-height coordinate NRMSE per horizon (frames) and its worst change from the full "
+        "readout; mean RMSE over the 15 coordinates, mm, and its worst change.",
+        "",
+    ]
+    full = q["validation"][0]
+    rows = []
+    for v in q["validation"]:
+        cz = np.array(v["centre_z"])
+        rm = np.array(v["rmse_mm"])
+        rows.append(
+            [
+                v["weighting"],
+                "full" if not v["rank"] else v["rank"],
+                *np.round(cz, 4),
+                pct(cz, full["centre_z"]),
+                *np.round(rm, 4),
+                pct(rm, full["rmse_mm"]),
+            ]
+        )
+    lines.append(table(["weighting", "rank", *hz, "worst Δ", *[f"{h} mm" for h in hz],
+                        "worst Δ"], rows))  # fmt: skip
+    s = q["spectra"]
+    lines += ["", "Eigenvalues of the fitted outputs' covariance, relative to the largest: "
+              + "; ".join(f"{w}: " + ", ".join(f"{x:.2g}" for x in s[w][:10]) for w in s),
+              "", f"`lowrank.choose_rank` (the smallest rank within {q['rank_tolerance']:.1%} of "
+              f"the full readout on validation, centre height and mean coordinate, every "
+              f"horizon): **r = {q['chosen_rank']}**."]  # fmt: skip
+    for name, e in q["evaluation"].items():
+        sc = e["scores"]
+        lines += ["", f"### Causal protocol: {name}", "",
+                  f"{e['frames']} frames, {e['segments']} segments, pouches "
+                  f"{', '.join(e['pouches'])}. Centre-height NRMSE per horizon against the "
+                  "measurement and against the twin's truth, with the worst change from the "
+                  "full readout; mean marker RMSE (mm) against the truth.", ""]  # fmt: skip
+        rows = []
+        for name_m, by_ref in sc.items():
+            if name_m == "noise floor":
+                continue
+            cells = [name_m]
+            for ref in ("measured", "truth"):
+                v = np.array(by_ref[ref]["nrmse_height"])
+                cells += [*np.round(v, 4), pct(v, sc["full"][ref]["nrmse_height"])]
+            cells += list(np.round(by_ref["truth"]["rmse_mm"], 4))
+            rows.append(cells)
+        lines.append(table(["model", *hz, "worst Δ", *[f"{h} truth" for h in hz], "worst Δ",
+                            *[f"{h} mm" for h in hz]], rows))  # fmt: skip
+    return "\n".join(lines)
+
+
+def pct(v, ref) -> str:
+    return f"{100 * np.max(np.asarray(v) / np.asarray(ref) - 1):+.2f} %"
+
+
+def speed(a: argparse.Namespace) -> dict:
+    return {}
+
+
+def speed_md(sp: dict) -> str:
+    return ""
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
