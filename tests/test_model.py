@@ -13,11 +13,12 @@ from rt_estimator.core.model import (
     VERSION,
     Model,
     ModelError,
+    content_id,
     load_model,
     model_id_of,
     save_model,
 )
-from rt_estimator.core.readout import InputEncoding, fit, predict
+from rt_estimator.core.readout import InputEncoding, fit
 from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
 from rt_estimator.core.streaming import DEFAULT_TOLERANCE_MM, StreamingModel, readout_bounds_mm
 
@@ -206,21 +207,54 @@ def test_construction_checks_dimensions(model):
         model.replace(w_out=np.full_like(model.w_out, np.nan))
 
 
-def test_a_reduced_rank_readout_is_stated_and_checked(tmp_path, model):
+def test_a_reduced_rank_readout_is_stored_as_its_factors(tmp_path, model):
     low = low_rank(model, 4)
-    w = low.w_out
-    back = load_model(save_model(tmp_path / "low.npz", low))
+    left, right = low.readout_factors
+    assert left.shape == (len(model.w_out), 5) and right.shape == (5, model.w_out.shape[1])
+    assert np.array_equal(low.w_out, left @ right)
+    path = save_model(tmp_path / "low.npz", low)
+    with np.load(path, allow_pickle=False) as z:
+        assert sorted(z.files) == ["header", "w_in", "w_left", "w_right"]
+        assert json.loads(str(z["header"]))["readout_rank"] == 4
+    back = load_model(path)
     assert back.readout_rank == 4 and back.model_id == low.model_id
+    for a, b in zip(back.readout_factors, low.readout_factors, strict=True):
+        assert np.array_equal(a, b)  # what is served, bit for bit
+    assert np.array_equal(back.w_out, low.w_out)
     assert low.model_id != low.replace(readout_rank=0).model_id  # served another way
-    left, right = back.readout_factors
-    assert left.shape == (len(w), 5) and right.shape == (5, w.shape[1])
-    # A full readout's header does not name the rank: files from before it keep their ids.
-    with np.load(save_model(tmp_path / "full.npz", model)) as z:
-        assert "readout_rank" not in json.loads(str(z["header"]))
+    # The id follows the factors: an edited one is caught.
+    with np.load(path, allow_pickle=False) as z:
+        e = {k: z[k] for k in z.files}
+    e["header"] = json.loads(str(e["header"]))
+    rewrite(tmp_path / "x.npz", **{**e, "w_right": e["w_right"] * 1.001})
+    with pytest.raises(ModelError, match="does not match its model_id"):
+        load_model(tmp_path / "x.npz")
+    rewrite(tmp_path / "y.npz", **{k: v for k, v in e.items() if k != "w_right"})
+    with pytest.raises(ModelError, match="missing w_right"):
+        load_model(tmp_path / "y.npz")
+    rewrite(tmp_path / "z.npz", **{**e, "w_right": e["w_right"][:3]})
+    with pytest.raises(ModelError, match="readout factors"):
+        load_model(tmp_path / "z.npz")
     with pytest.raises(ModelError, match="rank above 3"):
-        model.replace(w_out=w, readout_rank=3)
+        model.replace(w_out=low.w_out, readout_rank=3)
     with pytest.raises(ModelError, match="readout_rank"):
         model.replace(readout_rank=-1)
+
+
+def test_a_full_readouts_file_and_id_are_as_before_the_rank(tmp_path, model):
+    """Rank 0 is the format as it was: no rank in the header, w_out stored, the same id."""
+    with np.load(save_model(tmp_path / "full.npz", model), allow_pickle=False) as z:
+        header = json.loads(str(z["header"]))
+        assert sorted(z.files) == ["header", "w_in", "w_out"]
+    assert "readout_rank" not in header and model.readout_factors is None
+    old = {**header, "model_id": "", "provenance": {}, "metrics": {}}
+    assert model.model_id == content_id(old, (model.w_in, model.w_out))
+    del header["model_id"]  # a file from before: loads as a full readout, its id kept
+    header = {"format": header.pop("format"), "version": header.pop("version"),
+              "model_id": model.model_id, **header}  # fmt: skip
+    rewrite(tmp_path / "old.npz", header=header, w_in=model.w_in, w_out=model.w_out)
+    back = load_model(tmp_path / "old.npz")
+    assert back.readout_rank == 0 and back.model_id == model.model_id
 
 
 # --- the per-frame estimator ---------------------------------------------------------------
@@ -230,7 +264,7 @@ def batch_predictions(model: Model, frames: np.ndarray, heater, rot, origin):
     """The same path, done the slow way: to local, encode, run, predict, decode, to global."""
     u = model.encoding.encode(to_local(frames, rot, origin), heater)
     x = model.reservoir.run(u)
-    y = predict(x, model.w_out, u if model.direct_input else None)
+    y = model.predict(x, u if model.direct_input else None)  # as evaluate runs it
     markers = to_global(model.encoding.decode(y), rot, origin)
     return markers, heights(markers, model.rest_height_mm)
 
