@@ -28,9 +28,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import table, write
+from common import percentiles, table, time_calls, write
 
-from rt_estimator.core.lowrank import RANK_TOLERANCE, choose_rank, output_weights, reduce_rank
+from rt_estimator.core.lowrank import (
+    RANK_TOLERANCE,
+    choose_rank,
+    fit_rank,
+    output_weights,
+    reduce_rank,
+)
 from rt_estimator.core.model import Model
 from rt_estimator.core.readout import N_COORDS, RidgeAccumulator, accumulate
 from rt_estimator.core.reservoir import Reservoir, ReservoirSpec, input_weights
@@ -152,12 +158,15 @@ def quality(a: argparse.Namespace) -> dict:
         for r in ranks:
             w_r = reduce_rank(model.w_out, mean, cov, r, wts)
             val.append({"weighting": wname, "rank": r, **val_scores(w_r, acc["val"], mm)})
-            models[f"{wname} r={r}"] = model.replace(w_out=w_r)
+            models[f"{wname} r={r}"] = model.replace(w_out=w_r, readout_rank=r)
         ww = model.w_out[:-1] * wts
         s = np.linalg.eigvalsh(ww.T @ cov @ ww)[::-1]
         spectra[wname] = (s[:32] / s[0]).tolist()
     chosen, _ = choose_rank(model.w_out, acc["train"], acc["val"], mm, range(1, 25))
-    print(f"choose_rank: {chosen}", flush=True)
+    auto, w_auto = fit_rank(model.w_out, acc["train"], acc["val"], mm, "auto")
+    val.append({"weighting": "auto", "rank": auto, **val_scores(w_auto, acc["val"], mm)})
+    models[f"auto r={auto}"] = model.replace(w_out=w_auto, readout_rank=auto)
+    print(f"choose_rank: {chosen}; --rank auto: {auto}", flush=True)
     evaluation = {}
     for name, segs in (("held-out pouches", lambda: (
             s for src in held_out for s in read_segments(src, split_cycles=False))),
@@ -175,6 +184,7 @@ def quality(a: argparse.Namespace) -> dict:
         "validation": val,
         "spectra": spectra,
         "chosen_rank": chosen,
+        "auto_rank": auto,
         "rank_tolerance": RANK_TOLERANCE,
         "evaluation": evaluation,
     }  # fmt: skip
@@ -205,6 +215,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", choices=("samples", "small"), default="samples")
     ap.add_argument("--ranks", default="2,4,8,12,16,24")
+    ap.add_argument("--rounds", type=int, default=10, help="speed: interleaved rounds")
+    ap.add_argument("--pouch-frames", type=int, default=2000, help="speed: per model per round")
     ap.add_argument(
         "--part",
         choices=("all", "quality", "speed"),
@@ -282,7 +294,10 @@ def quality_md(q: dict) -> str:
               + "; ".join(f"{w}: " + ", ".join(f"{x:.2g}" for x in s[w][:10]) for w in s),
               "", f"`lowrank.choose_rank` (the smallest rank within {q['rank_tolerance']:.1%} of "
               f"the full readout on validation, centre height and mean coordinate, every "
-              f"horizon): **r = {q['chosen_rank']}**."]  # fmt: skip
+              f"horizon): **r = {q['chosen_rank']}**; `train --rank auto` raises it to the "
+              f"largest rank served at the same cost (modes padded to a register tile): "
+              f"**r = {q.get('auto_rank')}**. Every reduced model below is served and scored "
+              "through its factors (`Model.predict`, as the daemon's kernel)."]  # fmt: skip
     for name, e in q["evaluation"].items():
         sc = e["scores"]
         lines += ["", f"### Causal protocol: {name}", "",
@@ -309,12 +324,108 @@ def pct(v, ref) -> str:
     return f"{100 * np.max(np.asarray(v) / np.asarray(ref) - 1):+.2f} %"
 
 
+SPEED_SIZES = (1, 200)
+SPEED_PRECISIONS = ("float64", "auto")
+
+
 def speed(a: argparse.Namespace) -> dict:
-    return {}
+    """µs per pouch-frame of ``update_many`` for the full readout and ``train --rank auto``'s
+    rank of the same fit, P = 1 and 200, interleaved round by round, one thread."""
+    from bench_step import batch_scene, cpu_details, peak_gflops
+
+    from rt_estimator.core.streaming import StreamingModel
+
+    cache = fit_cache(a.data)
+    if not cache.exists():
+        raise SystemExit(f"{rel(cache)} missing: run --part quality (or all) first")
+    f = load_fit(cache)
+    full, acc = f["model"], f["acc"]
+    mm = output_weights(full.encoding.scale, len(HORIZONS))
+    rank, w_r = fit_rank(full.w_out, acc["train"], acc["val"], mm, "auto")
+    models = {"full": full, f"rank {rank} (auto)": full.replace(w_out=w_r, readout_rank=rank)}
+    cals, frames = batch_scene(full, max(SPEED_SIZES), 4000, seed=11)
+    peaks, rows = [peak_gflops(matmul=False)], []
+    for p in SPEED_SIZES:
+        calls = max(5, a.pouch_frames // p)
+        slots = np.arange(p, dtype=np.int64)
+        markers, heater = frames(range(a.rounds * calls), p)
+        ests = {}
+        for (name, m), prec in ((mp, q) for mp in models.items() for q in SPEED_PRECISIONS):
+            est = ests[name, prec] = StreamingModel(m, p, prec, threads=1)
+            est.warm()
+            for s, cal in enumerate(cals[:p]):
+                est.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
+        samples = {k: [] for k in ests}
+        for r in range(a.rounds):
+            for k, est in ests.items():
+
+                def step(i, e=est, b=r * calls, s=slots, m=markers, h=heater):
+                    e.update_many(s, m[b + i], h[b + i])
+
+                samples[k].append(time_calls(step, calls))
+        peaks.append(peak_gflops(matmul=False))
+        for (name, prec), est in ests.items():
+            v = samples[name, prec]
+            call = percentiles(np.concatenate(v))
+            rows.append({"model": name, "precision": prec, "served": est.precision, "P": p,
+                         "us_per_pouch_frame": call["median_us"] / p,
+                         "best_round_us": min(float(np.median(r)) for r in v) / 1e3 / p,
+                         "p99_call_us": call["p99_us"],
+                         "weight_kib_per_batch": est.weight_bytes / 1024,
+                         "flop": flop(est), "bounds_mm": est.bounds_mm})  # fmt: skip
+    peak = {k: max(q[k] for q in peaks) for k in peaks[0]}
+    for r in rows:
+        arith = "float32" if r["served"] == "float32" else "float64"
+        r["floor_us"] = ((r["flop"]["total"] - r["flop"]["readout"]) / peak["fma_tile_float64"]
+                         + r["flop"]["readout"] / peak[f"fma_tile_{arith}"]) / 1e3  # fmt: skip
+    full_floor = next(r["floor_us"] for r in rows if r["model"] == "full"
+                      and r["precision"] == "float64")  # fmt: skip
+    return {"rank": rank, "rounds": a.rounds, "pouch_frames_per_round": a.pouch_frames,
+            "peak_gflops": peak, "cpu": cpu_details(), "full_float64_floor_us": full_floor,
+            "rows": rows}  # fmt: skip
+
+
+def flop(est) -> dict:
+    """FLOP per pouch-frame (an FMA counts 2): the reservoir's step as ``bench_step`` counts
+    it, and the readout as served, padded columns included (they are computed)."""
+    from bench_step import flop_per_pouch_frame
+
+    parts = flop_per_pouch_frame(est.model)
+    n_f, cols = est._w_out.shape
+    parts["readout"] = 2 * n_f * cols + 2 * est._right.shape[0] * est._right.shape[1]
+    return {**parts, "total": sum(parts.values())}
+
+
+def _speed_order(r: dict) -> tuple:
+    return r["P"], r["precision"], r["model"]
 
 
 def speed_md(sp: dict) -> str:
-    return ""
+    peak = sp["peak_gflops"]
+    head = ["model", "precision (served)", "P", "µs / pouch-frame", "best round",
+            "vs full, same precision", "call p99 µs", "kFLOP / pouch-frame", "floor at peak µs",
+            "above the floor µs", "KiB weights / batch", "bound mm"]  # fmt: skip
+    ref = {(r["precision"], r["P"]): r["us_per_pouch_frame"] for r in sp["rows"]
+           if r["model"] == "full"}  # fmt: skip
+    rows = [[r["model"], f"{r['precision']} ({r['served']})", r["P"], r["us_per_pouch_frame"],
+             r["best_round_us"], f"{r['us_per_pouch_frame'] / ref[r['precision'], r['P']]:.2f}×",
+             r["p99_call_us"], r["flop"]["total"] / 1e3, r["floor_us"],
+             r["us_per_pouch_frame"] - sp["full_float64_floor_us"],
+             r["weight_kib_per_batch"], f"{r['bounds_mm'][r['served']]:.3g}"]
+            for r in sorted(sp["rows"], key=_speed_order)]  # fmt: skip
+    return f"""## Batched compute: full readout vs rank {sp["rank"]} (`--rank auto`), same fit
+
+`StreamingModel.update_many`, one thread, P pouches per call, the two models interleaved
+round by round ({sp["rounds"]} rounds of about {sp["pouch_frames_per_round"]} pouch-frames
+each; the machine is shared, so the best round's median is closest to the code alone).
+"auto" is the precision the daemon serves (the fastest within its rigorous bound).
+Floor at peak: the FLOP count at this run's measured peak of one core (the FMA tile in L1:
+float64 {peak["fma_tile_float64"]:.1f}, float32 {peak["fma_tile_float32"]:.1f} GFLOP/s);
+"above the floor" is the median minus the full float64 readout's floor
+({sp["full_float64_floor_us"]:.2f} µs), the reference issue 14's target is stated against.
+
+{table(head, rows)}
+"""
 
 
 if __name__ == "__main__":
