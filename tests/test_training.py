@@ -200,6 +200,10 @@ def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_pat
     assert out.stat().st_size < 1.5 * (model.w_in.nbytes + model.w_out.nbytes) + 200_000
     text = capsys.readouterr().out
     assert "centre-height NRMSE vs truth" in text and model.model_id in text
+    # --units alone runs the built-in search; --rank auto (the default) applies to it too.
+    scored = [r for r in prov["search"] if "score" in r]
+    assert len(scored) > 1 and all("readout_rank" in r for r in scored)
+    assert model.readout_rank == min(scored, key=lambda r: r["score"])["readout_rank"]
 
 
 def test_training_refuses_data_without_validation_segments(recording, tmp_path):
