@@ -170,6 +170,8 @@ def quality(a: argparse.Namespace) -> dict:
     evaluation = {}
     for name, segs in (("held-out pouches", lambda: (
             s for src in held_out for s in read_segments(src, split_cycles=False))),
+            ("held-out pouches, cut at every heating as training cuts", lambda: (
+            s for src in held_out for s in read_segments(src))),
             ("test segments", lambda: iter(f["tests"]))):  # fmt: skip
         t1 = time.perf_counter()
         report = evaluate(models, segs(), progress=False)
