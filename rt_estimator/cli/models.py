@@ -156,7 +156,7 @@ def _train(args: argparse.Namespace) -> int:
                 continue
             keys = ("variant", "n_units", "scale_mm", "heater", "heater_scale", "direct_input",
                     "leak", "spectral_radius", "input_scaling", "degree", "alpha", "lam",
-                    "tau")  # fmt: skip
+                    "tau", "readout_rank")  # fmt: skip
             desc = " ".join(f"{k}={row[k]}" for k in keys if k in row)
             print(f"  {row['score']:.4f}  {desc}")
     tests = (
