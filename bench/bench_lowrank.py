@@ -335,7 +335,7 @@ def speed(a: argparse.Namespace) -> dict:
     rank of the same fit, P = 1 and 200, interleaved round by round, one thread."""
     from bench_step import batch_scene, cpu_details, peak_gflops
 
-    from rt_estimator.core.streaming import StreamingModel
+    from rt_estimator.core.streaming import StreamingModel, _readout
 
     cache = fit_cache(a.data)
     if not cache.exists():
@@ -358,6 +358,7 @@ def speed(a: argparse.Namespace) -> dict:
             for s, cal in enumerate(cals[:p]):
                 est.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
         samples = {k: [] for k in ests}
+        alone = {k: [] for k in ests}
         for r in range(a.rounds):
             for k, est in ests.items():
 
@@ -365,6 +366,13 @@ def speed(a: argparse.Namespace) -> dict:
                     e.update_many(s, m[b + i], h[b + i])
 
                 samples[k].append(time_calls(step, calls))
+            for k, est in ests.items():  # the readout alone, on the last batch's features
+                x, h, y = est._serial[-4:-1]
+
+                def read(i, e=est, x=x, h=h, y=y, p=p):
+                    _readout(x, e._w_out, e._right, h, y, p)
+
+                alone[k].append(time_calls(read, calls))
         peaks.append(peak_gflops(matmul=False))
         for (name, prec), est in ests.items():
             v = samples[name, prec]
@@ -373,6 +381,8 @@ def speed(a: argparse.Namespace) -> dict:
                          "us_per_pouch_frame": call["median_us"] / p,
                          "best_round_us": min(float(np.median(r)) for r in v) / 1e3 / p,
                          "p99_call_us": call["p99_us"],
+                         "readout_alone_us": float(np.median(np.concatenate(alone[name, prec])))
+                         / 1e3 / p,
                          "weight_kib_per_batch": est.weight_bytes / 1024,
                          "flop": flop(est), "bounds_mm": est.bounds_mm})  # fmt: skip
     peak = {k: max(q[k] for q in peaks) for k in peaks[0]}
@@ -405,13 +415,14 @@ def _speed_order(r: dict) -> tuple:
 def speed_md(sp: dict) -> str:
     peak = sp["peak_gflops"]
     head = ["model", "precision (served)", "P", "µs / pouch-frame", "best round",
-            "vs full, same precision", "call p99 µs", "kFLOP / pouch-frame", "floor at peak µs",
+            "vs full, same precision", "readout alone µs", "call p99 µs", "kFLOP / pouch-frame",
+            "floor at peak µs",
             "above the floor µs", "KiB weights / batch", "bound mm"]  # fmt: skip
     ref = {(r["precision"], r["P"]): r["us_per_pouch_frame"] for r in sp["rows"]
            if r["model"] == "full"}  # fmt: skip
     rows = [[r["model"], f"{r['precision']} ({r['served']})", r["P"], r["us_per_pouch_frame"],
              r["best_round_us"], f"{r['us_per_pouch_frame'] / ref[r['precision'], r['P']]:.2f}×",
-             r["p99_call_us"], r["flop"]["total"] / 1e3, r["floor_us"],
+             r["readout_alone_us"], r["p99_call_us"], r["flop"]["total"] / 1e3, r["floor_us"],
              r["us_per_pouch_frame"] - sp["full_float64_floor_us"],
              r["weight_kib_per_batch"], f"{r['bounds_mm'][r['served']]:.3g}"]
             for r in sorted(sp["rows"], key=_speed_order)]  # fmt: skip
@@ -425,6 +436,9 @@ Floor at peak: the FLOP count at this run's measured peak of one core (the FMA t
 float64 {peak["fma_tile_float64"]:.1f}, float32 {peak["fma_tile_float32"]:.1f} GFLOP/s);
 "above the floor" is the median minus the full float64 readout's floor
 ({sp["full_float64_floor_us"]:.2f} µs), the reference issue 14's target is stated against.
+"Readout alone": the readout kernel by itself on the batch's features (µs per pouch-frame,
+median): what is left of the median without it is the reservoir step, encode, decode and
+the call.
 
 {table(head, rows)}
 """
