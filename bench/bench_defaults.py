@@ -145,7 +145,7 @@ def run_variant(work: Path, variant: str, a: argparse.Namespace) -> dict:
             {k: row[k] for k in ("variant", "n_units", "leak", "scale_mm", "heater_scale",
                                  "score", "skipped") if k in row} for row in r.search]}  # fmt: skip
     t0 = time.perf_counter()
-    segs = [s for f in held for s in read_segments(f, split_cycles=False)]
+    segs = [s for f in held for s in read_segments(f, cut="none")]
     report = evaluate(models, segs, progress=False)
     out = {
         "variant": msgspec.to_builtins(VARIANTS[variant]),

@@ -169,7 +169,7 @@ def quality(a: argparse.Namespace) -> dict:
     print(f"choose_rank: {chosen}; --rank auto: {auto}", flush=True)
     evaluation = {}
     for name, segs in (("held-out pouches", lambda: (
-            s for src in held_out for s in read_segments(src, split_cycles=False))),
+            s for src in held_out for s in read_segments(src, cut="none"))),
             ("held-out pouches, cut at every heating as training cuts", lambda: (
             s for src in held_out for s in read_segments(src))),
             ("test segments", lambda: iter(f["tests"]))):  # fmt: skip

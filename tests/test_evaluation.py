@@ -34,7 +34,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def segments():
-    return list(read_segments(SAMPLE, split_cycles=False))
+    return list(read_segments(SAMPLE, cut="none"))
 
 
 def offline_estimates(model, path, precision="auto"):

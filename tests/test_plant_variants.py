@@ -39,7 +39,7 @@ def test_a_recording_is_what_the_capture_delivered(tmp_path):
     assert topics["markers"] == topics["truth"] == run.delivered.sum() < len(run.delivered)
     assert topics["heater"] >= 2
     counts = Counter()
-    segs = list(read_segments(path, split_cycles=False, counts=counts))
+    segs = list(read_segments(path, cut="none", counts=counts))
     seqs = np.concatenate([s.seq for s in segs])
     assert run.delivered[seqs].all() and counts["gap"] == len(segs) - 1 > 0
     true = np.concatenate([s.true_height_mm for s in segs])

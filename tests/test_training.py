@@ -18,7 +18,7 @@ from rt_estimator.estimation.heater import HEATER_LAG_NS
 from rt_estimator.offline import segments
 from rt_estimator.offline.segments import Segment, read_segments
 from rt_estimator.offline.simulate import record_offline
-from rt_estimator.offline.training import Candidate, Split, train
+from rt_estimator.offline.training import Candidate, Split, TooFewSegments, train
 from rt_estimator.plant.capture_model import CaptureParams, marker_frame
 from rt_estimator.plant.dataset import make_dataset
 from rt_estimator.plant.schedule import Schedule
@@ -52,7 +52,7 @@ def test_segments_are_what_the_daemon_sees(recording):
         mine = [s for s in segs if s.pouch == pouch]
         # Cut at every heater cycle (then the OFF that ends the schedule), nowhere else.
         assert [s.cycle for s in mine] == [0, 1, 2, 3, None]
-        assert [s.repeat for s in mine] == [0, 0, 0, 0, None]
+        assert all(s.repeat is None for s in mine)  # repeats are cut only by heating
         assert [s.index for s in mine] == list(range(5))
         seq = np.concatenate([s.seq for s in mine])
         assert np.array_equal(seq, np.arange(23, len(runs[pouch].t_ns)))  # from calibration on
@@ -73,21 +73,41 @@ def test_segments_are_what_the_daemon_sees(recording):
             assert abs(np.mean((s.height_mm - true)[off < 1.5])) < 0.1
     assert counts["filled"] > 50 and counts["relabelled"] > 0
     # Without cycle cuts: one segment per pouch, as the daemon's reservoir runs.
-    whole = list(read_segments(path, split_cycles=False))
+    whole = list(read_segments(path, cut="none"))
     assert sorted((s.pouch, len(s)) for s in whole) == [(p, len(runs[p].t_ns) - 23) for p in "ab"]
 
 
-def test_a_repeated_cycle_is_cut_at_every_heating(tmp_path):
-    # One pair heated three times: three segments to split, not one (a short recording,
-    # like the shipped sample, still has validation and test segments).
+def test_a_repeated_cycle_is_cut_at_every_heating_only_when_asked(tmp_path):
+    # One pair heated three times: one segment by cycle (the repeats run on, as live), three
+    # by heating (what a short recording, like the shipped sample, falls back to).
     path = tmp_path / "repeats.mcap"
     again = Schedule(pairs=((6, 3),), repeats=3, pause_s=2.0)
     record_offline(path, ["a"], 30.0, seed=3, t0_ns=T0, schedules={"a": again})
-    segs = list(read_segments(path))
+    assert [(s.cycle, s.repeat) for s in read_segments(path)] == [(0, None), (None, None)]
+    segs = list(read_segments(path, cut="heating"))
     assert [(s.cycle, s.repeat) for s in segs] == [(0, 0), (0, 1), (0, 2), (None, None)]
-    # Each starts where its heating's command is in force.
-    for s in segs[1:3]:
+    for s in segs[1:3]:  # each starts where its heating's command is in force
         assert s.heater[0] == 1.0
+    with pytest.raises(ValueError, match="cut must be one of"):
+        next(read_segments(path, cut="hour"))
+
+
+def test_train_falls_back_to_heatings_when_cycles_are_too_few(tmp_path, capsys):
+    # 150 s of one cycle heated five times, two pouches: two segments by cycle (no
+    # validation segment), ten by heating. The test segments are cut the same way.
+    path = tmp_path / "short.mcap"
+    five = Schedule(pairs=((20, 8),), repeats=5, pause_s=2.0)
+    record_offline(path, ["a", "b"], 150.0, seed=4, t0_ns=T0, schedules={"a": five, "b": five})
+    with pytest.raises(TooFewSegments):
+        train([path], [Candidate(ReservoirSpec(n_units=20))], progress=False)
+    out = tmp_path / "m.npz"
+    assert main(["train", str(path), "-o", str(out), "--units", "20", "--horizons", "1,12",
+                 "-q"]) == 0  # fmt: skip
+    assert "cutting segments at every heating instead" in capsys.readouterr().err
+    prov = load_model(out).provenance
+    assert prov["split"]["by"] == "heating"
+    roles = Counter(s["role"] for s in prov["segments"])
+    assert roles["val"] and roles["test"] and roles["train"]
 
 
 def write_frames(path, pouch, markers, seqs, t0=T0):

@@ -110,7 +110,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     hyper("--input-scaling", "esn: W_in range ±s")
     hyper("--degree", "esn: inputs per unit, = units for a dense W")
     hyper("--bias", "esn: bias range ±b")
-    s = p.add_argument_group("split (by segment: heater cycles, cut at gaps)")
+    s = p.add_argument_group(
+        "split (by segment: heater cycles, or every heating when a recording has too few "
+        "cycles; cut at gaps)"
+    )
     s.add_argument("--test-fraction", type=_fraction, default=0.2, help="held out for the test")
     s.add_argument("--val-fraction", type=_fraction, default=0.1, help="to choose β and more")
     s.add_argument("--split-seed", type=int, default=0, help="seed of the split")
@@ -127,25 +130,26 @@ def _train(args: argparse.Namespace) -> int:
     from ..estimation.config import load_config
     from ..offline.evaluation import ArxFit, evaluate, format_table
     from ..offline.segments import read_segments
-    from ..offline.training import Split, train
+    from ..offline.training import Split, TooFewSegments, TrainResult, train
 
     horizons = [int(h) for h in args.horizons.split(",")]
     config = load_config(args.config)
     split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
-    arx = ArxFit(horizons, args.washout)
     candidates, budget = _candidates(args)
-    result = train(
-        args.files,
-        candidates,
-        horizons=horizons,
-        washout=args.washout,
-        split=split,
-        config=config,
-        progress=not args.quiet,
-        budget_s=budget,
-        observe=arx.add,
-        rank=args.rank,
-    )
+
+    def run(split: Split) -> tuple[TrainResult, ArxFit]:
+        arx = ArxFit(horizons, args.washout)
+        result = train(args.files, candidates, horizons=horizons, washout=args.washout,
+                       split=split, config=config, progress=not args.quiet, budget_s=budget,
+                       observe=arx.add, rank=args.rank)  # fmt: skip
+        return result, arx
+
+    try:
+        result, arx = run(split)
+    except TooFewSegments as e:  # a short recording: a few heatings of one cycle
+        print(f"{e}: cutting segments at every heating instead", file=sys.stderr)
+        split = msgspec.structs.replace(split, by="heating")
+        result, arx = run(split)
     model = result.model
     if len(result.search) > 1:
         print("candidates (validation NRMSE of the centre marker's height coordinate):")
@@ -162,7 +166,7 @@ def _train(args: argparse.Namespace) -> int:
     tests = (
         seg
         for src in args.files
-        for seg in read_segments(src, config=config, fps=model.fps)
+        for seg in read_segments(src, config=config, fps=model.fps, cut=split.by)
         if split.role(seg) == "test"
     )
     report = evaluate(
@@ -227,13 +231,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     arx = None
     if getattr(args, "arx_train", None):
         recorded = main.provenance.get("split", {})
-        split = Split(**{k: recorded[k] for k in ("seed", "test", "val") if k in recorded})
+        split = Split(**{k: recorded[k] for k in ("seed", "test", "val", "by") if k in recorded})
         arx = fit_arx(args.arx_train, split=split, horizons=main.horizons,
                       washout=main.washout, config=config, fps=main.fps)  # fmt: skip
     segments = (
         seg
         for src in args.files
-        for seg in read_segments(src, config=config, fps=main.fps, split_cycles=False)
+        for seg in read_segments(src, config=config, fps=main.fps, cut="none")
     )
     report, tr = evaluate(
         models, segments, floor_ul=args.floor, progress=not args.quiet, trace=True, arx=arx

@@ -192,7 +192,7 @@ def fit_arx(
     split = split or Split()
     fit = ArxFit(horizons, washout)
     for src in sources:
-        for seg in read_segments(src, config=config, fps=fps):
+        for seg in read_segments(src, config=config, fps=fps, cut=split.by):
             fit.add(seg, split.role(seg))
     return fit.result(recordings=[str(s) for s in sources], split=msgspec.to_builtins(split))
 

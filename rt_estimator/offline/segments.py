@@ -4,8 +4,8 @@ A **segment** is a stretch of one pouch's frames over which a reservoir runs wit
 restart. Every frame goes through the estimator's own intake (hygiene, calibration)
 and heater lookup; a segment starts when the pouch's calibration settles and ends at a
 gap or a source restart. For training, segments are also cut where the heater
-schedule starts a new heating (a new cycle or a repeat of one: so whole heatings can be
-held out, and a few minutes of recording make enough segments to split) and after
+schedule starts a new cycle (so whole cycles can be held out; ``cut="heating"``: at every
+repeat of one too, for recordings of too few cycles to split) and after
 :data:`MAX_SEGMENT_S`. Paper-shaped ``.npy`` data sets read as one segment per experiment.
 """
 
@@ -15,6 +15,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import msgspec
 import numba as nb
@@ -30,7 +31,13 @@ from ..estimation.intake import Accepted, IntakeOptions, Rejected, repair_marker
 from ..plant.dataset import load_paper_data
 from ..recording.reader import read_raw, recording_files
 
-__all__ = ["MAX_SEGMENT_S", "Segment", "encode_segment", "pouch_encoding", "read_segments"]
+__all__ = ["CUTS", "MAX_SEGMENT_S", "Cut", "Segment", "encode_segment", "pouch_encoding",
+           "read_segments"]  # fmt: skip
+
+Cut = Literal["none", "cycle", "heating"]
+CUTS: tuple[str, ...] = ("none", "cycle", "heating")
+"""Where segments end besides gaps: nowhere else (as the daemon's reservoir runs), at each
+new heater cycle (training), or at each heating, a cycle's repeats too (few cycles)."""
 
 MAX_SEGMENT_S = 600.0
 """Training segments are also cut after this long: a recording without heater cycles
@@ -49,7 +56,7 @@ class Segment:
     cycle: int | None
     """Heater-schedule cycle in force at its first frame (None: not known)."""
     repeat: int | None
-    """Which repeat of that cycle (None: not known)."""
+    """Which repeat of that cycle, where segments are cut at every heating (else None)."""
     calibration: Calibration
     seq: np.ndarray
     """(T,) sequence numbers."""
@@ -95,16 +102,16 @@ def read_segments(
     *,
     config: EstimatorConfig | None = None,
     fps: float = 120.0,
-    split_cycles: bool = True,
+    cut: Cut = "cycle",
     counts: Counter | None = None,
 ) -> Iterator[Segment]:
     """The segments of one recording: an MCAP file, a directory of them, or a paper-shaped .npy.
 
     Segments are yielded as they end, so memory holds only the open segment of each
-    pouch. ``split_cycles`` also cuts at heater-cycle boundaries and after
-    :data:`MAX_SEGMENT_S` (training); without it a segment runs until a gap, as the
-    daemon's reservoir does (evaluation). ``counts`` receives what the intake
-    rejected or repaired.
+    pouch. ``cut`` (:data:`CUTS`): ``"cycle"`` also cuts at heater-cycle boundaries and
+    after :data:`MAX_SEGMENT_S` (training), ``"heating"`` at every heating too; with
+    ``"none"`` a segment runs until a gap, as the daemon's reservoir does (evaluation).
+    ``counts`` receives what the intake rejected or repaired.
     """
     config = config or EstimatorConfig()
     counts = Counter() if counts is None else counts
@@ -116,7 +123,9 @@ def read_segments(
         return
     if not recording_files(path):
         raise ValueError(f"{path}: no MCAP recording there")
-    yield from _Reader(str(source), config, fps, split_cycles, counts).segments()
+    if cut not in CUTS:
+        raise ValueError(f"cut must be one of {', '.join(CUTS)}, got {cut!r}")
+    yield from _Reader(str(source), config, fps, cut, counts).segments()
 
 
 class _Open:
@@ -179,9 +188,9 @@ class _Reader:
     """
 
     def __init__(
-        self, source: str, config: EstimatorConfig, fps: float, split: bool, counts: Counter
+        self, source: str, config: EstimatorConfig, fps: float, cut: Cut, counts: Counter
     ) -> None:
-        self.source, self.split, self.counts = source, split, counts
+        self.source, self.cut, self.counts = source, cut, counts
         self.max_frames = round(MAX_SEGMENT_S * fps)
         self.intake = intake_for(config, fps)
         self.heater = HeaterTrack()
@@ -236,8 +245,11 @@ class _Reader:
             return  # the daemon's estimates of these frames are all warming up
         cmd = self.heater.command_at(a.pouch, a.t_ns)
         level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])
+        if self.cut == "cycle":
+            heating = (heating[0], None)  # the repeats of one cycle stay together
         s = p.segment
-        if s is not None and self.split and (heating != s.heating or s.n >= self.max_frames):
+        if (s is not None and self.cut != "none"
+                and (heating != s.heating or s.n >= self.max_frames)):  # fmt: skip
             yield self._close(a.pouch, p)
         if p.segment is None:
             p.segment = _Open(p.next_index, heating, a.calibration)

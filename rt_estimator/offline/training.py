@@ -18,7 +18,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import msgspec
 import numpy as np
@@ -47,6 +47,7 @@ __all__ = [
     "VARIANTS",
     "Candidate",
     "Split",
+    "TooFewSegments",
     "TrainResult",
     "candidate_grid",
     "choose_beta",
@@ -65,11 +66,18 @@ _CENTRE_Z = 3 * CENTRE + 2
 
 
 class Split(msgspec.Struct, kw_only=True, frozen=True):
-    """Which segments are held out: by a seeded deal of each block of ten segments."""
+    """Which segments are held out: by a seeded deal of each block of ten segments.
+
+    ``by`` is where training segments are cut: at each heater cycle, or at each heating
+    (its repeats too), for a recording of too few cycles to split. Cutting at every
+    heating restarts the reservoir there and never trains on a heating's first second
+    (the washout), which costs accuracy on the daemon's uncut stream: a fallback only.
+    """
 
     seed: int = 0
     test: float = 0.2
     val: float = 0.1
+    by: Literal["cycle", "heating"] = "cycle"
 
     def __post_init__(self) -> None:
         n_test, n_val = round(_BLOCK * self.test), round(_BLOCK * self.val)
@@ -173,12 +181,11 @@ def train(
     while done < len(candidates) and batch > 0:
         t_pass = time.monotonic()
         fits = [_new_fit(c) for c in candidates[done : done + batch]]
+        desc = f"pass {len(passes) + 1}: {done + 1}–{done + len(fits)} of {len(candidates)}"
         seen, rests, rest_heights, counts, cost = _pass(sources, fits, horizons, washout,
                                                         config, fps, role, progress,
                                                         observe if first is None else None,
-                                                        f"pass {len(passes) + 1}: "
-                                                        f"{done + 1}–{done + len(fits)} of "
-                                                        f"{len(candidates)}")  # fmt: skip
+                                                        desc, split.by)  # fmt: skip
         if first is None:
             first = (seen, rests, rest_heights, counts)
         for fit, seconds in zip(fits, cost, strict=True):
@@ -236,9 +243,7 @@ def train(
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "frames": dict(frames),
             "rows": rows,
-            "split": {**msgspec.to_builtins(split), "by": "segment (heater cycle)"}
-            if role == split.role
-            else {"by": "caller"},
+            "split": msgspec.to_builtins(split) if role == split.role else {"by": "caller"},
             "segments": seen,
             "intake": dict(counts),
             "beta_per_output": beta.tolist(),
@@ -262,7 +267,11 @@ def _new_fit(c: Candidate) -> _Fit:
     return _Fit(c, res, enc, {"train": None, "val": None})
 
 
-def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc):
+class TooFewSegments(ValueError):
+    """The split left no training or no validation frames."""
+
+
+def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut):
     """One pass over the recordings: every training and validation segment through ``fits``.
 
     Returns the segments seen, the training pouches' rest poses and heights, the
@@ -275,7 +284,7 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
     cost = [0.0] * len(fits)
     with tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar:
         for src in sources:
-            for seg in read_segments(src, config=config, fps=fps, counts=counts):
+            for seg in read_segments(src, config=config, fps=fps, counts=counts, cut=cut):
                 r = role(seg)
                 seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
                              "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
@@ -296,7 +305,7 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
                 bar.update(len(seg))
     for r in ("train", "val"):
         if not any(fit.acc[r] is not None and fit.acc[r].n_rows for fit in fits):
-            raise ValueError(
+            raise TooFewSegments(
                 f"no {r} frames: {len(seen)} segments read "
                 f"({dict(Counter(s['role'] for s in seen))}); "
                 f"record longer, add recordings or change the split"
