@@ -153,6 +153,10 @@ class Daemon:
                 self.notifier.stopping()
                 self.watchdog.stop()
             self._finish(workers, health)
+        # Joined once their session is closed (their loops end with it): a thread still in
+        # Zenoh's receive when the interpreter exits is torn down inside Rust code, an abort.
+        for t in self._queries:
+            t.join(10)
         if metrics is not None:
             metrics.close()
         log.info("stopped after %.1f s: %d frames in, %d estimates out", self.uptime,
@@ -170,12 +174,12 @@ class Daemon:
         reload_q = out.declare_queryable(estimator_key(name, "reload"), fifo(4))
         takeover_q = out.declare_queryable(estimator_key(name, "takeover"), fifo(4))
         health = out.declare_publisher(estimator_key(name, "health"))
-        _start_threads(
+        self._queries = _start_threads(
             (self._control_loop, status_q, self._answer_status),
             (self._control_loop, reload_q, self._answer_reload),
             (self._control_loop, takeover_q, self._answer_takeover),
-            (self._health_loop, health),
         )
+        self._health_thread = _start_threads((self._health_loop, health))[0]
         return health
 
     def _claim_name(self, out: zenoh.Session) -> None:
@@ -243,6 +247,7 @@ class Daemon:
         """The input session is closed: the frames thread drains its queue, then ends."""
         for t in workers:
             t.join(10)
+        self._health_thread.join(10)  # it ends with the stop; the last Health is this one
         if self._recorder is not None:
             self._recorder.stop()
         self._publish_health(health)
