@@ -117,7 +117,7 @@ def save_fit(path: Path, f: dict) -> None:
 def load_fit(path: Path) -> dict:
     import msgspec
 
-    z = np.load(path)
+    z = np.load(path, allow_pickle=False)
     acc = {}
     for r in ("train", "val"):
         a = acc[r] = RidgeAccumulator(*z[f"{r}.cross"].shape)

@@ -5,14 +5,27 @@ The helpers behind them live in ``harness.py`` (``bench/`` imports it too).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from rt_estimator.bus.session import BusOptions, open_session
+from rt_estimator.ops.logs import ENV_FORMAT, ENV_LEVEL
 
 from .harness import Procs, free_port, make_model, tmpfs
+
+
+@pytest.fixture(autouse=True)
+def _log_choice_of_its_own() -> Iterator[None]:
+    """Each test starts and ends without a log level or format handed down: ``setup_logging``
+    in this process hands its choice to child processes through the environment."""
+    for k in (ENV_LEVEL, ENV_FORMAT):
+        os.environ.pop(k, None)
+    yield
+    for k in (ENV_LEVEL, ENV_FORMAT):
+        os.environ.pop(k, None)
 
 
 @pytest.fixture

@@ -117,8 +117,10 @@ def test_evaluate_command_writes_the_table_json_and_figures(tmp_path, capsys):
         assert word in text
     report = json.loads(out.read_text())
     assert [h["frames"] for h in report["horizons"]] == [1, 30, 60, 120]
-    names = {"physres", "esn", PERSISTENCE, NOISE_FLOOR}
-    assert set(report["horizons"][1]["scores"]["truth"]) == names
+    # Each model by its variant, or by its file's name where two share one (both ESNs).
+    variant = load_model(MODEL).spec.variant
+    models = {variant, "esn"} if variant != "esn" else {"model", "esn"}
+    assert set(report["horizons"][1]["scores"]["truth"]) == models | {PERSISTENCE, NOISE_FLOOR}
     for name in ("fig4_estimates.png", "fig5_space.png", "fig7_errors.png"):
         assert (tmp_path / "fig" / name).stat().st_size > 10_000
 

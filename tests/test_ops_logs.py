@@ -138,3 +138,32 @@ def test_zenoh_lines_are_plain_in_a_file_and_coloured_on_a_terminal(hub, tmp_pat
     assert r.wait(15) == 0
     os.close(main)
     assert ESC in got, got  # on a terminal, colours are welcome
+
+
+def test_a_flag_beats_the_level_a_parent_handed_down(root_logger, monkeypatch):
+    # A service's child inherits its parent's level through the environment; a process
+    # started with -v (or --log-level) by hand says what it wants whatever is inherited.
+    import argparse
+
+    from rt_estimator.cli.ops import logging_from_args
+
+    cases = [
+        ("warning", None, True, logging.INFO),
+        ("warning", "error", True, logging.ERROR),
+        ("debug", None, False, logging.DEBUG),
+        (None, None, False, logging.WARNING),
+    ]
+    for handed_down, flag, verbose, want in cases:
+        if handed_down:
+            monkeypatch.setenv("RT_ESTIMATOR_LOG_LEVEL", handed_down)
+        else:
+            monkeypatch.delenv("RT_ESTIMATOR_LOG_LEVEL", raising=False)
+        logging_from_args(argparse.Namespace(log_level=flag), verbose=verbose)
+        assert logging.getLogger().level == want, (handed_down, flag, verbose)
+    # What the parser makes of a command line: the handed-down level is not a flag.
+    from rt_estimator.cli.main import build_parser
+
+    monkeypatch.setenv("RT_ESTIMATOR_LOG_LEVEL", "warning")
+    args = build_parser().parse_args(["simulate", "--pouch", "p", "-v"])
+    logging_from_args(args, verbose=args.verbose)
+    assert logging.getLogger().level == logging.INFO

@@ -213,6 +213,20 @@ def add_evaluate(sub: Sub) -> None:
     p.set_defaults(handler=_evaluate)
 
 
+def _named(loaded: list[tuple[Path, object]]) -> dict[str, object]:
+    """Each model under its variant's name; where variants repeat (the shipped model and the
+    ESN baseline are both ESNs), under its file's name; a name still taken gets a number."""
+    variants = [m.spec.variant for _, m in loaded]
+    out: dict[str, object] = {}
+    for (path, m), v in zip(loaded, variants, strict=True):
+        name = v if variants.count(v) == 1 else Path(path).stem
+        base, k = name, 2
+        while name in out:
+            name, k = f"{base}-{k}", k + 1
+        out[name] = m
+    return out
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     import msgspec
 
@@ -223,10 +237,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from ..offline.training import Split
 
     main = load_model(args.model)
-    models = {main.spec.variant: main}
-    for path in args.baseline or []:
-        m = load_model(path)
-        models[m.spec.variant if m.spec.variant not in models else Path(path).stem] = m
+    loaded = [(args.model, main), *((p, load_model(p)) for p in args.baseline or [])]
+    models = _named(loaded)
     config = load_config(args.config)
     arx = None
     if getattr(args, "arx_train", None):

@@ -31,13 +31,15 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--log-level",
         choices=LEVELS,
-        default=os.environ.get(ENV_LEVEL),
-        help="debug, info, warning, error (default warning; -v: info)",
+        help="debug, info, warning, error (default warning; -v: info; a service's child "
+        f"process: its parent's, through ${ENV_LEVEL})",
     )
 
 
 def logging_from_args(args: argparse.Namespace, verbose: bool = False) -> None:
-    level = getattr(args, "log_level", None) or ("info" if verbose else "warning")
+    """The level a flag asks for, else -v's, else the parent process's, else warning."""
+    level = (getattr(args, "log_level", None) or ("info" if verbose else None)
+             or os.environ.get(ENV_LEVEL) or "warning")  # fmt: skip
     setup_logging(level, getattr(args, "log_format", None) or "text")
 
 
