@@ -104,6 +104,7 @@ def read_segments(
     fps: float = 120.0,
     cut: Cut = "cycle",
     counts: Counter | None = None,
+    truth: bool = True,
 ) -> Iterator[Segment]:
     """The segments of one recording: an MCAP file, a directory of them, or a paper-shaped .npy.
 
@@ -111,7 +112,9 @@ def read_segments(
     pouch. ``cut`` (:data:`CUTS`): ``"cycle"`` also cuts at heater-cycle boundaries and
     after :data:`MAX_SEGMENT_S` (training), ``"heating"`` at every heating too; with
     ``"none"`` a segment runs until a gap, as the daemon's reservoir does (evaluation).
-    ``counts`` receives what the intake rejected or repaired.
+    ``counts`` receives what the intake rejected or repaired. ``truth=False`` leaves
+    the twin's truth out (training never looks at it, and decoding it is a third of
+    the reading).
     """
     config = config or EstimatorConfig()
     counts = Counter() if counts is None else counts
@@ -125,7 +128,7 @@ def read_segments(
         raise ValueError(f"{path}: no MCAP recording there")
     if cut not in CUTS:
         raise ValueError(f"cut must be one of {', '.join(CUTS)}, got {cut!r}")
-    yield from _Reader(str(source), config, fps, cut, counts).segments()
+    yield from _Reader(str(source), config, fps, cut, counts).segments(truth)
 
 
 class _Open:
@@ -196,8 +199,9 @@ class _Reader:
         self.heater = HeaterTrack()
         self.pouches: dict[str, _Pouch] = {}
 
-    def segments(self) -> Iterator[Segment]:
-        topics = ["lpm/*/markers", "lpm/rig/*/markers", "lpm/*/heater", "lpm/*/truth"]
+    def segments(self, truth: bool = True) -> Iterator[Segment]:
+        topics = ["lpm/*/markers", "lpm/rig/*/markers", "lpm/*/heater"]
+        topics += ["lpm/*/truth"] if truth else []
         for topic, payload, _, _ in read_raw(self.source, topics):
             kind = topic.rsplit("/", 1)[-1]
             if kind == "markers":

@@ -13,15 +13,19 @@ from __future__ import annotations
 
 import datetime
 import itertools
+import os
+import queue
+import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import msgspec
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from ..bus.messages import CENTRE
@@ -282,27 +286,30 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
     rest_heights: list[float] = []
     counts: Counter = Counter()
     cost = [0.0] * len(fits)
-    with tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar:
-        for src in sources:
-            for seg in read_segments(src, config=config, fps=fps, counts=counts, cut=cut):
-                r = role(seg)
-                seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
-                             "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
-                if observe is not None:
-                    observe(seg, r)
-                if r == "train":
-                    rests.append(seg.calibration.rest_local)
-                    rest_heights.append(seg.calibration.rest_height_mm)
-                if r in ("train", "val"):  # test segments are never run here
-                    for i, fit in enumerate(fits):
-                        t0 = time.monotonic()
-                        u, z = encode_segment(seg, fit.encoding)
-                        fit.acc[r] = accumulate(fit.reservoir, [(u, z)], horizons,
-                                                washout=washout,
-                                                direct_input=fit.candidate.direct_input,
-                                                progress=False, into=fit.acc[r])  # fmt: skip
-                        cost[i] += time.monotonic() - t0
-                bar.update(len(seg))
+    read = ((src, seg) for src in sources
+            for seg in read_segments(src, config=config, fps=fps, counts=counts,
+                                     cut=cut, truth=False))  # fmt: skip
+    with (threadpool_limits(_blas_threads(), user_api="blas"),
+          tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
+        for src, seg in _read_ahead(read):
+            r = role(seg)
+            seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
+                         "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
+            if observe is not None:
+                observe(seg, r)
+            if r == "train":
+                rests.append(seg.calibration.rest_local)
+                rest_heights.append(seg.calibration.rest_height_mm)
+            if r in ("train", "val"):  # test segments are never run here
+                for i, fit in enumerate(fits):
+                    t0 = time.monotonic()
+                    u, z = encode_segment(seg, fit.encoding)
+                    fit.acc[r] = accumulate(fit.reservoir, [(u, z)], horizons,
+                                            washout=washout,
+                                            direct_input=fit.candidate.direct_input,
+                                            progress=False, into=fit.acc[r])  # fmt: skip
+                    cost[i] += time.monotonic() - t0
+            bar.update(len(seg))
     for r in ("train", "val"):
         if not any(fit.acc[r] is not None and fit.acc[r].n_rows for fit in fits):
             raise TooFewSegments(
@@ -311,6 +318,67 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
                 f"record longer, add recordings or change the split"
             )
     return seen, rests, rest_heights, counts, cost
+
+
+def _blas_threads() -> int:
+    """BLAS threads for a pass: every core but the one the reading thread keeps busy.
+
+    On two cores one BLAS thread beside the reader beats two that the reader
+    preempts (OpenBLAS threads spin while they wait for each other).
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cores or 1) - 1)
+
+
+_READ_AHEAD = 4
+"""Segments read ahead of the one being fitted."""
+
+
+def _read_ahead(items: Iterable[Any], depth: int = _READ_AHEAD) -> Iterator[Any]:
+    """``items`` in order, produced by a thread ``depth`` ahead of the consumer.
+
+    Reading a recording (MCAP, JSON, the intake) is Python and holds the GIL; the
+    reservoir kernels and the ridge sums (Numba, BLAS) release it. With the reading in
+    its own thread the two overlap, on two cores nearly halving a pass; the segments,
+    and so every sum, are the same and in the same order. An error in the reading is
+    raised here, at the item where it happened; leaving early stops the thread.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put((None, item)):
+                    return
+        except BaseException as exc:  # handed to the consumer, raised there
+            put((exc, None))
+            return
+        put((None, done))
+
+    thread = threading.Thread(target=produce, name="read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            exc, item = q.get()
+            if exc is not None:
+                raise exc
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join()
 
 
 def choose_beta(
