@@ -17,8 +17,10 @@ from typing import NamedTuple
 
 import msgspec
 import zenoh
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
 
 from ..bus.keys import message_type
 from ..bus.messages import MessageError, decode
@@ -161,8 +163,46 @@ def _file_messages(
         topics = [c.topic for c in info.channels.values() if match(c.topic)]
         if not topics:
             return
-        for _, channel, m in reader.iter_messages(topics=topics, starting_at=start_ns):
-            yield RawMessage(channel.topic, m.data, m.log_time, m.publish_time)
+        if not info.chunk_indexes:
+            for _, channel, m in reader.iter_messages(topics=topics, starting_at=start_ns):
+                yield RawMessage(channel.topic, m.data, m.log_time, m.publish_time)
+            return
+        yield from _chunked_messages(f, info, set(topics), start_ns)
+
+
+def _chunked_messages(f, info, topics: set[str], start_ns: int | None) -> Iterator[RawMessage]:
+    """The messages on ``topics``, in the order of mcap's ``iter_messages``: by log time, then
+    by place in the file (chunk, then record), from the chunk index.
+
+    mcap merges the chunks with a heap of Python objects whose comparisons were a third of
+    the reading; here the heap holds tuples, compared in C. A chunk opens when the
+    smallest message waiting is no earlier than the chunk's first (by time, then offset),
+    as in mcap, so the order is the same and only overlapping chunks are held at once.
+    """
+    names = {cid: c.topic for cid, c in info.channels.items() if c.topic in topics}
+    chunks = sorted(
+        (c for c in info.chunk_indexes
+         if (start_ns is None or c.message_end_time >= start_ns)
+         and (not c.message_index_offsets or any(i in names for i in c.message_index_offsets))),
+        key=lambda c: (c.message_start_time, c.chunk_start_offset),
+    )  # fmt: skip
+    waiting: list[tuple[int, int, int, RawMessage]] = []
+    for c in chunks:
+        first = (c.message_start_time, c.chunk_start_offset)
+        while waiting and waiting[0][:2] < first:
+            yield heapq.heappop(waiting)[3]
+        f.seek(c.chunk_start_offset + 1 + 8)
+        chunk = Chunk.read(ReadDataStream(f))
+        for i, record in enumerate(breakup_chunk(chunk, validate_crc=False)):
+            if not isinstance(record, Message):
+                continue
+            topic = names.get(record.channel_id)
+            if topic is None or (start_ns is not None and record.log_time < start_ns):
+                continue
+            m = RawMessage(topic, record.data, record.log_time, record.publish_time)
+            heapq.heappush(waiting, (record.log_time, c.chunk_start_offset, i, m))
+    while waiting:
+        yield heapq.heappop(waiting)[3]
 
 
 def _salvaged_messages(f, path: Path, match: Callable[[str], bool]) -> Iterator[RawMessage]:
