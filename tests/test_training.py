@@ -263,3 +263,19 @@ def test_truth_is_optional_and_long_segments_are_cut(tmp_path, monkeypatch):
     monkeypatch.setattr(segments, "MAX_SEGMENT_S", 4.0)
     cut = list(read_segments(path))
     assert max(len(s) for s in cut) == 480 and sum(map(len, cut)) == sum(map(len, segs))
+
+
+def test_a_reading_error_stops_training_and_its_reader(recording, tmp_path):
+    # The recordings are read in a thread ahead of the fits: an error there (the second
+    # file is not MCAP) is raised by train itself, after the first file's segments.
+    import threading
+
+    path, _ = recording
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not a recording" * 100)
+    seen = []
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        train([path, bad], [Candidate(ReservoirSpec(n_units=10))], progress=False,
+              observe=lambda s, r: seen.append(s.name))  # fmt: skip
+    assert seen == [s.name for s in read_segments(path)]
+    assert not [t for t in threading.enumerate() if t.name == "read-ahead"]
