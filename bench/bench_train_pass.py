@@ -1,13 +1,14 @@
 """The built-in search's first round: µs per frame per candidate, this tree against a reference.
 
-    python bench/bench_train_pass.py [--reference main] [--duration 300] [--rounds 2]
+    python bench/bench_train_pass.py [--reference main] [--duration 600] [--rounds 2]
 
 Records a twin run (two pouches, ``--duration`` s, into a temporary directory) and
 times one training pass of the first round of :func:`default_candidates` (a
 leaky-PhysRes and an ESN, N = 1000, horizons 1/30/60/120) on it, in a fresh process
 per tree: the working tree and ``--reference`` (a git ref, exported to a temporary
 directory), interleaved ``--rounds`` times so both see the same load. Each worker
-warms the kernels first, then runs :func:`train`; the pass is what the search's
+warms the kernels first, then runs :func:`train` as ``rt-estimator train`` does (the
+ARX baseline fitted on the way, readout rank auto); the pass is what the search's
 first round costs. Checks that both trees train the same readout (relative
 difference of W_out), and extrapolates the pass to paper scale (399 experiments ×
 19588 frames, read whole, 80 % of them run: training and validation). Writes
@@ -39,7 +40,10 @@ PAPER_FRAMES = 399 * 19588
 
 def worker(recording: str, out: str, n_units: int) -> None:
     """In the tree on PYTHONPATH: warm the kernels, train the first round, report the pass."""
-    from rt_estimator.core.readout import accumulate
+    import inspect
+
+    from rt_estimator.core.readout import DEFAULT_HORIZONS, accumulate
+    from rt_estimator.offline.evaluation import ArxFit
     from rt_estimator.offline.search import default_candidates
     from rt_estimator.offline.segments import encode_segment, read_segments
     from rt_estimator.offline.training import _new_fit, train
@@ -52,7 +56,11 @@ def worker(recording: str, out: str, n_units: int) -> None:
         accumulate(fit.reservoir, [(u[:400], z[:400])], progress=False)
     load = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
-    result = train([recording], cands, progress=False, budget_s=1e-3)
+    # As `rt-estimator train` runs it: the ARX baseline fitted on the way, rank auto.
+    kw = {"truth": False} if "truth" in inspect.signature(train).parameters else {}
+    arx = ArxFit(DEFAULT_HORIZONS, 100)
+    result = train([recording], cands, progress=False, budget_s=1e-3, observe=arx.add,
+                   rank="auto", **kw)  # fmt: skip
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     info = result.model.provenance
     np.save(out + ".npy", result.model.w_out)
@@ -78,7 +86,7 @@ def export(ref: str, into: Path) -> Path:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--reference", default="main", help="git ref to compare against")
-    p.add_argument("--duration", type=float, default=300.0, help="twin seconds per pouch")
+    p.add_argument("--duration", type=float, default=600.0, help="twin seconds per pouch")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--units", type=int, default=1000)
     p.add_argument("--recording", help="an existing recording instead of a fresh twin run")

@@ -141,7 +141,7 @@ def _train(args: argparse.Namespace) -> int:
         arx = ArxFit(horizons, args.washout)
         result = train(args.files, candidates, horizons=horizons, washout=args.washout,
                        split=split, config=config, progress=not args.quiet, budget_s=budget,
-                       observe=arx.add, rank=args.rank)  # fmt: skip
+                       observe=arx.add, rank=args.rank, truth=False)  # fmt: skip
         return result, arx
 
     try:

@@ -157,6 +157,7 @@ def train(
     budget_s: float | None = None,
     observe: Callable[[Segment, str], None] | None = None,
     rank: Rank = 0,
+    truth: bool = True,
 ) -> TrainResult:
     """Fit the readout of every candidate on the training segments; keep the best on validation.
 
@@ -170,6 +171,8 @@ def train(
     ``observe(segment, role)`` sees every segment of the first pass (the ARX baseline
     fits on the same frames this way). ``rank``: a reduced-rank readout
     (:func:`..core.lowrank.fit_rank`), for every candidate, before it is scored.
+    ``truth=False``: the segments ``observe`` sees carry no twin truth (the fits never
+    use it; its decoding is a third of the reading).
     """
     if not candidates:
         raise ValueError("no candidates to train")
@@ -189,7 +192,8 @@ def train(
         seen, rests, rest_heights, counts, cost = _pass(sources, fits, horizons, washout,
                                                         config, fps, role, progress,
                                                         observe if first is None else None,
-                                                        desc, split.by)  # fmt: skip
+                                                        desc, split.by,
+                                                        truth)  # fmt: skip
         if first is None:
             first = (seen, rests, rest_heights, counts)
         for fit, seconds in zip(fits, cost, strict=True):
@@ -275,11 +279,12 @@ class TooFewSegments(ValueError):
     """The split left no training or no validation frames."""
 
 
-def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut):
+def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut, truth):
     """One pass over the recordings: every training and validation segment through ``fits``.
 
     Returns the segments seen, the training pouches' rest poses and heights, the
     intake counts and the seconds spent on each fit (the rest of the pass is reading).
+    The twin's truth is read only for ``observe`` (and not at all without ``truth``).
     """
     seen: list[dict[str, Any]] = []
     rests: list[np.ndarray] = []
@@ -288,7 +293,7 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
     cost = [0.0] * len(fits)
     read = ((src, seg) for src in sources
             for seg in read_segments(src, config=config, fps=fps, counts=counts,
-                                     cut=cut, truth=False))  # fmt: skip
+                                     cut=cut, truth=truth and observe is not None))  # fmt: skip
     with (threadpool_limits(_blas_threads(), user_api="blas"),
           tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
         for src, seg in _read_ahead(read):
