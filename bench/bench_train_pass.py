@@ -122,19 +122,22 @@ def main() -> None:
     rel = float(np.max(np.abs(weights["this tree"] - w_ref)) / np.max(np.abs(w_ref)))
     summary, rows = {}, []
     for name, rs in runs.items():
-        best = min(rs, key=lambda x: x["pass_s"])
-        us = best["pass_s"] / best["frames_run"] / 2 * 1e6
-        paper_s = best["pass_s"] / best["frames_read"] * PAPER_FRAMES
-        summary[name] = {"pass_s": [x["pass_s"] for x in rs], "best_pass_s": best["pass_s"],
+        best = rs[0]  # every run reads and runs the same frames
+        median = float(np.median([x["pass_s"] for x in rs]))
+        us = median / best["frames_run"] / 2 * 1e6
+        paper_s = median / best["frames_read"] * PAPER_FRAMES
+        summary[name] = {"pass_s": [x["pass_s"] for x in rs], "median_pass_s": median,
                          "us_per_frame_per_candidate": us, "paper_first_round_s": paper_s,
                          "cpu_s": [x["cpu_s"] for x in rs],
                          "load": [[x["load_before"], x["load_after"]] for x in rs]}  # fmt: skip
         rows.append([name, best["frames_read"], best["frames_run"],
                      ", ".join(f"{x['pass_s']:.1f}" for x in rs), us, paper_s / 60,
+                     ", ".join(f"{x['cpu_s'] / x['train_s']:.2f}" for x in rs),
                      ", ".join(f"{x['load_before']:.1f}" for x in rs)])  # fmt: skip
-    speedup = summary["reference"]["best_pass_s"] / summary["this tree"]["best_pass_s"]
+    ratios = [a["pass_s"] / b["pass_s"] for a, b in zip(*runs.values(), strict=True)]
+    speedup = float(np.median(ratios))
     result = {"reference": args.reference, "units": args.units, "recording_s": args.duration,
-              "runs": runs, "summary": summary, "speedup": speedup,
+              "runs": runs, "summary": summary, "speedup": speedup, "ratios": ratios,
               "w_out_max_rel_diff": rel}  # fmt: skip
     body = (
         table(
@@ -145,14 +148,20 @@ def main() -> None:
                 "pass s (each round)",
                 "µs/frame/candidate",
                 "paper first round, min",
+                "CPU/wall",
                 "load 1-min",
             ],
             rows,
         )
-        + f"\n\nSpeed-up {speedup:.2f}× (best pass of each). W_out of the two trees: max "
+        + f"\n\nSpeed-up {speedup:.2f}×, the median of the rounds' ratios "
+        f"({', '.join(f'{r:.2f}' for r in ratios)}); per frame and at paper scale: the "
+        f"median pass. W_out of the two trees: max "
         f"relative difference {rel:.1e}. First round of the built-in search: "
         f"2 candidates (leaky-PhysRes and ESN, N = {args.units}, 4 horizons × 15 "
-        f"outputs); paper scale: {PAPER_FRAMES:,} frames read, the pass scaled by frames read.\n"
+        f"outputs), the ARX baseline and the rank-auto readout included; paper scale: "
+        f"{PAPER_FRAMES:,} frames read, the pass scaled by frames read. CPU/wall near 1 means "
+        f"the process got one core's worth: the machine is shared (load before each run "
+        f"in the last column).\n"
     )
     write("train_pass", "Training pass: the built-in search's first round", result, body,
           command=f"python bench/bench_train_pass.py --reference {args.reference} "

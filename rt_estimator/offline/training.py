@@ -344,7 +344,8 @@ def _read_ahead(items: Iterable[Any], depth: int = _READ_AHEAD) -> Iterator[Any]
 
     Reading a recording (MCAP, JSON, the intake) is Python and holds the GIL; the
     reservoir kernels and the ridge sums (Numba, BLAS) release it. With the reading in
-    its own thread the two overlap, on two cores nearly halving a pass; the segments,
+    its own thread the two overlap (on free cores a pass costs the larger, not the sum,
+    of reading and fitting: ``bench/bench_train_pass.py``); the segments,
     and so every sum, are the same and in the same order. An error in the reading is
     raised here, at the item where it happened; leaving early stops the thread.
     """
