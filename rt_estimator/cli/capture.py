@@ -37,7 +37,9 @@ def add_capture(sub: Sub) -> None:
     n.add_argument("--command-port", type=int, help="Motive's command port (else 1510)")
     n.add_argument("--data-port", type=int, help="the data port (else 1511)")
     n.add_argument("--bitstream", help="ask Motive for this NatNet version, e.g. 3.1 (unicast)")
-    n.add_argument("--publish", choices=("rig", "pouches", "both"), help="(rig file, else both)")
+    n.add_argument("--publish", choices=("rig", "pouches", "both"),
+                   help="rig frames, per-pouch frames or both (default: the rig file's "
+                   "publish, itself rig by default)")  # fmt: skip
     n.add_argument("--timeout", type=float, default=2.0, help="s without frames: reconnect")
     n.add_argument("--name", default="natnet", help="name in lpm/@bridge/<name>")
     add_verbose(n)
