@@ -116,7 +116,7 @@ def main() -> None:
                                 "--units", str(args.units)], check=True,
                                env={**os.environ, "PYTHONPATH": str(tree)})  # fmt: skip
                 runs[name].append(json.loads(Path(out + ".json").read_text()))
-                weights[name] = np.load(out + ".npy")
+                weights[name] = np.load(out + ".npy", allow_pickle=False)
                 print(name, runs[name][-1], flush=True)
     w_ref = weights["reference"]
     rel = float(np.max(np.abs(weights["this tree"] - w_ref)) / np.max(np.abs(w_ref)))
