@@ -36,6 +36,63 @@ def _commands(actuator: Actuator, duration_s: float) -> list[HeaterCommand]:
     return [*out, actuator.stop(min(t, duration_s))]
 
 
+def _heater_inputs(
+    pouches: list[str],
+    schedules: dict[str, Schedule | DecisionSource] | None,
+    seed: int,
+    t0_ns: int,
+    duration_s: float,
+    capture: CaptureParams,
+) -> tuple[dict[str, list[HeaterCommand]], dict[str, np.ndarray]]:
+    """Each pouch's actuator commands over ``duration_s``, and the duty in force at each
+    nominal frame time (the heater the simulation follows)."""
+    n = round(duration_s * capture.rate_hz)
+    frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)
+    cmds, heater = {}, {}
+    for p in pouches:
+        sched = (schedules or {}).get(p) or Schedule.random(seed, p)
+        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
+        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
+        t_cmd = np.array([c.t_ns for c in cmds[p]])
+        duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
+        heater[p] = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
+    return cmds, heater
+
+
+def _write(
+    path: Path,
+    meta: dict[str, str],
+    cmds: dict[str, list[HeaterCommand]],
+    runs: dict[str, Run],
+    truth: bool,
+    progress: Progress | None = None,
+) -> None:
+    """Heater commands, markers (and truth) of ``runs`` in log-time order, log time = capture
+    time; frames a variant's capture never delivered are not written."""
+    events = []  # (log time, order, pouch, kind, index): heater first at equal times
+    for p, r in runs.items():
+        events += [(c.t_ns, 0, p, "heater", i) for i, c in enumerate(cmds[p])]
+        sent = getattr(r, "delivered", None)
+        frames = range(len(r.t_ns)) if sent is None else np.flatnonzero(sent).tolist()
+        events += [(int(r.t_ns[i]), 1, p, "markers", i) for i in frames]
+    events.sort()
+    keys = {(p, t): key(p, t) for p in runs for t in ("heater", "markers", "truth")}
+    with RecordingWriter(path, metadata=meta) as w:
+        for n, (t_ns, _, p, kind, i) in enumerate(events):
+            if progress is not None and progress.due():
+                progress.show(f"writing {path.name}: {n} of {len(events)} events", n / len(events))
+            if kind == "heater":
+                w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
+                continue
+            r = runs[p]
+            w.write(keys[p, kind], encode(marker_frame(p, i, t_ns, r.markers[i])), t_ns)
+            if truth:
+                row = (r.height_mm[i], r.volume_ul[i], r.plate_c[i], r.liquid_c[i], r.vapour_ul[i])
+                msg = truth_message(p, i, t_ns, r.true_markers[i], float(r.heater[i]),
+                                    *map(float, row))  # fmt: skip
+                w.write(keys[p, "truth"], encode(msg), t_ns)
+
+
 def record_offline(
     path: str | Path,
     pouches: list[str],
@@ -61,28 +118,16 @@ def record_offline(
         raise ValueError(f"{path}: write a .mcap recording or a .npz of arrays")
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
-    n = round(duration_s * capture.rate_hz)
-    runs, cmds = {}, {}
+    cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    runs = {}
     for p in pouches:
-        sched = (schedules or {}).get(p) or Schedule.random(seed, p)
-        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
-        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
-        t_cmd = np.array([c.t_ns for c in cmds[p]])
-        duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
-        frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)
-        heater = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
-        runs[p] = simulate_offline(draw_pouch(seed, p), heater, capture=capture, seed=seed,
+        runs[p] = simulate_offline(draw_pouch(seed, p), heater[p], capture=capture, seed=seed,
                                    pouch=p, t0_ns=t0_ns)  # fmt: skip
         if progress is not None and progress.due():
             progress.show(f"simulated {len(runs)} of {len(pouches)} pouches")
     if path.suffix == ".npz":
         save_runs(path, runs)
         return runs
-    events = []  # (log time, order, pouch, kind, index): heater first at equal times
-    for p in pouches:
-        events += [(c.t_ns, 0, p, "heater", i) for i, c in enumerate(cmds[p])]
-        events += [(int(t), 1, p, "markers", i) for i, t in enumerate(runs[p].t_ns)]
-    events.sort()
     meta = {
         "source": "twin",
         "seed": str(seed),
@@ -90,22 +135,7 @@ def record_offline(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
-    keys = {(p, t): key(p, t) for p in pouches for t in ("heater", "markers", "truth")}
-    with RecordingWriter(path, metadata=meta) as w:
-        for n, (t_ns, _, p, kind, i) in enumerate(events):
-            if progress is not None and progress.due():
-                progress.show(f"writing {path.name}: {n} of {len(events)} events", n / len(events))
-            if kind == "heater":
-                w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
-                continue
-            r = runs[p]
-            w.write(keys[p, kind], encode(marker_frame(p, i, t_ns, r.markers[i])), t_ns)
-            if truth:
-                row = (r.height_mm[i], r.volume_ul[i], r.plate_c[i], r.liquid_c[i], r.vapour_ul[i])
-                truth_i = truth_message(
-                    p, i, t_ns, r.true_markers[i], float(r.heater[i]), *map(float, row)
-                )
-                w.write(keys[p, "truth"], encode(truth_i), t_ns)
+    _write(path, meta, cmds, runs, truth, progress)
     return runs
 
 
@@ -135,23 +165,9 @@ def record_variant(
         raise ValueError(f"{path}: a variant records a .mcap file")
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
-    n = round(duration_s * capture.rate_hz)
-    runs, cmds = {}, {}
-    frame_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64)
-    for p in pouches:
-        sched = (schedules or {}).get(p) or Schedule.random(seed, p)
-        source = ScheduleSource(sched) if isinstance(sched, Schedule) else sched
-        cmds[p] = _commands(Actuator(p, source, t0_ns=t0_ns), duration_s)
-        t_cmd = np.array([c.t_ns for c in cmds[p]])
-        duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
-        heater = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
-        runs[p] = simulate_variant(v, heater, seed=seed, pouch=p, capture=capture, t0_ns=t0_ns)
-    events = []  # (log time, order, pouch, kind, index): heater first at equal times
-    for p in pouches:
-        events += [(c.t_ns, 0, p, "heater", i) for i, c in enumerate(cmds[p])]
-        events += [(int(runs[p].t_ns[i]), 1, p, "markers", int(i))
-                   for i in np.flatnonzero(runs[p].delivered)]  # fmt: skip
-    events.sort()
+    cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    runs = {p: simulate_variant(v, heater[p], seed=seed, pouch=p, capture=capture, t0_ns=t0_ns)
+            for p in pouches}  # fmt: skip
     meta = {
         "source": "twin-variant",
         "variant": msgspec.json.encode(v).decode(),
@@ -160,17 +176,5 @@ def record_variant(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
-    keys = {(p, t): key(p, t) for p in pouches for t in ("heater", "markers", "truth")}
-    with RecordingWriter(path, metadata=meta) as w:
-        for t_ns, _, p, kind, i in events:
-            if kind == "heater":
-                w.write(keys[p, kind], encode(cmds[p][i]), t_ns)
-                continue
-            r = runs[p]
-            w.write(keys[p, kind], encode(marker_frame(p, i, t_ns, r.markers[i])), t_ns)
-            if truth:
-                row = (r.heater[i], r.height_mm[i], r.volume_ul[i], r.plate_c[i], r.liquid_c[i],
-                       r.vapour_ul[i])  # fmt: skip
-                msg = truth_message(p, i, t_ns, r.true_markers[i], *map(float, row))
-                w.write(keys[p, "truth"], encode(msg), t_ns)
+    _write(path, meta, cmds, runs, truth)
     return runs

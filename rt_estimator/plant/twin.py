@@ -35,6 +35,7 @@ __all__ = [
     "Twin",
     "draw_pouch",
     "load_runs",
+    "observe_at",
     "rest_state",
     "save_runs",
     "simulate_offline",
@@ -262,12 +263,23 @@ def _integrate(s: np.ndarray, p: np.ndarray, duty: float, dt: float, nsub: int) 
     s[0], s[1], s[2] = t_p, t_l, n_v
 
 
+_IDENTITY = np.arange(5)
+"""The twin's labels: the paper's (a variant may permute them)."""
+
+
 @nb.njit(cache=True)
 def _observe(s: np.ndarray, p: np.ndarray, true: np.ndarray, aux: np.ndarray) -> None:
     """True markers (5, 3) in capture coordinates and the observables of state ``s``."""
     n = p[NA] + s[2]
     u, v, _ = gas_state(n, s[1], p)
-    h = u * p[HMAX]
+    observe_at(s, p, u * p[HMAX], n, v, _IDENTITY, true, aux)
+
+
+@nb.njit(cache=True)
+def observe_at(s, p, h, n, v, labels, true, aux) -> None:
+    """The markers of a pouch inflated to ``h`` in capture coordinates, physical marker i as
+    ``true[labels[i]]``; and the observables (height, volume, temperatures, vapour) of
+    state ``s`` with ``n`` mol of gas in ``v`` m³."""
     d = p[DRAW] * h * h
     for i in range(5):
         x = p[LAYOUT + 3 * i]
@@ -278,9 +290,10 @@ def _observe(s: np.ndarray, p: np.ndarray, true: np.ndarray, aux: np.ndarray) ->
         else:
             x -= math.copysign(d, x)
             y -= math.copysign(d, y)
+        lab = labels[i]
         for j in range(3):
             r = ROT + 3 * j
-            true[i, j] = p[r] * x + p[r + 1] * y + p[r + 2] * z + p[ORIGIN + j]
+            true[lab, j] = p[r] * x + p[r + 1] * y + p[r + 2] * z + p[ORIGIN + j]
     aux[AUX_HEIGHT] = h
     aux[_V] = h * p[KV]
     aux[_TPC] = s[0] - 273.15

@@ -70,33 +70,29 @@ import msgspec
 import numba as nb
 import numpy as np
 
-from ..bus.messages import CENTRE
 from ..core.seeds import derive_rng
 from . import capture_model as cap
 from .capture_model import CaptureParams
 from .twin import (
     CL,
     CP,
-    DRAW,
     GC,
     GE,
     GLA,
     GPA,
     GPL,
     HMAX,
-    KV,
     LATENT_J_PER_MOL,
-    LAYOUT,
     MAX_SUBSTEP_S,
     NA,
     NL,
-    ORIGIN,
     PH,
-    ROT,
     TA,
     PouchParams,
+    Run,
     draw_pouch,
     gas_state,
+    observe_at,
     rest_state,
     vapour_pressure,
 )
@@ -339,8 +335,9 @@ def _advance_v(s, p, x, kind, duty, dt, nsub) -> None:
 
 
 @nb.njit(cache=True)
-def _observe_v(s, p, x, kind, perm, true, aux) -> None:
-    """The film's height (hysteresis updated once per frame), markers under the variant's labels."""
+def _observe_v(s, p, x, kind, labels, true, aux) -> None:
+    """The film's height (hysteresis updated once per frame), markers under the variant's
+    labels (``labels[i]``: the variant's label of physical marker i)."""
     n = p[NA] + s[2]
     u, v, _ = gas_state(n, s[1], p)
     h = u * p[HMAX]
@@ -353,26 +350,7 @@ def _observe_v(s, p, x, kind, perm, true, aux) -> None:
             y = min(max(s[5 + k], e - band), e + band)
             s[5 + k] = max(0.0, y)
             h += x[_W] / _K * (s[5 + k] - e)
-    d = p[DRAW] * h * h
-    for i in range(5):
-        lx = p[LAYOUT + 3 * i]
-        ly = p[LAYOUT + 3 * i + 1]
-        lz = p[LAYOUT + 3 * i + 2]
-        if i == CENTRE:
-            lz += h
-        else:
-            lx -= math.copysign(d, lx)
-            ly -= math.copysign(d, ly)
-        for lab in range(5):  # the variant's label of this physical marker
-            if perm[lab] == i:
-                for j in range(3):
-                    r = ROT + 3 * j
-                    true[lab, j] = p[r] * lx + p[r + 1] * ly + p[r + 2] * lz + p[ORIGIN + j]
-    aux[0] = h
-    aux[1] = h * p[KV]
-    aux[2] = s[0] - 273.15
-    aux[3] = s[1] - 273.15
-    aux[4] = v * s[2] / n * 1e9
+    observe_at(s, p, h, n, v, labels, true, aux)
 
 
 @nb.njit(cache=True)
@@ -429,10 +407,10 @@ def _capture_rough(true, c, quiet, r, cs, fs, rng, out) -> tuple[int, bool]:
 
 
 @nb.njit(cache=True)
-def _run_v(p, x, kind, perm, c, quiet, r, rough, heater, dt, nsub, s, cs, fs, rng, noisy, true,
+def _run_v(p, x, kind, labels, c, quiet, r, rough, heater, dt, nsub, s, cs, fs, rng, noisy, true,
            aux, jitter, delivered) -> None:  # fmt: skip
     for i in range(heater.shape[0]):
-        _observe_v(s, p, x, kind, perm, true[i], aux[i])
+        _observe_v(s, p, x, kind, labels, true[i], aux[i])
         if rough:
             jitter[i], delivered[i] = _capture_rough(true[i], c, quiet, r, cs, fs, rng, noisy[i])
         else:
@@ -445,20 +423,10 @@ def _run_v(p, x, kind, perm, c, quiet, r, rough, heater, dt, nsub, s, cs, fs, rn
 
 
 @dataclass(frozen=True)
-class VariantRun:
-    """A simulated run of one pouch of a variant (T frames; the twin's ``Run`` and more)."""
+class VariantRun(Run):
+    """A simulated run of one pouch of a variant: the twin's :class:`.twin.Run` (its markers
+    under the variant's labels, its height positive on inflation), and what the variant adds."""
 
-    t_ns: np.ndarray
-    markers: np.ndarray
-    """(T, 5, 3) captured markers under the variant's labels, mm; NaN where occluded."""
-    true_markers: np.ndarray
-    height_mm: np.ndarray
-    """True centre height, positive on inflation."""
-    volume_ul: np.ndarray
-    heater: np.ndarray
-    plate_c: np.ndarray
-    liquid_c: np.ndarray
-    vapour_ul: np.ndarray
     delivered: np.ndarray
     """(T,) bool: False for frames the capture never sent (bursts)."""
     params: PouchParams
@@ -495,7 +463,7 @@ def simulate_variant(
     c = capture.vector()
     quiet = c.copy()
     quiet[:2] = 0.0  # noise, jitter
-    _run_v(p, extras, _PHYS[v.physics], label_permutation(v.labels), c, quiet,
+    _run_v(p, extras, _PHYS[v.physics], np.argsort(label_permutation(v.labels)), c, quiet,
            v.rough.vector(capture.rate_hz), v.capture == "rough", heater, dt,
            max(1, math.ceil(dt / MAX_SUBSTEP_S)), s, cs, fs, rng, noisy, true, aux, jitter,
            delivered)  # fmt: skip
