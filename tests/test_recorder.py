@@ -238,7 +238,11 @@ def test_disk_full_counts_every_loss_and_resumes(tiny_disk):
     first, second = (tiny_disk / "rec" / f"full_{i}.mcap" for i in (0, 1))
     assert not is_complete(first) and is_complete(second)
     assert recover(first).messages >= 50  # what was on disk before it filled up
-    assert sum(1 for _ in read_messages(tiny_disk / "rec")) == rec.messages
+    # Everything counted as written reads back. A chunk that reached the disk whole just
+    # before a later write of the same flush failed is counted lost yet salvaged: at most
+    # the lost ones come back on top.
+    on_disk = sum(1 for _ in read_messages(tiny_disk / "rec"))
+    assert rec.messages <= on_disk <= rec.messages + rec.lost
 
 
 # ---- recover --------------------------------------------------------------------------------
