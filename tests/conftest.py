@@ -28,6 +28,13 @@ def _log_choice_of_its_own() -> Iterator[None]:
         os.environ.pop(k, None)
 
 
+@pytest.fixture(autouse=True)
+def _state_of_its_own(tmp_path_factory, monkeypatch) -> None:
+    """Each test keeps its calibration files (``$XDG_STATE_HOME``) apart, its processes too:
+    none reads what another test learnt, and none writes into the home directory."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+
+
 @pytest.fixture
 def hub() -> str:
     """A fresh loopback endpoint for one test's bus: one process listens, the others connect."""

@@ -5,11 +5,12 @@ import pytest
 
 from rt_estimator.bus.messages import MESSAGE_TYPES, json_schema, schema_text
 from rt_estimator.cli.main import main
+from rt_estimator.estimation.calibration import RigCalibration
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
 
 
-@pytest.mark.parametrize("kind", MESSAGE_TYPES, ids=lambda t: t.__name__)
+@pytest.mark.parametrize("kind", (*MESSAGE_TYPES, RigCalibration), ids=lambda t: t.__name__)
 def test_committed_schema_matches_code(kind):
     path = SCHEMAS / f"{kind.__name__}.json"
     assert path.exists(), f"{path} missing: run `rt-estimator schemas`"

@@ -16,6 +16,7 @@ import msgspec
 
 __all__ = [
     "BridgeStatus",
+    "CalibrationState",
     "ControlState",
     "Estimate",
     "Flags",
@@ -145,8 +146,12 @@ class Flags(_Message):
     relabelled: bool = False
     """Corner labels were swapped by the capture system and put back in order."""
     orientation_pending: bool = False
-    """The height sign still rests on a prior (rest height or corner winding): the pouch has
-    not inflated since it was first calibrated (docs/intake.md, the height sign)."""
+    """The height sign is not decided yet (no heating from rest has moved the pouch since it
+    was first seen, and no calibration file knew it): heights and volumes are null
+    (docs/intake.md, "Which way is up")."""
+    rest_pending: bool = False
+    """The pouch sank below its rest with the heater off (it started warm): heights and
+    volumes are null until it has cooled and its rest is taken again."""
 
 
 class Prediction(_Message):
@@ -155,8 +160,9 @@ class Prediction(_Message):
     horizon_frames: int
     horizon_s: float
     markers: list[Marker]
-    height_mm: float
-    volume_ul: float
+    height_mm: float | None
+    """Null while the pouch's sign or rest is pending (see :class:`Flags`)."""
+    volume_ul: float | None
 
 
 class Estimate(_Message):
@@ -168,10 +174,12 @@ class Estimate(_Message):
     """Capture time of the frame this answers."""
     publish_ns: TimeNs
     model_id: str
-    height_mm: float
-    """Measured centre height of that frame, above its rest value."""
-    volume_ul: float
-    """Measured inflated volume of that frame (Eq. 8)."""
+    height_mm: float | None
+    """Measured centre height of that frame, above its rest value; null while the pouch's
+    height sign or rest is pending (``flags.orientation_pending``, ``flags.rest_pending``):
+    unknown is not a number."""
+    volume_ul: float | None
+    """Measured inflated volume of that frame (Eq. 8); null likewise."""
     predictions: list[Prediction]
     flags: Flags = msgspec.field(default_factory=Flags)
 
@@ -195,11 +203,12 @@ class RigEstimate(_Message):
     horizons_frames: list[int]
     horizons_s: list[float]
     pouches: list[PouchId]
-    height_mm: list[float]
-    """Measured centre height of each pouch in that frame, above its rest value."""
-    volume_ul: list[float]
-    predicted_height_mm: list[list[float]]
-    predicted_volume_ul: list[list[float]]
+    height_mm: list[float | None]
+    """Measured centre height of each pouch in that frame, above its rest value (null for the
+    pouches listed in ``orientation_pending`` or ``rest_pending``, as in :class:`Estimate`)."""
+    volume_ul: list[float | None]
+    predicted_height_mm: list[list[float | None]]
+    predicted_volume_ul: list[list[float | None]]
     predicted_markers: list[list[list[Marker]]] | None = None
     warming_up: list[int] = []
     """Indices (into ``pouches``) of estimates still warming up."""
@@ -208,7 +217,9 @@ class RigEstimate(_Message):
     """Indices of pouches with occluded markers filled from their last good value."""
     relabelled: list[int] = []
     orientation_pending: list[int] = []
-    """Indices of pouches whose height sign still rests on a prior (see ``Flags``)."""
+    """Indices of pouches whose height sign is not decided yet (see ``Flags``)."""
+    rest_pending: list[int] = []
+    """Indices of pouches whose rest is taken again once they cool (see ``Flags``)."""
     refused: dict[str, list[PouchId]] = {}
 
 
@@ -401,7 +412,29 @@ class Health(_Message):
     """Estimates published later than the latency budget after capture."""
     latency: Latency = msgspec.field(default_factory=Latency)
     """Capture → publish latency over the last reporting window."""
+    calibration: dict[str, int] = {}
+    """Since start: signs ``decided`` and ``contradicted`` (a heating moved the pouch the
+    other way), pouches found below their rest (``rest_low``: started warm) and calibrated
+    again once cooled (``rest_recalibrated``), calibrations that no longer fit (``unfit``);
+    and ``pending`` now: pouches whose height sign or rest is not decided."""
     recording: RecorderStatus | None = None
+
+
+class CalibrationState(_Message):
+    """What an estimator knows of its pouches' calibration (in :class:`Status`)."""
+
+    file: str | None = None
+    """The calibration file's name (None: the estimator keeps none)."""
+    pouches: int = 0
+    """Pouches in it (as read at start, or as last written)."""
+    error: str | None = None
+    """Why the file could not be read or written (the estimator then learns every pouch)."""
+    written_ns: int = 0
+    """When it was last written (0: not yet)."""
+    pending: list[PouchId] = []
+    """Pouches served whose height sign or rest is not decided yet (their heights are null)."""
+    sources: dict[str, int] = {}
+    """Pouches served, by where their height sign comes from (``heating``, ``file``, …)."""
 
 
 class Status(_Message):
@@ -423,6 +456,7 @@ class Status(_Message):
     rejected: dict[str, int]
     reloads: int
     last_reload_error: str | None = None
+    calibration: CalibrationState = msgspec.field(default_factory=CalibrationState)
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (

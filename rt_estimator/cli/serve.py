@@ -30,6 +30,10 @@ def add_run(sub: Sub) -> None:
     p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
     p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
     p.add_argument("--name", type=name, help="estimator name on the bus (default: estimator)")
+    p.add_argument("--calibration", metavar="FILE",
+                   help="the rig's calibration file, read at start and kept up to date; 'none' "
+                   "for no file (default: the config's `calibration`, else "
+                   "$XDG_STATE_HOME/rt-estimator/calibration/<name>.json)")  # fmt: skip
     p.add_argument("--take-over", action="store_true",
                    help="if an estimator of this name already serves, stop it and serve instead "
                    "(default: refuse to start)")  # fmt: skip
@@ -49,7 +53,8 @@ def _run(args: argparse.Namespace) -> int:
 
     setup_logging(args.verbose, args)
     cfg = load_config(args.config)
-    over = {k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v}
+    over = {k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name),
+                              ("calibration", args.calibration)) if v}  # fmt: skip
     if args.record:
         over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
     cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)

@@ -83,10 +83,11 @@ def add_schemas(sub: Sub) -> None:
 
 def _schemas(args: argparse.Namespace) -> int:
     from ..bus.messages import MESSAGE_TYPES, schema_text
+    from ..estimation.calibration import RigCalibration
 
     stale = []
     args.out.mkdir(parents=True, exist_ok=True)
-    for kind in MESSAGE_TYPES:
+    for kind in (*MESSAGE_TYPES, RigCalibration):  # the messages, and the calibration file
         path = args.out / f"{kind.__name__}.json"
         text = schema_text(kind)
         if path.exists() and path.read_text() == text:

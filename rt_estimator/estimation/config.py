@@ -21,6 +21,7 @@ import msgspec
 from ..bus.messages import NAME_PATTERN, PouchId
 from ..bus.session import DEFAULT_HUB, MODES, BusOptions, check_endpoint
 from ..core.geometry import PouchGeometry
+from .calibration import RigCalibration, default_calibration_path
 from .intake import IntakeOptions
 
 __all__ = [
@@ -131,15 +132,33 @@ class EstimatorConfig(_Section):
     """The height sign: learnt from each pouch's first inflation ("auto"), or fixed: "+1" the
     paper's corner winding (clockwise seen from the inflated side), "-1" its mirror image."""
     orientation_by_pouch: dict[PouchId, Orientation] = {}
+    calibration: str | None = None
+    """The rig's calibration file (each pouch's height sign, rest pose and heater; written by
+    ``rt-estimator commission`` and kept up to date as pouches are learnt), read at start so
+    a restarted estimator serves the right signs from its first frame. None: the default
+    place for this estimator's name (``$XDG_STATE_HOME/rt-estimator/calibration/<name>.json``);
+    "none": neither read nor write one."""
     bus: BusConfig = msgspec.field(default_factory=BusConfig)
     recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
 
     def geometry_of(self, pouch: str) -> PouchGeometry:
         return self.geometry_by_pouch.get(pouch, self.geometry)
 
-    def intake_options(self, fps: float) -> IntakeOptions:
-        """How frames are judged and pouches calibrated, live and offline alike."""
+    def calibration_path(self) -> Path | None:
+        """Where this estimator's calibration file is (None: it keeps none)."""
+        if self.calibration == "none":
+            return None
+        return Path(self.calibration) if self.calibration else default_calibration_path(self.name)
+
+    def intake_options(
+        self, fps: float, calibration: RigCalibration | None = None
+    ) -> IntakeOptions:
+        """How frames are judged and pouches calibrated, live and offline alike
+        (``calibration``: what a calibration file knows of the pouches)."""
+        known = calibration.pouches if calibration is not None else {}
         return IntakeOptions(
+            calibration=dict(known),
+            heater_of={p: c.heater for p, c in known.items() if c.heater and c.heater != p},
             gap_frames=self.gap_frames,
             fps=fps,
             max_pouches=self.max_pouches,
@@ -209,6 +228,7 @@ def _rules(c: EstimatorConfig) -> list[str]:
         ("model", c.model),
         ("metrics", c.metrics),
         ("recording.dir", c.recording.dir),
+        ("calibration", c.calibration),
     ):
         if value is not None and not value.strip():
             problems.append(f"`{what}` is empty: leave it out instead")

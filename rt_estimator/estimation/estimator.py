@@ -30,6 +30,7 @@ from ..bus.messages import (
 from ..core.geometry import volume_per_mm
 from ..core.model import Model
 from ..core.streaming import StreamingModel
+from .calibration import RigCalibration
 from .config import EstimatorConfig
 from .heater import HeaterTrack
 from .intake import GAP, RELABELLED, RESET, UNSETTLED, Batch, Intake, Rejected
@@ -40,9 +41,11 @@ MAX_BATCH = 1024
 """Frames the model steps in one call at most (its scratch is sized for it)."""
 
 
-def intake_for(config: EstimatorConfig, fps: float) -> Intake:
-    """The intake an estimator with ``config`` judges frames with (the offline reader's too)."""
-    return Intake(config.intake_options(fps))
+def intake_for(config: EstimatorConfig, fps: float,
+               calibration: RigCalibration | None = None) -> Intake:  # fmt: skip
+    """The intake an estimator with ``config`` judges frames with (the offline reader's too);
+    ``calibration``: what a calibration file knows of the pouches."""
+    return Intake(config.intake_options(fps, calibration))
 
 
 @dataclass(slots=True)
@@ -59,8 +62,10 @@ class Stepped:
     heights: np.ndarray
     """(k, n_h) predicted centre heights above the rest height."""
     frames: np.ndarray
-    """(6, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1),
-    orientation pending (0/1: the pouch's height sign still rests on a prior)."""
+    """(7, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1),
+    orientation pending (0/1: the pouch's height sign still rests on a prior), rest pending
+    (0/1: it sank below its rest, which is taken again once it cools). Where either is
+    pending, the measured and predicted heights and volumes are NaN (null on the wire)."""
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -70,6 +75,7 @@ class Stepped:
     dv_dh = property(lambda self: self.measured[2])
     warming_up = property(lambda self: self.frames[4] != 0)
     orientation_pending = property(lambda self: self.frames[5] != 0)
+    rest_pending = property(lambda self: self.frames[6] != 0)
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -80,10 +86,11 @@ _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 1
 class Estimator:
     """Frames in, estimates out; one reservoir slot per pouch (the intake's slot)."""
 
-    def __init__(self, model: Model, config: EstimatorConfig | None = None) -> None:
+    def __init__(self, model: Model, config: EstimatorConfig | None = None,
+                 calibration: RigCalibration | None = None) -> None:  # fmt: skip
         self.config = config or EstimatorConfig()
-        self.intake = intake_for(self.config, model.fps)
-        self.heater = HeaterTrack(self.config.max_pouches)
+        self.intake = intake_for(self.config, model.fps, calibration)
+        self.heater = self.intake.heater = HeaterTrack(self.config.max_pouches)
         n = self.config.max_pouches
         self._since_reset = np.zeros(n, dtype=np.int64)
         self._dv_dh = np.zeros(n)
@@ -195,22 +202,20 @@ class Estimator:
         )
         return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
                                              stream.rest_heights, self._dv_dh,
-                                             self.intake.orientation_pending, ints,
+                                             self.intake.orientation_pending,
+                                             self.intake.rest_pending, ints,
                                              batch.height_mm, markers, heights))  # fmt: skip
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
-        if not (self._heated and len(self.heater)):
+        if not self._heated or batch.heater is None or not len(self.heater):
             n = len(rows)
             zeros = self._no_heat.get(n)
             if zeros is None:
                 zeros = self._no_heat[n] = np.zeros(n)
                 zeros.flags.writeable = False
             return zeros
-        at, pouches = self.heater.at, batch.pouches
-        return np.array([at(pouches[r], t) for r, t in zip(rows.tolist(),
-                                                            batch.t_ns[rows].tolist(),
-                                                            strict=True)])  # fmt: skip
+        return np.nan_to_num(batch.heater[rows], nan=0.0)
 
     def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
         """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (up to that,
@@ -236,22 +241,26 @@ class Estimator:
         # One tolist() per block: indexing and float() per value cost more than the readout.
         heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.measured.tolist()
-        seq, t_ns, flags, filled, warming, pending = st.frames.tolist()
+        seq, t_ns, flags, filled, warming, pending, rest = st.frames.tolist()
         every = not b.events or len(st.rows) == len(b.pouches)
         pouches = b.pouches if every else [b.pouches[r] for r in st.rows.tolist()]
         for j, pouch in enumerate(pouches):
             k, f, bits = dv_dh[j], flags[j], filled[j]
+            unknown = pending[j] == 1 or rest[j] == 1  # no height a subscriber could take
             preds = [
-                Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * k)
+                Prediction(horizon_frames=h, horizon_s=hs, markers=m,
+                           height_mm=None if unknown else z,
+                           volume_ul=None if unknown else z * k)
                 for h, hs, m, z in zip(horizons, horizons_s, markers[j], heights[j], strict=True)
-            ]
+            ]  # fmt: skip
             out.append(Estimate(
                 pouch=pouch, seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
-                height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
+                height_mm=None if unknown else h_now[j], volume_ul=None if unknown else v_now[j],
+                predictions=preds,
                 flags=Flags(warming_up=warming[j] == 1, gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
                             relabelled=bool(f & RELABELLED),
-                            orientation_pending=pending[j] == 1),
+                            orientation_pending=pending[j] == 1, rest_pending=rest[j] == 1),
             ))  # fmt: skip
         return out
 
@@ -278,27 +287,33 @@ class Estimator:
             filled=b.filled[rows].nonzero()[0].tolist(),
             relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
             orientation_pending=st.orientation_pending.nonzero()[0].tolist(),
+            rest_pending=st.rest_pending.nonzero()[0].tolist(),
             refused=refused,
         )  # fmt: skip
 
 
 @nb.njit(cache=True)
-def _settle(since_reset, washout, rows, rest_heights, dv_dh, pending, ints, height_mm, markers,
-            heights):  # fmt: skip
+def _settle(since_reset, washout, rows, rest_heights, dv_dh, pending, rest_pending, ints,
+            height_mm, markers, heights):  # fmt: skip
     """What a batch's estimates need but the model, in one pass over its k estimated frames
     (rows of :attr:`Batch.ints`): (measured (3, k), markers and heights copied out of the
-    model's buffers, frames (6, k)); each frame counted since its slot's reset, in order
-    (a slot may come twice in one batch)."""
+    model's buffers, frames (7, k)); each frame counted since its slot's reset, in order
+    (a slot may come twice in one batch). A pouch whose sign or rest is pending gets NaN
+    heights and volumes, measured and predicted: unknown is not a number."""
     k = rows.shape[0]
-    measured, frames = np.empty((3, k)), np.empty((6, k), dtype=np.int64)
+    measured, frames = np.empty((3, k)), np.empty((7, k), dtype=np.int64)
+    out_h = heights[:k].copy()
     for j in range(k):
         r = rows[j]
         s = ints[0, r]
         since_reset[s] += 1
         h = height_mm[r] - rest_heights[s]
-        measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
         frames[0, j], frames[1, j] = ints[1, r], ints[2, r]  # seq, t_ns
         frames[2, j], frames[3, j] = ints[4, r], ints[5, r]  # flags, filled
         frames[4, j] = since_reset[s] <= washout or (ints[4, r] & UNSETTLED) != 0
-        frames[5, j] = pending[s]
-    return measured, markers[:k].copy(), heights[:k].copy(), frames
+        frames[5, j], frames[6, j] = pending[s], rest_pending[s]
+        if pending[s] or rest_pending[s]:
+            h = np.nan
+            out_h[j, :] = np.nan
+        measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
+    return measured, markers[:k].copy(), out_h, frames

@@ -12,17 +12,21 @@ through the same kernel (:func:`_judge`); nothing here does I/O.
 from __future__ import annotations
 
 import math
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numba as nb
 import numpy as np
 
 from ..bus.keys import parse_key, parse_rig_key
-from ..bus.messages import CORNERS, MarkerFrame, MessageError, RigFrame, decode
-from ..core.geometry import Calibration, calibrate, height, to_global
-from ..core.orientation import STATE, Orientation, OrientationOptions, decide_step, flip
+from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, RigFrame, decode
+from ..core import orientation as ori
+from ..core.geometry import Calibration, calibrate, height, pouch_frame, to_global
+from ..core.orientation import BLOCK_MAX, RING, WATCH, OrientationOptions, flip, lift, watch_step
+from .calibration import PouchCalibration
+from .heater import HeaterTrack
 
 __all__ = [
     "GAP",
@@ -30,6 +34,7 @@ __all__ = [
     "RELABELLED",
     "REPAIRS",
     "RESET",
+    "SOURCES",
     "UNSETTLED",
     "Accepted",
     "Batch",
@@ -58,6 +63,10 @@ REJECTIONS = (
 """Reasons a frame gets no estimate."""
 REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump", "reoriented")
 """Things put right on frames that still get an estimate."""
+SOURCES = ("winding", "rest", "heating", "departure", "config", "file", "kept")
+"""Where a pouch's height sign comes from: the first two are priors (the sign is pending,
+heights and volumes are not published), the others decide it."""
+_WINDING, _REST_PRIOR, _HEATING, _DEPARTURE, _CONFIG, _FILE, _KEPT = range(len(SOURCES))
 
 _CORNERS = np.array(CORNERS)
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -78,8 +87,8 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
 (_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_REORIENTED, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
-_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _DECIDED = (
-    1 << i for i in range(8)
+_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _WATCHED, _UNFIT = (
+    1 << i for i in range(9)
 )
 RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
 _KEYS = 4096
@@ -120,6 +129,13 @@ class IntakeOptions:
     """The height sign: learnt from each pouch's first inflation ("auto"), or fixed ("+1":
     the paper's corner winding, "-1": its mirror image); :mod:`..core.orientation`."""
     orientation_by_pouch: Mapping[str, str] = field(default_factory=dict)
+    calibration: Mapping[str, PouchCalibration] = field(default_factory=dict)
+    """What a calibration file knows of pouches (sign, rest pose, heater): served from their
+    first frame, unless their markers no longer fit it (moved: then learnt again)."""
+    heater_of: Mapping[str, str] = field(default_factory=dict)
+    """The pouch whose heater commands move this one, where it is not its own (wiring)."""
+    orientation_options: OrientationOptions | None = None
+    """The sign's and the rest's thresholds (None: the defaults at ``fps``)."""
     idle_s: float = 2.0
     """A pouch silent this long gives its slot to a new one when all slots are taken."""
     expire_s: float = 60.0
@@ -148,6 +164,10 @@ class Accepted:
     relabelled: bool
     height_mm: float
     """Measured centre height above the corner plane (rest value not yet subtracted)."""
+    known: bool = True
+    """The pouch's height sign and rest are decided (else its estimates carry no height)."""
+    heater: float = 0.0
+    """The heater level in force (0 when no command is known)."""
 
 
 @dataclass(slots=True)
@@ -176,6 +196,9 @@ class Batch:
     events: int
     """Rows that are not plain accepted frames (a rejection, a reset, a calibration): when
     0, every row is accepted and none needs a reset, the common case of a rig's tick."""
+    heater: np.ndarray | None = None
+    """(P,) the heater level in force for each frame (NaN: no command known; None: none is
+    known for any pouch)."""
 
     slots = property(lambda self: self.ints[0])
     seq = property(lambda self: self.ints[1])
@@ -225,10 +248,17 @@ def _every_row(n: int) -> np.ndarray:
 
 
 class Intake:
-    """Judges frames pouch by pouch, each pouch in a slot; counts every decision by reason."""
+    """Judges frames pouch by pouch, each pouch in a slot; counts every decision by reason.
+
+    It also learns each pouch's calibration — its height sign, rest pose and rest height
+    (:mod:`..core.orientation`) — for which it needs the heater commands: set
+    :attr:`heater` to the track they go into.
+    """
 
     def __init__(self, options: IntakeOptions | None = None) -> None:
         self.options = opts = options or IntakeOptions()
+        self.heater: HeaterTrack | None = None
+        """The heater commands heard (the estimator's or the offline reader's track)."""
         self._tally = np.zeros(len(COUNTED) + 1, dtype=np.int64)
         """Counts by :data:`COUNTED` (shifted by one: index 0 is unused), kept by the kernel."""
         self._other: Counter = Counter()
@@ -242,20 +272,42 @@ class Intake:
         self._fill_age = np.zeros((n, 5), dtype=np.int64)
         self._cal_sum = np.zeros((n, 5, 3))
         self._cal_frames = np.zeros((n, opts.pose_frames, 5, 3))
-        """The calibration's rest frames (the height sign's noise is measured on them)."""
-        self._orientation: list[Orientation | None] = [None] * n
+        """The calibration's rest frames, then (settled) a ring of the latest frames: a rest
+        taken again is their mean."""
         self._sign = np.ones(n)
         """Each slot's height sign (+1, −1): the winding's heights times this."""
         self._pending = np.zeros(n, dtype=bool)
+        """The sign still rests on a prior (no heating from rest has decided it)."""
+        self._rest_pending = np.zeros(n, dtype=bool)
+        """The pouch sank below its rest with the heater off: it started warm, and its rest
+        is taken again once it has cooled."""
         self._pending_view = self._pending.view()
         self._pending_view.flags.writeable = False
-        self._watch = np.zeros(n, dtype=bool)
-        """Slots whose sign the next frames may still decide (settled, auto, undecided)."""
-        self._orient = np.zeros((n, STATE))
-        """Each slot's :attr:`Orientation.state`, which the kernel steps while it watches."""
+        self._rest_pending_view = self._rest_pending.view()
+        self._rest_pending_view.flags.writeable = False
+        self._source = np.zeros(n, dtype=np.int8)
+        """Where each slot's sign comes from (:data:`SOURCES`)."""
+        self._watching = np.zeros(n, dtype=bool)
+        """Slots whose calibration has settled: the kernel watches their sign and rest."""
+        self._wst = np.zeros((n, WATCH))
+        self._wblk = np.zeros((n, BLOCK_MAX))
+        self._wring = np.zeros((n, RING, 2))
+        self.orientation_options = (opts.orientation_options
+                                    or OrientationOptions(fps=opts.fps))  # fmt: skip
+        self._wparams = self.orientation_options.vector()
         self._decided: OrderedDict[str, int] = OrderedDict()
         """Signs learnt of pouches no longer in a slot (bounded: ``max_pouches``)."""
-        self._orientation_options = OrientationOptions(fps=opts.fps)
+        self._known: OrderedDict[str, tuple[PouchCalibration, int]] = OrderedDict(
+            (p, (c, _FILE)) for p, c in opts.calibration.items()
+        )
+        """Calibrations to serve pouches with from their first frame: the file's (until one
+        no longer fits its markers), and those learnt of pouches that left their slots (a
+        reload, a long silence), with where they came from (:data:`SOURCES`)."""
+        self.dirty: set[str] = set()
+        """Pouches whose learnt calibration changed since :meth:`learnt` was last called."""
+        self.notices: deque[tuple[str, str, str]] = deque(maxlen=256)
+        """(what, pouch, detail) worth a log line: a sign decided or doubted, a warm start,
+        a rest taken again, a calibration that no longer fits (the daemon logs them)."""
         self._rest = np.full((n, 5, 3), np.nan)
         """Each slot's calibrated markers at rest, in capture coordinates (the moved test)."""
         self._calibration: list[Calibration | None] = [None] * n
@@ -270,6 +322,7 @@ class Intake:
         self._sweep_ns = 0
         self._key_pouch: dict[str, str | None] = {}
         """Key expression → the pouch whose markers it carries (None: not a markers key)."""
+        self._no_heat: dict[int, np.ndarray] = {}
 
     @property
     def pouches(self) -> list[str]:
@@ -397,44 +450,46 @@ class Intake:
                         code[i] = REJECTIONS.index(why[0]) + 1
                         s = -1
                 slots[i] = s
+        heater = self._heater_states(pouches, ints[2])
         heights = np.empty(len(pouches))
-        events, calibrated = _judge(self._params, self._ints, self._last, self._fill_age,
-                                    self._cal_sum, self._cal_frames, self._rest, self._watch,
-                                    self._orient, self._sign, self._pending, ints, m, now_ns,
-                                    heights, self._tally)  # fmt: skip
+        wev = np.zeros(len(pouches), dtype=np.int64)
+        events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
+                        self._cal_frames, self._rest, ints, m, now_ns, heights, self._tally,
+                        self._watching, heater, self._wst, self._wblk, self._wring,
+                        self._wparams, wev)  # fmt: skip
         events += len(rejected)
-        batch = Batch(pouches, ints, m, heights, rejected, events)
+        batch = Batch(pouches, ints, m, heights, rejected, events, heater[0])
         if events:  # calibrations to compute, rejections to describe, signs decided: rare
             slots, seq, t_ns, code, flags = ints[:5]
-            for i in np.flatnonzero(flags & _CALIBRATE):
-                self._calibrate(int(slots[i]))
-            for i in np.flatnonzero(flags & _DECIDED).tolist():  # by the kernel's watch
-                flags[i] &= ~_DECIDED
-                batch.events += self._decided_sign(
-                    i, int(slots[i]), int(self._sign[slots[i]]), flags
-                )
+            for i in np.flatnonzero(flags & _UNFIT).tolist():
+                self._unfit(pouches[i], int(slots[i]))
+            for i in np.flatnonzero(flags & _CALIBRATE).tolist():
+                self._calibrate(int(slots[i]), heater[0, i])
+            for i in np.flatnonzero(flags & _WATCHED).tolist():
+                self._watched(i, int(slots[i]), int(wev[i]), flags)
             for i in np.flatnonzero((code > 0) & (slots >= 0)):
                 s = int(slots[i])
                 rejected.append(Rejected(REJECTIONS[code[i] - 1],
                                          f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
                 if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
                     self._release(pouches[i])
-        if calibrated:  # the kernel left the watch and the signs to Python (as the rare case)
-            if self._watch.any():  # pouches that have not inflated yet: does this frame decide?
-                batch.events += self._watch_orientation(batch)
-            heights *= self._sign[ints[0]]  # the winding's heights, turned by each pouch's sign
+        heights *= self._sign[np.maximum(ints[0], 0)]  # the winding's, turned by each sign
         return batch
 
     def accepted(self, batch: Batch) -> list[Accepted]:
         """The accepted rows of a batch as :class:`Accepted` (for one frame, and offline)."""
         out = []
+        levels = batch.heater
         for i in batch.accepted:
             s = int(batch.slots[i])
+            level = 0.0 if levels is None or not levels[i] > 0 else float(levels[i])
             out.append(Accepted(batch.pouches[i], int(batch.seq[i]), int(batch.t_ns[i]), s,
                                 batch.markers[i], batch.reset(i), self._calibration[s],
                                 not batch.flags[i] & _UNSETTLED, batch.gap(i),
                                 batch.filled_markers(i),
-                                batch.relabelled(i), float(batch.height_mm[i])))  # fmt: skip
+                                batch.relabelled(i), float(batch.height_mm[i]),
+                                not (self._pending[s] or self._rest_pending[s]),
+                                level))  # fmt: skip
         return out
 
     def calibration(self, slot: int) -> Calibration:
@@ -448,40 +503,176 @@ class Intake:
         """Each slot's: its height sign still rests on a prior (read-only view)."""
         return self._pending_view
 
+    @property
+    def rest_pending(self) -> np.ndarray:
+        """Each slot's: it sank below its rest, which is taken again once it cools (view)."""
+        return self._rest_pending_view
+
     def orientation_pending_many(self, slots: np.ndarray) -> np.ndarray:
         """Slots whose height sign still rests on a prior (the pouch has not inflated yet)."""
         return self._pending[slots]
 
-    def orientation(self, slot: int) -> Orientation:
-        return self._orientation[slot]
+    def source(self, pouch: str) -> str | None:
+        """Where ``pouch``'s height sign comes from (:data:`SOURCES`), None if not served."""
+        s = self._slot_of.get(pouch)
+        return None if s is None else SOURCES[self._source[s]]
 
-    def _watch_orientation(self, batch: Batch) -> int:
-        """Feed the watched slots' accepted frames to their :class:`Orientation`; a frame that
-        overturns the prior flips the calibration and restarts the slot (RESET). Returns how
-        many did."""
-        turned = 0
-        ok = (batch.code == 0) & (batch.slots >= 0) & ((batch.flags & _CALIBRATE) == 0)
-        for i in np.flatnonzero(ok & self._watch[np.maximum(batch.slots, 0)]).tolist():
-            s = int(batch.slots[i])
-            o = self._orientation[s]
-            if o.update(batch.markers[i]):
-                turned += self._turn(i, s, batch.flags)
-            if not o.watching:
-                self._watch[s], self._pending[s] = False, o.pending
-                self._sign[s] = o.sign
-        return turned
+    def pending_pouches(self) -> list[str]:
+        """Pouches served whose height sign or rest is not decided (their heights are null)."""
+        return [p for p, s in self._slot_of.items() if self._pending[s] or self._rest_pending[s]]
 
-    def _decided_sign(self, i: int, s: int, side: int, flags: np.ndarray) -> int:
-        """Row ``i`` decided slot ``s``'s sign in the kernel's watch (which set the slot's
-        sign, pending and watch already): its :class:`Orientation` settles; 1 if it turned."""
-        return self._turn(i, s, flags) if self._orientation[s].conclude(side) else 0
+    def sources(self) -> Counter:
+        """Pouches served, by where their height sign comes from (:data:`SOURCES`)."""
+        return Counter(SOURCES[self._source[s]] for s in self._slot_of.values())
 
-    def _turn(self, i: int, s: int, flags: np.ndarray) -> int:
-        """The sign turned on row ``i``: the calibration flips, the slot restarts."""
-        self._set_calibration(s, flip(self._calibration[s]))
+    def state(self, pouch: str) -> dict | None:
+        """What is known of ``pouch`` now (for ``status``): sign, where from, pending flags."""
+        s = self._slot_of.get(pouch)
+        if s is None:
+            return None
+        return {"sign": int(self._sign[s]), "by": SOURCES[self._source[s]],
+                "orientation_pending": bool(self._pending[s]),
+                "rest_pending": bool(self._rest_pending[s]),
+                "settled": self.settled(s)}  # fmt: skip
+
+    def learnt(self) -> dict[str, PouchCalibration]:
+        """What the pouches' calibrations are now, for the calibration file: every pouch
+        whose sign is decided and whose rest is not in doubt (and those remembered after
+        they left their slots). Clears :attr:`dirty`."""
+        self.dirty.clear()
+        out = {p: e for p, (e, src) in self._known.items() if src == _KEPT}
+        for pouch, s in self._slot_of.items():
+            entry = self._entry(s)
+            if entry is not None:
+                out[pouch] = entry
+        return out
+
+    def _entry(self, s: int) -> PouchCalibration | None:
+        """Slot ``s``'s calibration as a file entry, or None while its sign or rest is not
+        decided (or the config fixes the sign: that is the config's, not the rig's)."""
+        cal, pouch = self._calibration[s], self._pouch_of[s]
+        if (cal is None or self._pending[s] or self._rest_pending[s] or not self.settled(s)
+                or self._source[s] == _CONFIG):  # fmt: skip
+            return None
+        rest = to_global(cal.rest_local, cal.rot, cal.origin)
+        old = self._known.get(pouch, (None, 0))[0] or self.options.calibration.get(pouch)
+        by = SOURCES[self._source[s]]
+        entry = PouchCalibration(
+            orientation=int(self._sign[s]),
+            decided_by=old.decided_by if by in ("file", "kept") and old else by,
+            rest_markers=[tuple(map(float, r)) for r in rest],
+            rest_height_mm=float(cal.rest_height_mm),
+            noise_mm=(ori.noise_mm(self._wst[s], self.orientation_options)
+                      if self._watching[s] else None),
+            heater=self.options.heater_of.get(pouch),
+        )  # fmt: skip
+        if old is None:
+            return entry
+        return msgspec.structs.replace(  # what commissioning measured stays
+            old, orientation=entry.orientation, decided_by=entry.decided_by,
+            rest_markers=entry.rest_markers, rest_height_mm=entry.rest_height_mm,
+            noise_mm=entry.noise_mm or old.noise_mm)  # fmt: skip
+
+    # ---- the sign and the rest -------------------------------------------------------------
+
+    def _heater_states(self, pouches: list[str], t_ns: np.ndarray) -> np.ndarray:
+        """(3, P): each frame's heater level, phase and quiet time (:meth:`HeaterTrack.states`;
+        NaN for pouches without commands)."""
+        track = self.heater
+        if track is None or not len(track):
+            n = len(pouches)
+            out = self._no_heat.get(n)
+            if out is None:
+                if len(self._no_heat) > 64:
+                    self._no_heat.clear()
+                out = self._no_heat[n] = np.full((3, n), np.nan)
+                out.flags.writeable = False
+            return out
+        of = self.options.heater_of
+        return track.states([of.get(p, p) for p in pouches] if of else pouches, t_ns)
+
+    def _watched(self, i: int, s: int, ev: int, flags: np.ndarray) -> None:
+        """Row ``i``'s frame made slot ``s``'s watch report ``ev``; each change of what is
+        known restarts the reservoir (a segment offline), so live and offline agree."""
+        pouch, mode = self._pouch_of[s], self._mode(self._pouch_of[s])
         flags[i] |= _RESET
+        if ev & ori.DECIDED:
+            self._other["decided"] += 1
+            side = 1 if ev & ori.UP else -1
+            self._source[s] = _DEPARTURE if ev & ori.BY_DEPARTURE else _HEATING
+            self._pending[s] = False
+            if side != self._sign[s]:
+                self._turn(s)
+            self.dirty.add(pouch)
+            self.notices.append(("decided", pouch, f"height sign {side:+d} by the "
+                                                   f"{SOURCES[self._source[s]]}"))  # fmt: skip
+            if ev & ori.REST_AT_BASE:
+                self._rest_at_base(s)
+                self.notices.append(("rest", pouch, "rested below its first frames before "
+                                     "that heating (it started warm): rest taken there"))  # fmt: skip
+        if ev & ori.CONTRADICTED:
+            self._other["contradicted"] += 1
+            if mode == "auto":
+                self._pending[s], self._source[s] = True, _WINDING
+                self.notices.append(("contradicted", pouch, "a heating from rest moved it the "
+                                     "other way: its sign is learnt again (check the heater "
+                                     "wiring: `rt-estimator commission`)"))  # fmt: skip
+            else:
+                ori.set_side(self._wst[s], int(self._sign[s]))
+                self.notices.append(("contradicted", pouch, f"a heating from rest moved it "
+                                     f"against its configured sign ({mode}): check the "
+                                     "config and the heater wiring"))  # fmt: skip
+        if ev & ori.REST_OK:
+            self._rest_pending[s] = False
+        if ev & ori.REST_LOW:
+            self._rest_pending[s] = True
+            self._other["rest_low"] += 1
+            self.notices.append(
+                (
+                    "rest_low",
+                    pouch,
+                    "sinks below its rest with the heater off: "
+                    "it started warm; its rest is taken again once it cools",
+                )
+            )
+        if ev & ori.RECALIBRATE:
+            self._other["rest_recalibrated"] += 1
+            self._rest_again(s)
+            self.dirty.add(pouch)
+            self.notices.append(("rest", pouch, "rest taken again, cooled"))
+
+    def _turn(self, s: int) -> None:
+        """The sign turned: the calibration flips (the slot restarts)."""
+        self._sign[s] = -self._sign[s]
+        self._set_calibration(s, flip(self._calibration[s]))
         self._tally[_N_REORIENTED + 1] += 1
-        return 1
+
+    def _rest_at_base(self, s: int) -> None:
+        """The rest moves to where the pouch rested before the heating that decided (lower
+        than its first frames): only the centre's height changes, along the local z."""
+        st = self._wst[s]
+        shift = int(self._sign[s]) * (ori.base(st) - ori.d_rest(st))
+        cal = self._calibration[s]
+        local = cal.rest_local.copy()
+        local[CENTRE, 2] += shift
+        self._set_calibration(
+            s, cal._replace(rest_local=local, rest_height_mm=cal.rest_height_mm + shift)
+        )
+        ori.rest_moved(st, ori.base(st))
+        self._rest_pending[s] = False
+
+    def _rest_again(self, s: int) -> None:
+        """Calibrate slot ``s`` again from its latest frames (it has cooled to rest)."""
+        frames = self._cal_frames[s]
+        mean = frames.mean(axis=0)
+        self._cal_sum[s] = mean * self.options.pose_frames
+        self._set_calibration(s, calibrate(mean, int(self._sign[s])))
+        ori.rest_moved(self._wst[s], float(np.mean([lift(f, self._wst[s, :3]) for f in frames])))
+        self._rest_pending[s] = False
+
+    def _mode(self, pouch: str) -> str:
+        opts = self.options
+        return opts.orientation_by_pouch.get(pouch, opts.orientation)
 
     # ---- slots -----------------------------------------------------------------------------
 
@@ -504,26 +695,65 @@ class Intake:
         self._pouch_of[s] = pouch
         self._ints[s] = 0
         self._ints[s, _SEEN] = now_ns
-        mode = opts.orientation_by_pouch.get(pouch, opts.orientation)
-        known = self._decided.pop(pouch, None) if mode == "auto" else None
-        o = (Orientation(mode, self._orientation_options, self._orient[s]) if known is None
-             else Orientation.decided_as(known, self._orientation_options))  # fmt: skip
-        self._orientation[s] = o
-        self._sign[s], self._pending[s], self._watch[s] = o.sign, o.pending, False
+        self._watching[s] = self._rest_pending[s] = False
+        mode = self._mode(pouch)
+        entry, source = self._known.get(pouch, (None, 0)) if mode == "auto" else (None, 0)
+        kept = self._decided.pop(pouch, None) if mode == "auto" else None
+        if mode != "auto":
+            self._sign[s], self._source[s], self._pending[s] = int(mode), _CONFIG, False
+        elif entry is not None:
+            self._sign[s], self._source[s], self._pending[s] = entry.orientation, source, False
+            self._from_file(s, entry)
+        elif kept is not None:
+            self._sign[s], self._source[s], self._pending[s] = kept, _KEPT, False
+        else:
+            self._sign[s], self._source[s], self._pending[s] = 1, _WINDING, True
         return s, ("", "")
 
+    def _from_file(self, s: int, entry: PouchCalibration) -> None:
+        """Serve slot ``s`` from its calibration file entry from the first frame on (the
+        kernel checks that frame fits it)."""
+        rest = np.array(entry.rest_markers, dtype=np.float64)
+        k = self.options.pose_frames
+        self._ints[s, _CAL_N], self._ints[s, _KNOWN] = k, 1
+        self._cal_frames[s] = rest
+        self._cal_sum[s] = rest * k
+        self._set_calibration(s, entry.calibration())
+        normal = np.ascontiguousarray(pouch_frame(rest)[0][2])
+        ori.watch_start(self._wst[s], normal, rest[None], int(self._sign[s]), True,
+                        self.orientation_options, sigma=entry.noise_mm)  # fmt: skip
+        self._wblk[s], self._wring[s] = 0.0, 0.0
+        self._watching[s] = True
+
+    def _unfit(self, pouch: str, s: int) -> None:
+        """The first frame does not fit the file's rest pose: learn the rest again (the sign
+        is the labelling's, which moving a pouch does not change)."""
+        self._other["unfit"] += 1
+        self._known.pop(pouch, None)
+        self._watching[s] = False
+        self.dirty.add(pouch)
+        self.notices.append(("unfit", pouch, "its markers no longer fit the calibration file "
+                             f"(moved more than {self.options.moved_mm:g} mm?): calibrating "
+                             "it again"))  # fmt: skip
+
     def _release(self, pouch: str) -> None:
-        s = self._slot_of.pop(pouch)
-        o = self._orientation[s]
-        if o is not None and o.mode == "auto" and o.decided:  # the sign is the labelling's
-            self._decided[pouch] = o.sign
+        s = self._slot_of[pouch]
+        entry = self._entry(s) if self._mode(pouch) == "auto" else None
+        if entry is not None:  # served again from its first frame, if it still fits
+            self._known[pouch] = (entry, _KEPT)
+            self._known.move_to_end(pouch)
+            while len(self._known) > self.options.max_pouches + len(self.options.calibration):
+                self._known.popitem(last=False)
+        elif self._mode(pouch) == "auto" and not self._pending[s] and self._source[s] != _CONFIG:
+            self._decided[pouch] = int(self._sign[s])  # the sign is the labelling's
             while len(self._decided) > self.options.max_pouches:
                 self._decided.popitem(last=False)
+        del self._slot_of[pouch]
         self._pouch_of[s] = None
         self._ints[s] = 0
         self._calibration[s] = None
-        self._orientation[s] = None
-        self._watch[s] = False
+        self._watching[s] = False
+        self._pending[s] = self._rest_pending[s] = False
         self._free.append(s)
 
     def _sweep(self, now_ns: int) -> None:
@@ -539,16 +769,30 @@ class Intake:
             self._other["expired"] += 1
             self._release(self._pouch_of[s])
 
-    def _calibrate(self, s: int) -> None:
+    def _calibrate(self, s: int, level: float) -> None:
         """The calibration from the frames summed so far (the kernel asked for it): once
-        settled, with the height sign's prior, and the sign's watch begins."""
-        n, o = int(self._ints[s, _CAL_N]), self._orientation[s]
-        settled = n >= self.options.pose_frames
-        if settled:
-            o.settle(self._cal_frames[s, :n])
-        self._watch[s] = settled and o.watching
-        self._sign[s], self._pending[s] = o.sign, o.pending
-        self._set_calibration(s, calibrate(self._cal_sum[s] / n, o.sign))
+        settled, the rest-height prior and the watch of the sign and the rest begin."""
+        n = int(self._ints[s, _CAL_N])
+        pouch = self._pouch_of[s]
+        frames = self._cal_frames[s, :n]
+        if n >= self.options.pose_frames:
+            normal = np.ascontiguousarray(pouch_frame(frames)[0][2])
+            decided = 0 if self._pending[s] else int(self._sign[s])
+            heard = not np.isnan(level)
+            d_rest, sigma = ori.watch_start(self._wst[s], normal, frames, decided, heard,
+                                            self.orientation_options)  # fmt: skip
+            self._wblk[s], self._wring[s] = 0.0, 0.0
+            o = self.orientation_options
+            if self._pending[s]:  # the prior: a provisional frame for the reservoir only
+                clear = abs(d_rest) >= max(o.prior_k * sigma, o.prior_min_mm)
+                self._sign[s] = (1 if d_rest > 0 else -1) if clear else 1
+                self._source[s] = _REST_PRIOR if clear else _WINDING
+            self._watching[s] = True
+        else:
+            self._watching[s] = False  # until it settles again
+        self._set_calibration(s, calibrate(self._cal_sum[s] / n, int(self._sign[s])))
+        if n >= self.options.pose_frames and pouch is not None:
+            self.dirty.add(pouch)
 
     def _set_calibration(self, s: int, cal: Calibration) -> None:
         rest = self.options.rest_height_mm.get(self._pouch_of[s])
@@ -578,27 +822,26 @@ def _marker_array(markers: Sequence[Sequence[tuple[float, float, float] | None]]
 
 # ---- the kernel ------------------------------------------------------------------------------
 
-_ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N = range(8)
-_NINT = 8
+_ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N, _KNOWN, _RING_I = range(10)
+_NINT = 10
 """Columns of the per-slot int64 state."""
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, sign, pending,
-           frames, m, now_ns, heights, tally):  # fmt: skip
-    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order; then, unless a
-    frame asks for a calibration, watch the height signs and turn the heights by them.
+def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, frames, m, now_ns, heights, tally,
+           watching, heater, wst, wblk, wring, wp, wev):  # fmt: skip
+    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order, and watch the
+    settled pouches' height signs and rests (:func:`..core.orientation.watch_step`).
 
     ``frames`` is :attr:`Batch.ints` (slot, seq, t_ns; code, flags and filled bits are
-    written here, code 0 = accepted), ``heights`` gets the measured heights (NaN unless
-    accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
-    ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
-    batch are judged in order. Returns how many frames need Python afterwards (a
-    calibration to compute, a rejection to describe, a slot to reset, a sign decided:
-    :data:`_DECIDED`), and whether a calibration left the watch and the signs to Python
-    (:meth:`Intake._watch_orientation`: a calibration starts a watch).
+    written here, code 0 = accepted), ``heights`` gets the winding's measured heights (NaN
+    unless accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
+    ``tally``, what a watch reports into ``wev``. A slot of −1 (a frame already refused) is
+    skipped. Frames of one slot in one batch are judged in order. Returns how many frames
+    need Python afterwards (a calibration to compute, a rejection to describe, a slot to
+    reset, a watch's report).
     """
-    events, calibrated = 0, False
+    events = 0
     for i in range(frames.shape[1]):
         s = frames[0, i]
         if s < 0:
@@ -607,9 +850,9 @@ def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, si
         c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
                                             cal_frames[s], rest[s], frames[1, i], frames[2, i],
                                             m[i], now_ns)  # fmt: skip
-        frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
         tally[_N_MISSING + 1] += missing
         if c:
+            frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
             tally[c] += 1
             events += 1
             continue
@@ -619,23 +862,15 @@ def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, si
         tally[_N_RESTART + 1] += (f & _RESTART) != 0
         tally[_N_RELABELLED + 1] += (f & _RELABELLED) != 0
         tally[_N_CLOCK_JUMP + 1] += (f & _CLOCK_JUMP) != 0
-        events += (f & (_CALIBRATE | _RESET)) != 0
-        calibrated |= (f & _CALIBRATE) != 0
-    if calibrated:
-        return events, True
-    for i in range(frames.shape[1]):  # after the judging, in order, as Python would
-        s = frames[0, i]
-        if s >= 0 and frames[3, i] == 0 and watch[s]:
-            side = decide_step(m[i], orient[s])
-            if side != 0:
-                watch[s], pending[s], sign[s] = False, False, side
-                frames[4, i] |= _DECIDED
-                events += 1
-    for i in range(frames.shape[1]):
-        s = frames[0, i]
-        if s >= 0:
-            heights[i] *= sign[s]
-    return events, False
+        if watching[s] and not f & _CALIBRATE:
+            ev = watch_step(m[i], heater[0, i], heater[1, i], heater[2, i], frames[2, i] * 1e-9,
+                            wst[s], wblk[s], wring[s], wp)  # fmt: skip
+            if ev:
+                wev[i] = ev
+                f |= _WATCHED
+        frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
+        events += (f & (_CALIBRATE | _RESET | _WATCHED | _UNFIT)) != 0
+    return events
 
 
 @nb.njit(cache=True)
@@ -695,8 +930,12 @@ def _judge_one(p, st, last, fill_age, cal_sum, cal_frames, rest, seq, t_ns, m, n
         fill_age[k] = fill_age[k] + 1 if bits >> k & 1 else 0
     st[_ACTIVE], st[_SEQ], st[_T], st[_SEEN], st[_CAND_N] = 1, seq, t_ns, max(now_ns, t_ns), 0
     last[:] = m
-    if first or (f & (_RESTART | _GAP) and _moved(m, rest, moved)):
+    if first and st[_KNOWN] and _moved(m, rest, moved):
+        st[_KNOWN] = 0  # a calibration file's rest that this pouch no longer fits
+        f |= _UNFIT
+    if (first and not st[_KNOWN]) or (f & (_RESTART | _GAP) and _moved(m, rest, moved)):
         st[_CAL_N] = 0
+        st[_RING_I] = 0
         cal_sum[:] = 0.0
     if st[_CAL_N] < pose_frames:
         cal_sum += m
@@ -704,6 +943,9 @@ def _judge_one(p, st, last, fill_age, cal_sum, cal_frames, rest, seq, t_ns, m, n
         st[_CAL_N] += 1
         if st[_CAL_N] == 1 or st[_CAL_N] == pose_frames:
             f |= _CALIBRATE | _RESET
+    else:  # settled: the ring of the latest frames, for a rest taken again
+        cal_frames[st[_RING_I] % int(pose_frames)] = m
+        st[_RING_I] += 1
     if st[_CAL_N] < pose_frames:
         f |= _UNSETTLED
     return 0, f, bits, h, missing

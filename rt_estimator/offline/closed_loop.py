@@ -87,7 +87,7 @@ def simulate_closed_loop(
             cols["target"][i] = controller.target_ul
         for cmd in act.poll(t):
             duty = cmd.level
-            est.heater.add(pouch, cmd.t_ns, duty)
+            est.heater.add(pouch, cmd.t_ns, duty, heartbeat=cmd.reason == "heartbeat")
     return ClosedLoopRun(
         np.arange(n) / rate,
         cols["target"],

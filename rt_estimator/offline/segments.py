@@ -196,7 +196,7 @@ class _Reader:
         self.source, self.cut, self.counts = source, cut, counts
         self.max_frames = round(MAX_SEGMENT_S * fps)
         self.intake = intake_for(config, fps)
-        self.heater = HeaterTrack()
+        self.heater = self.intake.heater = HeaterTrack()
         self.pouches: dict[str, _Pouch] = {}
 
     def segments(self, truth: bool = True) -> Iterator[Segment]:
@@ -220,7 +220,13 @@ class _Reader:
                 self.counts[f"invalid_{kind}"] += 1
                 continue
             if kind == "heater":
-                self.heater.add(msg.pouch, msg.t_ns, msg.level, (msg.cycle, msg.repeat))
+                self.heater.add(
+                    msg.pouch,
+                    msg.t_ns,
+                    msg.level,
+                    (msg.cycle, msg.repeat),
+                    heartbeat=msg.reason == "heartbeat",
+                )
             else:
                 self._truth(self.pouches.setdefault(msg.pouch, _Pouch()), msg)
         for name, p in self.pouches.items():
@@ -245,8 +251,8 @@ class _Reader:
             p.early_truth = {q: r for q, r in p.early_truth.items() if q > a.seq}
         if a.reset and p.segment is not None:
             yield self._close(a.pouch, p)
-        if not a.settled:
-            return  # the daemon's estimates of these frames are all warming up
+        if not (a.settled and a.known):
+            return  # the daemon's estimates of these frames are warming up, or carry no height
         cmd = self.heater.command_at(a.pouch, a.t_ns)
         level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])
         if self.cut == "cycle":

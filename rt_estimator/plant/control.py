@@ -130,15 +130,17 @@ class Controller:
         """Take one estimate (arrived at ``t_s``); the decision and state it leads to."""
         with self._lock:
             target = self.target_ul
-            if est.flags.warming_up or est.flags.gap:
-                status, duty = "invalid", 0.0
+            unknown = est.volume_ul is None or any(p.volume_ul is None for p in est.predictions)
+            if est.flags.warming_up or est.flags.gap or unknown:
+                status, duty = "invalid", 0.0  # no volume to act on: unknown is not a number
                 self.reset()
+                est = _as_zero(est) if unknown else est
             elif target is None:
                 status, duty = "released", 0.0
                 self.reset()
             else:
                 status, duty = "tracking", self._duty(target, est, t_s)
-            if est.predictions[0].volume_ul > self.config.cutoff_ul and duty > 0:
+            if duty > 0 and est.predictions[0].volume_ul > self.config.cutoff_ul:
                 status, duty = "over_volume", 0.0
             if status != "invalid":
                 self._valid_s = t_s
@@ -198,6 +200,13 @@ class Controller:
             duty=duty,
             heater_on=duty > 0,
         )
+
+
+def _as_zero(est: Estimate) -> Estimate:
+    """An estimate without volumes (its pouch's sign or rest pending), with 0 in their place
+    for the ControlState's numbers (its status says they are not measurements)."""
+    preds = [msgspec.structs.replace(p, height_mm=0.0, volume_ul=0.0) for p in est.predictions]
+    return msgspec.structs.replace(est, height_mm=0.0, volume_ul=0.0, predictions=preds)
 
 
 class Thermostat(Controller):

@@ -159,6 +159,10 @@ class Variant(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=T
     rough: RoughCapture = RoughCapture()
     noise_mm: float | None = None
     """Capture noise per axis instead of the capture's own (None: as given)."""
+    h_max_mm: tuple[float, float] | None = None
+    """Range of the largest bulge of the film (None: the twin's, 2.7–3.3 mm)."""
+    warm_s: float = 0.0
+    """Heated at full power this long before the first frame: the pouch starts inflated."""
 
 
 VARIANTS: dict[str, Variant] = {
@@ -183,6 +187,13 @@ VARIANTS: dict[str, Variant] = {
         Variant(name="precise", noise_mm=0.05,
                 about="a well-calibrated capture (0.05 mm): the noise floor no longer hides "
                       "what happens in a second"),
+        Variant(name="flat", labels="mirrored", rest_mm=(0.0, 0.0),
+                about="the centre marker coplanar with the corners at rest, mirror-labelled: "
+                      "the rest height says nothing of the sign"),
+        Variant(name="weak", rest_mm=(0.0, 0.0), h_max_mm=(0.15, 0.3),
+                about="a flat pouch that inflates 0.15–0.3 mm at most"),
+        Variant(name="warm-start", warm_s=30.0,
+                about="heated 30 s before the first frame: it starts inflated, then cools"),
     )
 }  # fmt: skip
 """The named variants, each one change from the twin but ``issue-16`` (the user's case)."""
@@ -277,6 +288,8 @@ def draw_variant_pouch(variant: Variant, seed: int, pouch: str) -> tuple[PouchPa
         changes["rotation"] = tuple(map(float, rot.ravel()))
     if variant.rest_mm is not None:
         changes["rest_mm"] = float(rng.uniform(*variant.rest_mm))
+    if variant.h_max_mm is not None:
+        changes["h_max_mm"] = float(rng.uniform(*variant.h_max_mm))
     extras = np.array([rng.uniform(lo, hi) for lo, hi in EXTRA_RANGES.values()])
     return msgspec.structs.replace(params, **changes), extras
 
@@ -441,7 +454,8 @@ def simulate_variant(
     capture: CaptureParams | None = None,
     t0_ns: int = 0,
 ) -> VariantRun:
-    """One pouch of ``variant`` from rest through a heater series (one duty per frame)."""
+    """One pouch of ``variant`` from rest (or, ``warm_s``, heated) through a heater series
+    (one duty per frame)."""
     v = VARIANTS[variant] if isinstance(variant, str) else variant
     capture = capture or CaptureParams()
     if v.noise_mm is not None:
@@ -450,6 +464,9 @@ def simulate_variant(
     heater = np.ascontiguousarray(heater, dtype=np.float64)
     if heater.ndim != 1 or not np.all((heater >= 0) & (heater <= 1)):
         raise ValueError("heater must be a 1-D series of duties in [0, 1]")
+    warm = round(v.warm_s * capture.rate_hz)
+    if warm:
+        heater = np.concatenate([np.ones(warm), heater])
     p, n = params.vector(), len(heater)
     s = np.empty(_NS)
     _rest_v(p, extras, s)
@@ -467,7 +484,11 @@ def simulate_variant(
            v.rough.vector(capture.rate_hz), v.capture == "rough", heater, dt,
            max(1, math.ceil(dt / MAX_SUBSTEP_S)), s, cs, fs, rng, noisy, true, aux, jitter,
            delivered)  # fmt: skip
-    t_ns = t0_ns + np.round(np.arange(n) * (1e9 / capture.rate_hz)).astype(np.int64) + jitter
+    kept = slice(warm, None)  # the warming frames were never captured
+    noisy, true, aux, jitter = noisy[kept], true[kept], aux[kept], jitter[kept]
+    delivered, heater = delivered[kept], heater[kept]
+    t_ns = (t0_ns + np.round(np.arange(n - warm) * (1e9 / capture.rate_hz)).astype(np.int64)
+            + jitter)  # fmt: skip
     np.maximum(t_ns, 0, out=t_ns)
     a = aux.T
     return VariantRun(t_ns, noisy, true, a[0], a[1], heater, a[2], a[3], a[4], delivered, params)

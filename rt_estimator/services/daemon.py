@@ -28,6 +28,7 @@ import zenoh
 from .. import __version__
 from ..bus.keys import estimator_key, key, parse_key, parse_rig_key, rig_key
 from ..bus.messages import (
+    CalibrationState,
     Estimate,
     Health,
     HeaterCommand,
@@ -40,6 +41,12 @@ from ..bus.messages import (
 )
 from ..bus.session import BusOptions, open_session
 from ..core.model import ModelError, load_model
+from ..estimation.calibration import (
+    CalibrationError,
+    RigCalibration,
+    load_calibration,
+    save_calibration,
+)
 from ..estimation.config import EstimatorConfig
 from ..estimation.estimator import Estimator
 from ..estimation.intake import REJECTIONS, REPAIRS, Rejected
@@ -88,7 +95,11 @@ class Daemon:
         self.config = config
         self.bus = bus
         self.model_path = Path(config.model)
-        self.estimator = Estimator(load_model(self.model_path), config)
+        self.calibration_path = config.calibration_path()
+        self.calibration_error: str | None = None
+        self._calibration = self._read_calibration()
+        self.calibration_written_ns = 0
+        self.estimator = Estimator(load_model(self.model_path), config, self._calibration)
         self.started = time.monotonic()
         self.frames_in = 0
         self.estimates_out = 0
@@ -251,6 +262,7 @@ class Daemon:
         if self._recorder is not None:
             self._recorder.stop()
         self._publish_health(health)
+        self._keep_calibration()
 
     # ---- the latency path -------------------------------------------------------------------
 
@@ -391,7 +403,7 @@ class Daemon:
                 if allow and cmd.pouch not in allow:
                     self._heater_refused("unknown_pouch", f"{cmd.pouch!r} is not served here")
                     continue
-                track.add(cmd.pouch, cmd.t_ns, cmd.level)
+                track.add(cmd.pouch, cmd.t_ns, cmd.level, heartbeat=cmd.reason == "heartbeat")
         except zenoh.ZError:  # the input session closed
             self._heater_sub = None
 
@@ -444,7 +456,67 @@ class Daemon:
                 self._take_heater_commands()
             self._publish_health(pub)
 
+    # ---- the calibration file ---------------------------------------------------------------
+
+    def _read_calibration(self) -> RigCalibration | None:
+        """The rig's calibration file, or None (missing, unusable: every pouch is learnt)."""
+        path = self.calibration_path
+        if path is None:
+            return None
+        if not path.exists():
+            log.info("no calibration file at %s: learning every pouch (it is kept there)", path)
+            return None
+        try:
+            cal = load_calibration(path, self.config.name)
+        except CalibrationError as exc:
+            self.calibration_error = str(exc)
+            log.warning("%s: learning every pouch afresh (the file is kept as %s.rejected)", exc,
+                        path.name)  # fmt: skip
+            return None
+        log.info("calibration of %d pouches from %s", len(cal.pouches), path)
+        return cal
+
+    def _keep_calibration(self) -> None:
+        """Write what was learnt into the calibration file when it changed (health thread, and
+        at the stop): the file's other pouches are kept; a file that could not be read at
+        start is kept aside as ``<name>.rejected`` first."""
+        path, intake = self.calibration_path, self.estimator.intake
+        with self._lock:
+            notices = _drain(intake.notices)
+            learnt = intake.learnt() if path is not None and intake.dirty else None
+        for what, pouch, detail in notices:
+            level = logging.INFO if what in ("decided", "rest") else logging.WARNING
+            log.log(level, "%s: %s", pouch, detail)
+        if learnt is None:
+            return
+        base = self._calibration
+        pouches = {**(base.pouches if base else {}), **learnt}
+        if not pouches:
+            return
+        cal = RigCalibration(name=self.config.name, written_by="run", pouches=pouches)
+        try:
+            if self.calibration_error and path.exists() and base is None:
+                path.replace(path.with_name(path.name + ".rejected"))
+            save_calibration(path, cal)
+        except OSError as exc:
+            self.calibration_error = f"{path}: cannot write: {exc.strerror}"
+            self._rate_log.warning("calibration-write", self.calibration_error)
+            return
+        self._calibration = cal
+        self.calibration_error = None
+        self.calibration_written_ns = time.time_ns()
+
+    def calibration_state(self) -> CalibrationState:
+        intake = self.estimator.intake
+        return CalibrationState(
+            file=self.calibration_path.name if self.calibration_path else None,
+            pouches=len(self._calibration.pouches) if self._calibration else 0,
+            error=self.calibration_error, written_ns=self.calibration_written_ns,
+            pending=intake.pending_pouches(), sources=dict(intake.sources()),
+        )  # fmt: skip
+
     def _publish_health(self, pub: zenoh.Publisher) -> None:
+        self._keep_calibration()
         self.last_health = health = self.health()
         with contextlib.suppress(zenoh.ZError):  # the session may be closing
             pub.put(encode(health))
@@ -475,6 +547,10 @@ class Daemon:
             missing=counts["missing"],
             late=self.late,
             latency=_latency(lat),
+            calibration={
+                **{k: counts[k] for k in _CALIBRATION_COUNTS if counts[k]},
+                "pending": len(self.estimator.intake.pending_pouches()),
+            },
             recording=rec,
         )
 
@@ -497,6 +573,7 @@ class Daemon:
             rejected={r: counts[r] for r in REJECTIONS if counts[r]},
             reloads=self.reloads,
             last_reload_error=self.last_reload_error,
+            calibration=self.calibration_state(),
         )
 
     # ---- hot reload -------------------------------------------------------------------------
@@ -550,6 +627,16 @@ class Daemon:
         from .metrics import DaemonCollector
 
         return MetricsServer(self.config.metrics, DaemonCollector(self))
+
+
+_CALIBRATION_COUNTS = ("decided", "contradicted", "rest_low", "rest_recalibrated", "unfit")
+
+
+def _drain(q) -> list:
+    out = []
+    while q:
+        out.append(q.popleft())
+    return out
 
 
 def _start_threads(*jobs: tuple) -> list[threading.Thread]:

@@ -120,6 +120,8 @@ class _Live:
         for name, p in self.pouches.items():
             if p.seq and p.warming[-1]:  # the reservoir's washout: its predictions mean nothing
                 line += f" | {name.removeprefix('gripper-')}: warming up"
+            elif p.seq and p.volume[-1] is None:  # its height sign is not decided yet
+                line += f" | {name.removeprefix('gripper-')}: learning its sign"
             elif p.seq:
                 ahead = f"{self.horizons[-1]:g} s" if self.horizons else "?"
                 line += (f" | {name.removeprefix('gripper-')}: {p.volume[-1]:5.0f} µL, "
@@ -150,7 +152,7 @@ def accuracy(pouches: dict[str, _Pouch], horizons_frames: tuple[int, ...], fps: 
         for p in pouches.values():
             for j, seq in enumerate(p.seq):
                 target = p.truth.get(seq + h)
-                if p.warming[j] or target is None:
+                if p.warming[j] or target is None or p.height[j] is None:
                     continue
                 true_h.append(target[0])
                 true_v.append(target[1])
@@ -199,8 +201,11 @@ def run_demo(
     started = time.monotonic()
     with Launcher(out / "logs") as run:
         live = _Live(run.session, zenoh)
+        # The run's own calibration file: each demo learns its signs and rests afresh.
+        calibration = out / "calibration.json"
+        calibration.unlink(missing_ok=True)
         run.start("estimator", "run", "--model", str(model), "--name", NAME,
-                  "--record", str(out / "rec"))  # fmt: skip
+                  "--record", str(out / "rec"), "--calibration", str(calibration))  # fmt: skip
         status(f"bus {run.hub}: starting the estimator (model {m.model_id}, "
                f"N = {m.spec.n_units}) …")  # fmt: skip
         # Compiling the kernels on a fresh machine takes a while: each waits for the one before.
@@ -232,6 +237,7 @@ def run_demo(
     files = sorted((out / "rec").glob("*.mcap"))
     summary = _summary(live, m, ran_s, time.monotonic() - started, files, stop.is_set())
     summary["bus"] = run.hub
+    summary["calibration"] = _calibration(calibration)
     if plot and files:
         from ..viz.plots import plot_live
 
@@ -263,6 +269,19 @@ def _summary(live: _Live, model, ran_s: float, wall_s: float, files: list[Path],
         "accuracy": [msgspec.to_builtins(a) for a in rows],
         "files": [str(f) for f in files],
     }
+
+
+def _calibration(path: Path) -> dict:
+    """What the estimator learnt of each pouch (its sign, and by what) and kept in ``path``."""
+    from ..estimation.calibration import CalibrationError, load_calibration
+
+    try:
+        cal = load_calibration(path)
+    except (CalibrationError, OSError) as e:
+        return {"file": str(path), "error": str(e), "pouches": {}}
+    pouches = {p: {"orientation": c.orientation, "decided_by": c.decided_by}
+               for p, c in cal.pouches.items()}  # fmt: skip
+    return {"file": str(path), "pouches": pouches}
 
 
 def report(s: dict, out: Path) -> str:
@@ -305,8 +324,15 @@ def report(s: dict, out: Path) -> str:
                 f"  {what:<16}{a['frames']:>7}{model:>14}{persistence:>13}"
                 f"{a['volume_mae_ul']:>10.1f}{a['persistence_volume_mae_ul']:>13.1f}"
             )
+    if cal := s.get("calibration"):
+        learnt = ", ".join(f"{p} {c['orientation']:+d} (by the {c['decided_by']})"
+                           for p, c in cal["pouches"].items())  # fmt: skip
+        lines.append(f"height signs learnt and kept: {learnt or 'none yet'}"
+                     + (f" ({cal['error']})" if cal.get("error") else ""))  # fmt: skip
     lines.append("files written:")
     lines += [f"  {f} ({Path(f).stat().st_size / 2**20:.1f} MiB)" for f in s["files"]]
+    if cal and cal["pouches"]:
+        lines.append(f"  {cal['file']}")
     if s.get("plot"):
         lines.append(f"  {s['plot']}")
     lines.append(f"  {out / 'summary.json'} (logs in {out / 'logs'})")

@@ -255,6 +255,11 @@ def horizon_name(horizon_frames: int, horizon_s: float) -> str:
     return f"+{horizon_s:.2f} s ({horizon_frames} fr)"
 
 
+def _ul(volume_ul: float | None) -> str:
+    """A volume for a label; "? µL" while the pouch's sign or rest is pending (null)."""
+    return "? µL" if volume_ul is None else f"{volume_ul:.0f} µL"
+
+
 def _label(p: Sequence[float], text: str, colour: Color) -> TextPrimitive:
     pose = Pose(
         position=Vector3(x=p[0] * MM, y=p[1] * MM, z=p[2] * MM + _LABEL_UP_M), orientation=_IDENTITY
@@ -281,12 +286,15 @@ def estimate_scene(est: Estimate, centre: Sequence[float] | None = None) -> Scen
     if centre is not None:
         path.append(Point3(x=centre[0] * MM, y=centre[1] * MM, z=centre[2] * MM))
         colours.append(MEASURED)
-        labels.append(_label(centre, f"{est.pouch} {est.volume_ul:.0f} µL", MEASURED))
+        labels.append(_label(centre, f"{est.pouch} {_ul(est.volume_ul)}", MEASURED))
     for k, p in enumerate(est.predictions):
         colour = horizon_colour(k, n)
         name = horizon_name(p.horizon_frames, p.horizon_s)
         spheres, lines = _shape(p.markers, colour, _PREDICTED_M)
-        meta = {"height_mm": f"{p.height_mm:.3f}", "volume_ul": f"{p.volume_ul:.1f}"}
+        meta = {
+            "height_mm": "unknown" if p.height_mm is None else f"{p.height_mm:.3f}",
+            "volume_ul": "unknown" if p.volume_ul is None else f"{p.volume_ul:.1f}",
+        }
         entities.append(
             _entity(est.pouch, f"predicted {name}", est.t_ns, spheres, lines, None, meta)
         )
@@ -294,7 +302,7 @@ def estimate_scene(est: Estimate, centre: Sequence[float] | None = None) -> Scen
         path.append(Point3(x=c[0] * MM, y=c[1] * MM, z=c[2] * MM))
         colours.append(colour)
         if k == n - 1:  # one label per end of the path: a label costs as much as a sphere
-            labels.append(_label(c, f"+{p.horizon_s:.2f} s {p.volume_ul:.0f} µL", colour))
+            labels.append(_label(c, f"+{p.horizon_s:.2f} s {_ul(p.volume_ul)}", colour))
     if len(path) > 1:
         line = LinePrimitive(
             type=LinePrimitiveLineType.LineStrip,

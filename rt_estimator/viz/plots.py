@@ -320,12 +320,15 @@ def plot_live(paths, out: str | Path) -> Path:
         k = len(e[-1].predictions) - 1
         ahead_s = e[-1].predictions[k].horizon_s
         t = (np.array([m.t_ns for m in e]) - t0) / 1e9
-        ax.plot(t, [m.volume_ul for m in e], color="0.75", lw=0.5, label="measured")
+        nan = float("nan")  # a volume not known yet (null: the sign or rest pending) is a gap
+        ax.plot(t, [nan if m.volume_ul is None else m.volume_ul for m in e], color="0.75", lw=0.5,
+                label="measured")  # fmt: skip
         if pouch in truth:
             tt = (np.array([m.t_ns for m in truth[pouch]]) - t0) / 1e9
             ax.plot(tt, [m.volume_ul for m in truth[pouch]], color="k", lw=1.2, label="truth")
         ready = np.array([not m.flags.warming_up for m in e])
-        pred = np.array([m.predictions[k].volume_ul for m in e])
+        pred = np.array([nan if m.predictions[k].volume_ul is None else m.predictions[k].volume_ul
+                         for m in e])  # fmt: skip
         ax.plot(t[ready] + ahead_s, pred[ready], color="tab:red", lw=0.9,
                 label=f"predicted {ahead_s:g} s ahead")  # fmt: skip
         for on, off in _on_spans(heat.get(pouch, []), e[-1].t_ns):
