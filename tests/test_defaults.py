@@ -25,6 +25,10 @@ T0 = 1_700_000_000_000_000_000
 CYCLES = Schedule(pairs=((30, 5), (20, 5), (30, 5), (26, 5)), repeats=1, pause_s=2.0)
 """Four cycles (≈ 130 s) that inflate both pouches of every variant to over 1 mm."""
 HORIZONS = (1, 30)
+TRAINED = [v for v in VARIANTS if v not in ("weak", "warm-start")]
+"""The variants trained on here: a weak pouch never reaches 1 mm, and one that starts warm
+under these 5 s pauses never rests before a heating, so nothing of it is known (both have
+their own tests in test_orientation)."""
 
 
 def role(segment) -> str:
@@ -59,7 +63,7 @@ def test_the_first_round_is_one_of_each_variant():
 def recordings(tmp_path_factory):
     d = tmp_path_factory.mktemp("variants")
     out = {}
-    for name in VARIANTS:
+    for name in TRAINED:
         path = d / f"{name}.mcap"
         runs = record_variant(path, name, ["a", "b"], CYCLES.duration_s, 11,
                               schedules=dict.fromkeys("ab", CYCLES), t0_ns=T0)  # fmt: skip
@@ -67,7 +71,7 @@ def recordings(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", TRAINED)
 def test_defaults_follow_every_variant(recordings, name):
     path, runs = recordings[name]
     held = []  # the test segments, as train reads them (one pass over the file)
@@ -77,7 +81,10 @@ def test_defaults_follow_every_variant(recordings, name):
     model = result.model
     frames = sum(s["frames"] for s in model.provenance["segments"])
     delivered = sum(r.delivered.sum() for r in runs.values())
-    assert 0.95 * delivered < frames <= delivered - 2 * 23  # all read, but the calibrations
+    # all read, but the calibrations and what comes before each pouch's sign is decided by
+    # its first heating from rest (nothing is known of those frames, live or offline)
+    decided = sum(int(np.argmax(r.height_mm > 0.1)) for r in runs.values())
+    assert 0.97 * (delivered - decided) < frames <= delivered - 2 * 23
     meas = np.concatenate([s.height_mm for s in held])
     true = np.concatenate([s.true_height_mm for s in held])
     up = true > 1.0

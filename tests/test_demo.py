@@ -35,7 +35,10 @@ def on_bus(hub: str) -> dict[int, str]:
 @pytest.mark.slow
 def test_demo_runs_everything_summarises_and_leaves_nothing_behind(model_file, tmp_path):
     lines: list[str] = []
-    s = run_demo(model_file, tmp_path, seconds=8, status=lines.append)
+    s = run_demo(model_file, tmp_path, seconds=25, status=lines.append)  # the first heating
+    # decides each sign (the twin answers its heater after 5–12 s), kept in the run's file
+    assert {c["decided_by"] for c in s["calibration"]["pouches"].values()} == {"heating"}
+    assert set(s["calibration"]["pouches"]) == set(POUCHES)
     assert s["bus"] in lines[0]
     assert any("latency p50" in line for line in lines)
     assert set(s["pouches"]) == set(POUCHES)
@@ -74,7 +77,10 @@ def test_ctrl_c_stops_everything_cleanly_and_still_summarises(model_file, tmp_pa
     try:
         assert wait_for(lambda: any(" simulate " in c for c in on_bus(hub).values()), 60)
         assert wait_for(lambda: list(tmp_path.glob("*/rec/*.mcap")), 30)
-        time.sleep(4)
+        for line in iter(demo.stdout.readline, ""):  # until both signs are learnt
+            if line.count(" µL, in ") == len(POUCHES):
+                break
+        time.sleep(2)
         demo.send_signal(signal.SIGINT)
         out = demo.communicate(timeout=60)[0]
     finally:

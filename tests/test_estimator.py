@@ -35,13 +35,17 @@ def payload(pouch, seq, markers, t_ns=None) -> bytes:
     return encode(marker_frame(pouch, seq, T0 + seq * DT if t_ns is None else t_ns, markers))
 
 
+KNOWN = EstimatorConfig(orientation="+1")
+"""The twin's paper labelling, stated: these tests are not about learning the sign."""
+
+
 @pytest.fixture(scope="module")
 def model():
     return make_model(n_units=64, horizons=(1, 30))
 
 
 def test_one_estimate_per_frame_with_calibrated_height(model):
-    est = Estimator(model, EstimatorConfig(pose_frames=24))
+    est = Estimator(model, EstimatorConfig(pose_frames=24, orientation="+1"))
     outs = [est.process("lpm/p1/markers", payload("p1", i, m)) for i, m, _ in twin_frames(200)]
     assert all(isinstance(o, Estimate) for o in outs)
     assert [o.seq for o in outs] == list(range(200))
@@ -64,7 +68,7 @@ def test_pouch_pose_does_not_change_the_estimates(model):
     rng = np.random.default_rng(0)
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     q = q if np.linalg.det(q) > 0 else -q
-    est = Estimator(model)
+    est = Estimator(model, KNOWN)
     for i, m, _ in twin_frames(150, duty=1.0, capture=None):
         a = est.process("lpm/a/markers", payload("a", i, m))
         b = est.process("lpm/b/markers", payload("b", i, m @ q.T + [500.0, -200.0, 40.0]))
@@ -74,7 +78,7 @@ def test_pouch_pose_does_not_change_the_estimates(model):
 
 
 def test_a_gap_restarts_the_state_but_keeps_the_calibration(model):
-    est = Estimator(model)
+    est = Estimator(model, KNOWN)
     frames = list(twin_frames(300))
     for i, m, _ in frames[:100]:
         est.process("lpm/p1/markers", payload("p1", i, m))
@@ -87,7 +91,7 @@ def test_a_gap_restarts_the_state_but_keeps_the_calibration(model):
 
 
 def test_a_moved_pouch_is_calibrated_again(model):
-    est = Estimator(model)
+    est = Estimator(model, KNOWN)
     frames = list(twin_frames(200))
     for i, m, _ in frames[:60]:
         est.process("lpm/p1/markers", payload("p1", i, m))
@@ -99,11 +103,11 @@ def test_a_moved_pouch_is_calibrated_again(model):
 
 
 def test_rejected_frames_get_no_estimate_and_change_nothing(model):
-    est = Estimator(model)
+    est = Estimator(model, KNOWN)
     frames = list(twin_frames(80))
     for i, m, _ in frames[:60]:
         est.process("lpm/p1/markers", payload("p1", i, m))
-    ref = Estimator(model)
+    ref = Estimator(model, KNOWN)
     for i, m, _ in frames[:60]:
         ref.process("lpm/p1/markers", payload("p1", i, m))
     for bad in (b"{", payload("p1", 59, frames[59][1]), payload("p1", 10, frames[10][1])):
@@ -126,8 +130,8 @@ def test_heater_lookup_is_lagged_the_same_live_and_offline():
 
 
 def test_the_heater_reaches_the_model_input(model):
-    heated = Estimator(model)
-    cold = Estimator(model)
+    heated = Estimator(model, KNOWN)
+    cold = Estimator(model, KNOWN)
     heated.heater.add("p1", 0, 1.0)
     for i, m, _ in twin_frames(60):
         a = heated.process("lpm/p1/markers", payload("p1", i, m))
@@ -152,7 +156,7 @@ row = st.one_of(st.none(), st.lists(coords, min_size=3, max_size=3))
 )
 def test_decode_and_step_never_crash(model, frames):
     """Whatever arrives (valid or not), each frame is answered or rejected; states stay finite."""
-    est = Estimator(model)
+    est = Estimator(model, KNOWN)
     rest = next(twin_frames(1))[1].tolist()
     for seq, dt, markers in frames:
         ms = [None if r is None else [rest[k][j] + v for j, v in enumerate(r)] for k, r in
