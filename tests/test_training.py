@@ -279,3 +279,169 @@ def test_a_reading_error_stops_training_and_its_reader(recording, tmp_path):
               observe=lambda s, r: seen.append(s.name))  # fmt: skip
     assert seen == [s.name for s in read_segments(path)]
     assert not [t for t in threading.enumerate() if t.name == "read-ahead"]
+
+
+def persistence_role(s) -> str:
+    """Pouch a trains on its last, unheated stretch only; pouch b validates on two cycles."""
+    if s.pouch == "a":
+        return "train" if s.cycle is None else "test"
+    return "val" if s.cycle in (0, 1) else "test"
+
+
+def test_persistence_is_scored_on_the_candidates_validation_rows(recording):
+    path, _ = recording
+    cand = Candidate(ReservoirSpec(n_units=30), scale_mm=30.0)
+    horizons, washout = (1, 30), 100
+    result = train([path], [cand], horizons=horizons, washout=washout, progress=False,
+                   role=persistence_role)  # fmt: skip
+    val = [s for s in read_segments(path) if persistence_role(s) == "val"]
+    # The rows the candidates are scored on: their accumulator, built here independently.
+    from rt_estimator.core.readout import accumulate
+    from rt_estimator.core.reservoir import Reservoir, input_weights
+    from rt_estimator.offline.segments import encode_segment
+
+    enc = cand.encoding()
+    res = Reservoir(cand.spec, input_weights(cand.spec, enc.n_inputs))
+    acc = accumulate(res, [encode_segment(s, enc) for s in val], horizons, washout=washout,
+                     progress=False)  # fmt: skip
+    assert result.model.provenance["rows"]["val"] == acc.n_rows
+    centre_z = [15 * k + 3 * 2 + 2 for k in range(len(horizons))]
+    info = result.model.provenance["search_info"]
+    np.testing.assert_allclose(np.square(info["val_target_std_mm"]),
+                               acc.target_var[centre_z] * 30.0**2, rtol=1e-9)  # fmt: skip
+    # Persistence by hand: z(t + H) − z(t) of the centre's local z, over those rows.
+    for k, h in enumerate(horizons):
+        err, ys = [], []
+        for s in val:
+            z = s.local[:, 2, 2]
+            stop = len(z) - max(horizons)
+            err.append(z[washout + h : stop + h] - z[washout:stop])
+            ys.append(z[washout + h : stop + h])
+        want = np.sqrt(np.mean(np.square(np.concatenate(err)))) / np.std(np.concatenate(ys))
+        assert result.persistence[k] == pytest.approx(want, rel=1e-9)
+    # Trained on a pouch at rest, judged on one that heats: worse than holding the last frame,
+    # and it says so, in the result and in the model's provenance.
+    assert result.search[0]["score"] > np.mean(result.persistence)
+    assert any("worse than persistence" in w for w in result.warnings)
+    assert any("no training frame has the heater on" in w for w in result.warnings)
+    assert result.model.provenance["warnings"] == result.warnings
+
+
+def test_train_says_the_recording_is_short_and_how_much_to_record(recording, tmp_path, capsys):
+    path, _ = recording
+    out = tmp_path / "m.npz"
+    assert main(["train", str(path), "-o", str(out), "--units", "20", "--variant", "esn",
+                 "--horizons", "1,12", "--val-fraction", "0.2", "-q"]) == 0  # fmt: skip
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    # Per pouch: 4 heater cycles, 4 heatings of 9–18 s; the table of candidates beside
+    # persistence on the same frames; the warning with what to record, and why.
+    assert "data: 2 pouches" in lines[0] and "8 heater cycles, 8 heatings" in lines[0]
+    for pouch in ("a", "b"):
+        row = next(x.split() for x in lines if x.split()[:1] == [pouch])
+        assert row[2:5] == ["4", "4", "9–18"]
+    assert any("persistence" in x and "validation" in x for x in lines)
+    assert any(x.startswith("chosen: esn N=20") for x in lines)
+    warning = next(x for x in captured.err.splitlines() if x.startswith("warning: short"))
+    assert "8 heater cycles in all (a 4, b 4)" in warning and "record about" in warning
+    assert "20 cycles per pouch" in warning and "t_on" in warning
+    model = load_model(out)
+    assert model.provenance["warnings"][0] == warning.removeprefix("warning: ")
+    assert model.provenance["data"]["a"]["cycles"] == 4
+    n = len(model.provenance["warnings"])
+    assert f"{n} warning{'s' * (n > 1)} (above, and in its provenance)" in lines[-1]
+    # evaluate repeats what the model file says about itself.
+    assert main(["evaluate", str(out), str(path), "-q"]) == 0
+    assert "was trained with a warning: short recording" in capsys.readouterr().err
+
+
+def test_enough_data_gives_no_warning():
+    from rt_estimator.offline.sufficiency import DataSummary, warnings
+
+    data = DataSummary(fps=10.0)
+    heater = np.r_[np.zeros(20), np.ones(50), np.zeros(20)]
+    for pouch in ("a", "b"):
+        for cycle in range(20):
+            seg = fake_segment(cycle, pouch)
+            seg.cycle, seg.heater = cycle, heater
+            seg.seq = np.arange(len(heater))
+            data.add(seg, "val" if cycle == 3 else "train")
+    assert data.cycles() == {"a": 20, "b": 20}
+    assert data.to_dict()["a"]["heating_s"] == [5.0, 5.0]
+    assert warnings(data, np.array([0.2, 0.3]), np.array([0.3, 0.4]), (0.1, 1.0), False) == []
+    said = warnings(data, np.array([0.2, 0.5]), np.array([0.3, 0.4]), (0.1, 1.0), False)
+    assert said == ["the chosen model is worse than persistence on validation at 1 s"]
+
+
+def test_choose_breaks_near_ties_by_serving_cost():
+    from rt_estimator.offline.training import choose
+
+    # The shipped case: the ESN 0.6 % ahead on validation, the hybrid ~3× cheaper.
+    scores, costs = [0.1731, 0.1742, 0.1600 * 1.2], [16.6, 5.7, 1.0]
+    pick, why = choose(scores, costs)
+    assert pick == 1 and why["by"] == "serving cost" and why["tied"] == 2
+    assert why["behind_best"] == pytest.approx(0.1742 / 0.1731 - 1)
+    assert choose(scores, costs, tolerance=0.0)[0] == 0  # by validation alone
+    assert choose([0.1731, 0.1742], [5.7, 5.5])[0] == 0  # 4 % cheaper is no reason
+    assert choose([0.2, 0.2], [3.0, 3.0])[0] == 0  # a full tie: the earlier one
+
+
+def test_train_chooses_by_cost_within_the_tolerance_and_records_both(recording):
+    path, _ = recording
+    cands = [
+        Candidate(ReservoirSpec(variant="esn", n_units=40)),
+        Candidate(ReservoirSpec(variant="leaky-physres", n_units=40), scale_mm=30.0),
+    ]
+    kw = {"horizons": (1, 30), "progress": False,
+          "role": lambda s: "train" if s.pouch == "a" else "val"}  # fmt: skip
+    wide = train([path], cands, tolerance=0.5, **kw)
+    rows = wide.search
+    assert all(r["cost_model_us"] > 0 and r["cost_measured_us"] > 0 for r in rows)
+    assert rows[0]["cost_model_us"] > 1.1 * rows[1]["cost_model_us"]  # the ESN's gathers
+    assert wide.model.spec.variant == "leaky-physres" and rows[1]["chosen"]
+    info = wide.model.provenance["search_info"]
+    assert info["tolerance"] == 0.5 and info["chosen"]["tied"] == 2
+    best = min(range(2), key=lambda i: rows[i]["score"])
+    strict = train([path], cands, tolerance=0.0, measure=False, **kw)
+    assert strict.model.spec.variant == cands[best].spec.variant
+    assert "cost_measured_us" not in strict.search[0]
+    with pytest.raises(ValueError, match="tolerance"):
+        train([path], cands, tolerance=-0.1, **kw)
+
+
+def test_train_explains_when_every_candidate_is_above_1(recording, tmp_path, capsys):
+    """A dead heater: the commands are recorded (the schedule ran), the pouches never move.
+    Every candidate is then above 1 on validation, and train says why, with the numbers."""
+    from rt_estimator.offline.simulate import _heater_inputs, _write
+
+    path, cap = tmp_path / "dead.mcap", CaptureParams()
+    cmds, heater = _heater_inputs(["a", "b"], {"a": CYCLES, "b": CYCLES}, 7, T0, 90.0, cap)
+    runs = {p: simulate_offline(draw_pouch(7, p), np.zeros_like(heater[p]), capture=cap, seed=7,
+                                pouch=p, t0_ns=T0)
+            for p in ("a", "b")}  # fmt: skip
+    assert max(np.ptp(r.height_mm) for r in runs.values()) < 1e-9  # the pouches stay at rest
+    _write(path, {"source": "twin"}, cmds, runs, True)
+    out = tmp_path / "m.npz"
+    assert main(["train", str(path), "-o", str(out), "--units", "20", "--variant", "esn",
+                 "--horizons", "1,12", "--val-fraction", "0.2", "-q"]) == 0  # fmt: skip
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if "above 1" in x)
+    model = load_model(out)
+    best = min(r["score"] for r in model.provenance["search"] if "score" in r)
+    assert best > 1
+    assert f"every candidate's validation NRMSE is above 1 (best {best:.4f})" in line
+    assert "the heater does not move any pouch above the capture noise" in line
+    for pouch in ("a", "b"):
+        d = model.provenance["data"][pouch]
+        # Its height spreads no more than the capture's noise: 0.2 mm, said in mm.
+        assert d["height_std_mm"] == pytest.approx(d["noise_mm"], rel=0.1)
+        assert d["noise_mm"] == pytest.approx(cap.noise_mm, rel=0.2)
+        assert f"{pouch} {d['height_std_mm']:.3f} mm vs noise {d['noise_mm']:.3f} mm" in line
+    assert line.removeprefix("warning: ") in model.provenance["warnings"]
+    # A recording where the heater does move the pouches: no such warning.
+    from rt_estimator.offline.sufficiency import DataSummary
+
+    moved = DataSummary()
+    for s in read_segments(recording[0]):
+        moved.add(s, "train")
+    assert all(v["height_std_mm"] > 2 * v["noise_mm"] for v in moved.to_dict().values())

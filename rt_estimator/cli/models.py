@@ -124,13 +124,12 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 def _train(args: argparse.Namespace) -> int:
     """Fit, score on the held-out segments, write the model."""
     import msgspec
-    import numpy as np
 
     from ..core.model import save_model
     from ..estimation.config import load_config
     from ..offline.evaluation import ArxFit, evaluate, format_table
     from ..offline.segments import read_segments
-    from ..offline.training import Split, TooFewSegments, TrainResult, train
+    from ..offline.training import Split, TooFewSegments, TrainResult, format_search, train
 
     horizons = [int(h) for h in args.horizons.split(",")]
     config = load_config(args.config)
@@ -151,18 +150,10 @@ def _train(args: argparse.Namespace) -> int:
         split = msgspec.structs.replace(split, by="heating")
         result, arx = run(split)
     model = result.model
-    if len(result.search) > 1:
-        print("candidates (validation NRMSE of the centre marker's height coordinate):")
-        info = model.provenance["search_info"]
-        print(f"{info['tried']} of {info['candidates']} tried in {info['seconds']:.0f} s")
-        for row in sorted(result.search, key=lambda r: r.get("score", np.inf)):
-            if "score" not in row:
-                continue
-            keys = ("variant", "n_units", "scale_mm", "heater", "heater_scale", "direct_input",
-                    "leak", "spectral_radius", "input_scaling", "degree", "alpha", "lam",
-                    "tau", "readout_rank")  # fmt: skip
-            desc = " ".join(f"{k}={row[k]}" for k in keys if k in row)
-            print(f"  {row['score']:.4f}  {desc}")
+    arx_score = arx.result().fitted_on["val_score"] if all(arx.frames.values()) else None
+    print(format_search(result, arx_score))
+    for line in result.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     tests = (
         seg
         for src in args.files
@@ -184,8 +175,11 @@ def _train(args: argparse.Namespace) -> int:
     save_model(args.output, model)
     print(format_table(report, title=f"held-out segments ({report.frames} frames)"))
     rank = f", readout rank {model.readout_rank}" if model.readout_rank else ""
+    n = len(result.warnings)
+    said = f"; {n} warning{'s' * (n > 1)} (above, and in its provenance)" if n else ""
     print(f"{args.output}: model {model.model_id}, {model.spec.variant} N={model.spec.n_units}"
-          f"{rank}, trained on {model.provenance['frames'].get('train', 0)} frames")  # fmt: skip
+          f"{rank}, trained on {model.provenance['frames'].get('train', 0)} frames"
+          f"{said}")  # fmt: skip
     return 0
 
 
@@ -204,6 +198,14 @@ def add_evaluate(sub: Sub) -> None:
     p.add_argument("--arx-train", action="append", type=Path, metavar="FILE",
                    help="fit the ARX baseline on this recording's training and validation "
                    "segments (the model's own split) and score it beside (repeatable)")  # fmt: skip
+    p.add_argument("--truth", type=Path, metavar="FILE",
+                   help="score against this independent truth instead of a twin's: rows of "
+                   "t_ns, pouch, height_mm or volume_ul, as .csv, .npy or .npz "
+                   "(docs/training.md)")  # fmt: skip
+    p.add_argument("--truth-gap", type=positive, default=100.0, metavar="MS",
+                   help="a frame between two truth rows at most this far apart takes their "
+                   "linear interpolation; otherwise the row within half a frame of it, if "
+                   "any; frames without truth are left out of every score")  # fmt: skip
     p.add_argument("--json", type=Path, help="write the full report here")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Fig. 4/5/7-like PNGs here")
     p.add_argument("--floor", type=non_negative, default=20.0, help="µL below which Eq. 10 skips")
@@ -235,6 +237,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from ..offline.evaluation import evaluate, fit_arx, format_table
     from ..offline.segments import read_segments
     from ..offline.training import Split
+    from ..offline.truth import load_truth
 
     main = load_model(args.model)
     loaded = [(args.model, main), *((p, load_model(p)) for p in args.baseline or [])]
@@ -246,17 +249,32 @@ def _evaluate(args: argparse.Namespace) -> int:
         split = Split(**{k: recorded[k] for k in ("seed", "test", "val", "by") if k in recorded})
         arx = fit_arx(args.arx_train, split=split, horizons=main.horizons,
                       washout=main.washout, config=config, fps=main.fps)  # fmt: skip
+    truth = load_truth(args.truth, main.geometry) if args.truth else None
+    for line in main.provenance.get("warnings", []):
+        print(f"warning: {args.model} was trained with a warning: {line}", file=sys.stderr)
     segments = (
         seg
         for src in args.files
-        for seg in read_segments(src, config=config, fps=main.fps, cut="none")
+        for seg in read_segments(src, config=config, fps=main.fps, cut="none", truth=truth is None)
     )
+    if truth is not None:
+        segments = truth.attach(segments, round(args.truth_gap * 1e6), round(0.5e9 / main.fps))
     report, tr = evaluate(
         models, segments, floor_ul=args.floor, progress=not args.quiet, trace=True, arx=arx
     )
+    if truth is not None:
+        truth.check_named()
     if not report.frames:
         print("error: no frames to evaluate", file=sys.stderr)
         return 1
+    if truth is not None:
+        print(truth.describe())
+        if not truth.matched:
+            lo, hi = truth.span_ns()
+            print(f"error: {args.truth}: no frame of the recordings is within its rows "
+                  f"(rows {lo}–{hi} ns; frames {truth.frames_ns[0]}–{truth.frames_ns[1]} ns): "
+                  f"t_ns must be on the capture's clock", file=sys.stderr)  # fmt: skip
+            return 1
     print(format_table(report, title=f"causal protocol: {', '.join(map(str, args.files))}"))
     if args.json:
         Path(args.json).write_bytes(msgspec.json.format(msgspec.json.encode(report)))

@@ -11,6 +11,7 @@ segments are never looked at here: ``rt-estimator train`` scores them afterwards
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import itertools
 import os
@@ -43,18 +44,24 @@ from ..core.readout import (
 from ..core.reservoir import Reservoir, ReservoirSpec, input_weights
 from ..core.seeds import derive_rng
 from ..estimation.config import EstimatorConfig
+from .cost import SERVING_P, Scene, measure_us, model_us, served_precision
 from .grid import Grid
 from .segments import Segment, encode_segment, read_segments
+from .sufficiency import DataSummary, Persistence, warnings
 
 __all__ = [
+    "COST_BAND",
     "DEFAULT_BETAS",
+    "TOLERANCE",
     "VARIANTS",
     "Candidate",
     "Split",
     "TooFewSegments",
     "TrainResult",
     "candidate_grid",
+    "choose",
     "choose_beta",
+    "format_search",
     "train",
 ]
 
@@ -67,6 +74,24 @@ _BLOCK = 10
 
 _CENTRE_Z = 3 * CENTRE + 2
 """Index of the centre marker's local z, the height coordinate, in a 15-block."""
+
+
+TOLERANCE = 0.01
+"""Validation scores within this fraction of the best count as tied (:func:`choose`).
+
+1 %: the difference between the first-round candidates on every plant studied
+(``bench/bench_defaults_study.py``) and about what one validation cycle more or less
+moves a score by. Against the measured heights the capture noise compresses every
+score towards the noise floor, so 1 % here is more against the truth: the hybrid, 0.6 %
+behind the ESN on validation, was 2.2–2.5 % behind it against the twin's truth on the
+held-out pouches (docs/training.md).
+"""
+
+
+COST_BAND = 0.1
+"""Serving costs within this fraction of the cheapest tied candidate's count as equal, and
+the better validation score decides among them: a rank more or less in the readout is
+a few per cent, and not worth a worse score."""
 
 
 class Split(msgspec.Struct, kw_only=True, frozen=True):
@@ -135,11 +160,33 @@ class _Fit:
 @dataclass
 class TrainResult:
     model: Model
-    """The best candidate's model (its metrics are filled in by the evaluation)."""
+    """The chosen candidate's model (its metrics are filled in by the evaluation)."""
     search: list[dict[str, Any]]
-    """Every candidate with its validation NRMSE of the centre height coordinate, per horizon."""
+    """Every candidate with its validation NRMSE of the centre height coordinate, per horizon,
+    its serving cost (modelled, and measured here) and whether it was chosen."""
     segments: list[dict[str, Any]]
     """Every segment read: source, pouch, index, cycle, frames, role."""
+    persistence: list[float] = dataclasses.field(default_factory=list)
+    """Persistence's validation NRMSE per horizon, on the candidates' rows."""
+    data: DataSummary | None = None
+    """Per pouch: frames, heater cycles and heatings, by role."""
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    """What the data or the model lacks (:func:`.sufficiency.warnings`), also in provenance."""
+    chosen: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Why the chosen candidate won (:func:`choose`)."""
+
+
+@dataclass
+class _Tried:
+    """A candidate scored on validation, kept while it may still be chosen."""
+
+    row: dict[str, Any]
+    fit: _Fit
+    w_out: np.ndarray
+    beta: np.ndarray
+    rows: dict[str, int]
+    rank: int
+    pair: tuple[np.ndarray, np.ndarray] | None
 
 
 def train(
@@ -158,8 +205,10 @@ def train(
     observe: Callable[[Segment, str], None] | None = None,
     rank: Rank = 0,
     truth: bool = True,
+    tolerance: float = TOLERANCE,
+    measure: bool = True,
 ) -> TrainResult:
-    """Fit the readout of every candidate on the training segments; keep the best on validation.
+    """Fit the readout of every candidate on the training segments; choose one on validation.
 
     ``role`` overrides the split (``paper-eval`` uses the paper's own). Without a
     ``budget_s`` every candidate runs in one pass over the recordings. With one, the
@@ -172,30 +221,48 @@ def train(
     fits on the same frames this way). ``rank``: a reduced-rank readout
     (:func:`..core.lowrank.fit_rank`), for every candidate, before it is scored.
     ``truth=False``: the segments ``observe`` sees carry no twin truth (the fits never
-    use it; its decoding is a third of the reading).
+    use it; its decoding is a third of the reading). ``tolerance``: validation scores
+    within it of the best are tied, and the cheapest to serve wins (:func:`choose`; 0:
+    the best score alone). ``measure``: also time each candidate as served here
+    (:func:`.cost.measure_us`; reported, never chosen by).
     """
     if not candidates:
         raise ValueError("no candidates to train")
     if budget_s is not None and not budget_s > 0:
         raise ValueError(f"budget must be > 0 seconds, got {budget_s}")
+    if not 0 <= tolerance < 1:
+        raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
     split = split or Split()
     role = role or split.role
     horizons = tuple(int(h) for h in horizons)
     started = time.monotonic()
     n_variants = len({c.spec.variant for c in candidates})
     batch = len(candidates) if budget_s is None else n_variants
-    done, passes, search, best, first = 0, [], [], None, None
+    done, passes, search, tried, first = 0, [], [], [], None
+    persistence, data, scene = Persistence(horizons, washout), DataSummary(fps), []
+
+    def watch(seg: Segment, r: str) -> None:
+        persistence.add(seg, r)
+        data.add(seg, r)
+        if r in ("train", "val") and (
+            not scene or len(scene[0].local) < min(len(seg), _SCENE_FRAMES)
+        ):
+            scene[:] = [_scene(seg)]
+        if observe is not None:
+            observe(seg, r)
+
     while done < len(candidates) and batch > 0:
         t_pass = time.monotonic()
         fits = [_new_fit(c) for c in candidates[done : done + batch]]
         desc = f"pass {len(passes) + 1}: {done + 1}–{done + len(fits)} of {len(candidates)}"
         seen, rests, rest_heights, counts, cost = _pass(sources, fits, horizons, washout,
                                                         config, fps, role, progress,
-                                                        observe if first is None else None,
+                                                        watch if first is None else None,
                                                         desc, split.by,
-                                                        truth)  # fmt: skip
+                                                        truth and observe is not None)  # fmt: skip
         if first is None:
             first = (seen, rests, rest_heights, counts)
+        scored = []
         for fit, seconds in zip(fits, cost, strict=True):
             w_out, beta, score = choose_beta(fit.acc["train"], fit.acc["val"], betas,
                                               len(horizons))  # fmt: skip
@@ -208,13 +275,17 @@ def train(
                     w_out = pair[0] @ pair[1]
                 reduced = {"readout_rank": k, "val_nrmse_full_rank": score.tolist()}
                 score = centre_nrmse(w_out, fit.acc["val"], len(horizons))
-            search.append({**fit.candidate.describe(), "val_nrmse_centre_z": score.tolist(),
-                           "score": float(score.mean()), "pass": len(passes) + 1,
-                           "seconds": round(seconds, 3), **reduced})  # fmt: skip
-            if best is None or score.mean() < best[0]:
-                rows = {r: fit.acc[r].n_rows for r in ("train", "val")}
-                best = (score.mean(), fit, w_out, beta, rows, k, pair)
+            row = {**fit.candidate.describe(), "val_nrmse_centre_z": score.tolist(),
+                   "score": float(score.mean()), "pass": len(passes) + 1,
+                   "seconds": round(seconds, 3), **reduced}  # fmt: skip
+            rows = {r: fit.acc[r].n_rows for r in ("train", "val")}
+            scored.append(_Tried(row, fit, w_out, beta, rows, k, pair))
+            search.append(row)
             fit.acc = {}  # the next pass needs the memory, not these sums
+        _cost(scored, fps, washout, horizons, scene[0] if measure and scene else None)
+        tried += scored
+        best = min(t.row["score"] for t in tried)
+        tried = [t for t in tried if t.row["score"] <= (1 + tolerance) * best]  # still choosable
         elapsed = time.monotonic() - t_pass
         passes.append({"candidates": len(fits), "seconds": round(elapsed, 3)})
         done += len(fits)
@@ -226,47 +297,119 @@ def train(
     for c in candidates[done:]:
         search.append({**c.describe(), "skipped": "budget"})
     seen, rests, rest_heights, counts = first
-    _, fit, w_out, beta, rows, readout_rank, pair = best
-    c = fit.candidate
+    pick, chosen = choose([t.row["score"] for t in tried],
+                          [t.row["cost_model_us"] for t in tried], tolerance)  # fmt: skip
+    best = tried[pick]
+    best.row["chosen"] = True
+    chosen["candidate"] = {k: best.row[k] for k in ("variant", "n_units", "score")}
+    c, fit = best.fit.candidate, best.fit
     enc = msgspec.structs.replace(
         fit.encoding, rest=tuple(map(float, np.mean(rests, axis=0).ravel()))
     )
     frames = Counter()
     for s in seen:
         frames[s["role"]] += s["frames"]
+    base = persistence.nrmse()
+    scores = [r["score"] for r in search if "score" in r]
+    notes = warnings(data, np.array(best.row["val_nrmse_centre_z"]), base,
+                     tuple(h / fps for h in horizons),
+                     bool(min(scores) >= base.mean()), min(scores),
+                     float(np.mean(persistence.std_mm())))  # fmt: skip
     model = Model(
         spec=c.spec,
         w_in=fit.reservoir.w_in,
         encoding=enc,
         horizons=horizons,
-        w_out=w_out,
+        w_out=best.w_out,
         fps=fps,
         washout=washout,
         direct_input=c.direct_input,
-        readout_rank=readout_rank,
-        readout_factors=pair,
+        readout_rank=best.rank,
+        readout_factors=best.pair,
         rest_height_mm=float(np.mean(rest_heights)),
         provenance={
             "recordings": [str(s) for s in sources],
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "frames": dict(frames),
-            "rows": rows,
+            "rows": best.rows,
             "split": msgspec.to_builtins(split) if role == split.role else {"by": "caller"},
             "segments": seen,
             "intake": dict(counts),
-            "beta_per_output": beta.tolist(),
+            "beta_per_output": best.beta.tolist(),
             "search": search,
             "search_info": {
-                "chosen_on": "validation segments (mean centre-height NRMSE over horizons)",
+                "chosen_on": "validation segments (mean centre-height NRMSE over horizons); "
+                "within the tolerance of the best, the cheapest to serve (modelled cost)",
+                "tolerance": tolerance,
+                "cost_band": COST_BAND,
+                "chosen": chosen,
+                "persistence_val_nrmse_centre_z": base.tolist(),
+                "persistence_score": float(base.mean()),
+                "val_target_std_mm": persistence.std_mm().tolist(),
                 "candidates": len(candidates),
                 "tried": done,
                 "budget_s": budget_s,
                 "seconds": round(time.monotonic() - started, 3),
                 "passes": passes,
             },
+            "data": data.to_dict(),
+            "warnings": notes,
         },
     )
-    return TrainResult(model, search, seen)
+    return TrainResult(model, search, seen, base.tolist(), data, notes, chosen)
+
+
+_SCENE_FRAMES = 1200
+"""Frames of one segment the serving cost is measured on (10 s at 120 Hz)."""
+
+
+def _scene(seg: Segment) -> Scene:
+    """The first :data:`_SCENE_FRAMES` of a segment, to serve when measuring costs."""
+    cal, frames = seg.calibration, slice(0, _SCENE_FRAMES)
+    return Scene(seg.local[frames].copy(), seg.heater[frames].copy(), cal.rest_local.ravel(),
+                 cal.rest_height_mm)  # fmt: skip
+
+
+def _cost(tried: list[_Tried], fps: float, washout: int, horizons: tuple[int, ...],
+          scene: Scene | None) -> None:  # fmt: skip
+    """Each candidate's serving cost into its row: modelled, and measured on ``scene``
+    (frames of the recordings) unless it is None."""
+    served = []
+    for t in tried:
+        fit = t.fit
+        m = Model(spec=fit.candidate.spec, w_in=fit.reservoir.w_in, encoding=fit.encoding,
+                  horizons=horizons, w_out=t.w_out, fps=fps, washout=washout,
+                  direct_input=fit.candidate.direct_input, readout_rank=t.rank,
+                  readout_factors=t.pair)  # fmt: skip
+        precision = served_precision(m)
+        t.row.update(cost_model_us=round(model_us(m, precision), 3), cost_precision=precision)
+        served.append(m)
+    if scene is None:
+        return
+    for t, us in zip(tried, measure_us(served, scene), strict=True):
+        t.row["cost_measured_us"] = round(us, 3)
+
+
+def choose(
+    scores: Sequence[float], costs: Sequence[float], tolerance: float = TOLERANCE
+) -> tuple[int, dict[str, Any]]:
+    """The candidate to keep, by validation score and serving cost, and why.
+
+    Scores within ``tolerance`` (relative) of the best are tied; among those, costs within
+    :data:`COST_BAND` of the cheapest count as equal, and the best score of them wins
+    (then the earlier candidate). With ``tolerance`` 0 the best score wins outright.
+    """
+    best = min(range(len(scores)), key=lambda i: (scores[i], i))
+    tied = [i for i, s in enumerate(scores) if s <= (1 + tolerance) * scores[best]]
+    cheapest = min(costs[i] for i in tied)
+    cheap = [i for i in tied if costs[i] <= (1 + COST_BAND) * cheapest]
+    pick = min(cheap, key=lambda i: (scores[i], i))
+    why = {"best_score": float(scores[best]), "tied": len(tied),
+           "by": "validation score" if pick == best else "serving cost"}  # fmt: skip
+    if pick != best:
+        why |= {"behind_best": float(scores[pick] / scores[best] - 1),
+                "cost_us": float(costs[pick]), "best_cost_us": float(costs[best])}  # fmt: skip
+    return pick, why
 
 
 def _new_fit(c: Candidate) -> _Fit:
@@ -485,3 +628,80 @@ def _values(text: str, kind: type, variant: str) -> list:
         v = v.strip().lower()
         out.append({"on": True, "off": False}[v] if kind is bool else kind(v))
     return out
+
+
+_DESCRIBE = ("n_units", "scale_mm", "heater", "heater_scale", "direct_input", "leak",
+             "spectral_radius", "input_scaling", "degree", "alpha", "lam", "tau",
+             "readout_rank")  # fmt: skip
+
+
+def _describe(row: dict) -> str:
+    """A candidate in one line: its variant, then what differs from the spec's defaults."""
+    short = {"n_units": "N", "scale_mm": "scale", "heater_scale": "heater/",
+             "spectral_radius": "rho", "input_scaling": "s_in", "readout_rank": "rank"}  # fmt: skip
+    skip = {"heater": True, "direct_input": False, "alpha": 1.0, "lam": 1, "tau": 1}
+    if row["variant"] != "esn":
+        skip |= {"spectral_radius": 0.9, "input_scaling": 0.1, "degree": 10}
+    if row["variant"] == "physres":
+        skip["leak"] = row.get("leak")
+    parts = [row["variant"]]
+    for k in _DESCRIBE:
+        if k in row and skip.get(k, object()) != row[k]:
+            v = row[k]
+            parts.append(f"{short.get(k, k)}={v:.4g}" if isinstance(v, float) else
+                         f"{short.get(k, k)}={v}")  # fmt: skip
+    return " ".join(parts)
+
+
+def format_search(result: TrainResult, arx_score: float | None = None) -> str:
+    """What ``train`` prints before the test table: the data per pouch, every candidate's
+    validation score beside persistence's (and ARX's) and its serving cost, and what was
+    chosen, and why."""
+    info = result.model.provenance["search_info"]
+    base = info["persistence_score"]
+    d = result.data
+    n, minutes = len(d.pouches), sum(d.minutes().values())
+    heatings = sum(sum(v["heatings"].values()) for v in d.to_dict().values())
+    also = f", ARX {arx_score:.4f}" if arx_score is not None else ""
+    lines = [
+        f"data: {n} pouch{'es' * (n != 1)}, {minutes:.1f} min of frames, "
+        f"{sum(d.cycles().values())} heater cycles, {heatings} heatings",
+        d.table(),
+        "candidates: validation NRMSE of the centre marker's height coordinate, mean over the "
+        "horizons (RMSE over the spread of the validation targets, "
+        f"{np.mean(info['val_target_std_mm']):.2f} mm: above 1 is worse than their mean); on "
+        f"the same frames persistence {base:.4f}{also}; serving cost in µs per pouch-frame at "
+        f"P = {SERVING_P}, one thread (modelled: what the choice uses; measured: here, now)",
+        f"{info['tried']} of {info['candidates']} tried in {info['seconds']:.0f} s; within "
+        f"{info['tolerance']:.0%} of the best score, the cheapest to serve wins",
+        f"  {'':2}{'score':>7}{'×pers':>7}{'µs model':>10}{'measured':>10}  candidate",
+    ]
+    rows = sorted((r for r in result.search if "score" in r), key=lambda r: r["score"])
+    for r in rows:
+        measured = r.get("cost_measured_us", float("nan"))
+        lines.append(
+            f"  {'*' if r.get('chosen') else '':2}{r['score']:7.4f}{r['score'] / base:7.2f}"
+            f"{r['cost_model_us']:10.2f}{measured:10.2f}  {_describe(r)}"
+        )
+    skipped = sum("skipped" in r for r in result.search)
+    if skipped:
+        lines.append(f"  ({skipped} not tried: out of time; --budget gives more)")
+    win, best = next(r for r in rows if r.get("chosen")), rows[0]
+    if win is best:
+        lines.append(f"chosen: {_describe(win)}, the best on validation")
+    else:
+        us, best_us = win["cost_model_us"], best["cost_model_us"]
+        lines.append(
+            f"chosen: {_describe(win)}, {win['score'] / best['score'] - 1:.1%} behind the best "
+            f"({best['variant']}, {best['score']:.4f}) and {best_us / us:.1f}× cheaper to serve "
+            f"({us:.2f} vs {best_us:.2f} µs)"
+        )
+    cells = [f"{_seconds(h / result.model.fps)} {m:.4f} (×{m / p:.2f})"
+             for h, m, p in zip(result.model.horizons, win["val_nrmse_centre_z"],
+                                info["persistence_val_nrmse_centre_z"], strict=True)]  # fmt: skip
+    lines.append("  per horizon, ×persistence on the same frames: " + "; ".join(cells))
+    return "\n".join(lines)
+
+
+def _seconds(s: float) -> str:
+    return f"{s * 1e3:.0f} ms" if s < 1 else f"{s:g} s"
