@@ -402,6 +402,8 @@ def test_train_chooses_by_cost_within_the_tolerance_and_records_both(recording):
     info = wide.model.provenance["search_info"]
     assert info["tolerance"] == 0.5 and info["chosen"]["tied"] == 2
     best = min(range(2), key=lambda i: rows[i]["score"])
+    # The choice is by the modelled cost: the same model on every run, whatever the load.
+    assert train([path], cands, tolerance=0.5, **kw).model.model_id == wide.model.model_id
     strict = train([path], cands, tolerance=0.0, measure=False, **kw)
     assert strict.model.spec.variant == cands[best].spec.variant
     assert "cost_measured_us" not in strict.search[0]

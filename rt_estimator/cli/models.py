@@ -56,7 +56,7 @@ def _candidates(args: argparse.Namespace) -> tuple[list, float | None]:
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    from ..offline.grid import DEFAULT_BUDGET_S, Grid
+    from ..offline.grid import DEFAULT_BUDGET_S, TOLERANCE, Grid
 
     p.add_argument("files", nargs="+", type=Path, help="MCAP recordings, directories, or data.npy")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file to write (.npz)")
@@ -85,6 +85,14 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         help="reduced-rank readout, fewer multiply-adds per frame: a rank, 0 for the full "
         "readout, or auto: the smallest within 0.5 %% of the full one on validation, for "
         "the built-in search and grids alike",
+    )
+    p.add_argument(
+        "--tolerance",
+        type=_fraction,
+        default=TOLERANCE,
+        metavar="FRACTION",
+        help="validation scores within this fraction of the best are tied, and the cheapest "
+        "to serve of them wins (its modelled µs per pouch-frame); 0: the best score alone",
     )
     d = Grid()
     g = p.add_argument_group(
@@ -140,7 +148,8 @@ def _train(args: argparse.Namespace) -> int:
         arx = ArxFit(horizons, args.washout)
         result = train(args.files, candidates, horizons=horizons, washout=args.washout,
                        split=split, config=config, progress=not args.quiet, budget_s=budget,
-                       observe=arx.add, rank=args.rank, truth=False)  # fmt: skip
+                       observe=arx.add, rank=args.rank, truth=False,
+                       tolerance=args.tolerance)  # fmt: skip
         return result, arx
 
     try:

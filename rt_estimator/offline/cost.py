@@ -10,7 +10,8 @@ Two figures per model:
   pouch-frame, a fixed part, the reservoir step per unit (by variant), the ESN's gathers
   and the readout's padded multiply-adds (by arithmetic), each times a cost per operation
   (:data:`CALIBRATION`, fitted to measurements on the reference machine by
-  :func:`calibrate`: ``python bench/bench_step.py --cost-model``).
+  :func:`calibrate`: ``python -m rt_estimator.offline.cost`` measures a set of model
+  shapes here and prints the fit).
 
 ``train`` chooses by the modelled figure (:func:`..training.choose`). A measurement
 repeated on a shared machine can reorder two models that cost about the same (two hybrids
@@ -209,3 +210,54 @@ def calibrate(
     return {"machine": machine, "ns": dict(zip(kinds, map(float, coef), strict=True)),
             "fit": [{"measured_us": float(m), "model_us": float(f)}
                     for m, f in zip(measured_us, fitted, strict=True)]}  # fmt: skip
+
+
+def calibration_models() -> tuple[list[Model], list[str]]:
+    """Models of every kind :func:`counts` has (each variant, two sizes, the ESN of two
+    degrees, full and rank-11 readouts, both arithmetics), with random weights: shapes are
+    what cost."""
+    from ..core.readout import InputEncoding, readout_rows
+    from ..core.reservoir import ReservoirSpec, input_weights
+
+    rng = np.random.default_rng(0)
+    models, precisions = [], []
+    specs = [ReservoirSpec(variant=v, n_units=n) for v in ("physres", "leaky-physres", "esn")
+             for n in (300, 1000)]  # fmt: skip
+    specs += [ReservoirSpec(variant="esn", n_units=n, degree=30) for n in (300, 1000)]  # gathers
+    for spec in specs:
+        n = spec.n_units
+        for rank in (0, 11):
+            enc = InputEncoding(rest=(0.0,) * N_COORDS, scale=(30.0,) * N_COORDS, heater=True)
+            f, k = readout_rows(n, enc.n_inputs, False), 4 * N_COORDS
+            w_out = rng.normal(0, 1e-3, (f, k))
+            if rank:  # a readout of that rank, as --rank leaves it
+                w_out = rng.normal(0, 1e-3, (f, rank)) @ rng.normal(0, 1, (rank, k))
+            m = Model(spec=spec, w_in=input_weights(spec, enc.n_inputs), encoding=enc,
+                      horizons=(1, 30, 60, 120), w_out=w_out, readout_rank=rank)  # fmt: skip
+            for precision in ("float64", "float32"):
+                models.append(m)
+                precisions.append(precision)
+    return models, precisions
+
+
+def _main() -> None:
+    """Measure :func:`calibration_models` here (one measurement per precision, every model
+    interleaved) and print the fitted :data:`CALIBRATION`, as JSON."""
+    import json
+    import os
+    import platform
+
+    models, precisions = calibration_models()
+    measured = [0.0] * len(models)
+    for p in ("float64", "float32"):
+        idx = [i for i, q in enumerate(precisions) if q == p]
+        for i, us in zip(idx, measure_us([models[i] for i in idx], precision=p), strict=True):
+            measured[i] = us
+    fit = calibrate(
+        models, measured, precisions, machine=f"{platform.machine()}, {os.cpu_count()} cores"
+    )
+    print(json.dumps(fit, indent=1))
+
+
+if __name__ == "__main__":
+    _main()

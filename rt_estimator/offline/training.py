@@ -45,7 +45,7 @@ from ..core.reservoir import Reservoir, ReservoirSpec, input_weights
 from ..core.seeds import derive_rng
 from ..estimation.config import EstimatorConfig
 from .cost import SERVING_P, Scene, measure_us, model_us, served_precision
-from .grid import Grid
+from .grid import COST_BAND, TOLERANCE, Grid
 from .segments import Segment, encode_segment, read_segments
 from .sufficiency import DataSummary, Persistence, warnings
 
@@ -74,24 +74,6 @@ _BLOCK = 10
 
 _CENTRE_Z = 3 * CENTRE + 2
 """Index of the centre marker's local z, the height coordinate, in a 15-block."""
-
-
-TOLERANCE = 0.01
-"""Validation scores within this fraction of the best count as tied (:func:`choose`).
-
-1 %: the difference between the first-round candidates on every plant studied
-(``bench/bench_defaults_study.py``) and about what one validation cycle more or less
-moves a score by. Against the measured heights the capture noise compresses every
-score towards the noise floor, so 1 % here is more against the truth: the hybrid, 0.6 %
-behind the ESN on validation, was 2.2–2.5 % behind it against the twin's truth on the
-held-out pouches (docs/training.md).
-"""
-
-
-COST_BAND = 0.1
-"""Serving costs within this fraction of the cheapest tied candidate's count as equal, and
-the better validation score decides among them: a rank more or less in the readout is
-a few per cent, and not worth a worse score."""
 
 
 class Split(msgspec.Struct, kw_only=True, frozen=True):
