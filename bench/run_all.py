@@ -33,6 +33,7 @@ BENCHES = {
     "twin": "bench_twin.py",
     "natnet": "bench_natnet.py",
     "heater": "bench_heater.py",
+    "hostile_models": "bench_hostile_models.py",
 }
 LONG = {
     "control": "bench_control.py",

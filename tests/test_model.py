@@ -184,9 +184,9 @@ def test_dimensions_that_do_not_match(tmp_path, model):
     rewrite(tmp_path / "b.npz", **{**e, "w_out": e["w_out"][:, :-15]})
     with pytest.raises(ModelError, match=r"W_out is .* 3 horizons"):
         load_model(tmp_path / "b.npz")
-    e["header"]["encoding"]["heater"] = False  # 15 inputs, but W_in has 16 rows
+    e["header"]["encoding"]["heater"] = False  # 15 inputs, but W_in has 16 rows: refused unread
     rewrite(tmp_path / "c.npz", **e)
-    with pytest.raises(ModelError, match="encoding has 15 inputs"):
+    with pytest.raises(ModelError, match=r"w_in declares shape \(16, 64\).* has \(15, 64\)"):
         load_model(tmp_path / "c.npz")
 
 

@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:  # bad input or a file that does not load, said plainly
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError as exc:  # the checks before allocating should make this unreachable
+        print(f"error: out of memory ({exc or 'MemoryError'})", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -126,7 +126,7 @@ def _train(args: argparse.Namespace) -> int:
     import msgspec
     import numpy as np
 
-    from ..core.model import save_model
+    from ..core.model import check_spec, save_model
     from ..estimation.config import load_config
     from ..offline.evaluation import ArxFit, evaluate, format_table
     from ..offline.segments import read_segments
@@ -136,6 +136,8 @@ def _train(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
     candidates, budget = _candidates(args)
+    for c in candidates:  # a model that no daemon would load is refused before training
+        check_spec(c.spec, len(horizons))
 
     def run(split: Split) -> tuple[TrainResult, ArxFit]:
         arx = ArxFit(horizons, args.washout)

@@ -36,10 +36,12 @@ from .model import (
     FORMAT,
     VERSION,
     Model,
+    ModelArchive,
     ModelError,
+    check_capacity,
+    check_spec,
     content_id,
     header_type,
-    read_archive,
     write_archive,
 )
 from .readout import DEFAULT_BETAS, N_COORDS, RidgeAccumulator, select_beta, targets
@@ -122,6 +124,7 @@ class GenericModel:
     metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        check_spec(self.spec, len(self.horizons))
         for name in ARRAYS:
             try:
                 a = np.array(getattr(self, name), dtype=np.float64)
@@ -303,12 +306,21 @@ def save_generic(path: str | os.PathLike, model: GenericModel) -> Path:
 
 def load_generic(path: str | os.PathLike) -> GenericModel:
     """Read a generic model file; :class:`..model.ModelError` says what is wrong if it cannot
-    be used (a pouch model file included: :func:`..model.load_model` reads those)."""
-    raw, arrays = read_archive(path, ARRAYS, kind=KIND)
-    try:
-        hdr = msgspec.convert(raw, _header_type())
-    except (msgspec.ValidationError, ValueError) as e:
-        raise ModelError(f"{path}: invalid header ({e})") from e
+    be used (a pouch model file included: :func:`..model.load_model` reads those). The header
+    is checked before any array is read, as for a pouch model (:class:`..model.ModelArchive`)."""
+    with ModelArchive(path) as archive:
+        raw = archive.check(KIND)
+        try:
+            hdr = msgspec.convert(raw, _header_type())
+        except (msgspec.ValidationError, ValueError) as e:
+            raise ModelError(f"{path}: invalid header ({e})") from e
+        try:
+            check_spec(hdr.spec, len(hdr.horizons))
+        except ModelError as e:
+            raise ModelError(f"{path}: {e}") from e
+        d, k, n = len(hdr.input_offset), len(hdr.output_offset), hdr.spec.n_units
+        w_out = (feature_rows(n, d, hdr.direct_input), k * len(hdr.horizons))
+        arrays = archive.arrays(ARRAYS, shapes={"w_in": (d, n), "w_out": w_out})
     fields = {f.name: getattr(hdr, f.name) for f in dataclasses.fields(GenericModel)
               if f.name not in ARRAYS}  # fmt: skip
     try:
@@ -587,6 +599,7 @@ class GenericStreaming:
     def __init__(self, model: GenericModel, capacity: int = 1, max_batch: int | None = None):
         if capacity < 1:
             raise ValueError(f"capacity must be ≥ 1, got {capacity}")
+        check_capacity(model.spec, capacity)
         self.model, self.capacity = model, capacity
         self.max_batch = capacity if max_batch is None else max_batch
         res = model.reservoir

@@ -20,7 +20,7 @@ import numpy as np
 
 from .fma import TILE_ROWS, readout_rows, readout_rows_parallel, tile_width
 from .geometry import height
-from .model import Model
+from .model import Model, check_capacity
 from .readout import N_COORDS
 from .reservoir import advance
 
@@ -285,6 +285,7 @@ class StreamingModel:
             raise ValueError(f"capacity must be ≥ 1, got {capacity}")
         if not 1 <= threads <= nb.config.NUMBA_NUM_THREADS:
             raise ValueError(f"threads must be in [1, {nb.config.NUMBA_NUM_THREADS}]")
+        check_capacity(model.spec, capacity)
         self.threads = threads
         res = model.reservoir
         self.model = model

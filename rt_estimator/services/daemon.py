@@ -522,6 +522,10 @@ class Daemon:
             self.last_reload_error = public_error(exc, path)  # answered on the bus
             log.error("reload refused, still serving %s: %s", self.model_id, exc)
             return self.last_reload_error
+        except Exception as exc:  # out of memory, or a bug: refused and said, never unanswered
+            self.last_reload_error = public_error(exc, path)
+            log.exception("reload refused, still serving %s", self.model_id)
+            return self.last_reload_error
         with self._lock:
             self.estimator.use(model, stream)
         self.model_path = path

@@ -53,5 +53,5 @@ def _inside(path: Path, directory: Path) -> bool:
 
 def public_error(exc: BaseException, path: Path) -> str:
     """Why ``path`` did not load, naming the file but not where it lives."""
-    text = str(exc).replace(str(path), path.name)
+    text = (str(exc) or type(exc).__name__).replace(str(path), path.name)
     return text if text.startswith(path.name) else f"{path.name}: {text}"
