@@ -11,6 +11,7 @@ the ``rt-estimator capture natnet`` command as a real process.
 from __future__ import annotations
 
 import contextlib
+import logging
 import signal
 import struct
 import threading
@@ -35,7 +36,12 @@ from rt_estimator.rig.natnet_emulator import (
     pouch_scene,
     server_ticks,
 )
-from rt_estimator.rig.natnet_source import NatNetOptions, NatNetSource
+from rt_estimator.rig.natnet_source import (
+    SILENT_S,
+    NatNetOptions,
+    NatNetSource,
+    joined_interfaces,
+)
 from rt_estimator.rig.rigfile import parse_rig
 
 from .harness import wait_for
@@ -177,7 +183,8 @@ def markers(frame: RigFrame, pouch: str):
 
 
 @pytest.mark.parametrize("version", [(3, 1), (4, 0), (4, 1)])
-def test_bridge_survives_a_rig(version, hub, sessions):
+def test_bridge_survives_a_rig(version, hub, sessions, caplog):
+    caplog.set_level(logging.INFO, logger="rt_estimator.rig")  # what -v shows
     sc = Scene(version)
     rig, _ = sc.rig()
     names = sc.names
@@ -299,6 +306,10 @@ def test_bridge_survives_a_rig(version, hub, sessions):
             ), f"no keep-alive or model request since the restart: {server.requests}"
         final = result["status"]
         assert final.frames_out >= st.frames_out and final.restarts == 1
+    # -v says the reconnection and the restart, each once.
+    said = [r.getMessage() for r in caplog.records]
+    for text in ("connecting again", "answers again", "the source restarted"):
+        assert sum(text in m for m in said) == 1, (text, said)
     assert not wait_for(listener.alive, 0.5), "the liveliness token outlived the bridge"
     assert not server.clients, "the bridge said goodbye (NAT_DISCONNECT)"
 
@@ -339,6 +350,54 @@ def test_multicast_on_loopback(hub, sessions):
             )
             st = listener.status(lambda s: s.frames_out >= 10)
             assert st.server["transmission"] == "multicast" and st.server["group"].startswith(group)
+
+
+def test_a_multicast_server_that_answers_but_streams_nothing_is_said(hub, sessions, caplog):
+    """Motive answers, but no frame reaches the group as joined: a warning naming the group,
+    the interface it was joined on and the ``local`` setting, in the status's last_error,
+    gone once frames come (issue 24: 0 of 2400 frames, and the status said nothing)."""
+    sc = Scene((4, 1))
+    rig, _ = sc.rig(publish="rig")
+    listener = Listener(sessions(listen=True))
+    group = "239.255.42.99"
+    with NatNetServer((4, 1), model_def=sc.model, multicast=group) as server:
+        source = NatNetSource(
+            NatNetOptions(server="127.0.0.1", local="127.0.0.1", multicast=True, group=group,
+                          command_port=server.command_port, data_port=server.data_port,
+                          retry_s=0.1, timeout_s=0.5)
+        )  # fmt: skip
+        try:
+            source.open()
+        except ValueError as exc:
+            pytest.skip(f"cannot join a multicast group on loopback here: {exc}")
+        joined = joined_interfaces(group)
+        source.close()
+        with bridge_thread(source, rig, hub):
+            assert wait_for(listener.alive, 10) and server.wait_for_client(5)
+            st = listener.status(lambda s: s.last_error is not None, timeout=SILENT_S + 5)
+            where = f"{group}:{server.data_port}, joined on {', '.join(joined) or 'an interface'}"
+            assert f"answers but sent no frame in {SILENT_S:g} s on the multicast group" in (
+                st.last_error
+            )
+            assert where in st.last_error and 'local = "127.0.0.1"' in st.last_error
+            assert not st.connected and st.frames_in == 0 and not st.dropped
+            assert any(st.last_error in r.getMessage() for r in caplog.records)
+            for n in range(50):  # Motive starts streaming
+                server.send(sc.packet(n))
+                time.sleep(0.01)
+            st = listener.status(lambda s: s.frames_out > 0 and s.connected)
+            assert st.last_error is None
+
+
+def test_the_silence_hint_with_the_default_local_says_which_address_reaches_motive():
+    """``local = "0.0.0.0"`` leaves the interface to the kernel: the hint says the address
+    that reaches Motive, to put in the rig file (here loopback's)."""
+    hint = NatNetSource(NatNetOptions(server="127.0.0.1")).silence_hint()
+    assert 'local = "0.0.0.0": the kernel\'s choice' in hint
+    assert 'reaches Motive from 127.0.0.1: set local = "127.0.0.1"' in hint
+    assert "--local 127.0.0.1" in hint
+    unicast = NatNetSource(NatNetOptions(server="127.0.0.1", multicast=False)).silence_hint()
+    assert "Broadcast Frame Data" in unicast and "multicast" not in unicast
 
 
 def test_frames_before_server_info_are_counted_not_decoded(hub, sessions):

@@ -82,6 +82,74 @@ def test_rig_file_errors_name_the_place(tmp_path):
         parse_rig('[[pouch]]\nid = "a"\nmarker_set = "x"\n[[pouch]]\nid = "a"\nmarker_set = "y"\n')
 
 
+def test_rig_file_mistakes_that_parse_are_warnings_naming_the_thing():
+    said: list[str] = []
+    rig = parse_rig(
+        '[natnet]\ntransmission = "unicast"\nmulticast_group = "239.1.1.1"\n'
+        '[[pouch]]\nid = "a"\nmarker_set = "left"\n'
+        '[[pouch]]\nid = "b"\nmarker_set = "left"\n'  # a block copied, its id changed only
+        '[[pouch]]\nid = "c"\nmarker_set = "wide"\nmarkers = [0, 1, 2, 3, 4]\n'
+        '[[pouch]]\nid = "d"\nmarker_set = "wide"\nmarkers = [5, 6, 7, 8, 9]\n'  # fine
+        '[[pouch]]\nid = "e"\nlabeled = [11, 12, 13, 14, 15]\nmarkers = [4, 3, 2, 1, 0]\n',
+        "r.toml",
+        said.append,
+    )
+    assert [p.id for p in rig.pouch] == ["a", "b", "c", "d", "e"]
+    assert said == [
+        'r.toml: [natnet] multicast_group does not apply with transmission = "unicast": ignored',
+        "r.toml: pouch 'e': `markers` does not apply with `labeled` (its five ids are already "
+        "in the paper's order): ignored",
+        "r.toml: pouches 'a' and 'b' both take position 0, position 1, position 2, position 3, "
+        "position 4 of marker set 'left': two pouches on one asset must take different markers",
+    ]
+    said.clear()
+    load_rig(ROOT / "examples" / "rig.toml", said.append)
+    assert said == [], "the example says nothing"
+
+
+def test_rig_file_errors_name_the_id_and_the_position():
+    with pytest.raises(
+        RigError, match=r"labelled marker id 13 is given to two pouches, 'a' and 'b'"
+    ):
+        parse_rig('[[pouch]]\nid = "a"\nlabeled = [11, 12, 13, 14, 15]\n'
+                  '[[pouch]]\nid = "b"\nlabeled = [21, 22, 13, 24, 25]\n')  # fmt: skip
+    with pytest.raises(RigError, match=r"pouch 'a': labeled names 12 twice"):
+        parse_rig('[[pouch]]\nid = "a"\nlabeled = [11, 12, 13, 14, 12]\n')
+    with pytest.raises(RigError, match=r"pouch 'a': markers names 'x' twice"):
+        parse_rig('[[pouch]]\nid = "a"\nmarker_set = "s"\nmarkers = ["x", "y", "x", 1, 2]\n')
+    scene = pouch_scene(1)
+    text = scene.rig_toml().replace("markers = [1, 2, 0, 4, 3]", "markers = [1, 2, 0, 4, 7]")
+    bridge = Bridge(parse_rig(text))
+    bridge.handle(Feed()(scene.frame(1)))
+    why = bridge.mapper.unresolved[scene.names[0]]
+    assert why == (f"marker set {scene.names[0]!r} has no marker at position 7: it has 5 "
+                   "markers, positions 0-4")  # fmt: skip
+
+
+def test_identified_markers_never_seen_for_5_s_are_said_once_naming_pouch_and_id():
+    pc = [1001, 1002, 1003, 1004, 1005]
+    typo = [1001, 1002, 1003, 1004, 1050]  # 1005 typed as 1050
+    text = (f'[[pouch]]\nid = "pc"\nlabeled = {typo}\n'
+            '[[pouch]]\nid = "rb"\nrigid_body_id = 7\nmarkers = [0, 1, 2, 3, 5]\n')  # fmt: skip
+    rb = [(7 << 16) | (j + 1) for j in range(5)]  # the body streams members 1-5; 6 is asked
+    lab = labeled_markers(pc + rb, np.ones((10, 3)), [0] * 10)
+    bridge, feed = Bridge(parse_rig(text)), Feed()
+    per_s = round(1e9 / PERIOD)
+    for k in range(5 * per_s):  # 4.99 s of frames: not yet
+        bridge.handle(feed(encode_frame((4, 1), k, [], lab), k))
+    assert bridge.warnings == []
+    for k in range(5 * per_s, 7 * per_s):
+        bridge.handle(feed(encode_frame((4, 1), k, [], lab), k))
+    assert bridge.warnings == [
+        "pouch 'pc': labelled id 1050 (its paper marker 4) not seen in 5 s of frames: a typo in "
+        "the rig file, or Motive does not stream it (is it labelled, and are labelled markers "
+        "streamed?)",
+        "pouch 'rb': rigid body 7's marker 5 (labelled id 458758) not seen in 5 s of frames: a "
+        "typo in the rig file, or Motive does not stream it (is it labelled, and are labelled "
+        "markers streamed?)",
+    ]
+
+
 @pytest.mark.parametrize("by_name", [False, True])
 def test_marker_sets_to_paper_order_mm_z_up(by_name):
     scene = pouch_scene(3, height_mm=1.5)

@@ -48,6 +48,8 @@ def add_capture(sub: Sub) -> None:
 
 
 def _run_natnet(args: argparse.Namespace) -> int:
+    import logging
+
     import msgspec
 
     from ..ops.sdnotify import Notifier
@@ -57,7 +59,7 @@ def _run_natnet(args: argparse.Namespace) -> int:
     from ..services.signals import stop_on_signals
 
     setup_logging(args.verbose, args)
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, warn=logging.getLogger("rt_estimator.rig.bridge").warning)
     if args.publish:
         rig = msgspec.structs.replace(rig, publish=args.publish)
     settings = rig.natnet

@@ -96,6 +96,9 @@ class RigMapper:
         self._id_slots = np.zeros(0, np.intp)
         self._id_want = np.zeros(0, np.int64)
         self._id_sorted = np.zeros(0, np.int64)
+        self.id_seen = np.zeros(0, bool)
+        """Per wanted id (as ``_id_want``): has a frame carried it since the last compile?"""
+        self.compiles = 0
         self._raw = np.full((self.n * 5, 3), np.nan)
         self._resolved = np.zeros(self.n, bool)
         self._counts = np.zeros(3, np.int64)
@@ -134,6 +137,8 @@ class RigMapper:
         self._id_slots = np.array(id_slots, np.intp)
         self._id_want = np.array(id_want, np.int64)
         self._id_sorted = np.unique(self._id_want)
+        self.id_seen = np.zeros(len(id_want), bool)
+        self.compiles += 1
         self._resolved = np.array([p.id not in self.unresolved for p in self.specs], bool)
 
     def _set_markers(
@@ -160,7 +165,8 @@ class RigMapper:
             else:
                 j = ref
             if j >= count:
-                raise LookupError(f"marker set {name!r} has {count} markers, not {j + 1}")
+                raise LookupError(f"marker set {name!r} has no marker at position {j}: it has "
+                                  f"{count} markers, positions 0-{count - 1}")  # fmt: skip
             rows.append(start + j)
         return rows
 
@@ -187,9 +193,25 @@ class RigMapper:
             else:
                 j = ref
                 if n is not None and j >= n:
-                    raise LookupError(f"rigid body {rb_id} has {n} markers, not {j + 1}")
+                    raise LookupError(f"rigid body {rb_id} has no marker at position {j}: it has "
+                                      f"{n} markers, positions 0-{n - 1}")  # fmt: skip
             # Motive's labelled-marker id of a body's member: body id (hi), member from 1 (lo)
             out.append(_int32((rb_id << 16) | (j + 1)))
+        return out
+
+    def unseen_ids(self) -> list[str]:
+        """One text per identified marker no frame has carried since the last compile."""
+        out = []
+        for slot, want in zip(self._id_slots[~self.id_seen], self._id_want[~self.id_seen],
+                              strict=True):  # fmt: skip
+            spec = self.specs[slot // 5]
+            if spec.labeled is not None:
+                what = f"labelled id {want} (its paper marker {slot % 5})"
+            else:
+                body = spec.rigid_body or spec.rigid_body_id
+                ref = spec.markers[slot % 5]
+                what = f"rigid body {body!r}'s marker {ref!r} (labelled id {want})"
+            out.append(f"pouch {spec.id!r}: {what}")
         return out
 
     def map(
@@ -239,6 +261,7 @@ class RigMapper:
                 counts["duplicate_id"] += int(dup)
         at = np.minimum(np.searchsorted(sorted_ids, self._id_want), sorted_ids.size - 1)
         hit = sorted_ids[at] == self._id_want
+        self.id_seen |= hit
         rows = order[at[hit]]
         slots = self._id_slots[hit]
         if not self._keep_solved:
@@ -366,6 +389,11 @@ class Bridge:
         self.pouch_frames_out = 0
         self.model_changes = 0
         self._model_version = 0
+        self.warnings: list[str] = []
+        """What the stream shows the rig file got wrong, for the caller to say (and clear)."""
+        self._window: tuple[int, int] | None = None
+        """(mapper compile, first capture time) of the frames the unseen ids are judged on."""
+        self._warned: set[str] = set()
         self._want_rig = rig.publish in ("rig", "both")
         self._want_pouches = rig.publish in ("pouches", "both")
         # The JSON around the markers, made once: only numbers change from tick to tick.
@@ -391,6 +419,7 @@ class Bridge:
         self.stamps[frame.stamp] += 1
         m = self.mapper
         m.map(frame, model, model_version, self.markers)
+        self._lint(frame.t_ns)
         n = kernels.write_markers(
             m.pos, m.unseen, m.present, self._heads, self._head_at, self._buf, self._spans
         )
@@ -409,6 +438,26 @@ class Bridge:
             self.pouch_frames_out += len(out.pouches)
         self.frames_out += 1
         return out
+
+    def _lint(self, t_ns: int) -> None:
+        """After :data:`UNSEEN_S` of frames, say each identified marker none of them carried."""
+        m = self.mapper
+        if self._window is None or self._window[0] != m.compiles:
+            self._window = (m.compiles, t_ns)
+        elif t_ns - self._window[1] >= UNSEEN_S * 1e9:
+            self._window = (m.compiles, 1 << 62)  # judged: not again until the next compile
+            for what in m.unseen_ids():
+                if what not in self._warned:
+                    self._warned.add(what)
+                    self.warnings.append(
+                        f"{what} not seen in {UNSEEN_S:g} s of frames: a typo in the rig file, "
+                        "or Motive does not stream it (is it labelled, and are labelled markers "
+                        "streamed?)"
+                    )
+
+
+UNSEEN_S = 5.0
+"""Frames for this long without an identified marker the rig file names: said once."""
 
 
 # ---- the process -------------------------------------------------------------------------------
@@ -479,6 +528,7 @@ def run_bridge(
         token = None
         next_status = time.monotonic()
         unresolved: dict[str, str] = {}
+        restarts = 0
         try:
             source.open()
             # Last: whoever sees the token knows the sockets and publishers are in place.
@@ -498,6 +548,14 @@ def run_bridge(
                         bridge.dropped["internal_error"] += 1
                         rate_log.warning("internal", "frame %d not bridged: %r", frame.number, exc)
                         out = None
+                    if bridge.warnings:
+                        for text in bridge.warnings:
+                            log.warning("rig file: %s", text)
+                        bridge.warnings.clear()
+                    if bridge.sequencer.restarts != restarts:
+                        restarts = bridge.sequencer.restarts
+                        log.info("the source restarted (frame %d after a jump); the sequence "
+                                 "goes on (restart %d)", frame.number, restarts)  # fmt: skip
                     if out is not None:
                         if rig_pub is not None and out.rig is not None:
                             rig_pub.put(out.rig)

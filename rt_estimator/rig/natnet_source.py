@@ -16,6 +16,13 @@ model definitions (NAT_REQUEST_MODELDEF) until they come. If no frame arrives fo
 ``timeout_s``, it sends NAT_CONNECT again every ``retry_s``: a restarted Motive forgets
 its unicast clients, and may come back with another bitstream version.
 
+A server that answers but streams nothing is said, not only counted: when no frame has
+come :data:`SILENT_S` after a server info, a warning (in the log, and as ``last_error``,
+which the bridge's status carries) names what to check. For multicast that is the
+interface the group was joined on (``/proc/net/igmp``) beside the address this machine
+reaches Motive from: with ``local = "0.0.0.0"`` the kernel picks the interface, often
+another network's (0 of 2400 frames arrived that way on a rig).
+
 The clock (see :func:`.natnet.capture_time`): each packet's arrival is taken from the
 kernel (``SO_TIMESTAMPNS``, wall clock), so time spent before this process reads it
 does not count; Motive's own mid-exposure → transmit latency, in ticks of the clock
@@ -35,6 +42,7 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -68,7 +76,14 @@ from .natnet import (
 from .rigfile import NatNetSettings
 from .scene import SceneFrame, SceneModel
 
-__all__ = ["NatNetOptions", "NatNetSource", "scene_frame"]
+__all__ = [
+    "SILENT_S",
+    "NatNetOptions",
+    "NatNetSource",
+    "joined_interfaces",
+    "route_address",
+    "scene_frame",
+]
 
 log = logging.getLogger("rt_estimator.rig.natnet")
 
@@ -79,6 +94,8 @@ _TIMESPEC = struct.Struct("@qq")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size)
 _MAX_PACKET = 65536
 _QUIET = (NAT_RESPONSE, NAT_MESSAGESTRING, NAT_UNRECOGNIZED_REQUEST)
+SILENT_S = 2.0
+"""A server that answered but sent no frame for this long is reported (see the module docs)."""
 
 
 @dataclass(frozen=True)
@@ -159,6 +176,11 @@ class NatNetSource:
         self._want_model = False
         self._warned_version: tuple[int, int] | None = None
         self._rate_log = RateLimitedLog(log)
+        self._answered_at: float | None = None
+        """When a server info came while no frames came: the silence is timed from here."""
+        self._silence: str | None = None
+        self._was_connected = False
+        self._reconnecting = False
 
     # ---- lifecycle ---------------------------------------------------------------------------
 
@@ -271,9 +293,18 @@ class NatNetSource:
 
     def _housekeeping(self, now: float) -> None:
         o = self.options
-        if self._lost() and now >= self._next_connect:
+        lost = self._lost()
+        if lost and self._was_connected:
+            self._was_connected, self._reconnecting = False, True
+            log.info("NatNet: no frame from %s for %.1f s: connecting again",
+                     self._server_ip, now - self._last_frame)  # fmt: skip
+        if lost and now >= self._next_connect:
             self._send(encode_connect(bitstream=o.bitstream))
             self._next_connect = now + o.retry_s
+        if self._answered_at is not None and now - self._answered_at >= SILENT_S:
+            self._answered_at = None
+            self._silence = self.last_error = self.silence_hint()
+            log.warning("NatNet: %s", self._silence)
         if self.server is None:
             return
         if not o.multicast and now >= self._next_keepalive:
@@ -351,6 +382,11 @@ class NatNetSource:
                 *info.version,
                 info.clock_hz,
             )
+        if self._lost() and self._answered_at is None and self._silence is None:
+            self._answered_at = time.monotonic()  # said once per silence, not every retry
+        if self._reconnecting:
+            self._reconnecting = False
+            log.info("NatNet: %s answers again", self._server_ip)
         self.server = info
         self.server_infos += 1
         self._want_model = True
@@ -384,12 +420,48 @@ class NatNetSource:
         f = decode_frame(packet, server.version, self._cache)
         self._last_frame = time.monotonic()
         self.frames += 1
+        if not self._was_connected:
+            self._was_connected = True
+            self._answered_at = None
+            if self._silence is not None and self.last_error == self._silence:
+                self.last_error = None  # the hint is answered: frames come
+            self._silence = None
+            log.info("NatNet: frames arrive from %s", self._server_ip)
         if f.models_changed and not self._want_model:
             self._want_model = True
             self._next_model = 0.0
         frame = scene_frame(f, rx_ns, server.clock_hz, int(self.options.max_latency_ms * 1e6))
         frame.epoch = self.server_infos
         return frame
+
+    def silence_hint(self) -> str:
+        """What to check when the server answers but no frame arrives (see the module docs)."""
+        o = self.options
+        head = f"Motive at {self._server_ip} answers but sent no frame in {SILENT_S:g} s"
+        unicast = (
+            f"{head}: is it streaming (Data Streaming: Broadcast Frame Data on), and does a "
+            f"firewall let its frames reach this machine's port {self._local_port()}?"
+        )
+        if not o.multicast:
+            return unicast
+        joined = ", ".join(joined_interfaces(o.group)) or "an interface this machine chose"
+        towards = route_address(self._server_ip, o.command_port)
+        where = f'local = "{o.local}"' + (": the kernel's choice" if o.local == "0.0.0.0" else "")
+        out = (f"{head} on the multicast group {o.group}:{o.data_port}, joined on "
+               f"{joined} ({where})")  # fmt: skip
+        if towards and towards != o.local:
+            out += (f"; this machine reaches Motive from {towards}: set local = "
+                    f'"{towards}" in the rig file\'s [natnet] (or --local {towards}), or '
+                    "stream unicast")  # fmt: skip
+        else:
+            out += ("; is Motive streaming (Broadcast Frame Data), to this group and port, and "
+                    "does a firewall let multicast through? Or stream unicast")  # fmt: skip
+        return out
+
+    def _local_port(self) -> int | str:
+        with contextlib.suppress(OSError, AttributeError):
+            return self._cmd.getsockname()[1]  # type: ignore[union-attr]
+        return "?"
 
     def info(self) -> dict[str, Any]:
         o, s = self.options, self.server
@@ -412,6 +484,32 @@ class NatNetSource:
                 "clock_hz": s.clock_hz,
             }
         return out
+
+
+def joined_interfaces(group: str) -> list[str]:
+    """The interfaces this machine has joined the multicast ``group`` on (Linux's
+    ``/proc/net/igmp``; any process's joins), or [] where that cannot be read."""
+    try:
+        want = f"{struct.unpack('=I', socket.inet_aton(group))[0]:08X}"
+        lines = Path("/proc/net/igmp").read_text().splitlines()[1:]
+    except (OSError, ValueError):
+        return []
+    found, device = [], ""
+    for line in lines:
+        if not line.startswith("\t"):  # "2\teth0      :     1      V3"
+            parts = line.split()
+            device = parts[1] if len(parts) > 1 else ""
+        elif line.split() and line.split()[0] == want and device not in found:
+            found.append(device)
+    return found
+
+
+def route_address(host: str, port: int) -> str | None:
+    """This machine's address on the route to ``host`` (no packet is sent), or None."""
+    with contextlib.suppress(OSError), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect((host, port))
+        return s.getsockname()[0]
+    return None
 
 
 def scene_frame(f: NatNetFrame, rx_ns: int, clock_hz: int, max_latency_ns: int) -> SceneFrame:

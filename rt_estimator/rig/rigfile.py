@@ -17,12 +17,17 @@ default, or "z") and ``units`` what it streams in ("m"). Positions are published
 Z up, right-handed: a Y-up stream is turned by +90° about x, (x, y, z) → (x, −z, y),
 which keeps the corners' winding, so "clockwise from above" still holds.
 
-Unknown keys are errors: a typo must not silently become a default on a rig.
+Unknown keys are errors: a typo must not silently become a default on a rig. What is
+valid but surely a mistake is a warning naming the thing (:func:`lint_rig`): a key that
+does not apply (``markers`` with ``labeled``, ``multicast_group`` with unicast), or two
+pouches given the same marker of one asset. (Labelled ids that never appear in the
+stream are the bridge's to say: only the stream knows.)
 """
 
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -31,7 +36,15 @@ import numpy as np
 
 from ..bus.messages import MAX_RIG_POUCHES, N_MARKERS
 
-__all__ = ["NatNetSettings", "PouchSpec", "RigConfig", "RigError", "load_rig", "parse_rig"]
+__all__ = [
+    "NatNetSettings",
+    "PouchSpec",
+    "RigConfig",
+    "RigError",
+    "lint_rig",
+    "load_rig",
+    "parse_rig",
+]
 
 PouchId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]+$", min_length=1, max_length=64)]
 Port = Annotated[int, msgspec.Meta(ge=0, le=65535)]
@@ -99,8 +112,9 @@ class PouchSpec(_Section):
 def _five(pouch: str, key: str, values: list) -> None:
     if len(values) != N_MARKERS:
         raise ValueError(f"pouch {pouch!r}: {key} needs {N_MARKERS} entries, got {len(values)}")
-    if len(set(values)) != N_MARKERS:
-        raise ValueError(f"pouch {pouch!r}: {key} names the same marker twice")
+    twice = [v for i, v in enumerate(values) if v in values[:i]]
+    if twice:
+        raise ValueError(f"pouch {pouch!r}: {key} names {twice[0]!r} twice")
 
 
 class RigConfig(_Section, kw_only=True):
@@ -133,9 +147,14 @@ class RigConfig(_Section, kw_only=True):
             if p.id in seen:
                 raise ValueError(f"pouch {p.id!r} is listed twice")
             seen.add(p.id)
-        ids = [i for p in self.pouch if p.labeled for i in p.labeled]
-        if len(ids) != len(set(ids)):
-            raise ValueError("a labelled marker id is given to two pouches")
+        owner: dict[int, str] = {}
+        for p in self.pouch:
+            for i in p.labeled or ():
+                if i in owner:
+                    raise ValueError(
+                        f"labelled marker id {i} is given to two pouches, {owner[i]!r} and {p.id!r}"
+                    )
+                owner[i] = p.id
 
     def transform(self) -> np.ndarray:
         """The 3×3 matrix from stream coordinates to the project's (mm, Z up)."""
@@ -144,21 +163,60 @@ class RigConfig(_Section, kw_only=True):
         return (scale * axes).astype(np.float64)
 
 
-def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
-    """A rig file's text → :class:`RigConfig`; raises :class:`RigError`."""
+def parse_rig(
+    text: str, source: str = "<rig>", warn: Callable[[str], object] | None = None
+) -> RigConfig:
+    """A rig file's text → :class:`RigConfig`; raises :class:`RigError`. ``warn`` is called
+    with each of :func:`lint_rig`'s warnings, prefixed with ``source``."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{source}: not valid TOML: {exc}") from None
     try:
-        return msgspec.convert(data, RigConfig)
+        rig = msgspec.convert(data, RigConfig)
     except msgspec.ValidationError as exc:
         raise RigError(f"{source}: {exc}") from None
+    for text in lint_rig(data) if warn is not None else ():
+        warn(f"{source}: {text}")
+    return rig
 
 
-def load_rig(path: str | Path) -> RigConfig:
+def load_rig(path: str | Path, warn: Callable[[str], object] | None = None) -> RigConfig:
     try:
         text = Path(path).read_text()
     except OSError as exc:
         raise RigError(f"{path}: cannot read: {exc.strerror}") from None
-    return parse_rig(text, str(path))
+    return parse_rig(text, str(path), warn)
+
+
+def lint_rig(data: dict) -> list[str]:
+    """What a valid rig file (as TOML data) says that is surely a mistake, one text each."""
+    out = []
+    natnet = data.get("natnet", {})
+    unicast = natnet.get("transmission") == "unicast"
+    if unicast and "multicast_group" in natnet:
+        out.append("[natnet] multicast_group does not apply with transmission = \"unicast\": "
+                   "ignored")  # fmt: skip
+    if not unicast and "bitstream" in natnet:
+        out.append("[natnet] bitstream is asked of Motive by unicast clients only: ignored with "
+                   "multicast (Motive streams the bitstream set in its own settings)")  # fmt: skip
+    assets: dict[tuple[str, object], list[tuple[str, list]]] = {}
+    for p in data.get("pouch", []):
+        if "labeled" in p and "markers" in p:
+            out.append(f"pouch {p['id']!r}: `markers` does not apply with `labeled` (its five ids "
+                       "are already in the paper's order): ignored")  # fmt: skip
+        kind = next((k for k in ("marker_set", "rigid_body", "rigid_body_id") if k in p), None)
+        if kind is not None:
+            refs = p.get("markers", list(range(N_MARKERS)))
+            assets.setdefault((kind, p[kind]), []).append((p["id"], refs))
+    for (kind, asset), takers in assets.items():
+        for i, (a, refs_a) in enumerate(takers):
+            for b, refs_b in takers[:i]:
+                shared = [r for r in refs_a if r in refs_b]
+                if shared:
+                    what = ", ".join(f"position {r}" if isinstance(r, int) else repr(r)
+                                     for r in shared)  # fmt: skip
+                    out.append(f"pouches {b!r} and {a!r} both take {what} of "
+                               f"{kind.replace('_', ' ')} {asset!r}: two pouches on one asset "
+                               "must take different markers")  # fmt: skip
+    return out
