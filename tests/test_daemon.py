@@ -128,7 +128,7 @@ def test_records_everything_and_finishes_the_file_on_sigterm(sessions, hub, proc
                                                              tmp_path):  # fmt: skip
     bus = sessions(listen=True)
     rec = tmp_path / "rec"
-    d = start_daemon(procs, hub, model_file, "--record", str(rec))
+    d = start_daemon(procs, hub, model_file, "--record", str(rec), "--record-no-3d")
     assert wait_alive(bus)
     status_sub = bus.declare_subscriber("lpm/@recorder/*/status", zenoh.handlers.RingChannel(4))
     assert wait_for(lambda: status_sub.try_recv(), 10)  # the recorder child is up
@@ -141,6 +141,7 @@ def test_records_everything_and_finishes_the_file_on_sigterm(sessions, hub, proc
     topics = summary(files[0]).topics
     assert topics["lpm/p1/markers"] == 240 and topics["lpm/p1/estimate"] == 240
     assert topics["lpm/@estimator/est/health"] >= 1
+    assert not any(t.startswith("/foxglove") for t in topics), "--record-no-3d"
 
 
 def test_scale_out_through_a_router_each_pouch_served_once(sessions, procs, tmp_path):
@@ -215,6 +216,7 @@ def test_twin_actuator_estimator_and_recording_together(sessions, hub, procs, mo
         assert [s for s in answered[pouch] if s >= 120] == late_frames[pouch]
     files = sorted(rec.glob("*.mcap"))
     assert files and all(is_complete(f) for f in files)
+    assert {"/foxglove/g-L/scene", "/foxglove/tf"} <= summary(files[0]).topics.keys()  # 3D: default
     recorded: dict[str, list[int]] = {}
     for topic, msg, _ in read_messages(files):
         if topic.endswith(("/markers", "/estimate", "/heater")):

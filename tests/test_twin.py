@@ -328,6 +328,24 @@ def test_simulate_offline_then_plot_commands(tmp_path):
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    # The recorder's Foxglove 3D channels too (issue 24), and --no-3d leaves them out.
+    from rt_estimator.cli.main import main
+
+    plain = tmp_path / "plain.mcap"
+    assert main(["simulate", "--offline", "--duration", "5", "--pouch", "g-L", "-o", str(plain),
+                 "--start-ns", "10", "--no-3d"]) == 0  # fmt: skip
+    topics = {t: n for t, n in _topics(out).items() if t.startswith("/")}
+    assert topics["/foxglove/g-L/scene"] > 0 and topics["/foxglove/tf"] > 0
+    assert not any(t.startswith("/") for t in _topics(plain))
+
+
+def _topics(path) -> dict[str, int]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+    counts = s.statistics.channel_message_counts
+    return {c.topic: counts.get(c.id, 0) for c in s.channels.values()}
 
 
 def test_plot_a_twin_run_file(tmp_path):

@@ -37,7 +37,7 @@ from rt_estimator.core.geometry import pouch_frame
 from rt_estimator.estimation.estimator import Estimator
 from rt_estimator.plant.capture_model import marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
-from rt_estimator.recording.reader import read_messages
+from rt_estimator.recording.reader import read_messages, read_raw
 from rt_estimator.recording.writer import RecordingWriter, RotatingRecorder
 from rt_estimator.viz.foxglove import (
     SCHEMAS,
@@ -377,6 +377,26 @@ def test_a_recording_without_3d(tmp_path):
     assert set(channels(tmp_path / "plain.mcap")) == {"lpm/p1/markers"}
 
 
+def test_simulate_offline_draws_what_the_recorder_draws_of_the_same_messages(tmp_path):
+    """``simulate --offline``'s file carries the recorder's Foxglove channels (issue 24): the
+    same topics, schemas and messages as a recorder fed the run's bus messages."""
+    from rt_estimator.offline.simulate import record_offline
+    from rt_estimator.services.recorder import foxglove_drawing
+
+    args = dict(pouches=["a", "b"], duration_s=6.0, t0_ns=T0)
+    record_offline(tmp_path / "drawn.mcap", **args, drawing=foxglove_drawing())
+    record_offline(tmp_path / "plain.mcap", **args)
+    with RotatingRecorder(tmp_path / "rec", "rec", drawing=foxglove_drawing()) as rec:
+        for topic, payload, log_ns, _ in read_raw(tmp_path / "plain.mcap"):
+            rec.write(topic, payload, log_ns)
+    drawn, live = channels(tmp_path / "drawn.mcap"), channels(rec.files[0])
+    assert drawn == live
+    assert {"/foxglove/a/scene", "/foxglove/b/scene", "/foxglove/tf"} <= drawn.keys()
+    assert drawn["/foxglove/a/scene"][2] > 0
+    plain = channels(tmp_path / "plain.mcap")
+    assert plain == {t: c for t, c in drawn.items() if not t.startswith("/")}
+
+
 def test_the_record_process_writes_them_and_no_3d_turns_them_off(hub, sessions, procs, tmp_path):
     from tests.harness import Pouch, wait_for
 
@@ -398,10 +418,17 @@ def test_the_record_process_writes_them_and_no_3d_turns_them_off(hub, sessions, 
     pouch.send(60, pace_s=0.002)
     for p in recs.values():
         assert procs.stop(p) == 0
-    on = channels(next((tmp_path / "on").glob("*.mcap")))
-    off = channels(next((tmp_path / "off").glob("*.mcap")))
+    on = channels(path_on := next((tmp_path / "on").glob("*.mcap")))
+    off = channels(path_off := next((tmp_path / "off").glob("*.mcap")))
     assert on["/foxglove/p1/scene"][2] > 0 and on["/foxglove/tf"][2] >= 1
     assert not any(t.startswith("/") for t in off) and "lpm/p1/markers" in off
+    # Stopped, each says what it recorded: files, messages, bytes, losses (issue 24).
+    for flag, path, ch in (("on", path_on, on), ("off", path_off, off)):
+        said = [x for x in recs[flag].stdout.read().splitlines() if x.startswith("record: ")]
+        bus = sum(n for t, (_, _, n) in ch.items() if not t.startswith("/"))
+        mib = f"{path.stat().st_size / 2**20:.1f} MiB in {path.parent} ({path.name})"
+        assert said == [f"record: {bus} messages in 1 file(s), {mib}; 0 lost, 0 rejected (not "
+                        "JSON), 0 on topics of no known type"], said  # fmt: skip
 
 
 # ---- the layout -----------------------------------------------------------------------------

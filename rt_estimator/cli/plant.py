@@ -171,6 +171,11 @@ def add_simulate(sub: Sub) -> None:
     p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
     p.add_argument("--start-ns", type=non_negative_int,
                    help="offline: wall-clock ns of the first frame")  # fmt: skip
+    p.add_argument("--no-3d", action="store_true",
+                   help="offline: without the Foxglove 3D channels (/foxglove/…) that "
+                   "`record` writes too")  # fmt: skip
+    p.add_argument("--scene-hz", type=non_negative, default=30.0, metavar="HZ",
+                   help="offline: most 3D scenes per pouch and second (0: all)")  # fmt: skip
     add_verbose(p)
     add_schedule_arguments(p)
     add_capture_arguments(p)
@@ -190,14 +195,18 @@ def _simulate(args: argparse.Namespace) -> int:
             return 2
         from ..offline.simulate import record_offline
         from ..ops.progress import Progress
+        from ..services.recorder import foxglove_drawing
 
         start = time.perf_counter()
         progress = Progress("simulate")
+        drawing = None
+        if not args.no_3d and args.output.suffix == ".mcap":
+            drawing = foxglove_drawing(args.scene_hz)
         try:
             runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
                                   schedules={p: schedule_of(args, p) for p in pouches},
                                   capture=capture_of(args), t0_ns=args.start_ns,
-                                  progress=progress)  # fmt: skip
+                                  progress=progress, drawing=drawing)  # fmt: skip
         finally:
             progress.close()
         frames = sum(len(r.t_ns) for r in runs.values())

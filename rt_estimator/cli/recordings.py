@@ -65,7 +65,7 @@ def add_record(sub: Sub) -> None:
             print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
             return 2
         with stop_on_signals() as stop:
-            record(
+            done = record(
                 args.dir,
                 args.key,
                 bus_options(args),
@@ -82,6 +82,7 @@ def add_record(sub: Sub) -> None:
                 foxglove=not args.no_3d,
                 scene_hz=max(args.scene_hz, 0.0),
             )
+        print(done.summary(), flush=True)
         return 0
 
     p.set_defaults(handler=run)

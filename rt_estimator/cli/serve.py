@@ -28,6 +28,9 @@ def add_run(sub: Sub) -> None:
     p.add_argument("--model", help="model file (.npz); overrides the config's `model`")
     p.add_argument("--key", help="marker frames to serve (default lpm/*/markers)")
     p.add_argument("--record", metavar="DIR", help="record every topic on lpm/** to MCAP in DIR")
+    p.add_argument("--record-no-3d", action="store_true",
+                   help="record without the Foxglove 3D channels, about half of the bytes "
+                   "(the config's [recording] foxglove = false)")  # fmt: skip
     p.add_argument("--config", type=Path, help="TOML config (see examples/estimator.toml)")
     p.add_argument("--name", type=name, help="estimator name on the bus (default: estimator)")
     p.add_argument("--take-over", action="store_true",
@@ -52,6 +55,9 @@ def _run(args: argparse.Namespace) -> int:
     over = {k: v for k, v in (("model", args.model), ("key", args.key), ("name", args.name)) if v}
     if args.record:
         over["recording"] = msgspec.structs.replace(cfg.recording, dir=args.record)
+    if args.record_no_3d:
+        rec = over.get("recording", cfg.recording)
+        over["recording"] = msgspec.structs.replace(rec, foxglove=False)
     cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)
     cfg = check_config(cfg, "the config with its flags")
     bus = over_config(cfg.bus.options(), args)  # each flag replaces its key, no more

@@ -3,7 +3,9 @@
 :func:`record_offline` drives each pouch with the commands its actuator would publish
 (schedule or any decision source, heartbeats and safety included) and writes markers,
 heater (and truth) on their keys, log time = capture time, as fast as the CPU allows;
-:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`).
+:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`). With a
+``drawing`` (the recorder's, :func:`..services.recorder.foxglove_drawing`), the file gets
+the Foxglove 3D channels a live recording of the same run would.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from ..plant.capture_model import CaptureParams, marker_frame
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
 from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
 from ..plant.variants import VARIANTS, Variant, VariantRun, simulate_variant
-from ..recording.writer import RecordingWriter
+from ..recording.writer import Drawing, RecordingWriter
 
 __all__ = ["record_offline", "record_variant"]
 
@@ -66,6 +68,7 @@ def _write(
     runs: dict[str, Run],
     truth: bool,
     progress: Progress | None = None,
+    drawing: Drawing | None = None,
 ) -> None:
     """Heater commands, markers (and truth) of ``runs`` in log-time order, log time = capture
     time; frames a variant's capture never delivered are not written."""
@@ -77,7 +80,7 @@ def _write(
         events += [(int(r.t_ns[i]), 1, p, "markers", i) for i in frames]
     events.sort()
     keys = {(p, t): key(p, t) for p in runs for t in ("heater", "markers", "truth")}
-    with RecordingWriter(path, metadata=meta) as w:
+    with RecordingWriter(path, metadata=meta, drawing=drawing) as w:
         for n, (t_ns, _, p, kind, i) in enumerate(events):
             if progress is not None and progress.due():
                 progress.show(f"writing {path.name}: {n} of {len(events)} events", n / len(events))
@@ -104,6 +107,7 @@ def record_offline(
     truth: bool = True,
     t0_ns: int | None = None,
     progress: Progress | None = None,
+    drawing: Drawing | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
 
@@ -135,7 +139,7 @@ def record_offline(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
-    _write(path, meta, cmds, runs, truth, progress)
+    _write(path, meta, cmds, runs, truth, progress, drawing)
     return runs
 
 
@@ -150,6 +154,7 @@ def record_variant(
     capture: CaptureParams | None = None,
     truth: bool = True,
     t0_ns: int | None = None,
+    drawing: Drawing | None = None,
 ) -> dict[str, VariantRun]:
     """Simulate ``pouches`` of ``variant`` on their schedules; record them as the live system would.
 
@@ -176,5 +181,5 @@ def record_variant(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
-    _write(path, meta, cmds, runs, truth)
+    _write(path, meta, cmds, runs, truth, drawing=drawing)
     return runs

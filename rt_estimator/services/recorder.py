@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +34,10 @@ from ..recording.writer import RotatingRecorder, metadata_strings
 
 __all__ = [
     "DEFAULT_KEY",
+    "Recorded",
     "RecorderProcess",
     "RecorderSupervisor",
+    "foxglove_drawing",
     "record",
     "start_recorder",
 ]
@@ -56,6 +58,30 @@ BATCH = 1024
 """Messages written between two housekeeping passes (flush, rotation, status) under load."""
 
 
+@dataclass(frozen=True)
+class Recorded:
+    """What a :func:`record` run left: its last status, and the files it wrote that remain."""
+
+    status: RecorderStatus
+    files: tuple[Path, ...]
+    unknown: int = 0
+    """Messages on topics of no known type (recorded all the same, without a schema)."""
+
+    @property
+    def bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.files if f.exists())
+
+    def summary(self) -> str:
+        """One line for whoever stopped the recorder: files, messages, bytes, losses."""
+        st = self.status
+        names = ", ".join(f.name for f in self.files) or "no file"
+        losses = f"{st.lost} lost" + (f" ({st.error})" if st.lost and st.error else "")
+        where = f" in {self.files[0].parent}" if self.files else ""
+        return (f"record: {st.messages} messages in {len(self.files)} file(s), "
+                f"{self.bytes / 2**20:.1f} MiB{where} ({names}); {losses}, {st.rejected} "
+                f"rejected (not JSON), {self.unknown} on topics of no known type")  # fmt: skip
+
+
 def record(
     directory: str | os.PathLike[str],
     key: str = DEFAULT_KEY,
@@ -74,13 +100,13 @@ def record(
     notifier: Notifier | None = None,
     foxglove: bool = True,
     scene_hz: float = 30.0,
-) -> RecorderStatus:
+) -> Recorded:
     """Record every message on ``key`` into ``directory`` until ``stop`` is set.
 
     Also stops when ``parent_pid`` is no longer this process's parent, so a
     recorder started by a daemon that was killed does not run on forever. The
     queue is a RingChannel (it never stalls Zenoh): it holds ``queue`` messages,
-    seconds of data at rig rates, should the disk stall. Returns the final status.
+    seconds of data at rig rates, should the disk stall. Returns what it recorded.
     ``keep_gb``/``keep_days`` set a retention budget (:mod:`..ops.retention`);
     ``notifier`` speaks to systemd (ready, watchdog from the record loop, status).
     ``foxglove`` adds the 3D channels (``viz.foxglove``, at most ``scene_hz`` scenes per
@@ -97,7 +123,7 @@ def record(
         max_bytes=int(max_mb * 2**20) if max_mb else None,
         max_seconds=max_minutes * 60 if max_minutes else None,
         retention=_retention(directory, keep_gb, keep_days),
-        drawing=(drawing := _foxglove(scene_hz) if foxglove else None),
+        drawing=(drawing := foxglove_drawing(scene_hz) if foxglove else None),
     )
     package_log = logging.getLogger("rt_estimator")
     if drawing is not None:
@@ -155,11 +181,12 @@ def record(
         rec.unknown,
         rec.rejected,
     )
-    return rec.status()
+    return Recorded(rec.status(), tuple(rec.files), rec.unknown)
 
 
-def _foxglove(scene_hz: float):
-    """The Foxglove 3D drawing of a run, or None (logged) where foxglove-sdk cannot load."""
+def foxglove_drawing(scene_hz: float = 30.0):
+    """The Foxglove 3D drawing of a run (the recorder's, and ``simulate --offline``'s), or
+    None (logged) where foxglove-sdk cannot load."""
     try:
         from ..viz.foxglove import Converter
     except ImportError as exc:
