@@ -28,6 +28,14 @@ beside today's per-pouch ``_update`` loop and per-pouch ``update()`` calls in th
 run: µs per pouch-frame, weight bytes per batch and per pouch-frame, FLOP per batch and
 the fraction of this machine's peak (measured in the same run). Writes
 ``bench/results/step_batch.json`` and ``step_batch.md``.
+
+**Kernel and precision** (``--kernel``, alone): the served kernel at P = 1000 (one rig tick
+per call), one and two threads, float32 / mixed / float64, beside the float64 kernel of
+``--base`` (a git ref, default ``main``: its tree from ``git archive``, timed in a
+subprocess between our rounds, so the same minutes); and each precision's largest
+deviation from float64 (mm, every coordinate and height of every horizon) on held-out
+twin pouches and on ``recordings/sample.mcap``, beside its rigorous readout bound. Writes
+``bench/results/step_kernel.json`` and ``step_kernel.md``.
 """
 
 from __future__ import annotations
@@ -476,6 +484,123 @@ and once per pouch by the baselines.
 """
 
 
+KERNEL_TIMER = """
+import json, sys, time
+import numpy as np
+from rt_estimator.core.model import load_model
+from rt_estimator.core.streaming import StreamingModel
+model, p, th, calls = load_model(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+est = StreamingModel(model, p, "float64", threads=th)
+est.warm()
+rng = np.random.default_rng(0)
+markers = np.asarray(model.encoding.rest).reshape(5, 3) + rng.normal(0, 0.2, (calls, p, 5, 3))
+slots, heater = np.arange(p, dtype=np.int64), np.zeros(p)
+for line in sys.stdin:
+    t0 = time.perf_counter_ns()
+    for i in range(calls):
+        est.update_many(slots, markers[i], heater)
+    print(json.dumps((time.perf_counter_ns() - t0) / (calls * p) / 1e3), flush=True)
+"""
+"""The timing loop of :func:`.streaming.serving_cost_us`, for a tree of another commit."""
+
+
+def kernel_costs(model_path: Path, base: str, pouches: int, rounds: int) -> dict:
+    """µs per pouch-frame at P = ``pouches``: ours per precision and thread count, and the
+    float64 kernel of ``base``, round by round (a round: one timed loop each)."""
+    import tempfile
+
+    from rt_estimator.core.streaming import PRECISIONS as SERVED
+
+    model = load_model(model_path)
+    calls = 20
+    rng = np.random.default_rng(0)
+    markers = (np.asarray(model.encoding.rest).reshape(5, 3)
+               + rng.normal(0, 0.2, (calls, pouches, 5, 3)))  # fmt: skip
+    slots, heater = np.arange(pouches, dtype=np.int64), np.zeros(pouches)
+    ests = {(prec, th): StreamingModel(model, pouches, prec, threads=th)
+            for prec in SERVED for th in (1, 2)}  # fmt: skip
+    for est in ests.values():
+        est.warm()
+    samples: dict[str, list[float]] = {f"{prec}, {th} thread(s)": [] for prec, th in ests}
+    tree = Path(tempfile.mkdtemp(prefix="bench-base-"))
+    repo = Path(__file__).resolve().parent.parent
+    archive = subprocess.run(["git", "-C", str(repo), "archive", base, "rt_estimator"],
+                             check=True, capture_output=True).stdout  # fmt: skip
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    env = {**os.environ, "PYTHONPATH": str(tree), "NUMBA_CACHE_DIR": str(tree / "cache")}
+    timers = {th: subprocess.Popen([sys.executable, "-c", KERNEL_TIMER, str(model_path),
+                                    str(pouches), str(th), str(calls)], env=env,
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+              for th in (1, 2)}  # fmt: skip
+    for th in (1, 2):
+        samples[f"{base} float64, {th} thread(s)"] = []
+    for _ in range(rounds):
+        for (prec, th), est in ests.items():
+            t0 = time.perf_counter_ns()
+            for i in range(calls):
+                est.update_many(slots, markers[i], heater)
+            samples[f"{prec}, {th} thread(s)"].append(
+                (time.perf_counter_ns() - t0) / (calls * pouches) / 1e3
+            )
+        for th, proc in timers.items():
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
+            samples[f"{base} float64, {th} thread(s)"].append(json.loads(proc.stdout.readline()))
+    for proc in timers.values():
+        proc.stdin.close()
+        proc.wait()
+    return {k: {"median_us": float(np.median(v)), "best_us": float(min(v)), "rounds": v}
+            for k, v in samples.items()}  # fmt: skip
+
+
+def kernel_deviations(model: Model, pouches: int, minutes: float) -> dict:
+    """Each precision's largest deviation from float64 (mm) on held-out twin pouches (seeds
+    the training world never had) and on the sample recording, with the readout bounds."""
+    from rt_estimator.core.geometry import calibrate as _cal
+    from rt_estimator.core.streaming import Stream, precision_deviations, readout_bounds_mm
+    from rt_estimator.offline.segments import read_segments
+
+    twin = []
+    for k in range(pouches):
+        markers, heater = pouch_run("twin", round(minutes * 60 * FPS), 900 + k)
+        cal = _cal(markers[:FPS])
+        twin.append(Stream(cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local,
+                           markers, heater))  # fmt: skip
+    sample = []
+    for seg in read_segments(SHIPPED.parent / "sample.mcap"):
+        cal = seg.calibration
+        from rt_estimator.core.geometry import to_global
+
+        sample.append(Stream(cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local,
+                             to_global(seg.local, cal.rot, cal.origin), seg.heater))  # fmt: skip
+    out = {"bounds_mm": readout_bounds_mm(model)}
+    for name, streams in (("twin", twin), ("sample.mcap", sample)):
+        out[name] = {"streams": len(streams), "frames": int(sum(len(s.heater) for s in streams)),
+                     "worst_mm": precision_deviations(model, streams)}  # fmt: skip
+    return out
+
+
+def kernel_markdown(costs: dict, dev: dict, base: str, pouches: int) -> str:
+    ref = {th: costs[f"{base} float64, {th} thread(s)"]["median_us"] for th in (1, 2)}
+    rows = [[k, v["median_us"], v["best_us"], ref[int(k.split(", ")[1][0])] / v["median_us"]]
+            for k, v in costs.items()]  # fmt: skip
+    head = ["kernel", "µs / pouch-frame (median)", "best round", f"× faster than {base}"]
+    dev_rows = [[p, dev["bounds_mm"][p], dev["twin"]["worst_mm"][p],
+                 dev["sample.mcap"]["worst_mm"][p]] for p in ("float32", "mixed")]  # fmt: skip
+    return f"""
+## Kernel at P = {pouches}: `StreamingModel.update_many`, one rig tick per call
+
+{table(head, rows)}
+
+## Precision: largest deviation from float64, mm (tolerance 0.01 mm)
+
+Twin: {dev["twin"]["streams"]} held-out pouches, {dev["twin"]["frames"]} frames; sample.mcap:
+{dev["sample.mcap"]["streams"]} segments, {dev["sample.mcap"]["frames"]} frames.
+
+{table(["precision", "readout bound", "twin", "sample.mcap"], dev_rows)}
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=2000, help="frames per method per round")
@@ -488,7 +613,19 @@ def main(argv: list[str] | None = None) -> int:
                    help="pouches per batched call, comma-separated, or none")  # fmt: skip
     p.add_argument("--batch-threads", default="1,2", help="thread counts of the batched call")
     p.add_argument("--batch-only", action="store_true", help="only the batched part")
+    p.add_argument("--kernel", action="store_true", help="only the kernel and precision part")
+    p.add_argument("--base", default="main", help="git ref of the float64 baseline (--kernel)")
+    p.add_argument("--pouches", type=int, default=1000, help="P of --kernel")
+    p.add_argument("--minutes", type=float, default=5.0, help="twin minutes per pouch (--kernel)")
     a = p.parse_args(argv)
+    if a.kernel:
+        costs = kernel_costs(SHIPPED, a.base, a.pouches, a.rounds)
+        dev = kernel_deviations(load_model(SHIPPED), 4, a.minutes)
+        body = kernel_markdown(costs, dev, a.base, a.pouches)
+        write("step_kernel", "Kernel cost and precision", {"costs": costs, "deviations": dev},
+              body, "python bench/bench_step.py --kernel")  # fmt: skip
+        print(body)
+        return 0
 
     sizes = tuple(int(v) for v in a.batch_sizes.split(",") if v and v != "none")
     model = trained = None

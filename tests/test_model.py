@@ -84,6 +84,16 @@ def test_save_load_round_trip(tmp_path, model):
     assert not list(tmp_path.glob(".*.tmp"))  # written atomically, nothing left behind
 
 
+def test_the_measured_precision_is_kept_and_old_files_keep_their_id(tmp_path, model):
+    with np.load(save_model(tmp_path / "old.npz", model), allow_pickle=False) as z:
+        assert "precision" not in json.loads(str(z["header"]))  # a file from before reads the same
+    fast = model.replace(precision="float32")
+    back = load_model(save_model(tmp_path / "f32.npz", fast))
+    assert back.precision == "float32" and back.model_id == fast.model_id != model.model_id
+    with pytest.raises(ModelError, match="precision"):
+        model.replace(precision="float16")
+
+
 def test_file_is_self_describing_and_pickle_free(tmp_path, model):
     path = save_model(tmp_path / "m.npz", model)
     with np.load(path, allow_pickle=False) as z:
@@ -322,7 +332,7 @@ def test_estimator_state_is_the_batch_state_bit_for_bit():
     states = []
     for f, h in zip(frames, heater, strict=True):
         est.update(0, f, h)
-        states.append(est.states.ring[0, (est.frames(0) - 1) % 3].copy())
+        states.append(est.state(0).copy())
     u = np.hstack([frames.reshape(50, 15), heater[:, None]])
     assert np.array_equal(np.array(states), model.reservoir.run(u))
 
@@ -356,8 +366,14 @@ def test_reduced_precision_stays_within_its_bound(model, precision):
 def test_auto_precision_takes_the_fastest_within_tolerance(model):
     bounds = readout_bounds_mm(model)
     assert bounds["float64"] == 0.0 and bounds["mixed"] < bounds["float32"]
+    # A file that records no measured precision: the readout's bound decides, and float32's
+    # step (its state in float32) is bounded by nothing: never chosen by the bound alone.
     est = StreamingModel(model, 1)
-    assert est.precision == next(p for p, b in bounds.items() if b <= DEFAULT_TOLERANCE_MM)
+    assert est.precision == ("mixed" if bounds["mixed"] <= DEFAULT_TOLERANCE_MM else "float64")
+    assert StreamingModel(model, 1, tolerance_mm=0.0).precision == "float64"
+    # What the file records (measured on its validation recordings) is what "auto" serves.
+    assert StreamingModel(model.replace(precision="float32"), 1).precision == "float32"
+    assert StreamingModel(model.replace(precision="float32"), 1, "float64").precision == "float64"
     assert readout_bounds_mm(make_model(direct_input=True))["float32"] == np.inf
 
 
@@ -367,7 +383,7 @@ def test_bad_frames_are_refused_and_change_nothing(model):
     frames = motion(5, 3)
     for f in frames:
         m, _ = est.update(0, f, 1.0)
-    ring, t, out = est.states.ring.copy(), est.states.t.copy(), m.copy()
+    ring, t, out = est.ring.copy(), est.t.copy(), m.copy()
     bad = frames[0].copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="finite"):
@@ -379,7 +395,7 @@ def test_bad_frames_are_refused_and_change_nothing(model):
         est.update(0, np.zeros((4, 3)), 1.0)
     with pytest.raises(IndexError, match="slot 2"):
         est.update(2, frames[0], 1.0)
-    assert np.array_equal(est.states.ring, ring) and np.array_equal(est.states.t, t)
+    assert np.array_equal(est.ring, ring) and np.array_equal(est.t, t)
     again, _ = est.update(0, frames[-1], 1.0)  # as if the refused frames had never come
     clean = StreamingModel(model, 2)
     clean.reset(0)
@@ -392,9 +408,9 @@ def test_warm_leaves_every_slot_alone_and_reset_sets_rest_height(model):
     est = StreamingModel(model, 2, precision="float64")
     est.reset(1, rest_height_mm=0.8)
     est.update(1, flat_pouch(), 0.0)
-    ring = est.states.ring.copy()
+    ring = est.ring.copy()
     est.warm()
-    assert np.array_equal(est.states.ring, ring) and est.frames(1) == 1
+    assert np.array_equal(est.ring, ring) and est.frames(1) == 1
     h_default = est.update(1, flat_pouch(), 0.0)[1].copy()
     est.reset(1)  # back to the model's rest height (0.5)
     est.reset(0, rest_height_mm=0.8)

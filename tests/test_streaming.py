@@ -96,7 +96,7 @@ def test_states_are_reservoir_run_bit_for_bit_whatever_the_batch(spec):
         assert ok.all()
         for s, i in zip(slots, k, strict=True):
             fed[s].append(np.r_[local[s, i].ravel(), heater[s, i]])
-            states[s].append(est.states.ring[s, (est.frames(s) - 1) % spec.tau].copy())
+            states[s].append(est.state(s).copy())
     for s in range(n_pouches):
         assert np.array_equal(np.array(states[s]), model.reservoir.run(np.array(fed[s])))
 
@@ -185,7 +185,7 @@ def test_a_reduced_rank_readout_is_its_full_readout_through_the_modes():
         got = through.update_many(slots, local[:, k], heater[:, k])
         assert got[0].all() and np.allclose(got[1], want[1], rtol=0, atol=1e-9)
         assert np.allclose(got[2], want[2], rtol=0, atol=1e-9)
-    assert np.array_equal(through.states.ring, whole.states.ring)
+    assert np.array_equal(through.ring, whole.ring)
 
 
 @pytest.mark.parametrize("rank", RANKS)
@@ -216,7 +216,7 @@ def test_a_refused_frame_changes_nothing_and_spoils_no_other_pouch():
     for k in range(3):
         est.update_many(slots, local[slots, k], heater[slots, k])
         clean.update_many(slots, local[slots, k], heater[slots, k])
-    ring, t = est.states.ring.copy(), est.states.t.copy()
+    ring, t = est.ring.copy(), est.t.copy()
     markers, heat = local[slots, 3].copy(), heater[slots, 3].copy()
     markers[1, 2, 0] = np.nan  # slot 0
     heat[3] = np.inf  # slot 2
@@ -224,7 +224,8 @@ def test_a_refused_frame_changes_nothing_and_spoils_no_other_pouch():
     assert ok.tolist() == [True, False, True, False, True, True]
     assert np.isnan(m[[1, 3]]).all() and np.isnan(h[[1, 3]]).all()
     for s in (0, 2):
-        assert np.array_equal(est.states.ring[s], ring[s]) and est.states.t[s] == t[s]
+        lane = (s // streaming.LANES, slice(None), slice(None), s % streaming.LANES)
+        assert np.array_equal(est.ring[lane], ring[lane]) and est.t[s] == t[s]
     good = np.array([0, 2, 4, 5])
     _, m_clean, h_clean = clean.update_many(
         slots[good], local[slots[good], 3], heater[slots[good], 3]
@@ -236,7 +237,7 @@ def test_bad_calls_are_refused_before_anything_changes():
     model = make_model(ReservoirSpec(n_units=32, seed=1))
     est = StreamingModel(model, 3, max_batch=4)
     local, heater = frames(3, 1, seed=0)
-    ring = est.states.ring.copy()
+    ring = est.ring.copy()
     with pytest.raises(IndexError, match="slot 3 out of range"):
         est.update_many(np.array([0, 3]), local[[0, 1], 0], heater[[0, 1], 0])
     with pytest.raises(IndexError, match="slot -1"):
@@ -247,7 +248,7 @@ def test_bad_calls_are_refused_before_anything_changes():
         est.update_many(np.array([0, 1]), local[[0, 1], 0], heater[0, :1])
     with pytest.raises(ValueError, match="takes 4"):
         est.update_many(np.zeros(5, dtype=np.int64), np.zeros((5, 5, 3)), np.zeros(5))
-    assert np.array_equal(est.states.ring, ring) and not est.states.t.any()
+    assert np.array_equal(est.ring, ring) and not est.t.any()
     with pytest.raises(ValueError, match="finite"):
         est.update(1, np.full((5, 3), np.nan))
     with pytest.raises(ValueError, match="rotation"):
@@ -278,10 +279,10 @@ def test_warm_leaves_every_slot_alone_and_update_is_a_batch_of_one():
     est.reset(1, rotation(2), np.array([1.0, 2.0, 3.0]), rest_height_mm=0.3)
     for k in range(4):
         m, h = est.update(1, local[1, k], heater[1, k])
-    ring, t, poses = est.states.ring.copy(), est.states.t.copy(), est.poses.copy()
+    ring, t, poses = est.ring.copy(), est.t.copy(), est.poses.copy()
     last = m.copy(), h.copy()
     est.warm()
-    assert np.array_equal(est.states.ring, ring) and np.array_equal(est.states.t, t)
+    assert np.array_equal(est.ring, ring) and np.array_equal(est.t, t)
     assert np.array_equal(est.poses, poses) and est.frames(1) == 4
     assert np.array_equal(m, last[0]) and np.array_equal(h, last[1])  # outputs untouched
     m, h = est.update(1, local[1, 4], heater[1, 4])
@@ -310,3 +311,62 @@ def test_two_threads_give_the_single_threads_bits(scene, monkeypatch, rank):
             assert ok[i] == want_ok
             assert np.array_equal(m[i], want_m, equal_nan=True)
             assert np.array_equal(h[i], want_h, equal_nan=True)
+
+
+# --- the precision the data needs ---------------------------------------------------------------
+
+
+def streams_of(n: int, t: int, seed: int) -> list[streaming.Stream]:
+    local, heater = frames(n, t, seed=seed)
+    poses = [(rotation(seed + s), np.array([20.0 * s, 3.0, 50.0])) for s in range(n)]
+    return [streaming.Stream(rot, origin, 0.1 * s, flat_pouch(), to_global(local[s], rot, origin),
+                             heater[s]) for s, (rot, origin) in enumerate(poses)]  # fmt: skip
+
+
+def test_choose_precision_measures_every_precision_against_float64():
+    model = make_model(ReservoirSpec(variant="esn", n_units=64, leak=0.3, seed=5))
+    streams = streams_of(3, 40, seed=2)
+    worst = streaming.precision_deviations(model, streams)
+    assert 0 < worst["mixed"] < worst["float32"] < 1e-3  # measured, and it is small here
+    chosen, report = streaming.choose_precision(model, streams)
+    assert chosen == "float32" and report["worst_mm"] == worst and report["frames"] == 120
+    # A tolerance below what float32 showed takes the next precision that meets it.
+    assert streaming.choose_precision(model, streams, worst["float32"] / 2)[0] == "mixed"
+    assert streaming.choose_precision(model, streams, 0.0)[0] == "float64"
+    with pytest.raises(ValueError, match="no streams"):
+        streaming.precision_deviations(model, [])
+
+
+def test_the_running_check_follows_pouches_and_falls_back_to_float64():
+    model = make_model(ReservoirSpec(variant="esn", n_units=64, leak=0.3, seed=5))
+    streams = streams_of(3, 40, seed=4)
+    served = StreamingModel(model, 3, "float32")
+    exact = StreamingModel(model, 3, "float64")
+    assert exact.check is None and served.check is not None
+    for est in (served, exact):
+        for s, st in enumerate(streams):
+            est.reset(s, st.rot, st.origin, st.rest_height_mm, st.rest_local)
+    served.check.window = 10
+    slots, worst = np.arange(3), 0.0
+    for k in range(30):
+        markers = np.stack([st.markers[k] for st in streams])
+        heater = np.array([st.heater[k] for st in streams])
+        m = served.update_many(slots, markers, heater)[1].copy()
+        worst = max(worst, np.max(np.abs(m - exact.update_many(slots, markers, heater)[1])))
+    check = served.check
+    # Followed one pouch at a time, 10 frames each, after the frame it started on: all three.
+    assert check.checks == 27 and 0 < check.worst_mm < check.tolerance_mm
+    assert check.worst_mm < 10 * worst  # what a float32 run from x0 shows, not more
+    assert check.fallbacks == 0 and served.precision == "float32"
+    # A tolerance the data does not meet: the next checked frame switches to float64, for good,
+    # every pouch going on from its state.
+    check.tolerance_mm = 0.0
+    before = [served.state(s).copy() for s in range(3)]
+    for k in range(30, 32):
+        markers = np.stack([st.markers[k] for st in streams])
+        served.update_many(slots, markers, np.array([st.heater[k] for st in streams]))
+    assert check.fallbacks == 1 and served.precision == "float64" and served.check is check
+    assert served.ring.dtype == np.float64 and not np.array_equal(served.state(0), before[0])
+    checks = check.checks
+    served.update_many(slots, np.stack([st.markers[32] for st in streams]), np.zeros(3))
+    assert check.checks == checks  # nothing more to check: float64 is served

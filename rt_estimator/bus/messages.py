@@ -402,6 +402,14 @@ class Health(_Message):
     latency: Latency = msgspec.field(default_factory=Latency)
     """Capture → publish latency over the last reporting window."""
     recording: RecorderStatus | None = None
+    precision: str = "float64"
+    """The arithmetic served (float32, mixed, float64: docs/model.md "Precision")."""
+    precision_checks: int = 0
+    """Served frames re-computed in float64 by the running check (one pouch at a time)."""
+    precision_worst_mm: float = 0.0
+    """The largest deviation from float64 the check has seen, mm."""
+    precision_fallbacks: int = 0
+    """Times the check saw more than the tolerance and switched the model to float64."""
 
 
 class Status(_Message):

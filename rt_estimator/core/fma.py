@@ -19,7 +19,16 @@ from numba import types
 from numba.core import cgutils, errors
 from numba.extending import intrinsic
 
-__all__ = ["TILE_ROWS", "readout_rows", "readout_rows_parallel", "tile_width"]
+from .simd import LANES
+
+__all__ = [
+    "LANE_COLUMNS",
+    "TILE_ROWS",
+    "lane_readout",
+    "readout_rows",
+    "readout_rows_parallel",
+    "tile_width",
+]
 
 _VECTOR_BYTES = 32  # one AVX2 register
 
@@ -218,3 +227,96 @@ def tile_width(dtype: np.dtype | type) -> int:
 
 TILE_ROWS = max(_MR64, _MR32)
 """The most pouches a register tile takes: a batch one larger fills a tile and leaves a rest."""
+
+
+# --- the readout of a tile of pouches held in lanes: x (rows, LANES), one pouch per lane
+
+LANE_COLUMNS = 12
+"""Outputs per pass of :func:`lane_readout`: 12 accumulators of float32 (one register each)
+fill the 16 AVX2 registers with the features' vector and a broadcast; float64 takes two
+passes of 6. W_out's columns are padded to a multiple of it."""
+
+
+_LANE_COLUMNS64 = LANE_COLUMNS // 2
+
+
+def _emit_lanes(context, builder, arg_types, args, cols: int) -> None:
+    """The IR of :func:`_lane_tile` for ``cols`` outputs."""
+    xt, wt, yt = arg_types[:3]
+    xa, wa, ya = (context.make_array(t)(context, builder, a) for t, a in zip(
+        (xt, wt, yt), args[:3], strict=True))  # fmt: skip
+    n_rows, w0, c0, fresh = args[3:7]
+    at, st = context.get_value_type(xt.dtype), context.get_value_type(wt.dtype)
+    vty = ir.VectorType(at, LANES)
+    suffix = f"v{LANES}{'f64' if xt.dtype == types.float64 else 'f32'}"
+    fma = cgutils.get_or_insert_function(
+        builder.module, ir.FunctionType(vty, [vty, vty, vty]), f"llvm.fma.{suffix}"
+    )
+    intp = context.get_value_type(types.intp)
+    w_cols = builder.extract_value(wa.shape, 1)
+    a_align = context.get_abi_sizeof(at)
+    i32 = ir.IntType(32)
+    splat = ir.Constant(ir.VectorType(i32, LANES), None)
+    undef = ir.Constant(vty, ir.Undefined)
+
+    def const(v):
+        return ir.Constant(intp, v)
+
+    def y_ptr(k):
+        ptr = builder.gep(ya.data, [builder.mul(builder.add(c0, const(k)), const(LANES))])
+        return builder.bitcast(ptr, vty.as_pointer())
+
+    start = builder.icmp_unsigned("!=", fresh, ir.Constant(fresh.type, 0))
+    accs = []
+    for k in range(cols):
+        acc = cgutils.alloca_once(builder, vty)
+        old = builder.load(y_ptr(k), align=a_align)
+        builder.store(builder.select(start, ir.Constant(vty, None), old), acc)  # +0.0 or y
+        accs.append(acc)
+    with cgutils.for_range(builder, n_rows) as loop:
+        j = loop.index
+        xp = builder.bitcast(builder.gep(xa.data, [builder.mul(j, const(LANES))]), vty.as_pointer())
+        xv = builder.load(xp, align=a_align)
+        w_row = builder.gep(wa.data, [builder.add(builder.mul(builder.add(w0, j), w_cols), c0)])
+        for k in range(cols):
+            w = builder.load(builder.gep(w_row, [const(k)]))
+            if st != at:
+                w = builder.fpext(w, at)
+            wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(i32, 0)),
+                                        undef, splat)  # fmt: skip
+            builder.store(builder.call(fma, [xv, wv, builder.load(accs[k])]), accs[k])
+    for k in range(cols):
+        builder.store(builder.load(accs[k]), y_ptr(k), align=a_align)
+
+
+@intrinsic(prefer_literal=True)
+def _lane_tile(typingctx, x, w, y, n_rows, w0, c0, fresh, cols):
+    """y[c0 + k] (+)= Σ_{j < n_rows} x[j] · w[w0 + j, c0 + k] for k < cols, lane by lane.
+
+    x (rows, LANES) and y (K, LANES) in the arithmetic's dtype, w (F, K) in it or float32;
+    all C-contiguous, indices not checked. Each output lane is the chain acc ← fma(x[j],
+    w[w0 + j, k], acc) for j = 0 … n_rows − 1, from +0 when ``fresh`` (else from y): the
+    chain of :func:`_fma_tile` for the same features, whatever the other lanes hold.
+    """
+    if not isinstance(cols, types.IntegerLiteral):
+        raise errors.RequireLiteralValue("cols must be a literal int")
+    _check_arrays(x, w, y)
+
+    def codegen(context, builder, signature, args):
+        _emit_lanes(context, builder, signature.args, args, cols.literal_value)
+        return context.get_dummy_value()
+
+    sig = types.void(x, w, y, types.intp, types.intp, types.intp, types.boolean, cols)
+    return sig, codegen
+
+
+@nb.njit(cache=True)
+def lane_readout(x, n_rows, w, w0, y, fresh):
+    """y (+)= x[:n_rows]ᵀ-by-lane · w[w0 : w0 + n_rows]: every output of every lane (w's
+    columns a multiple of :data:`LANE_COLUMNS`), from +0 when ``fresh``."""
+    step = LANE_COLUMNS if x.itemsize == 4 else _LANE_COLUMNS64
+    for c in range(0, w.shape[1], step):
+        if x.itemsize == 4:
+            _lane_tile(x, w, y, n_rows, w0, c, fresh, LANE_COLUMNS)
+        else:
+            _lane_tile(x, w, y, n_rows, w0, c, fresh, _LANE_COLUMNS64)

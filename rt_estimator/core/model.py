@@ -19,7 +19,7 @@ import typing
 import zipfile
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import msgspec
 import numpy as np
@@ -73,6 +73,11 @@ class Model:
     """0, or the rank r of the readout (:mod:`.lowrank`): it is then served as its two thin
     factors, [x, 1] into r modes and [modes, 1] into the outputs."""
     rest_height_mm: float = 0.0
+    precision: Literal["auto", "float32", "mixed", "float64"] = "auto"
+    """The arithmetic it is served in (:mod:`.streaming`): chosen when it was trained, as the
+    fastest whose largest deviation from float64 on its validation recordings stayed within
+    tolerance (``provenance["precision"]`` has what was measured); "auto": not measured
+    (files from before), the rigorous readout bound decides."""
     geometry: PouchGeometry = PAPER_POUCH
     provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Recordings, frame counts, date: where the training data came from."""
@@ -118,6 +123,9 @@ class Model:
         if not (self.readout_rank == int(self.readout_rank) and self.readout_rank >= 0):
             raise ModelError(f"readout_rank must be a whole number ≥ 0, got {self.readout_rank}")
         object.__setattr__(self, "readout_rank", int(self.readout_rank))
+        if self.precision not in typing.get_args(typing.get_type_hints(Model)["precision"]):
+            raise ModelError(f"precision must be auto, float32, mixed or float64, not "
+                             f"{self.precision!r}")  # fmt: skip
         if not self.readout_rank:
             object.__setattr__(self, "readout_factors", None)
             return
@@ -316,7 +324,7 @@ NOT_IN_HEADER = (*ARRAYS, "readout_factors")
 """Every other field of :class:`Model` is in the header."""
 
 
-LATER = ("readout_rank",)
+LATER = ("readout_rank", "precision")
 """Fields added since version 1: in the header only when not at their default, so a file
 written before them reads back with the same model id."""
 

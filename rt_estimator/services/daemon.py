@@ -458,6 +458,8 @@ class Daemon:
         self.latency_histogram.add(lat)
         counts = self.estimator.intake.counts
         rec: RecorderStatus | None = self._recorder.status if self._recorder else None
+        stream = self.estimator._stream  # its running check of the served precision
+        check = stream.check
         return Health(
             name=self.config.name,
             t_ns=time.time_ns(),
@@ -476,6 +478,10 @@ class Daemon:
             late=self.late,
             latency=_latency(lat),
             recording=rec,
+            precision=stream.precision,
+            precision_checks=check.checks if check else 0,
+            precision_worst_mm=check.worst_mm if check else 0.0,
+            precision_fallbacks=check.fallbacks if check else 0,
         )
 
     def status(self) -> Status:
