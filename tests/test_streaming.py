@@ -344,13 +344,13 @@ def test_the_running_check_follows_pouches_and_falls_back_to_float64():
     exact = StreamingModel(model, 3, "float64")
     assert exact.check is None and served.check is not None
     for est in (served, exact):
-        for s, st in enumerate(streams):
-            est.reset(s, st.rot, st.origin, st.rest_height_mm, st.rest_local)
+        for s, one in enumerate(streams):
+            est.reset(s, one.rot, one.origin, one.rest_height_mm, one.rest_local)
     served.check.window = 10
     slots, worst = np.arange(3), 0.0
     for k in range(30):
-        markers = np.stack([st.markers[k] for st in streams])
-        heater = np.array([st.heater[k] for st in streams])
+        markers = np.stack([one.markers[k] for one in streams])
+        heater = np.array([one.heater[k] for one in streams])
         m = served.update_many(slots, markers, heater)[1].copy()
         worst = max(worst, np.max(np.abs(m - exact.update_many(slots, markers, heater)[1])))
     check = served.check
@@ -363,10 +363,10 @@ def test_the_running_check_follows_pouches_and_falls_back_to_float64():
     check.tolerance_mm = 0.0
     before = [served.state(s).copy() for s in range(3)]
     for k in range(30, 32):
-        markers = np.stack([st.markers[k] for st in streams])
-        served.update_many(slots, markers, np.array([st.heater[k] for st in streams]))
+        markers = np.stack([one.markers[k] for one in streams])
+        served.update_many(slots, markers, np.array([one.heater[k] for one in streams]))
     assert check.fallbacks == 1 and served.precision == "float64" and served.check is check
     assert served.ring.dtype == np.float64 and not np.array_equal(served.state(0), before[0])
     checks = check.checks
-    served.update_many(slots, np.stack([st.markers[32] for st in streams]), np.zeros(3))
+    served.update_many(slots, np.stack([one.markers[32] for one in streams]), np.zeros(3))
     assert check.checks == checks  # nothing more to check: float64 is served
