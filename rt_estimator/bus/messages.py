@@ -418,6 +418,14 @@ class Health(_Message):
     again once cooled (``rest_recalibrated``), calibrations that no longer fit (``unfit``);
     and ``pending`` now: pouches whose height sign or rest is not decided."""
     recording: RecorderStatus | None = None
+    precision: str = "float64"
+    """The arithmetic served (float32, mixed, float64: docs/model.md "Precision")."""
+    precision_checks: int = 0
+    """Served frames re-computed in float64 by the running check (one pouch at a time)."""
+    precision_worst_mm: float = 0.0
+    """The largest deviation from float64 the check has seen, mm."""
+    precision_fallbacks: int = 0
+    """Times the check saw more than the tolerance and switched the model to float64."""
 
 
 class CalibrationState(_Message):
