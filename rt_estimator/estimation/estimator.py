@@ -111,6 +111,7 @@ class Estimator:
     def use(self, model: Model, stream: StreamingModel | None = None) -> None:
         """Serve ``model`` from the next frame on; every pouch starts again with a washout."""
         self.model, self._stream = model, stream or self.prepare(model)
+        self._horizons = list(model.horizons)
         self._horizons_s = [h / model.fps for h in model.horizons]
         self._heated = model.encoding.heater
         self.intake.forget()
@@ -265,30 +266,32 @@ class Estimator:
         return out
 
     def rig_estimate(self, rig: str, st: Stepped, *, markers: bool) -> RigEstimate:
-        """The one message of a rig frame: columns per pouch (``markers``: predicted markers)."""
-        b = st.batch
-        rows = st.rows
-        refused: dict[str, list[str]] = {}
-        for r in b.rejected:
-            if r.pouch is not None:
-                refused.setdefault(r.reason, []).append(r.pouch)
-        seq = int(b.seq[0]) if len(b.seq) else 0
-        t_ns = int(b.t_ns[0]) if len(b.t_ns) else 0
+        """The one message of a rig frame: columns per pouch (``markers``: predicted markers).
+
+        Built from the arrays: one ``tolist()`` per column, the index lists from
+        ``nonzero``, the pouch list the tick's own when every pouch was estimated. NaN (an
+        unknown height: docs/intake.md) is encoded as JSON null.
+        """
+        b, rows = st.batch, st.rows
+        every = not b.events or len(rows) == len(b.pouches)
+        seq, t_ns = b.tick if b.tick is not None else (
+            (int(b.seq[0]), int(b.t_ns[0])) if len(b.seq) else (0, 0))  # fmt: skip
+        flags = st.frames[2]
         return RigEstimate(
             rig=rig, seq=seq, t_ns=t_ns, publish_ns=0, model_id=self.model.model_id,
-            horizons_frames=list(self.model.horizons), horizons_s=self._horizons_s,
-            pouches=[b.pouches[r] for r in rows.tolist()],
+            horizons_frames=self._horizons, horizons_s=self._horizons_s,
+            pouches=b.pouches if every else [b.pouches[r] for r in rows.tolist()],
             height_mm=st.height_mm.tolist(), volume_ul=st.volume_ul.tolist(),
             predicted_height_mm=st.heights.tolist(),
             predicted_volume_ul=(st.heights * st.dv_dh[:, None]).tolist(),
             predicted_markers=st.markers.tolist() if markers else None,
-            warming_up=st.warming_up.nonzero()[0].tolist(),
-            gap=b.has(GAP)[rows].nonzero()[0].tolist() if b.events else [],
-            filled=b.filled[rows].nonzero()[0].tolist(),
-            relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
-            orientation_pending=st.orientation_pending.nonzero()[0].tolist(),
-            rest_pending=st.rest_pending.nonzero()[0].tolist(),
-            refused=refused,
+            warming_up=np.flatnonzero(st.frames[4]).tolist(),
+            gap=np.flatnonzero(flags & GAP).tolist() if b.events else [],
+            filled=np.flatnonzero(st.frames[3]).tolist(),
+            relabelled=np.flatnonzero(flags & RELABELLED).tolist(),
+            orientation_pending=np.flatnonzero(st.frames[5]).tolist(),
+            rest_pending=np.flatnonzero(st.frames[6]).tolist(),
+            refused=b.refused(),
         )  # fmt: skip
 
 

@@ -21,7 +21,8 @@ import numba as nb
 import numpy as np
 
 from ..bus.keys import parse_key, parse_rig_key
-from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, RigFrame, decode
+from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, decode
+from ..bus.rigframe import RigColumns, decode_rig
 from ..core import orientation as ori
 from ..core.geometry import Calibration, calibrate, height, pouch_frame, to_global
 from ..core.orientation import BLOCK_MAX, RING, WATCH, OrientationOptions, flip, lift, watch_step
@@ -91,6 +92,11 @@ _RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _WATCH
     1 << i for i in range(9)
 )
 RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
+_MALFORMED, _UNKNOWN_POUCH, _CAPACITY = (
+    REJECTIONS.index(r) + 1 for r in ("malformed", "unknown_pouch", "capacity")
+)
+_WORDS = {"capacity": "no slot free, nor one silent long enough to give",
+          "unknown_pouch": "not served here"}  # fmt: skip
 _KEYS = 4096
 """Key expressions remembered by :meth:`Intake.decode_frame` (then it starts afresh)."""
 
@@ -140,6 +146,19 @@ class IntakeOptions:
     """A pouch silent this long gives its slot to a new one when all slots are taken."""
     expire_s: float = 60.0
     """A pouch silent this long is forgotten (its next frame starts it again)."""
+    max_source_pouches: int | None = None
+    """Slots one source may hold: a rig (by name), or the per-pouch frames together. None:
+    ``max_pouches`` less a sixteenth, so a flood from one source leaves room for the others
+    (a NatNet rig is ≤ 870 pouches: DESIGN.md §14)."""
+    max_rigs: int = 256
+    """Rig names remembered (least recently heard forgotten first: a rig's entry is only
+    what its last tick taught, its pouches keep their slots)."""
+
+    @property
+    def source_pouches(self) -> int:
+        if self.max_source_pouches is not None:
+            return max(1, min(self.max_source_pouches, self.max_pouches))
+        return max(1, self.max_pouches - self.max_pouches // 16)
 
 
 @dataclass(slots=True)
@@ -186,19 +205,23 @@ class Batch:
     """
 
     pouches: list[str]
+    """Each row's pouch ("" for a rig frame's pouch without a valid id)."""
     ints: np.ndarray
     """(6, P) int64, a column per frame: slot, seq, t_ns, code, flags, filled markers (bits)
     — one array, so a batch of one frame costs as few array operations as a large one."""
     markers: np.ndarray
     """(P, 5, 3) as repaired (rows of rejected frames are left as they came)."""
     height_mm: np.ndarray
-    rejected: list[Rejected]
     events: int
     """Rows that are not plain accepted frames (a rejection, a reset, a calibration): when
     0, every row is accepted and none needs a reset, the common case of a rig's tick."""
     heater: np.ndarray | None = None
     """(P,) the heater level in force for each frame (NaN: no command known; None: none is
     known for any pouch)."""
+    details: dict[int, str] = field(default_factory=dict)
+    """Words for refused rows, where the code alone does not say it (a bad pouch's)."""
+    tick: tuple[int, int] | None = None
+    """A rig frame's (seq, t_ns): its answer's, even when it lists no pouch."""
 
     slots = property(lambda self: self.ints[0])
     seq = property(lambda self: self.ints[1])
@@ -212,6 +235,43 @@ class Batch:
         if not self.events:
             return _every_row(len(self.pouches))
         return (self.ints[3] == 0).nonzero()[0]
+
+    @property
+    def rejected(self) -> list[Rejected]:
+        """The refused rows, in order, as :class:`Rejected` (made when asked: a flood's tick
+        has thousands, and what they cost is counted already)."""
+        if not self.events:
+            return []
+        return [self._rejected_row(i) for i in np.flatnonzero(self.ints[3]).tolist()]
+
+    def refused(self) -> dict[str, list[str]]:
+        """The refused pouches by reason (a pouch without a valid id is counted, not named)."""
+        if not self.events:
+            return {}
+        code, out = self.ints[3], {}
+        for c in np.unique(code[code > 0]).tolist():
+            names = [self.pouches[i] for i in np.flatnonzero(code == c).tolist()]
+            if named := [n for n in names if n]:
+                out[REJECTIONS[c - 1]] = named
+        return out
+
+    def first_refusals(self) -> list[Rejected]:
+        """One refused row per reason (what a rate-limited log needs of a flood's tick)."""
+        if not self.events:
+            return []
+        code = self.ints[3]
+        reasons, first = np.unique(code, return_index=True)
+        return [self._rejected_row(int(i)) for c, i in zip(reasons.tolist(), first.tolist(),
+                                                          strict=True) if c]  # fmt: skip
+
+    def _rejected_row(self, i: int) -> Rejected:
+        seq, t_ns, reason = self.ints[1, i], self.ints[2, i], REJECTIONS[self.ints[3, i] - 1]
+        pouch = self.pouches[i] or None
+        detail = self.details.get(i)
+        if detail is None:
+            words = _WORDS.get(reason)
+            detail = f"{pouch!r}: {words}" if words else f"seq {seq} at {t_ns} ns"
+        return Rejected(reason, detail, pouch)
 
     def has(self, flag: int) -> np.ndarray:
         """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`,
@@ -323,6 +383,17 @@ class Intake:
         self._key_pouch: dict[str, str | None] = {}
         """Key expression → the pouch whose markers it carries (None: not a markers key)."""
         self._no_heat: dict[int, np.ndarray] = {}
+        self._source_of: list[str | None] = [None] * n
+        """Each slot's source: its rig's name, or "" for per-pouch frames."""
+        self._held: Counter = Counter()
+        """Slots held, by source (bounded: ``options.source_pouches`` each)."""
+        self._rigs: OrderedDict[str, _Rig] = OrderedDict()
+        """What each rig's last tick taught (bounded: ``options.max_rigs``)."""
+        self._rig_keys: dict[str, str | None] = {}
+        """Key expression → the rig whose frames it carries (None: not a rig markers key)."""
+        self._generation = 0
+        """Moves on whenever a slot is given or taken back: a rig's cached slots hold while
+        it stays the same."""
 
     @property
     def pouches(self) -> list[str]:
@@ -386,33 +457,110 @@ class Intake:
     # ---- many frames at once ---------------------------------------------------------------
 
     def judge_rig(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Batch | Rejected:
-        """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch."""
-        parsed = parse_rig_key(key_expr)
-        if parsed is None:
+        """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch.
+
+        Each pouch is judged on its own: a pouch that is not valid, or listed twice, is
+        refused (``malformed``, ``duplicate``) and touches no slot; the others go on. The
+        tick's stamp gets the per-pouch frames' checks (``future``, ``stale``; an empty
+        tick also ``duplicate``, ``out_of_order``, ``backwards`` against the rig's last).
+        """
+        rig = self._rig_keys.get(key_expr, self._rig_keys)
+        if rig is self._rig_keys:
+            if len(self._rig_keys) >= _KEYS:
+                self._rig_keys.clear()
+            parsed = parse_rig_key(key_expr)
+            rig = parsed[0] if parsed and parsed[1] == "markers" else None
+            self._rig_keys[key_expr] = rig
+        if rig is None:
             return self._reject("bad_key", f"a rig frame on {key_expr!r}")
         try:
-            frame = decode(RigFrame, payload)
+            cols = decode_rig(payload)
         except MessageError as exc:
             return self._reject("malformed", str(exc))
-        if parsed != (frame.rig, "markers"):
-            return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
+        if cols.rig != rig:
+            return self._reject("bad_key", f"frame of rig {cols.rig!r} on {key_expr!r}")
+        stamp = _stamp(self._params, cols.t_ns, now_ns)
+        if stamp:
+            return self._reject(REJECTIONS[stamp - 1], f"rig {rig!r} tick {cols.seq} at "
+                                f"{cols.t_ns} ns, the receiver's clock {now_ns} ns")  # fmt: skip
         self._sweep(now_ns)
-        pouches, get = [p.pouch for p in frame.pouches], self._slot_of.get
-        known = [get(p, -1) for p in pouches]
-        ints = np.zeros((6, len(pouches)), dtype=np.int64)
-        ints[0], ints[1], ints[2] = known, frame.seq, frame.t_ns
-        markers = _marker_array([p.markers for p in frame.pouches])
-        return self._judge_arrays(pouches, known, ints, markers, now_ns)
+        src = self._rig(rig)
+        if not cols.pouches:
+            return self._empty_tick(src, cols)
+        return self._judge_rig(src, cols, now_ns)
+
+    def _rig(self, rig: str) -> _Rig:
+        rigs = self._rigs
+        src = rigs.get(rig)
+        if src is None:
+            while len(rigs) >= self.options.max_rigs:
+                rigs.popitem(last=False)  # only a cache: its pouches keep their slots
+            src = rigs[rig] = _Rig(rig)
+        else:
+            rigs.move_to_end(rig)
+        return src
+
+    def _empty_tick(self, src: _Rig, cols: RigColumns) -> Batch | Rejected:
+        """A tick that lists no pouch: judged against the rig's last tick, as a frame is."""
+        seq, t_ns = cols.seq, cols.t_ns
+        if src.seq >= 0:
+            why = ("duplicate" if seq == src.seq else
+                   "out_of_order" if seq < src.seq and t_ns - src.t_ns < self._params[1] else
+                   "backwards" if seq > src.seq and t_ns <= src.t_ns else "")  # fmt: skip
+            if why:
+                return self._reject(why, f"rig {src.name!r} tick {seq} at {t_ns} ns after "
+                                    f"tick {src.seq} at {src.t_ns} ns")  # fmt: skip
+        src.seq, src.t_ns = seq, t_ns
+        ints = np.zeros((6, 0), dtype=np.int64)
+        return Batch([], ints, cols.markers, np.empty(0), 0, tick=(seq, t_ns))
+
+    def _judge_rig(self, src: _Rig, cols: RigColumns, now_ns: int) -> Batch:
+        pouches, n = cols.pouches, len(cols.pouches)
+        ints = np.zeros((6, n), dtype=np.int64)
+        ints[1], ints[2] = cols.seq, cols.t_ns
+        bad = cols.bad.any()
+        if cols.ids == src.ids and src.generation == self._generation and not bad:
+            ints[0], ints[3] = src.slots, src.codes  # the same pouches, the same slots
+            events, details, admitted = src.events, src.details, []
+            if events:  # pouches listed twice, again
+                np.add.at(self._tally, src.codes[src.codes > 0], 1)
+        else:
+            slots, codes = ints[0], ints[3]
+            details = {}
+            if bad:
+                rows = np.flatnonzero(cols.bad).tolist()
+                codes[rows] = _MALFORMED
+                details = {i: f"rig {src.name!r} pouch {i}: {cols.detail(i)}" for i in rows}
+            if len(set(pouches)) < n:  # listed twice: which one is the pouch's? Neither.
+                seen = Counter(pouches)
+                for i in (i for i, p in enumerate(pouches) if p and seen[p] > 1):
+                    codes[i] = _DUPLICATE
+                    details[i] = f"{pouches[i]!r} is listed {seen[pouches[i]]} times in the tick"
+            get = self._slot_of.get
+            slots[:] = [get(p, -1) for p in pouches]
+            new = np.flatnonzero((slots < 0) & (codes == 0)).tolist()
+            admitted = self._admit_many(src, [pouches[i] for i in new], new, slots, codes,
+                                        now_ns) if new else []  # fmt: skip
+            refused = codes != 0
+            events = int(np.count_nonzero(refused))
+            if events:
+                slots[refused] = -1
+                np.add.at(self._tally, codes[refused], 1)
+            if not (admitted or new or bad):  # refusals for room may end, bad rows vary
+                src.ids, src.generation = cols.ids, self._generation
+                src.slots, src.codes = slots.copy(), codes.copy()
+                src.events, src.details = events, details
+            else:
+                src.ids = b"\1"  # what no tick's ids are
+        src.seq, src.t_ns = cols.seq, cols.t_ns
+        return self._judge_arrays(pouches, ints, cols.markers, now_ns, events, admitted,
+                                  details, (cols.seq, cols.t_ns))  # fmt: skip
 
     def judge_many(self, frames: Sequence[MarkerFrame], now_ns: int = 0) -> Batch:
         """Decoded per-pouch frames (keys checked) in one kernel call: row i is ``frames[i]``."""
-        self._sweep(now_ns)
-        get = self._slot_of.get
-        pouches = [f.pouch for f in frames]
-        known = [get(p, -1) for p in pouches]
-        ints = _int_columns(known, [f.seq for f in frames], [f.t_ns for f in frames])
-        markers = _marker_array([f.markers for f in frames])
-        return self._judge_arrays(pouches, known, ints, markers, now_ns)
+        return self.judge_frames([f.pouch for f in frames], [f.seq for f in frames],
+                                 [f.t_ns for f in frames], [f.markers for f in frames],
+                                 now_ns)  # fmt: skip
 
     def judge_frames(
         self,
@@ -427,52 +575,52 @@ class Intake:
         pouches, get = list(pouches), self._slot_of.get
         known = [get(p, -1) for p in pouches]
         ints = _int_columns(known, list(seq), list(t_ns))
-        return self._judge_arrays(pouches, known, ints, _marker_array(markers), now_ns)
-
-    def _judge_arrays(
-        self, pouches: list[str], known: list[int], ints: np.ndarray, m: np.ndarray, now_ns: int
-    ) -> Batch:
-        """Frames on arrays: new pouches their slots, then the kernel, then what is rare.
-
-        ``known``: each frame's slot (−1: none yet), as in ``ints[0]``. A batch of one frame
-        is the common case live: a fixed number of array operations, whatever the batch,
-        and the per-frame work in the kernel.
-        """
-        rejected: list[Rejected] = []
+        events, admitted = 0, []
         if -1 in known:  # new pouches (in order: one may come twice in drained frames)
-            slots, code, get = ints[0], ints[3], self._slot_of.get
-            for i in (slots < 0).nonzero()[0].tolist():
+            slots, codes = ints[0], ints[3]
+            first: dict[str, int] = {}
+            for i in np.flatnonzero(slots < 0).tolist():
+                first.setdefault(pouches[i], i)
+            new = list(first.values())
+            admitted = self._admit_many(None, list(first), new, slots, codes, now_ns)
+            for i in np.flatnonzero(slots < 0).tolist():  # a pouch's later frames in the batch
                 s = get(pouches[i])
-                if s is None:
-                    s, why = self._admit(pouches[i], now_ns)
-                    if s is None:
-                        rejected.append(self._reject(why[0], why[1], pouches[i]))
-                        code[i] = REJECTIONS.index(why[0]) + 1
-                        s = -1
-                slots[i] = s
+                slots[i] = -1 if s is None else s
+                if s is None and not codes[i]:
+                    codes[i] = codes[first[pouches[i]]]
+            refused = codes != 0
+            events = int(np.count_nonzero(refused))
+            np.add.at(self._tally, codes[refused], 1)
+        return self._judge_arrays(pouches, ints, _marker_array(markers), now_ns, events,
+                                  admitted, {})  # fmt: skip
+
+    def _judge_arrays(self, pouches: list[str], ints: np.ndarray, m: np.ndarray, now_ns: int,
+                      events: int, admitted: list[int], details: dict[int, str],
+                      tick: tuple[int, int] | None = None) -> Batch:  # fmt: skip
+        """Frames on arrays, their slots given (−1: refused already, ``events`` of them): the
+        kernel, then what is rare. A slot given for this batch whose pouch was refused on
+        its first frame is taken back: a slot is held only by a pouch it has accepted.
+        """
         heater = self._heater_states(pouches, ints[2])
         heights = np.empty(len(pouches))
         wev = np.zeros(len(pouches), dtype=np.int64)
-        events = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
+        judged = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
                         self._cal_frames, self._rest, ints, m, now_ns, heights, self._tally,
                         self._watching, heater, self._wst, self._wblk, self._wring,
                         self._wparams, wev)  # fmt: skip
-        events += len(rejected)
-        batch = Batch(pouches, ints, m, heights, rejected, events, heater[0])
-        if events:  # calibrations to compute, rejections to describe, signs decided: rare
-            slots, seq, t_ns, code, flags = ints[:5]
+        events += judged
+        batch = Batch(pouches, ints, m, heights, events, heater[0], details, tick)
+        if judged:  # calibrations to compute, rejections to describe, signs decided: rare
+            slots, flags = ints[0], ints[4]
             for i in np.flatnonzero(flags & _UNFIT).tolist():
                 self._unfit(pouches[i], int(slots[i]))
             for i in np.flatnonzero(flags & _CALIBRATE).tolist():
                 self._calibrate(int(slots[i]), heater[0, i])
             for i in np.flatnonzero(flags & _WATCHED).tolist():
                 self._watched(i, int(slots[i]), int(wev[i]), flags)
-            for i in np.flatnonzero((code > 0) & (slots >= 0)):
-                s = int(slots[i])
-                rejected.append(Rejected(REJECTIONS[code[i] - 1],
-                                         f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
-                if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
-                    self._release(pouches[i])
+        for s in admitted:
+            if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
+                self._release(self._pouch_of[s])
         heights *= self._sign[np.maximum(ints[0], 0)]  # the winding's, turned by each sign
         return batch
 
@@ -676,39 +824,112 @@ class Intake:
 
     # ---- slots -----------------------------------------------------------------------------
 
-    def _admit(self, pouch: str, now_ns: int) -> tuple[int | None, tuple[str, str]]:
+    def _admit_many(self, src: _Rig | None, names: list[str], rows: list[int],
+                    slots: np.ndarray, codes: np.ndarray, now_ns: int) -> list[int]:  # fmt: skip
+        """Slots for new pouches ``names`` (rows ``rows`` of the batch; each once), in
+        ``slots``, or why not in ``codes``. Returns the slots given.
+
+        A source (a rig, or the per-pouch frames) holds at most ``source_pouches`` slots;
+        when none is free, a newcomer takes the slot of a pouch silent for ``idle_s``, or of
+        one silent for longer than a gap before it ever settled (a flood of new ids each
+        tick): never a pouch being served. Pouches refused for room last tick go first, so a
+        real pouch that keeps coming gets a slot before a flood's ids that come once. The
+        Python runs per slot given; the refused cost one array operation.
+        """
         opts = self.options
-        if opts.allow and pouch not in opts.allow:
-            return None, ("unknown_pouch", f"{pouch!r} is not served here")
-        if not self._free:
-            idle = self._ints[:, _SEEN]
-            oldest = int(
-                np.argmin(np.where(self._ints[:, _ACTIVE] > 0, idle, np.iinfo(np.int64).max))
-            )
-            if now_ns and now_ns - idle[oldest] > opts.idle_s * 1e9:
-                self._other["evicted"] += 1
-                self._release(self._pouch_of[oldest])
+        source = "" if src is None else src.name
+        order = list(range(len(names)))
+        if opts.allow:
+            for k in (k for k in order if names[k] not in opts.allow):
+                codes[rows[k]] = _UNKNOWN_POUCH
+            order = [k for k in order if names[k] in opts.allow]
+        if src is not None and src.waiting:
+            first = [k for k in order if names[k] in src.waiting]
+            if first:
+                order = first + [k for k in order if names[k] not in src.waiting]
+        free, held, limit = self._free, self._held, opts.source_pouches
+        victims: list | None = None  # evictable slots, the longest silent first
+        own: list | None = None  # the source's own
+        admitted: list[int] = []
+        given = set()
+        refused = len(order)
+        for j, k in enumerate(order):
+            if held[source] >= limit:
+                if own is None:
+                    own = self._evictable(now_ns, source)
+                s = self._evict(own, given)
+            elif free:
+                s = free[-1]
             else:
-                return None, ("capacity", f"already {opts.max_pouches} pouches, none idle")
+                if victims is None:
+                    victims = self._evictable(now_ns, None)
+                s = self._evict(victims, given)
+            if s is None:
+                refused = j
+                break
+            s = self._occupy(names[k], source, now_ns)
+            given.add(s)
+            admitted.append(s)
+            slots[rows[k]] = s
+        if refused < len(order):
+            rest = [rows[k] for k in order[refused:]]
+            codes[rest] = _CAPACITY
+            if src is not None:
+                src.waiting = {names[k] for k in order[refused:]}
+        elif src is not None:
+            src.waiting = set()
+        return admitted
+
+    def _evictable(self, now_ns: int, source: str | None) -> list[tuple[int, str]]:
+        """(slot, pouch) of the slots a newcomer may take (of ``source`` only, unless None),
+        the longest silent first: silent for ``idle_s``, or unsettled and silent longer
+        than a gap. Offline (no clock) nothing is."""
+        if not now_ns:
+            return []
+        st, opts = self._ints, self.options
+        silent = now_ns - st[:, _SEEN]
+        probation = (opts.gap_frames + 1) / opts.fps * 1e9
+        ok = (st[:, _ACTIVE] > 0) & ((silent > opts.idle_s * 1e9) | (
+            (st[:, _CAL_N] < opts.pose_frames) & (silent > probation)))  # fmt: skip
+        cand = np.flatnonzero(ok)
+        cand = cand[np.argsort(st[cand, _SEEN], kind="stable")].tolist()
+        of, by = self._pouch_of, self._source_of
+        return [(s, of[s]) for s in reversed(cand) if source is None or by[s] == source]
+
+    def _evict(self, victims: list[tuple[int, str]], given: set[int]) -> int | None:
+        """Free the next of ``victims`` still held as it was; its slot, or None if none is."""
+        while victims:
+            s, pouch = victims.pop()
+            if s not in given and self._pouch_of[s] == pouch:
+                self._other["evicted"] += 1
+                self._release(pouch)
+                return s
+        return None
+
+    def _occupy(self, pouch: str, source: str, now_ns: int) -> int:
+        """A free slot for ``pouch``, from ``source``."""
         s = self._free.pop()
         self._slot_of[pouch] = s
         self._pouch_of[s] = pouch
+        self._source_of[s] = source
+        self._held[source] += 1
+        self._generation += 1
         self._ints[s] = 0
         self._ints[s, _SEEN] = now_ns
         self._watching[s] = self._rest_pending[s] = False
         mode = self._mode(pouch)
-        entry, source = self._known.get(pouch, (None, 0)) if mode == "auto" else (None, 0)
+        entry, whence = self._known.get(pouch, (None, 0)) if mode == "auto" else (None, 0)
         kept = self._decided.pop(pouch, None) if mode == "auto" else None
         if mode != "auto":
             self._sign[s], self._source[s], self._pending[s] = int(mode), _CONFIG, False
         elif entry is not None:
-            self._sign[s], self._source[s], self._pending[s] = entry.orientation, source, False
+            self._sign[s], self._source[s], self._pending[s] = entry.orientation, whence, False
             self._from_file(s, entry)
         elif kept is not None:
             self._sign[s], self._source[s], self._pending[s] = kept, _KEPT, False
         else:
             self._sign[s], self._source[s], self._pending[s] = 1, _WINDING, True
-        return s, ("", "")
+        return s
 
     def _from_file(self, s: int, entry: PouchCalibration) -> None:
         """Serve slot ``s`` from its calibration file entry from the first frame on (the
@@ -749,7 +970,13 @@ class Intake:
             while len(self._decided) > self.options.max_pouches:
                 self._decided.popitem(last=False)
         del self._slot_of[pouch]
+        source = self._source_of[s]
+        self._held[source] -= 1
+        if not self._held[source]:
+            del self._held[source]
+        self._generation += 1
         self._pouch_of[s] = None
+        self._source_of[s] = None
         self._ints[s] = 0
         self._calibration[s] = None
         self._watching[s] = False
@@ -802,6 +1029,36 @@ class Intake:
     def _reject(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
         self._tally[COUNTED.index(reason) + 1] += 1
         return Rejected(reason, detail, pouch)
+
+
+@dataclass(slots=True, eq=False)
+class _Rig:
+    """What a rig's last tick taught the intake: its clock, and its pouches' slots (reused
+    while the tick lists the same pouches and no slot changed hands)."""
+
+    name: str
+    seq: int = -1
+    t_ns: int = 0
+    ids: bytes = b"\1"
+    generation: int = -1
+    slots: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    codes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    events: int = 0
+    details: dict[int, str] = field(default_factory=dict)
+    waiting: set[str] = field(default_factory=set)
+    """Pouches refused for room on the last tick: first in line on this one."""
+
+
+def _stamp(params: np.ndarray, t_ns: int, now_ns: int) -> int:
+    """A stamp's code against the receiver's clock (0, ``future``, ``stale``): the rule of
+    :func:`_judge_one`, for a whole tick."""
+    if now_ns > 0:
+        future, stale = params[9], params[10]
+        if future >= 0.0 and t_ns - now_ns > future:
+            return _FUTURE
+        if stale >= 0.0 and now_ns - t_ns > stale:
+            return _STALE
+    return 0
 
 
 def _int_columns(slots: list[int], seq: list[int], t_ns: list[int]) -> np.ndarray:
