@@ -339,6 +339,49 @@ def payloads(kind: type) -> st.SearchStrategy[bytes]:
     )
 
 
+RIG_IDS = ("a", "b", "c", "p-1", "x_2", "", "no id", "é")
+_COORD = (st.floats(-1e6, 1e6) | st.integers(-(10**6), 10**6)
+          | st.floats(allow_nan=False, allow_infinity=False))  # fmt: skip
+_MARKER = st.none() | st.lists(_COORD, min_size=3, max_size=3) | json_values
+RIG_POUCH = st.fixed_dictionaries(
+    {"pouch": st.sampled_from(RIG_IDS) | json_values,
+     "markers": st.lists(_MARKER, min_size=5, max_size=5)
+     | st.lists(_MARKER, min_size=0, max_size=7)},
+) | json_values  # fmt: skip
+
+
+@st.composite
+def respelled(draw, payload: bytes) -> bytes:
+    """``payload`` with its numbers spelt otherwise (exponents, zeros) and spaces between."""
+    def spell(m: re.Match) -> bytes:
+        x = float(m.group())
+        how = draw(st.integers(0, 3))
+        return (m.group() if how == 0 else f"{x:e}".encode() if how == 1
+                else f"{x:.17g}".encode() if how == 2 else f"{x!r}".encode().upper())  # fmt: skip
+    out = NUMBER.sub(spell, payload)
+    return out.replace(b",", draw(st.sampled_from((b",", b" ,\n", b"\t,\r "))))
+
+
+@st.composite
+def rig_payloads(draw) -> bytes:
+    """Rig frames, valid and not: pouches good and bad, listed twice, respelt, mutated."""
+    doc = {"rig": draw(st.sampled_from(("r", "r-2", "bad name"))),
+           "seq": draw(st.integers(0, 2**63 - 1) | st.integers(-5, 5)),
+           "t_ns": draw(st.integers(0, 2**64)),
+           "pouches": draw(st.lists(RIG_POUCH, max_size=6))}  # fmt: skip
+    if draw(st.booleans()):
+        doc[draw(st.text(max_size=4))] = draw(json_values)
+    payload = msgspec.json.encode(doc)
+    how = draw(st.integers(0, 4))
+    if how == 1:
+        return draw(respelled(payload))
+    if how == 2:
+        return draw(mutated(doc))
+    if how == 3:
+        return draw(damaged(payload) | non_finite(payload))
+    return payload
+
+
 def judge_payload(kind: type, payload: bytes) -> str:
     """``decoded`` or ``rejected``; any exception other than MessageError is a bug and escapes."""
     try:

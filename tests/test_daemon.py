@@ -19,6 +19,7 @@ from .harness import (
     make_model,
     query_one,
     start_daemon,
+    status_of,
     wait_alive,
     wait_for,
 )
@@ -264,6 +265,25 @@ def test_a_large_rig_costs_one_put_a_tick_and_per_pouch_estimates_only_where_nam
     per_pouch = estimates(drain(est_sub))
     assert {e.pouch for e in per_pouch} == {"r-0"}  # named in estimate_pouches
     assert [e.seq for e in per_pouch] == list(range(50))
+    # An empty tick stamped at the epoch's start gets the frames' rule: refused (stale), no
+    # answer, and nothing of it in the latencies (it once read 1.8e15 µs).
+    from rt_estimator.bus.keys import rig_key
+    from rt_estimator.bus.messages import RigFrame, encode
+
+    bus.put(rig_key("big"), encode(RigFrame(rig="big", seq=50, t_ns=1, pouches=[])))
+    bus.put(rig_key("big"), encode(RigFrame(rig="big", seq=51, t_ns=time.time_ns(), pouches=[])))
+    answers = [decode(RigEstimate, s.payload.to_bytes()) for s in drain(rig_sub, 1.0)]
+    assert [(r.seq, r.pouches) for r in answers] == [(51, [])]  # its own seq, not 0
+    assert answers[0].t_ns > 1
+
+    def measured() -> Status | None:
+        s = status_of(bus)
+        return s if s.latency.n and s.rejected.get("stale") else None
+
+    status = wait_for(measured, 5)
+    assert status is not None, status_of(bus)
+    assert 0 < status.receive_latency.p50_us <= status.latency.p50_us < 1e6
+    assert status.latency.max_us < 1e7 and status.late <= status.estimates_out
     assert procs.stop(d, signal.SIGTERM) == 0
 
 

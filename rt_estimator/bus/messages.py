@@ -273,7 +273,7 @@ class ControlState(_Message):
 
 
 class Latency(_Message):
-    """Percentiles of capture → publish latency over a reporting window, in µs."""
+    """Percentiles of a latency over a reporting window, in µs."""
 
     n: int = 0
     p50_us: float = 0.0
@@ -409,9 +409,14 @@ class Health(_Message):
     missing: int = 0
     """Frames never received: holes in the pouches' sequence numbers."""
     late: int = 0
-    """Estimates published later than the latency budget after capture."""
+    """Estimates published later than the latency budget after their frame was received
+    (``receive_latency``: what the estimator costs; the capture system's own delay is not
+    held against it)."""
     latency: Latency = msgspec.field(default_factory=Latency)
-    """Capture → publish latency over the last reporting window."""
+    """Capture → publish over the last reporting window: what the rig and the estimator
+    cost together (a real rig's capture stamp is mid-exposure: its own delay is in it)."""
+    receive_latency: Latency = msgspec.field(default_factory=Latency)
+    """Receive → publish over the last reporting window: what the estimator costs."""
     calibration: dict[str, int] = {}
     """Since start: signs ``decided`` and ``contradicted`` (a heating moved the pouch the
     other way), pouches found below their rest (``rest_low``: started warm) and calibrated
@@ -457,6 +462,12 @@ class Status(_Message):
     reloads: int
     last_reload_error: str | None = None
     calibration: CalibrationState = msgspec.field(default_factory=CalibrationState)
+    late: int = 0
+    """As in :class:`Health`."""
+    latency: Latency = msgspec.field(default_factory=Latency)
+    """Capture → publish over the last Health window."""
+    receive_latency: Latency = msgspec.field(default_factory=Latency)
+    """Receive → publish over the last Health window."""
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (

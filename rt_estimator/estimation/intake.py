@@ -413,6 +413,18 @@ class Intake:
     def slot(self, pouch: str) -> int | None:
         return self._slot_of.get(pouch)
 
+    def slot_accounting(self) -> dict[str, int]:
+        """How the slots stand: ``held`` (by a pouch), ``active`` (held by a pouch that has
+        had a frame accepted), ``free``, ``by_source`` (the most one source holds). A slot is
+        held exactly when it is active, and held + free is every slot: no slot leaks."""
+        return {"held": len(self._slot_of), "free": len(self._free),
+                "active": int(np.count_nonzero(self._ints[:, _ACTIVE])),
+                "by_source": max(self._held.values(), default=0),
+                "sources": sum(self._held.values()),
+                "consistent": int(all(self._pouch_of[s] == p and self._ints[s, _ACTIVE]
+                                      for p, s in self._slot_of.items())),
+                "rigs": len(self._rigs)}  # fmt: skip
+
     def forget(self) -> None:
         """Drop every pouch's history (after a model reload, say): next frames restart."""
         for pouch in list(self._slot_of):

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 LATENCY_BUCKETS_S = (
     0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0,
 )  # fmt: skip
-"""Upper bounds of capture → publish latency (s): the budget (5 ms) sits mid-range."""
+"""Upper bounds of a latency (s), capture or receive → publish: the budget (5 ms) mid-range."""
 
 
 class LatencyHistogram:

@@ -15,7 +15,8 @@ def health_line(h: Health) -> str:
         f"{h.estimates_out} estimates, {refused} refused, {h.late} late"
     )
     if h.latency.n:
-        line += f", p99 {h.latency.p99_us / 1e3:.2f} ms"
+        line += f", p99 {h.latency.p99_us / 1e3:.2f} ms from capture"
+        line += f" ({h.receive_latency.p99_us / 1e3:.2f} ms from receive)"
     if h.recording is not None:
         line += "; recording " + ("ok" if h.recording.ok else f"FAILING: {h.recording.error}")
     return line

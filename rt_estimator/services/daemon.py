@@ -17,7 +17,7 @@ import logging
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -106,9 +106,14 @@ class Daemon:
         self.late = 0
         self.reloads = 0
         self.last_reload_error: str | None = None
-        self._latencies: list[float] = []
+        self._latencies: list[int] = []
+        """Capture → publish of each answer since the last Health, ns."""
+        self._receive_latencies: list[int] = []
+        """Receive → publish, likewise: what ``late`` holds against the budget."""
         self._budget_ns = int(config.latency_budget_ms * 1e6)
-        self._rig_publishers: dict[str, zenoh.Publisher] = {}
+        self._rig_publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        """Bounded as the intake's rig table is: a new rig name on every tick declares no
+        more than that many publishers."""
         self._heater_sub: zenoh.Subscriber | None = None
         self._estimate_pouches = frozenset(config.estimate_pouches)
         self.heater_refused: Counter = Counter()
@@ -126,6 +131,7 @@ class Daemon:
         self.rigs_beat = Heartbeat("rigs")
         self.watchdog = Watchdog(self.notifier, (self.frames_beat, self.rigs_beat))
         self.latency_histogram = LatencyHistogram()
+        self.receive_latency_histogram = LatencyHistogram()
         self.last_health: Health | None = None
 
     @property
@@ -273,10 +279,11 @@ class Daemon:
         beat.idle()  # waiting for frames is healthy, however long
         for sample in sub:  # ends when the input session closes and the queue is empty
             beat.busy()
+            received = time.time_ns()
             samples = [sample]
             while len(samples) < DRAIN and (more := sub.try_recv()) is not None:
                 samples.append(more)
-            self._guarded(self._frames, samples)
+            self._guarded(self._frames, samples, received)
             beat.idle()
 
     def _rigs_loop(self, sub: zenoh.Subscriber) -> None:
@@ -285,17 +292,17 @@ class Daemon:
         beat.idle()
         for sample in sub:
             beat.busy()
-            self._guarded(self._rig, sample)
+            self._guarded(self._rig, sample, time.time_ns())
             beat.idle()
 
-    def _guarded(self, work: Callable, arg) -> None:
+    def _guarded(self, work: Callable, *args) -> None:
         try:
-            work(arg)
+            work(*args)
         except Exception:  # a bug must not take the rig down; it is counted and logged
             log.exception("estimating frames failed")
             self.estimator.intake.count("internal_error")
 
-    def _frames(self, samples: list) -> None:
+    def _frames(self, samples: list, received_ns: int) -> None:
         intake = self.estimator.intake
         frames = []
         for sample in samples:
@@ -311,11 +318,11 @@ class Daemon:
             self._take_heater_commands()
             batches = self.estimator.process_frames(frames, time.time_ns())
         for stepped in batches:
-            for r in stepped.batch.rejected:
+            for r in stepped.batch.first_refusals():
                 self._refused(r)
-            self._publish_estimates(self.estimator.estimates(stepped))
+            self._publish_estimates(self.estimator.estimates(stepped), received_ns)
 
-    def _rig(self, sample: zenoh.Sample) -> None:
+    def _rig(self, sample: zenoh.Sample, received_ns: int) -> None:
         clock = self.stage_clock
         clock.start()
         key_expr, est = str(sample.key_expr), self.estimator
@@ -330,14 +337,12 @@ class Daemon:
             return
         clock.lap()
         self.frames_in += len(batch.pouches)
-        for r in batch.rejected:
+        for r in batch.first_refusals():  # one of each reason: the log is rate-limited anyway
             self._refused(r)
         rig = parse_rig_key(key_expr)[0]
         small = len(batch.pouches) <= self.config.small_rig_pouches
         msg = est.rig_estimate(rig, st, markers=small)
-        pub = self._rig_publishers.get(rig)
-        if pub is None:
-            pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
+        pub = self._rig_publisher(rig)
         wanted = []
         if small or self._estimate_pouches:
             wanted = est.estimates(st)
@@ -356,7 +361,19 @@ class Daemon:
         for p, payload in out:
             p.put(payload)
         clock.done(msg.seq, msg.t_ns)
-        self._count_latency(now - msg.t_ns, len(st))
+        self._count_latency(now - msg.t_ns, now - received_ns, len(st))
+
+    def _rig_publisher(self, rig: str) -> zenoh.Publisher:
+        pubs = self._rig_publishers
+        pub = pubs.get(rig)
+        if pub is None:
+            while len(pubs) >= self.estimator.intake.options.max_rigs:
+                with contextlib.suppress(zenoh.ZError):
+                    pubs.popitem(last=False)[1].undeclare()
+            pub = pubs[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
+        else:
+            pubs.move_to_end(rig)
+        return pub
 
     def _publisher(self, pouch: str) -> zenoh.Publisher:
         pub = self._publishers.get(pouch)
@@ -364,17 +381,20 @@ class Daemon:
             pub = self._publishers[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
         return pub
 
-    def _publish_estimates(self, estimates: list[Estimate]) -> None:
+    def _publish_estimates(self, estimates: list[Estimate], received_ns: int) -> None:
         for out in estimates:
             pub = self._publisher(out.pouch)
-            out.publish_ns = time.time_ns()
+            out.publish_ns = now = time.time_ns()
             pub.put(encode(out))
-            self._count_latency(out.publish_ns - out.t_ns, 1)
+            self._count_latency(now - out.t_ns, now - received_ns, 1)
 
-    def _count_latency(self, latency_ns: int, estimates: int) -> None:
+    def _count_latency(self, capture_ns: int, receive_ns: int, estimates: int) -> None:
+        """One answer's two latencies: capture → publish (the rig and us), receive → publish
+        (us: what ``late`` holds against the budget)."""
         self.estimates_out += estimates
-        self._latencies.append(latency_ns)
-        if latency_ns > self._budget_ns:
+        self._latencies.append(capture_ns)
+        self._receive_latencies.append(receive_ns)
+        if receive_ns > self._budget_ns:
             self.late += estimates
 
     def _refused(self, r: Rejected) -> None:
@@ -527,7 +547,9 @@ class Daemon:
 
     def health(self) -> Health:
         lat, self._latencies = self._latencies, []
+        rec_lat, self._receive_latencies = self._receive_latencies, []
         self.latency_histogram.add(lat)
+        self.receive_latency_histogram.add(rec_lat)
         counts = self.estimator.intake.counts
         rec: RecorderStatus | None = self._recorder.status if self._recorder else None
         return Health(
@@ -547,6 +569,7 @@ class Daemon:
             missing=counts["missing"],
             late=self.late,
             latency=_latency(lat),
+            receive_latency=_latency(rec_lat),
             calibration={
                 **{k: counts[k] for k in _CALIBRATION_COUNTS if counts[k]},
                 "pending": len(self.estimator.intake.pending_pouches()),
@@ -556,6 +579,7 @@ class Daemon:
 
     def status(self) -> Status:
         counts = self.estimator.intake.counts
+        last = self.last_health
         model = self.estimator.model
         return Status(
             name=self.config.name,
@@ -574,6 +598,9 @@ class Daemon:
             reloads=self.reloads,
             last_reload_error=self.last_reload_error,
             calibration=self.calibration_state(),
+            late=self.late,
+            latency=last.latency if last else Latency(),
+            receive_latency=last.receive_latency if last else Latency(),
         )
 
     # ---- hot reload -------------------------------------------------------------------------

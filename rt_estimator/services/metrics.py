@@ -73,13 +73,18 @@ class DaemonCollector:
         yield counter(
             "missing_frames", "Holes in sequence numbers (Health.missing).", counts["missing"]
         )
-        yield counter("late", "Estimates later than the latency budget (Health.late).", d.late)
-        buckets, _, total_s = d.latency_histogram.snapshot()
-        hist = HistogramMetricFamily(
-            p + "latency_seconds", "Capture to publish latency.", labels=labels
-        )
-        hist.add_metric(name, buckets, total_s)
-        yield hist
+        yield counter("late", "Estimates later than the latency budget after receive "
+                      "(Health.late).", d.late)  # fmt: skip
+        for key_, histogram, doc in (
+            ("latency_seconds", d.latency_histogram,
+             "Capture to publish latency: the rig and the estimator (Health.latency)."),
+            ("receive_latency_seconds", d.receive_latency_histogram,
+             "Receive to publish latency: the estimator (Health.receive_latency)."),
+        ):  # fmt: skip
+            buckets, _, total_s = histogram.snapshot()
+            hist = HistogramMetricFamily(p + key_, doc, labels=labels)
+            hist.add_metric(name, buckets, total_s)
+            yield hist
         yield gauge("pouches", "Pouches being served.", len(d.estimator.pouches))
         yield gauge("uptime_seconds", "Seconds since the daemon started.", d.uptime)
         yield counter("reloads", "Models reloaded.", d.reloads)
