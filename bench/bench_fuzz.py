@@ -1,7 +1,7 @@
 """Bad input, heavy: the fuzzing properties of tests/scenarios.py at 10,000+ cases,
 and a long live run of random garbage against a real daemon.
 
-    python bench/bench_fuzz.py [--examples 10000] [--live 20000] [--seed 0]
+    python bench/bench_fuzz.py [--examples 10000] [--live 20000] [--seed 0] [--only rig]
 
 1. Every decoder (``messages.decode`` for each message type) on random bytes, random
    JSON, one-field mutations, NaN/±inf and overflowing literals, truncations, byte flips,
@@ -9,7 +9,11 @@ and a long live run of random garbage against a real daemon.
 2. The daemon's frame path (``Estimator.process``): a pouch's frames with garbage in
    between; every payload answered or rejected and counted once, every estimate finite,
    and the pouch's estimates identical to those it gets without the garbage.
-3. Live: ``--live`` garbage messages (the CI test sends 400) published to a running
+3. The rig path (tests/test_rigframe.py): the columnar decoder is msgspec, row for row and
+   float for float; after any sequence of rig frames, empty ticks and per-pouch frames the
+   slots held are the pouches served; a rig's pouch gets the estimates it gets alone
+   whatever is listed beside it (duplicated, malformed, extra) or sent between its ticks.
+4. Live: ``--live`` garbage messages (the CI test sends 400) published to a running
    ``rt-estimator run`` between the frames of two good pouches, plus garbage heater
    commands to it and to a live twin. Zero crashes, every frame counted by the reason it
    must have (compared with Status and Health), every good frame answered.
@@ -36,6 +40,7 @@ def main() -> int:
     ap.add_argument("--examples", type=int, default=10_000, help="cases per property (10000)")
     ap.add_argument("--live", type=int, default=20_000, help="garbage messages to the daemon")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", default="", help="run only the properties whose name has this")
     args = ap.parse_args()
     os.environ["RT_FUZZ_EXAMPLES"] = str(args.examples)  # read when the test module loads
 
@@ -43,15 +48,23 @@ def main() -> int:
     from common import table, write
 
     from tests import scenarios as rel
+    from tests import test_rigframe as rigs
     from tests.harness import make_model
 
     result: dict = {"examples": args.examples}
     rows = []
-    for name, run in (
+    model = make_model(n_units=64, horizons=(1, 30))
+    properties = (
         ("decoders", rel.test_every_decoder_returns_a_message_or_raises_message_error),
         ("frame path", lambda: rel.test_garbage_between_frames_changes_nothing_and_is_counted(
-            make_model(n_units=64, horizons=(1, 30)))),
-    ):  # fmt: skip
+            model)),
+        ("rig decoder", rigs.test_the_columns_are_msgspecs_whatever_arrives),
+        ("rig slots", rigs.test_after_any_frames_the_slots_held_are_the_pouches_served),
+        ("rig path", lambda: rigs.test_garbage_around_a_rig_changes_nothing_for_its_pouch(model)),
+    )  # fmt: skip
+    for name, run in properties:
+        if args.only not in name:
+            continue
         rel.OUTCOMES.clear()
         t0 = time.perf_counter()
         run()  # raises (with the shrunk failing case) on the first crash or wrong answer
@@ -62,21 +75,24 @@ def main() -> int:
         rows.append([name, args.examples, sum(outcomes.values()), 0, round(seconds, 1)])
         print(f"{name}: {sum(outcomes.values())} payloads, no failure, {seconds:.1f} s")
 
-    live = live_garbage(args.live, np.random.default_rng(args.seed))
+    live = live_garbage(args.live, np.random.default_rng(args.seed)) if args.live else None
     result["live"] = live
     body = f"""
-Properties of `tests/scenarios.py` run with {args.examples} generated cases each
-(CI runs {300} by default; `RT_FUZZ_EXAMPLES` sets it). A failure would stop the run with
-the shrunk case; "payloads" counts every message judged (a frame-path case is a whole
-sequence of frames and garbage).
+Properties of `tests/scenarios.py` and `tests/test_rigframe.py` run with {args.examples}
+generated cases each (CI runs {300} by default; `RT_FUZZ_EXAMPLES` sets it). A failure
+would stop the run with the shrunk case; "payloads" counts every message judged (a
+frame-path or rig-path case is a whole sequence of frames and garbage).
 
 {table(["property", "cases", "payloads", "failures", "s"], rows)}
 
 Outcomes, by type and reason:
 
-{table(["outcome", "n"], [[k, v] for name in ("decoders", "frame path")
+{table(["outcome", "n"], [[k, v] for name in result if name not in ("examples", "live")
                           for k, v in result[name]["outcomes"].items()])}
-
+"""  # fmt: skip
+    ok = True
+    if live is not None:
+        body += f"""
 ## Live: garbage to a running daemon
 
 {live["sent"]} garbage messages on the markers keys (huge arrays up to
@@ -89,8 +105,9 @@ Outcomes, by type and reason:
        [[r, n, live["counted"].get(r, "not received (right)")]
         for r, n in sorted(live["by_reason"].items())])}
 """  # fmt: skip
-    write("fuzz", "Fuzzing and garbage: zero crashes, every case counted", result, body)
-    ok = live["daemon_alive"] and live["twin_alive"] and live["all_answered"] and live["match"]
+        ok = live["daemon_alive"] and live["twin_alive"] and live["all_answered"] and live["match"]
+    name = "fuzz" + (f"_{args.only.replace(' ', '_')}" if args.only else "")
+    write(name, "Fuzzing and garbage: zero crashes, every case counted", result, body)
     return 0 if ok else 1
 
 

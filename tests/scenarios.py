@@ -353,11 +353,13 @@ RIG_POUCH = st.fixed_dictionaries(
 @st.composite
 def respelled(draw, payload: bytes) -> bytes:
     """``payload`` with its numbers spelt otherwise (exponents, zeros) and spaces between."""
+
     def spell(m: re.Match) -> bytes:
         x = float(m.group())
         how = draw(st.integers(0, 3))
         return (m.group() if how == 0 else f"{x:e}".encode() if how == 1
                 else f"{x:.17g}".encode() if how == 2 else f"{x!r}".encode().upper())  # fmt: skip
+
     out = NUMBER.sub(spell, payload)
     return out.replace(b",", draw(st.sampled_from((b",", b" ,\n", b"\t,\r "))))
 

@@ -284,6 +284,16 @@ def test_a_large_rig_costs_one_put_a_tick_and_per_pouch_estimates_only_where_nam
     assert status is not None, status_of(bus)
     assert 0 < status.receive_latency.p50_us <= status.latency.p50_us < 1e6
     assert status.latency.max_us < 1e7 and status.late <= status.estimates_out
+    # A new rig name on every empty tick (it once took the daemon off the air): the rig
+    # table and its publishers stay bounded, status is answered, the big rig still served.
+    for k in range(3000):
+        bus.put(rig_key(f"n{k}"), encode(RigFrame(rig=f"n{k}", seq=k, t_ns=time.time_ns(),
+                                                  pouches=[])))  # fmt: skip
+    assert status_of(bus).frames_in >= 0  # answered during the flood's tail
+    _rig_ticks(bus, "big", pouches, 5, seq0=60)
+    got = wait_for(lambda: [decode(RigEstimate, s.payload.to_bytes()) for s in drain(rig_sub)], 5)
+    assert [r.seq for r in got] == list(range(60, 65))
+    assert status_of(bus).rejected.get("bad_key", 0) == 0
     assert procs.stop(d, signal.SIGTERM) == 0
 
 

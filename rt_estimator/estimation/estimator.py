@@ -191,7 +191,7 @@ class Estimator:
         if not len(rows):  # an empty tick, or every pouch refused: the model is not called
             n_h = len(self.model.horizons)
             return Stepped(batch, rows, np.empty((3, 0)), np.empty((0, n_h, 5, 3)),
-                           np.empty((0, n_h)), np.empty((6, 0), dtype=np.int64))  # fmt: skip
+                           np.empty((0, n_h)), np.empty((7, 0), dtype=np.int64))  # fmt: skip
         every = not batch.events or len(rows) == len(batch.pouches)
         slots = ints[0] if every else ints[0][rows]
         stream = self._stream

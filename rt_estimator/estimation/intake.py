@@ -769,7 +769,8 @@ class Intake:
             if ev & ori.REST_AT_BASE:
                 self._rest_at_base(s)
                 self.notices.append(("rest", pouch, "rested below its first frames before "
-                                     "that heating (it started warm): rest taken there"))  # fmt: skip
+                                     "that heating (it started warm): rest taken "
+                                     "there"))  # fmt: skip
         if ev & ori.CONTRADICTED:
             self._other["contradicted"] += 1
             if mode == "auto":
