@@ -62,14 +62,14 @@ DECIDED = UP | DOWN
 # being filled, the ring of block medians, the heating window, the rest watch.
 (_N0, _N1, _N2, _D_REST, _SIGMA, _NBLK, _BT, _HEAD, _COUNT, _SIDE, _WIN, _WT0, _WEND, _WBASE,
  _WSB, _HOLD, _HSIDE, _PREV, _EDGE, _EDGE_T, _FIRST_T, _REST_PENDING, _LOW, _OFF_S,
- _LAST_T, _ONSET, _WTREND) = range(27)  # fmt: skip
-WATCH = 27
+ _LAST_T, _ONSET, _WTREND, _WCOLD, _COFF, _CEND) = range(30)  # fmt: skip
+WATCH = 30
 """Floats of one pouch's watch state."""
 BLOCK_MAX = 64
 """Frames of one block at most (0.1 s at up to 640 Hz)."""
 RING = 100
 """Block medians kept (10 s at 10 blocks a second)."""
-_HEATING, _DEPARTURE = 1.0, 2.0
+_HEATING, _DEPARTURE, _CONFIRM = 1.0, 2.0, 3.0
 _UNKNOWN_NOISE_MM = 0.3
 """The noise assumed until it is measured (a calibration file without it): cautious."""
 _MEDIAN_EFFICIENCY = 1.2533
@@ -229,6 +229,7 @@ def watch_step(markers: np.ndarray, level: float, phase_s: float, quiet_s: float
         st[_ONSET] = 2.0 if quiet_s >= p[_P_COOL] else 1.0  # 2: after it had cooled
         if quiet_s >= p[_P_QUIET]:
             st[_EDGE], st[_EDGE_T] = 1.0, t_s - phase_s
+            st[_WCOLD] = 1.0 if math.isinf(quiet_s) else 0.0  # assumed, not seen
     if not np.isnan(level) and st[_WIN] == _DEPARTURE:
         st[_WIN] = 0.0  # heaters are heard now: heatings decide
     st[_PREV] = level
@@ -271,7 +272,7 @@ def _block(st, blk, ring, p, level):
     if st[_EDGE] != 0.0:
         ev |= _open_window(st, ring, p, sig_bm, count)
     if st[_WIN] != 0.0:
-        ev |= _window(st, p, m1, sig_avg, bt)
+        ev |= _window(st, p, m1, sig_avg, bt, level)
     if st[_SIDE] != 0.0:
         ev |= _rest_watch(st, ring, p, level, m1, sig_avg, count, onset)
     return ev
@@ -334,7 +335,7 @@ def _open_window(st, ring, p, sig_bm, count):
 
 
 @nb.njit(cache=True)
-def _window(st, p, m1, sig_avg, bt):
+def _window(st, p, m1, sig_avg, bt, level):
     """A heating (or, without heaters, the rest) is being watched: does the centre leave
     the reference, to one side, for long enough?"""
     if st[_WIN] == _HEATING and bt > st[_WEND]:
@@ -342,6 +343,8 @@ def _window(st, p, m1, sig_avg, bt):
         return 0
     r = m1 - st[_WBASE]
     thr = max(p[_P_K] * math.sqrt(sig_avg * sig_avg + st[_WSB] * st[_WSB]), p[_P_MIN])
+    if st[_WIN] == _CONFIRM:
+        return _confirm(st, p, r, thr, bt, level, sig_avg)
     side = 1.0 if r > thr else -1.0 if r < -thr else 0.0
     if side == 0.0 or side != st[_HSIDE]:
         st[_HSIDE], st[_HOLD] = side, 1.0 if side != 0.0 else 0.0
@@ -353,6 +356,41 @@ def _window(st, p, m1, sig_avg, bt):
     st[_WIN] = 0.0
     if by == 0 and side == st[_WTREND]:
         return 0  # the reference's own trend, continued
+    if by == 0 and st[_WCOLD] != 0.0:
+        # Cold only by assumption (the first command heard turned the heater on): a pouch
+        # still warm from before moves too, while it cools. Only one that comes back once
+        # the heater is off answered the heater.
+        st[_WIN], st[_HSIDE], st[_COFF], st[_CEND] = _CONFIRM, side, np.nan, np.inf
+        return 0
+    return _decide(st, p, side, by, sig_avg)
+
+
+@nb.njit(cache=True)
+def _confirm(st, p, r, thr, bt, level, sig_avg):
+    """The departure of a heating assumed cold: still there when the heater turns off, and
+    halfway back within ``window_s`` after, it decides; otherwise this heating decides nothing."""
+    side, off = st[_HSIDE], not level > 0.0
+    away = side * r
+    if np.isnan(st[_COFF]):
+        if not off:
+            return 0
+        if away <= thr:
+            st[_WIN] = 0.0  # it had come back while heated: not the heater's doing
+            return 0
+        st[_COFF], st[_CEND] = away, bt + p[_P_WINDOW]
+        return 0
+    if not off or bt > st[_CEND]:
+        st[_WIN] = 0.0  # heated again, or it never came back
+        return 0
+    if away > 0.5 * st[_COFF]:
+        return 0
+    st[_WIN] = 0.0
+    return _decide(st, p, side, 0, sig_avg)
+
+
+@nb.njit(cache=True)
+def _decide(st, p, side, by, sig_avg):
+    """A witness says ``side``: the first decides, a later one that disagrees undoes it."""
     if st[_SIDE] == 0.0:
         st[_SIDE] = side
         ev = (UP if side > 0 else DOWN) | by
