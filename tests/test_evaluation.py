@@ -48,7 +48,7 @@ def offline_estimates(model, path, precision="auto"):
     for topic, payload, _, _ in read_raw(path, ["lpm/*/markers", "lpm/*/heater"]):
         if topic.endswith("/heater"):
             cmd = decode(HeaterCommand, payload)
-            est.heater.add(cmd.pouch, cmd.t_ns, cmd.level)
+            est.heater.add(cmd.pouch, cmd.t_ns, cmd.level, heartbeat=cmd.reason == "heartbeat")
             continue
         e = est.process(topic, payload)
         if not isinstance(e, Rejected):
@@ -73,7 +73,19 @@ def test_offline_evaluation_is_the_daemons_estimator(model, segments):
     # differ, so allow a few roundings of the largest sum (Σ|w| of an output, times its scale).
     scale = max(model.encoding.scale[:15])
     tol = 16 * np.finfo(np.float64).eps * np.abs(model.w_out).sum(axis=0).max() * scale
-    assert len(live) == sum(len(s) for s in segments) + 2 * 23  # the calibration frames too
+    # Every frame is estimated; those with a height are the segments' frames, from each
+    # pouch's decision of its height sign on; before it (the calibration's frames too) the
+    # height and volume wait for the sign, and say so.
+    frames = sum(n for t, n in summary(SAMPLE).topics.items() if t.endswith("/markers"))
+    assert len(live) == frames
+    start = {s.pouch: int(s.seq[0]) for s in segments}
+    assert {k for k, e in live.items() if e.height_mm is not None} == {
+        (s.pouch, int(q)) for s in segments for q in s.seq
+    }
+    for (pouch, seq), e in live.items():
+        if seq < start[pouch]:
+            assert e.height_mm is None and e.volume_ul is None and e.flags.orientation_pending
+            assert all(p.height_mm is None and p.volume_ul is None for p in e.predictions)
     for seg in segments:
         _, h = predict(model, seg)
         for i, q in enumerate(seg.seq):
@@ -147,6 +159,14 @@ def first_seconds(src, dst, seconds: float):
     return dst
 
 
+def numbers(e) -> list[float | None]:
+    """An estimate's measured and predicted numbers, flat (None where null)."""
+    out = [e.height_mm, e.volume_ul]
+    for p in e.predictions:
+        out += [p.height_mm, p.volume_ul, *np.ravel(p.markers)]
+    return out
+
+
 def test_replay_into_a_live_daemon_gives_the_offline_estimates(
     sessions, hub, procs, tmp_path, model
 ):
@@ -164,11 +184,14 @@ def test_replay_into_a_live_daemon_gives_the_offline_estimates(
     got = {(e.pouch, e.seq): e for e in estimates(drain(sub, 1.0))}
     want = offline_estimates(model, part)
     assert got.keys() == want.keys() and len(want) > 2 * 27 * 120
+    assert any(e.height_mm is None for e in want.values())  # before the signs are decided
+    assert any(e.height_mm is not None for e in want.values())
     worst = 0.0
     for k, e in want.items():
         g = got[k]
         assert g.flags == e.flags and g.model_id == e.model_id
-        a = np.array([[p.height_mm, p.volume_ul, *np.ravel(p.markers)] for p in e.predictions])
-        b = np.array([[p.height_mm, p.volume_ul, *np.ravel(p.markers)] for p in g.predictions])
-        worst = max(worst, float(np.max(np.abs(a - b))), abs(g.height_mm - e.height_mm))
+        a, b = numbers(e), numbers(g)
+        # Null where the daemon's code gives null (a sign not yet decided), equal elsewhere.
+        assert [v is None for v in a] == [v is None for v in b]
+        worst = max([worst, *(abs(x - y) for x, y in zip(a, b, strict=True) if x is not None)])
     assert worst <= 1e-9

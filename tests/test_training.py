@@ -14,6 +14,7 @@ from rt_estimator.core.lowrank import RANK_TOLERANCE
 from rt_estimator.core.model import load_model
 from rt_estimator.core.readout import RidgeAccumulator
 from rt_estimator.core.reservoir import ReservoirSpec
+from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.heater import HEATER_LAG_NS
 from rt_estimator.offline import segments
 from rt_estimator.offline.segments import Segment, read_segments
@@ -31,6 +32,8 @@ CYCLES = Schedule(pairs=((14, 4), (18, 5), (9, 3), (16, 4)), repeats=1, pause_s=
 """Four short heater cycles (≈ 80 s): segments to split."""
 BUSY = CaptureParams(occlusion_rate_hz=0.3, swap_rate_hz=0.05)
 """A capture that occludes and swaps often, so the repairs are exercised."""
+TOLD = EstimatorConfig(orientation="+1")
+"""The height sign stated (the twin's winding is the paper's): heights from calibration on."""
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +44,17 @@ def recording(tmp_path_factory):
     return path, runs
 
 
+def decided_at(path) -> dict[str, int]:
+    """Each pouch's first frame with a height: where its sign was decided (the daemon's
+    reservoir restarts there, and publishes no height before)."""
+    return {s.pouch: int(s.seq[0]) for s in read_segments(path, cut="none", truth=False)}
+
+
 def test_segments_are_what_the_daemon_sees(recording):
     path, runs = recording
     counts = Counter()
     segs = list(read_segments(path, counts=counts))
+    start = decided_at(path)
     cmds = {"a": [], "b": []}
     for _, msg, _ in read_messages(path, "lpm/*/heater"):
         cmds[msg.pouch].append(msg)
@@ -55,7 +65,11 @@ def test_segments_are_what_the_daemon_sees(recording):
         assert all(s.repeat is None for s in mine)  # repeats are cut only by heating
         assert [s.index for s in mine] == list(range(5))
         seq = np.concatenate([s.seq for s in mine])
-        assert np.array_equal(seq, np.arange(23, len(runs[pouch].t_ns)))  # from calibration on
+        # From the decision of the sign on (the first heating from cold, t = 0): once the
+        # pouch has truly risen, soon after, and every frame from there.
+        rise = runs[pouch].height_mm[start[pouch]] - runs[pouch].height_mm[23]
+        assert 0.1 < rise < 1.0
+        assert np.array_equal(seq, np.arange(start[pouch], len(runs[pouch].t_ns)))
         for s in mine:
             c = cmds[pouch]
             # The command in force HEATER_LAG_NS before each frame (0 before the first).
@@ -74,18 +88,27 @@ def test_segments_are_what_the_daemon_sees(recording):
     assert counts["filled"] > 50 and counts["relabelled"] > 0
     # Without cycle cuts: one segment per pouch, as the daemon's reservoir runs.
     whole = list(read_segments(path, cut="none"))
-    assert sorted((s.pouch, len(s)) for s in whole) == [(p, len(runs[p].t_ns) - 23) for p in "ab"]
+    assert sorted((s.pouch, len(s)) for s in whole) == [(p, len(runs[p].t_ns) - start[p])
+                                                        for p in "ab"]  # fmt: skip
+    # With the sign stated, nothing waits for it: every frame from calibration on.
+    told = list(read_segments(path, cut="none", config=TOLD))
+    assert sorted((s.pouch, len(s)) for s in told) == [(p, len(runs[p].t_ns) - 23) for p in "ab"]
+    for s in told:
+        assert abs(np.nanmean(s.height_mm - s.true_height_mm)) < 0.2
 
 
 def test_a_repeated_cycle_is_cut_at_every_heating_only_when_asked(tmp_path):
     # One pair heated three times: one segment by cycle (the repeats run on, as live), three
-    # by heating (what a short recording, like the shipped sample, falls back to).
+    # by heating (what a short recording, like the shipped sample, falls back to). The sign
+    # is stated: else it is decided by the first heating's response, late in the third.
     path = tmp_path / "repeats.mcap"
     again = Schedule(pairs=((6, 3),), repeats=3, pause_s=2.0)
     record_offline(path, ["a"], 30.0, seed=3, t0_ns=T0, schedules={"a": again})
-    assert [(s.cycle, s.repeat) for s in read_segments(path)] == [(0, None), (None, None)]
-    segs = list(read_segments(path, cut="heating"))
+    cycles = read_segments(path, config=TOLD)
+    assert [(s.cycle, s.repeat) for s in cycles] == [(0, None), (None, None)]
+    segs = list(read_segments(path, cut="heating", config=TOLD))
     assert [(s.cycle, s.repeat) for s in segs] == [(0, 0), (0, 1), (0, 2), (None, None)]
+    assert segs[0].seq[0] == 23
     for s in segs[1:3]:  # each starts where its heating's command is in force
         assert s.heater[0] == 1.0
     with pytest.raises(ValueError, match="cut must be one of"):
@@ -127,13 +150,16 @@ def test_a_gap_ends_a_segment_and_a_moved_pouch_is_calibrated_again(tmp_path):
     seqs = np.r_[0:150, 170:400]  # 20 frames missing: more than gap_frames = 12
     path = tmp_path / "gap.mcap"
     write_frames(path, "g", run.true_markers[seqs], seqs)
-    segs = list(read_segments(path))
+    # The heater is on but the pouch never inflates (it was simulated unheated): its sign
+    # is stated, so its frames have heights.
+    assert list(read_segments(path)) == []
+    segs = list(read_segments(path, config=TOLD))
     assert [(s.seq[0], len(s)) for s in segs] == [(23, 127), (170, 230)]
     assert np.array_equal(segs[0].calibration.origin, segs[1].calibration.origin)
     moved = run.true_markers[seqs].copy()
     moved[150:] += 8.0  # after the gap, someone moved the pouch by 8 mm
     write_frames(path := tmp_path / "moved.mcap", "g", moved, seqs)
-    segs = list(read_segments(path))
+    segs = list(read_segments(path, config=TOLD))
     assert [(s.seq[0], len(s)) for s in segs] == [(23, 127), (193, 207)]
     np.testing.assert_allclose(segs[1].calibration.origin - segs[0].calibration.origin, 8.0)
     assert all(s.heater.min() == 1.0 for s in segs)
@@ -170,7 +196,8 @@ def test_validation_errors_come_from_the_sums_alone():
 
 
 def test_train_keeps_the_best_candidate_and_each_outputs_best_beta(recording):
-    path, _ = recording
+    path, runs = recording
+    start = decided_at(path)
     cands = [Candidate(ReservoirSpec(n_units=40), scale_mm=s) for s in (1.0, 30.0)]
     betas = (0.0, 1e-4, 1.0, 1e4)
     # Whole pouches as roles: pouch a trains, b validates (and nothing is tested here).
@@ -180,7 +207,9 @@ def test_train_keeps_the_best_candidate_and_each_outputs_best_beta(recording):
     model = result.model
     assert model.encoding.scale[0] == cands[int(np.argmin(scores))].scale_mm
     assert set(model.provenance["beta_per_output"]) <= set(betas)
-    assert model.provenance["frames"] == {"train": 10777, "val": 10777}
+    # Every frame with a height, from each pouch's decision on.
+    assert model.provenance["frames"] == {"train": len(runs["a"].t_ns) - start["a"],
+                                          "val": len(runs["b"].t_ns) - start["b"]}  # fmt: skip
     assert len(result.segments) == 10 and model.w_out.shape == (41, 30)
 
 
@@ -202,7 +231,8 @@ def test_a_reduced_rank_readout_is_scored_as_served(recording):
 
 
 def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_path, capsys):
-    path, _ = recording
+    path, runs = recording
+    with_height = sum(len(runs[p].t_ns) - q for p, q in decided_at(path).items())
     out = tmp_path / "m.npz"
     args = ["train", str(path), "-o", str(out), "--units", "30", "--horizons", "1,12", "-q",
             "--test-fraction", "0.2", "--val-fraction", "0.2", "--split-seed", "2"]  # fmt: skip
@@ -210,7 +240,7 @@ def test_train_command_writes_provenance_and_held_out_metrics(recording, tmp_pat
     model = load_model(out)
     prov = model.provenance
     assert prov["recordings"] == [str(path)] and prov["date"]
-    assert prov["split"]["seed"] == 2 and sum(prov["frames"].values()) == 2 * (10800 - 23)
+    assert prov["split"]["seed"] == 2 and sum(prov["frames"].values()) == with_height
     assert {s["role"] for s in prov["segments"]} == {"train", "val", "test"}
     test = model.metrics["test"]
     held = sum(s["frames"] for s in prov["segments"] if s["role"] == "test")
