@@ -14,6 +14,7 @@ import re
 import shutil
 import subprocess
 
+import msgspec
 import numpy as np
 import pytest
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -34,6 +35,7 @@ from rt_estimator.bus.messages import (
     encode,
 )
 from rt_estimator.core.geometry import pouch_frame
+from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.estimation.estimator import Estimator
 from rt_estimator.plant.capture_model import marker_frame
 from rt_estimator.plant.twin import Twin, draw_pouch
@@ -207,6 +209,16 @@ def test_an_estimate_shows_each_horizon_coloured_and_the_centres_path():
     ]
     assert [(c.r, c.g, c.b) for c in path.colors][1:] == colours
     assert [t.text for t in entities["p1/path"].texts] == ["p1 0 µL", "+1.00 s 1800 µL"]
+    # A pouch whose height sign is undecided: drawn where it is, its volumes unknown, not 0.
+    conv.convert("lpm/p1/markers", frames("p1", m, 1, seq0=8)[0])
+    unknown = {"height_mm": None, "volume_ul": None}
+    est = msgspec.structs.replace(estimate("p1", 8, m), **unknown)
+    est.predictions = [msgspec.structs.replace(p, **unknown) for p in est.predictions]
+    (out,) = conv.convert("lpm/p1/estimate", encode(est))
+    entities = {e.id: e for e in official(out.schema, out.data).entities}
+    assert [t.text for t in entities["p1/path"].texts] == ["p1 ? µL", "+1.00 s ? µL"]
+    meta = {kv.key: kv.value for kv in entities[names[0]].metadata}
+    assert meta["volume_ul"] == meta["height_mm"] == "unknown"
 
 
 def test_scenes_follow_capture_time_at_scene_hz_and_every_kind_decodes():
@@ -295,10 +307,11 @@ def test_the_schemas_written_are_the_official_ones():
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """A rotated recording of the demo's two pouches: twin markers and truth, real estimates."""
+    """A rotated recording of the demo's two pouches: twin markers and truth, real estimates
+    (the signs stated, as a calibration file would: no heater commands decide them here)."""
     out = tmp_path_factory.mktemp("fx")
     model = make_model(n_units=32, horizons=(1, 30, 60, 120))
-    est = Estimator(model)
+    est = Estimator(model, EstimatorConfig(orientation="+1"))
     twins = {p: Twin(draw_pouch(14, p), seed=14, pouch=p) for p in ("gripper-L", "gripper-R")}
     with RotatingRecorder(out, "fx", max_bytes=150_000, flush_interval_s=0.2,
                           drawing=Converter()) as rec:  # fmt: skip
@@ -435,7 +448,9 @@ def resolve(schema: dict, path: str, messages: list[dict]) -> list[float]:
         if m["f"]:
             assert node["properties"][m["f"]]["type"] == "integer", path
             values = [v for v in values if v[m["f"]] == int(m["v"])]
-    assert node["type"] == "number", f"{path} does not end on a number"
+    # A number, or null where there is none (a height before its pouch's sign is decided).
+    kinds = [deref(n).get("type") for n in node["anyOf"]] if "anyOf" in node else [node["type"]]
+    assert "number" in kinds and set(kinds) <= {"number", "null"}, f"{path} ends on {kinds}"
     return values
 
 
