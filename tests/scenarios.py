@@ -400,7 +400,8 @@ def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
     """Frames of p1 with garbage in between get exactly the estimates they get alone.
 
     Whatever arrives is answered or rejected (never an exception), every payload is
-    counted once by reason, every estimate is finite, and p1's state is not touched by
+    counted once by reason, every estimate is finite (or null, flagged, while its pouch's
+    height sign is undecided), and p1's state is not touched by
     anything that was not a p1 frame: estimate for estimate, p1 matches an estimator that
     only ever saw p1's frames.
     """
@@ -426,8 +427,13 @@ def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
                 OUTCOMES[f"frame path: rejected {out.reason}"] += 1
                 continue
             OUTCOMES["frame path: estimated (pouch g)"] += 1
-            assert out.pouch == "g" and np.isfinite(out.height_mm)
-            assert all(math.isfinite(p.height_mm) for p in out.predictions)
+            assert out.pouch == "g"
+            # Finite numbers, or null (and flagged) while g's height sign is undecided.
+            pending = out.flags.orientation_pending or out.flags.rest_pending
+            values = [out.height_mm, out.volume_ul]
+            values += [v for p in out.predictions for v in (p.height_mm, p.volume_ul)]
+            assert all((v is None) == pending for v in values)
+            assert all(v is None or math.isfinite(v) for v in values)
     counts = est.intake.counts
     assert sum(counts[r] for r in REJECTIONS) + counts["accepted"] == n_sent
 
