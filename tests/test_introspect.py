@@ -25,7 +25,11 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
     bus = sessions(listen=True)
     rec = tmp_path / "rec"
     twin = procs.start("simulate", "--pouch", "p1", "--truth", "--connect", hub)
-    est = start_daemon(procs, hub, model_file, "--record", str(rec))
+    # The sign stated (the twin's winding is the paper's): else the controller, which never
+    # heats a pouch whose sign is undecided, waits for a heating that never comes (degraded).
+    config = tmp_path / "est.toml"
+    config.write_text('orientation = "+1"\n')
+    est = start_daemon(procs, hub, model_file, "--record", str(rec), "--config", str(config))
     ctl = procs.start("actuate", "--pouch", "p1", "--target-volume", "300", "--connect", hub)
     assert wait_alive(bus, "est", 60), est.stdout.read() if est.poll() is not None else "not alive"
 
@@ -49,8 +53,15 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
     (only,) = [json.loads(line) for line in out.stdout.splitlines()]
     assert out.returncode == 0 and only["kind"] == "estimator" and only["alive"]
     assert only["status"]["name"] == "est" and only["status"]["frames_in"] > 0
-    out = cli("status", "controller/*", "--connect", hub)
-    assert out.returncode == 0 and len(out.stdout.splitlines()) == 2 and "p1" in out.stdout
+
+    # The controller is degraded (exit 1) until its estimates have warmed up, then ok.
+    def controller_ok():
+        out = cli("status", "controller/*", "--connect", hub)
+        return out if out.returncode == 0 else None
+
+    out = wait_for(controller_ok, 30, 0.5)
+    assert out is not None, cli("status", "controller/*", "--connect", hub)
+    assert len(out.stdout.splitlines()) == 2 and "p1" in out.stdout, out
     out = cli("status", "nobody", "--wait", "0.5", "--connect", hub)
     assert out.returncode == 1 and "no services matching 'nobody'" in out.stderr
 
