@@ -62,8 +62,8 @@ DECIDED = UP | DOWN
 # being filled, the ring of block medians, the heating window, the rest watch.
 (_N0, _N1, _N2, _D_REST, _SIGMA, _NBLK, _BT, _HEAD, _COUNT, _SIDE, _WIN, _WT0, _WEND, _WBASE,
  _WSB, _HOLD, _HSIDE, _PREV, _EDGE, _EDGE_T, _FIRST_T, _REST_PENDING, _LOW, _OFF_S,
- _LAST_T, _ONSET, _WTREND, _WCOLD, _COFF, _CEND) = range(30)  # fmt: skip
-WATCH = 30
+ _LAST_T, _ONSET, _WTREND, _WCOLD, _COFF, _CEND, _PRIOR) = range(31)  # fmt: skip
+WATCH = 31
 """Floats of one pouch's watch state."""
 BLOCK_MAX = 64
 """Frames of one block at most (0.1 s at up to 640 Hz)."""
@@ -195,6 +195,8 @@ def watch_start(st: np.ndarray, normal: np.ndarray, rest_frames: np.ndarray, sid
     st[:] = 0.0
     st[_N0 : _N2 + 1] = normal
     st[_D_REST], st[_SIDE] = d_rest, float(side)
+    if abs(d_rest) >= max(options.prior_k * sigma, options.prior_min_mm):
+        st[_PRIOR] = 1.0 if d_rest > 0 else -1.0  # where the first frames' centre sits
     st[_SIGMA] = _MEDIAN_EFFICIENCY * sigma / math.sqrt(options.block_frames)
     st[_PREV] = st[_EDGE_T] = st[_FIRST_T] = st[_LAST_T] = np.nan
     st[_OFF_S] = np.nan
@@ -356,10 +358,10 @@ def _window(st, p, m1, sig_avg, bt, level):
     st[_WIN] = 0.0
     if by == 0 and side == st[_WTREND]:
         return 0  # the reference's own trend, continued
-    if by == 0 and st[_WCOLD] != 0.0:
-        # Cold only by assumption (the first command heard turned the heater on): a pouch
-        # still warm from before moves too, while it cools. Only one that comes back once
-        # the heater is off answered the heater.
+    if by == 0 and st[_WCOLD] != 0.0 and side == -st[_PRIOR]:
+        # Cold only by assumption (the first command heard turned the heater on), and moving
+        # towards the corner plane from a centre well off it: a pouch still warm from before
+        # does that as it cools. Only one that comes back once the heater is off answered.
         st[_WIN], st[_HSIDE], st[_COFF], st[_CEND] = _CONFIRM, side, np.nan, np.inf
         return 0
     return _decide(st, p, side, by, sig_avg)
