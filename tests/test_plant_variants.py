@@ -142,3 +142,45 @@ def test_bad_names_are_refused():
         label_permutation("sideways")
     with pytest.raises(ValueError, match="mcap"):
         record_variant("x.npz", "twin", ["a"], 1.0, 0)
+
+
+def test_a_variant_stepped_frame_by_frame_is_the_same_run():
+    """The live twin steps a variant frame by frame (capture, then heat): the numbers are
+    simulate_variant's, bit for bit, bursts (frames not delivered) included."""
+    from rt_estimator.plant.variants import VariantTwin
+
+    heater = HEATER  # 126 s: the rough capture's bursts come every 30 s or so
+    for name in ("issue-16", "rough"):
+        whole = simulate_variant(name, heater, seed=3, pouch="q")
+        twin = VariantTwin(name, seed=3, pouch="q")
+        markers, delivered, height = [], [], []
+        for duty in heater:
+            markers.append(twin.capture_now().copy())
+            delivered.append(twin.delivered)
+            height.append(twin.height_mm)
+            twin.heat(duty)
+        assert np.array_equal(np.array(markers), whole.markers, equal_nan=True), name
+        assert np.array_equal(delivered, whole.delivered) and np.array_equal(
+            height, whole.height_mm
+        )
+    assert not whole.delivered.all()  # the rough capture drops frames
+
+
+def test_a_recording_with_its_heaters_wired_wrong(tmp_path):
+    """Commands recorded on their keys as sent; each pouch heated through the wiring."""
+    from rt_estimator.plant.wiring import Wiring
+
+    wiring = Wiring(swapped=(("a", "b"),), dead=("c",))
+    schedules = {"a": PULSES, "b": Schedule(pairs=((5.0, 5.0),), repeats=1), "c": PULSES}
+    runs = record_variant(tmp_path / "w.mcap", "twin", ["a", "b", "c"], 40.0, 1,
+                          schedules=schedules, wiring=wiring, t0_ns=T0)  # fmt: skip
+    assert runs["a"].heater[: 120 * 5].all() and not runs["a"].heater[120 * 6 :].any()  # b's
+    assert runs["b"].heater[: 120 * 30].all()  # a's 30 s pulse
+    assert not runs["c"].heater.any() and runs["c"].height_mm.max() == 0.0
+    firsts = {}
+    for topic, _, raw in read_messages(tmp_path / "w.mcap"):
+        if topic.endswith("/heater"):
+            firsts.setdefault(topic, raw)
+    assert set(firsts) == {"lpm/a/heater", "lpm/b/heater", "lpm/c/heater"}
+    with pytest.raises(ValueError, match="names pouch 'z'"):
+        record_variant(tmp_path / "x.mcap", "twin", ["a"], 1.0, wiring=Wiring(dead=("z",)))

@@ -167,6 +167,7 @@ def add_simulate(sub: Sub) -> None:
         help="live: a MarkerFrame per pouch on lpm/<pouch>/markers instead",
     )
     p.add_argument("--duration", type=positive, help="s to run (live: until stopped)")
+    _add_plant_arguments(p)
     p.add_argument("--offline", action="store_true", help="simulate a schedule run to -o")
     p.add_argument("-o", "--output", type=Path, help="offline: run.mcap or run.npz")
     p.add_argument("--start-ns", type=non_negative_int,
@@ -183,30 +184,79 @@ def add_simulate(sub: Sub) -> None:
     p.set_defaults(handler=_simulate)
 
 
+def _variant_name(text: str) -> str:
+    from ..plant.variants import VARIANTS
+
+    if text not in VARIANTS:
+        raise argparse.ArgumentTypeError(f"unknown variant {text!r}: one of {', '.join(VARIANTS)}")
+    return text
+
+
+def _pair(text: str) -> tuple[str, str]:
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected two pouch ids A,B, got {text!r}")
+    a, b = (name(x) for x in parts)
+    return a, b
+
+
+def _add_plant_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("plant variants and heater wiring (docs/twin.md)")
+    g.add_argument("--variant", type=_variant_name, metavar="NAME",
+                   help="a plant variant instead of the twin (plant/variants.py: superheat, film, "
+                   "rough, mirrored, y-up, upside-down, on-side, left-handed, …)")  # fmt: skip
+    g.add_argument("--swap-heaters", action="append", type=_pair, default=[], metavar="A,B",
+                   help="A's heater follows B's commands and B's A's (repeatable)")  # fmt: skip
+    g.add_argument("--dead-heater", action="append", type=name, default=[], metavar="ID",
+                   help="this pouch's heater gives no heat; its commands are heard "
+                   "(repeatable)")  # fmt: skip
+    g.add_argument("--unplugged-heater", action="append", type=name, default=[], metavar="ID",
+                   help="nothing hears lpm/ID/heater: the heater it drives stays cold "
+                   "(repeatable)")  # fmt: skip
+
+
+def _wiring(args: argparse.Namespace, pouches: list[str]):
+    """The heater wiring of the flags (ValueError: a pouch it names is not simulated)."""
+    from ..plant.wiring import Wiring
+
+    wiring = Wiring(swapped=tuple(args.swap_heaters), dead=tuple(args.dead_heater),
+                    unplugged=tuple(args.unplugged_heater))  # fmt: skip
+    wiring.check(pouches)
+    return wiring
+
+
 def _simulate(args: argparse.Namespace) -> int:
     setup_logging(args.verbose, args)
     pouches = [*args.pouch, *(f"{args.prefix}{i}" for i in range(max(args.count, 0)))]
     if not pouches:
         print("error: give --pouch ID (repeatable) or --count N", file=sys.stderr)
         return 2
+    wiring = _wiring(args, pouches)
     if args.offline:
         if not (args.output and args.duration):
             print("error: --offline needs -o FILE and --duration S", file=sys.stderr)
             return 2
-        from ..offline.simulate import record_offline
+        from ..offline.simulate import record_offline, record_variant
         from ..ops.progress import Progress
         from ..services.recorder import foxglove_drawing
 
         start = time.perf_counter()
+        schedules = {p: schedule_of(args, p) for p in pouches}
         progress = Progress("simulate")
         drawing = None
         if not args.no_3d and args.output.suffix == ".mcap":
             drawing = foxglove_drawing(args.scene_hz)
         try:
-            runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
-                                  schedules={p: schedule_of(args, p) for p in pouches},
-                                  capture=capture_of(args), t0_ns=args.start_ns,
-                                  progress=progress, drawing=drawing)  # fmt: skip
+            if args.variant is None:
+                runs = record_offline(args.output, pouches, args.duration, seed=args.seed,
+                                      schedules=schedules, capture=capture_of(args),
+                                      t0_ns=args.start_ns, progress=progress,
+                                      drawing=drawing, wiring=wiring)  # fmt: skip
+            else:
+                runs = record_variant(args.output, args.variant, pouches, args.duration,
+                                      args.seed, schedules=schedules, capture=capture_of(args),
+                                      t0_ns=args.start_ns, drawing=drawing,
+                                      wiring=wiring)  # fmt: skip
         finally:
             progress.close()
         frames = sum(len(r.t_ns) for r in runs.values())
@@ -221,11 +271,13 @@ def _simulate(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         frames = "lpm/<pouch>/markers" if args.per_pouch else f"lpm/rig/{args.rig}/markers"
         truth = " and lpm/<pouch>/truth" if args.truth else ""
-        startup.ready("simulate", session, f"the twin of {_pouches(pouches)}: {frames}{truth}, "
+        plant = f"variant {args.variant}" if args.variant else "the twin"
+        startup.ready("simulate", session, f"{plant} of {_pouches(pouches)}: {frames}{truth}, "
                       "following lpm/<pouch>/heater")  # fmt: skip
         run_twins(session, pouches, stop, seed=args.seed, capture=capture_of(args),
                   truth=args.truth, deadman_s=args.deadman, duration_s=args.duration,
-                  rig=None if args.per_pouch else args.rig)  # fmt: skip
+                  rig=None if args.per_pouch else args.rig, variant=args.variant,
+                  wiring=wiring)  # fmt: skip
     return 0
 
 

@@ -3,7 +3,9 @@
 :func:`record_offline` drives each pouch with the commands its actuator would publish
 (schedule or any decision source, heartbeats and safety included) and writes markers,
 heater (and truth) on their keys, log time = capture time, as fast as the CPU allows;
-:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`). With a
+:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`). Both
+take a heater wiring (:class:`..plant.wiring.Wiring`): the commands are recorded on their
+keys as the actuator sent them, and each pouch is heated by whatever its wiring says. With a
 ``drawing`` (the recorder's, :func:`..services.recorder.foxglove_drawing`), the file gets
 the Foxglove 3D channels a live recording of the same run would.
 """
@@ -24,6 +26,7 @@ from ..plant.capture_model import CaptureParams, marker_frame
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
 from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
 from ..plant.variants import VARIANTS, Variant, VariantRun, simulate_variant
+from ..plant.wiring import Wiring
 from ..recording.writer import Drawing, RecordingWriter
 
 __all__ = ["record_offline", "record_variant"]
@@ -59,6 +62,15 @@ def _heater_inputs(
         duty = np.array([c.duty if c.on else 0.0 for c in cmds[p]])
         heater[p] = duty[np.searchsorted(t_cmd, frame_ns, side="right") - 1]
     return cmds, heater
+
+
+def _wired(heater: dict[str, np.ndarray], wiring: Wiring | None) -> dict[str, np.ndarray]:
+    """The duty heating each pouch, from the duty on each key and the wiring."""
+    if wiring is None:
+        return heater
+    wiring.check(list(heater))
+    off = np.zeros_like(next(iter(heater.values())))
+    return {p: heater[d] if (d := wiring.driver(p)) else off for p in heater}
 
 
 def _write(
@@ -108,6 +120,7 @@ def record_offline(
     t0_ns: int | None = None,
     progress: Progress | None = None,
     drawing: Drawing | None = None,
+    wiring: Wiring | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
 
@@ -123,6 +136,7 @@ def record_offline(
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
     cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    heater = _wired(heater, wiring)
     runs = {}
     for p in pouches:
         runs[p] = simulate_offline(draw_pouch(seed, p), heater[p], capture=capture, seed=seed,
@@ -139,6 +153,8 @@ def record_offline(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
+    if wiring is not None and wiring.faulty:
+        meta["wiring"] = msgspec.json.encode(wiring).decode()
     _write(path, meta, cmds, runs, truth, progress, drawing)
     return runs
 
@@ -155,6 +171,7 @@ def record_variant(
     truth: bool = True,
     t0_ns: int | None = None,
     drawing: Drawing | None = None,
+    wiring: Wiring | None = None,
 ) -> dict[str, VariantRun]:
     """Simulate ``pouches`` of ``variant`` on their schedules; record them as the live system would.
 
@@ -171,6 +188,7 @@ def record_variant(
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
     cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    heater = _wired(heater, wiring)
     runs = {p: simulate_variant(v, heater[p], seed=seed, pouch=p, capture=capture, t0_ns=t0_ns)
             for p in pouches}  # fmt: skip
     meta = {
@@ -181,5 +199,7 @@ def record_variant(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
+    if wiring is not None and wiring.faulty:
+        meta["wiring"] = msgspec.json.encode(wiring).decode()
     _write(path, meta, cmds, runs, truth, drawing=drawing)
     return runs

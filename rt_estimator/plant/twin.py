@@ -349,6 +349,9 @@ class Twin:
     ``height_mm`` … the noise-free state it was captured from.
     """
 
+    delivered = True
+    """Its capture sends every frame (a variant's may not: :class:`.variants.VariantTwin`)."""
+
     def __init__(
         self,
         params: PouchParams | None = None,

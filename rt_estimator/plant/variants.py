@@ -70,6 +70,7 @@ import msgspec
 import numba as nb
 import numpy as np
 
+from ..bus.messages import Truth
 from ..core.seeds import derive_rng
 from . import capture_model as cap
 from .capture_model import CaptureParams
@@ -94,6 +95,7 @@ from .twin import (
     gas_state,
     observe_at,
     rest_state,
+    truth_message,
     vapour_pressure,
 )
 
@@ -104,6 +106,7 @@ __all__ = [
     "RoughCapture",
     "Variant",
     "VariantRun",
+    "VariantTwin",
     "draw_variant_pouch",
     "label_permutation",
     "pose_rotation",
@@ -420,15 +423,21 @@ def _capture_rough(true, c, quiet, r, cs, fs, rng, out) -> tuple[int, bool]:
 
 
 @nb.njit(cache=True)
+def _frame_v(p, x, kind, labels, c, quiet, r, rough, s, cs, fs, rng, noisy, true,
+             aux) -> tuple[int, bool]:  # fmt: skip
+    """Capture one frame of state ``s``: returns (jitter ns, delivered)."""
+    _observe_v(s, p, x, kind, labels, true, aux)
+    if rough:
+        return _capture_rough(true, c, quiet, r, cs, fs, rng, noisy)
+    return cap.capture(true, c, cs[: cap.STATE_SIZE], rng, noisy), True
+
+
+@nb.njit(cache=True)
 def _run_v(p, x, kind, labels, c, quiet, r, rough, heater, dt, nsub, s, cs, fs, rng, noisy, true,
            aux, jitter, delivered) -> None:  # fmt: skip
     for i in range(heater.shape[0]):
-        _observe_v(s, p, x, kind, labels, true[i], aux[i])
-        if rough:
-            jitter[i], delivered[i] = _capture_rough(true[i], c, quiet, r, cs, fs, rng, noisy[i])
-        else:
-            jitter[i] = cap.capture(true[i], c, cs[: cap.STATE_SIZE], rng, noisy[i])
-            delivered[i] = True
+        jitter[i], delivered[i] = _frame_v(p, x, kind, labels, c, quiet, r, rough, s, cs, fs, rng,
+                                           noisy[i], true[i], aux[i])  # fmt: skip
         _advance_v(s, p, x, kind, heater[i], dt, nsub)
 
 
@@ -445,6 +454,99 @@ class VariantRun(Run):
     params: PouchParams
 
 
+class VariantTwin:
+    """One pouch of a variant, stepped frame by frame (the live twin) or run over a heater
+    series (:func:`simulate_variant`): the same numbers either way (a test checks it).
+
+    The interface of :class:`.twin.Twin` — :meth:`capture_now` then :meth:`heat`, ``markers``,
+    ``true``, ``jitter_ns``, :meth:`truth` — and ``delivered``: False for a frame the
+    variant's capture never sent (the ``rough`` capture's bursts).
+    """
+
+    def __init__(
+        self,
+        variant: Variant | str,
+        capture: CaptureParams | None = None,
+        *,
+        seed: int = 0,
+        pouch: str = "",
+    ) -> None:
+        v = VARIANTS[variant] if isinstance(variant, str) else variant
+        capture = capture or CaptureParams()
+        if v.noise_mm is not None:
+            capture = msgspec.structs.replace(capture, noise_mm=v.noise_mm)
+        self.variant, self.capture = v, capture
+        self.params, self._x = draw_variant_pouch(v, seed, pouch)
+        self._p = self.params.vector()
+        self.dt = 1.0 / capture.rate_hz
+        self._nsub = max(1, math.ceil(self.dt / MAX_SUBSTEP_S))
+        self._kind = _PHYS[v.physics]
+        self._labels = np.argsort(label_permutation(v.labels))
+        self._c = capture.vector()
+        self._quiet = self._c.copy()
+        self._quiet[:2] = 0.0  # noise, jitter
+        self._r = v.rough.vector(capture.rate_hz)
+        self._rough = v.capture == "rough"
+        self._s = np.empty(_NS)
+        _rest_v(self._p, self._x, self._s)
+        self._cs = np.zeros(_NCS, dtype=np.int64)
+        self._fs = np.zeros(_NFS)
+        self._rng = cap.new_rng(seed, zlib.crc32(pouch.encode()), zlib.crc32(v.name.encode()))
+        self.markers, self.true = np.empty((5, 3)), np.empty((5, 3))
+        self.aux = np.zeros(_NAUX)
+        self.frame = 0
+        if warm := round(v.warm_s * capture.rate_hz):
+            self.run(np.ones(warm))  # heated before the first frame: never captured
+            self.frame = 0
+        self.jitter_ns = 0
+        self.delivered = True
+
+    def capture_now(self) -> np.ndarray:
+        """Capture the frame of the state now (the first half of :meth:`step`)."""
+        self.jitter_ns, self.delivered = _frame_v(
+            self._p, self._x, self._kind, self._labels, self._c, self._quiet, self._r,
+            self._rough, self._s, self._cs, self._fs, self._rng, self.markers, self.true,
+            self.aux)  # fmt: skip
+        self.frame += 1
+        return self.markers
+
+    def heat(self, duty: float) -> None:
+        """Heat at ``duty`` for one frame period (the second half of :meth:`step`)."""
+        _advance_v(self._s, self._p, self._x, self._kind, float(duty), self.dt, self._nsub)
+
+    def step(self, duty: float) -> np.ndarray:
+        self.capture_now()
+        self.heat(duty)
+        return self.markers
+
+    height_mm = property(lambda self: float(self.aux[0]))
+    volume_ul = property(lambda self: float(self.aux[1]))
+
+    def truth(self, pouch: str, seq: int, t_ns: int, duty: float) -> Truth:
+        """The :class:`Truth` message of the frame just captured."""
+        return truth_message(pouch, seq, t_ns, self.true, duty, *self.aux.tolist())
+
+    def run(self, heater: np.ndarray, t0_ns: int = 0) -> VariantRun:
+        """Continue for ``len(heater)`` frames (one duty each) in one Numba call."""
+        heater = np.ascontiguousarray(heater, dtype=np.float64)
+        if heater.ndim != 1 or not np.all((heater >= 0) & (heater <= 1)):
+            raise ValueError("heater must be a 1-D series of duties in [0, 1]")
+        n = len(heater)
+        noisy, true = np.empty((n, 5, 3)), np.empty((n, 5, 3))
+        aux, jitter = np.empty((n, _NAUX)), np.empty(n, dtype=np.int64)
+        delivered = np.empty(n, dtype=np.bool_)
+        _run_v(self._p, self._x, self._kind, self._labels, self._c, self._quiet, self._r,
+               self._rough, heater, self.dt, self._nsub, self._s, self._cs, self._fs, self._rng,
+               noisy, true, aux, jitter, delivered)  # fmt: skip
+        frames = self.frame + np.arange(n)
+        self.frame += n
+        t_ns = t0_ns + np.round(frames * (1e9 / self.capture.rate_hz)).astype(np.int64) + jitter
+        np.maximum(t_ns, 0, out=t_ns)
+        a = aux.T
+        return VariantRun(t_ns, noisy, true, a[0], a[1], heater, a[2], a[3], a[4], delivered,
+                          self.params)  # fmt: skip
+
+
 def simulate_variant(
     variant: Variant | str,
     heater: np.ndarray,
@@ -456,39 +558,4 @@ def simulate_variant(
 ) -> VariantRun:
     """One pouch of ``variant`` from rest (or, ``warm_s``, heated) through a heater series
     (one duty per frame)."""
-    v = VARIANTS[variant] if isinstance(variant, str) else variant
-    capture = capture or CaptureParams()
-    if v.noise_mm is not None:
-        capture = msgspec.structs.replace(capture, noise_mm=v.noise_mm)
-    params, extras = draw_variant_pouch(v, seed, pouch)
-    heater = np.ascontiguousarray(heater, dtype=np.float64)
-    if heater.ndim != 1 or not np.all((heater >= 0) & (heater <= 1)):
-        raise ValueError("heater must be a 1-D series of duties in [0, 1]")
-    warm = round(v.warm_s * capture.rate_hz)
-    if warm:
-        heater = np.concatenate([np.ones(warm), heater])
-    p, n = params.vector(), len(heater)
-    s = np.empty(_NS)
-    _rest_v(p, extras, s)
-    cs = np.zeros(_NCS, dtype=np.int64)
-    fs = np.zeros(_NFS)
-    rng = cap.new_rng(seed, zlib.crc32(pouch.encode()), zlib.crc32(v.name.encode()))
-    noisy, true = np.empty((n, 5, 3)), np.empty((n, 5, 3))
-    aux, jitter = np.empty((n, _NAUX)), np.empty(n, dtype=np.int64)
-    delivered = np.empty(n, dtype=np.bool_)
-    dt = 1.0 / capture.rate_hz
-    c = capture.vector()
-    quiet = c.copy()
-    quiet[:2] = 0.0  # noise, jitter
-    _run_v(p, extras, _PHYS[v.physics], np.argsort(label_permutation(v.labels)), c, quiet,
-           v.rough.vector(capture.rate_hz), v.capture == "rough", heater, dt,
-           max(1, math.ceil(dt / MAX_SUBSTEP_S)), s, cs, fs, rng, noisy, true, aux, jitter,
-           delivered)  # fmt: skip
-    kept = slice(warm, None)  # the warming frames were never captured
-    noisy, true, aux, jitter = noisy[kept], true[kept], aux[kept], jitter[kept]
-    delivered, heater = delivered[kept], heater[kept]
-    t_ns = (t0_ns + np.round(np.arange(n - warm) * (1e9 / capture.rate_hz)).astype(np.int64)
-            + jitter)  # fmt: skip
-    np.maximum(t_ns, 0, out=t_ns)
-    a = aux.T
-    return VariantRun(t_ns, noisy, true, a[0], a[1], heater, a[2], a[3], a[4], delivered, params)
+    return VariantTwin(variant, capture, seed=seed, pouch=pouch).run(heater, t0_ns)
