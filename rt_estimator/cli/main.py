@@ -8,7 +8,18 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import capture, heater, introspect, models, plant, recordings, serve, tools, view
+from . import (
+    capture,
+    commission,
+    heater,
+    introspect,
+    models,
+    plant,
+    recordings,
+    serve,
+    tools,
+    view,
+)
 from .common import Parser, Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
@@ -17,6 +28,7 @@ COMMANDS: list[Callable[[Sub], None]] = [
     plant.add_simulate,
     capture.add_capture,
     heater.add_heater_bridge,
+    commission.add_commission,
     plant.add_actuate,
     introspect.add_status,
     introspect.add_topics,
