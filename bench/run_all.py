@@ -9,7 +9,7 @@ Each benchmark runs in its own process (so its peak memory is its own) and write
 ``BENCHMARKS.md`` is rebuilt from the JSON files there. Paper-scale training takes
 ≈ 2.5 min on 2 cores, so ``all`` runs ``bench_train.py --small`` (a quick check that
 prints and keeps the last full result) unless ``--full-train`` is given. The long
-ones (control, faults, fuzz, soak: minutes each) run only by name.
+ones (control, faults, fuzz, soak, commission: minutes each) run only by name.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ LONG = {
     "faults": "bench_faults.py",
     "fuzz": "bench_fuzz.py",
     "soak": "bench_soak.py",
+    "commission": "bench_commission.py",
 }
 """Run by name only, not by ``all``: minutes each (the soak alone is 10)."""
 SCRIPTS = BENCHES | LONG
@@ -143,6 +144,12 @@ def headline_rows() -> list[list[str]]:
                      f"{per['p50'] / 1e3:.3f} / {per['p99'] / 1e3:.3f} ms",
                      "nominal 8.333 ms", f"{100 * live['twin_cpu_fraction']:.1f} % CPU",
                      _date(r)])  # fmt: skip
+    if r := _load("commission"):
+        t = r["total"]
+        rows.append([f"commissioning, every variant × {len(r['protocol']['wirings'])} wirings",
+                     f"{t['faults_found']} of {t['faults']} faulty heaters found; signs "
+                     f"{t['signs_right']} of {t['signs_decided']}",
+                     "the wiring's and the variant's truth", "goal 100 %", _date(r)])  # fmt: skip
     return rows
 
 

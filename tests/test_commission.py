@@ -125,8 +125,7 @@ def test_what_it_measures_of_an_ok_pouch_matches_the_twin(rig):
     assert 0.05 < d.gain_mm_per_s < 0.5
     assert 2.0 < d.max_height_mm <= truth.params.h_max_mm  # the reach pulse nears saturation
     assert d.max_volume_ul == pytest.approx(d.max_height_mm * 921.8, rel=1e-3)
-    heater_off = all(not on for on in rig._on.values())
-    assert heater_off and rig.done
+    assert rig.done and not any(rig.duty(k) for k in rig.keys)
 
 
 def test_its_calibration_file_keeps_only_what_was_decided(rig, tmp_path):

@@ -93,6 +93,8 @@ def test_a_signal_mid_pulse_leaves_every_heater_off_and_writes_nothing(
 
 
 def test_an_error_mid_pulse_leaves_every_heater_off(procs, sessions, hub):
+    """Commissioning every pouch seen on the bus (none named): A is found, pulsed, and a bug
+    in the middle of the pulse still ends with A's heater commanded off."""
     bus = sessions(listen=True)
     heaters = Heaters(bus)
     twin(procs, hub, "A")
@@ -103,19 +105,21 @@ def test_an_error_mid_pulse_leaves_every_heater_off(procs, sessions, hub):
             if self.phase == "pulse" and now - self.pulses[-1].on_at > 0.5:
                 raise RuntimeError("a bug in the middle of a pulse")
 
-    proto = Broken(["A"], CommissionOptions(listen_s=1.0, wait_s=30.0))
+    proto = Broken(None, CommissionOptions(listen_s=1.0, wait_s=30.0))
     with pytest.raises(RuntimeError, match="a bug"):
         run_commission(sessions(), proto, threading.Event())
     time.sleep(0.3)
-    assert heaters.on() and not heaters.last()["A"].on and heaters.last()["A"].reason == "stop"
+    assert proto.present == ["A"] and heaters.on()
+    assert not heaters.last()["A"].on and heaters.last()["A"].reason == "stop"
 
 
-def test_nothing_on_the_bus_is_a_verdict_per_pouch_not_a_hang(sessions, hub):
+def test_nothing_on_the_bus_is_a_verdict_per_pouch_not_a_hang(sessions, hub, tmp_path):
     sessions(listen=True)
     out = cli("commission", "--pouch", "ghost", "--pouch", "other", "--wait", "1", "--connect",
-              hub, timeout=60)  # fmt: skip
+              hub, "--record", str(tmp_path / "rec"), timeout=60)  # fmt: skip
     assert out.returncode == 1, out.stderr
     assert "ghost  no_frames" in out.stdout and "nothing learnt" in out.stdout
+    assert "not recording: fix the failures" in out.stdout and not (tmp_path / "rec").exists()
     seen = cli("commission", "--wait", "1", "--connect", hub, timeout=60)  # pouches from the bus
     assert seen.returncode == 1 and "no pouch seen on the bus" in seen.stderr
 

@@ -16,11 +16,13 @@ pouch (docs/commissioning.md has the table and each verdict's fix):
   by none, ``dead_heater`` (others did move), ``unplugged_heater`` (and nothing hears its
   key), or ``no_response`` (no pulse moved any pouch: a bridge or supply problem).
 - **the sign** (``orientation``): the side the centre moved to, relative to the winding.
-- **the rest pose**: the coolest sustained state. Between pulses commissioning waits until
-  every pouch is *still* (three thirds of ``still_s`` agree to the noise), bounded by
-  ``cool_max_s``; each still stretch is a candidate, and the rest is the one lowest on the
-  inflating side, so a pouch warm at the start (still deflating with its heater off) gets
-  its rest after it has cooled, and the report says so.
+- **the rest pose**: the coolest sustained state. Before the first pulse and after the
+  last, commissioning waits until every pouch is *still* for ``rest_s`` (the medians of
+  the window's three thirds agree to the noise), bounded by ``cool_max_s``, and for
+  ``still_s`` between pulses; each still stretch is a candidate, and the rest is the one
+  lowest on the inflating side (pooled with those as low within the noise). A pouch warm
+  at the start (still deflating with its heater off) gets its rest after it has cooled,
+  the way it deflated is a witness of its sign, and the report says so.
 - **delay** (``delay_s``): from the identification pulse, the first one and from rest:
   heater on at full duty → the centre's height (a centred 0.5 s median) passes 4 standard
   errors of the noise and stays there: the dead time a controller must expect at most.
@@ -351,8 +353,9 @@ class Commissioning:
     ``pouches``: the pouches to commission (None: every pouch seen while listening).
     ``heard(key)``: whether anything hears that pouch's heater key (None: cannot tell),
     asked once, when listening ends. Call :meth:`observe` with every frame, :meth:`step`
-    at least every ``options.step_s`` with the same clock, and give each key of
-    :attr:`keys` the duty :meth:`duty` says, through an actuator.
+    at least every ``options.step_s`` with the same clock, and drive each key of
+    :attr:`keys` with an actuator whose decision source is :meth:`source` (polled after
+    every step).
     """
 
     def __init__(
@@ -404,16 +407,10 @@ class Commissioning:
     def duty(self, key: str) -> float:
         return 1.0 if self._on.get(key) else 0.0
 
-    def decision(self, key: str) -> Callable[[float], Decision | None]:
-        """A decision source for ``key``'s actuator: this protocol's wish, None once done."""
-
-        def decide(t_s: float) -> Decision | None:
-            if self.done:
-                return None
-            on = self._on.get(key, False)
-            return Decision(on, 1.0 if on else 0.0, "explicit")
-
-        return decide
+    def source(self, key: str) -> _KeySource:
+        """``key``'s decision source (:class:`..plant.schedule.DecisionSource`) for its
+        actuator: what this protocol wants now; finished once the protocol is done."""
+        return _KeySource(self, key)
 
     # ---- what goes in
 
@@ -795,6 +792,23 @@ class Commissioning:
         return RigCalibration(name=name, written_by="commission", pouches=pouches)
 
 
+class _KeySource:
+    """One key's wish in a :class:`Commissioning`, as an actuator's decision source. Its
+    decisions change whenever the protocol steps, so it is to be polled every step."""
+
+    def __init__(self, proto: Commissioning, key: str) -> None:
+        self.proto, self.key = proto, key
+
+    def decide(self, t_s: float) -> Decision | None:
+        if self.proto.done:
+            return None
+        on = self.proto.duty(self.key) > 0
+        return Decision(on, 1.0 if on else 0.0, "explicit")
+
+    def next_change(self, t_s: float) -> float:
+        return t_s
+
+
 def _odd(x: float) -> int:
     n = max(1, round(x))
     return n if n % 2 else n + 1
@@ -863,7 +877,7 @@ def commission_twins(
             proto.step(t)
             for k in proto.keys:
                 if k not in actuators:
-                    actuators[k] = Actuator(k, _Source(proto.decision(k)), max_on_s=max_on_s)
+                    actuators[k] = Actuator(k, proto.source(k), max_on_s=max_on_s)
                 for cmd in actuators[k].poll(t):
                     duty[k] = cmd.level
         for p, twin in twins.items():
@@ -872,13 +886,3 @@ def commission_twins(
     for a in actuators.values():
         a.stop(frame / rate)
     return proto
-
-
-class _Source:
-    """A decision function as a :class:`..plant.schedule.DecisionSource` polled every step."""
-
-    def __init__(self, decide: Callable[[float], Decision | None], step_s: float = 0.05) -> None:
-        self.decide, self.step_s = decide, step_s
-
-    def next_change(self, t_s: float) -> float:
-        return t_s + self.step_s

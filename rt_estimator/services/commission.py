@@ -34,16 +34,6 @@ __all__ = ["CommissionRun", "run_commission"]
 log = logging.getLogger(__name__)
 
 
-class _Source:
-    """The protocol's wish for one key as an actuator's decision source, polled each loop."""
-
-    def __init__(self, proto: Commissioning, key: str) -> None:
-        self.decide = proto.decision(key)
-
-    def next_change(self, t_s: float) -> float:
-        return t_s
-
-
 class CommissionRun:
     """What :func:`run_commission` saw besides the protocol's findings."""
 
@@ -101,7 +91,7 @@ def run_commission(
 
     def driver(k: str) -> tuple[Actuator, zenoh.Publisher, float]:
         if k not in drive:
-            a = Actuator(k, _Source(proto, k), max_on_s=max_on_s, heartbeat_s=heartbeat_s,
+            a = Actuator(k, proto.source(k), max_on_s=max_on_s, heartbeat_s=heartbeat_s,
                          cooldown_s=cooldown_s, t0_ns=t0_ns)  # fmt: skip
             drive[k] = (a, session.declare_publisher(a.key), time.monotonic())
         return drive[k]
