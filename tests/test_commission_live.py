@@ -7,18 +7,21 @@ path, a pouch that never shows up, and the live twin's variants and wiring.
 
 from __future__ import annotations
 
-import json
 import signal
 import threading
 import time
 
+import numpy as np
 import pytest
+import zenoh
 
 from rt_estimator.bus.messages import HeaterCommand, RigFrame, Truth, decode, encode
+from rt_estimator.estimation.calibration import load_calibration
+from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.offline.commission import Commissioning, CommissionOptions
 from rt_estimator.services.commission import run_commission
 
-from .harness import wait_for
+from .harness import drain, estimates, start_daemon, status_of, wait_alive, wait_for
 from .test_cli import cli, one_error_line
 
 
@@ -47,29 +50,72 @@ def twin(procs, hub, *pouches, extra=()):
     return procs.start("simulate", *args, "--rig", "bench", "--connect", hub, *extra)
 
 
-def test_a_swapped_pair_is_named_a_missing_pouch_gets_a_verdict_and_the_file_says_so(
-    procs, sessions, hub, tmp_path
+def test_the_file_it_writes_is_the_one_run_reads_and_serves_signs_from_the_first_frame(
+    procs, sessions, hub, model_file
 ):
-    heaters = Heaters(sessions(listen=True))
-    twin(procs, hub, "A", "B", extra=["--swap-heaters", "A,B"])
-    out = tmp_path / "cal" / "bench.json"
-    c = procs.start("commission", "--pouch", "A", "--pouch", "B", "--pouch", "ghost",
-                    "--no-reach", "--watch", "2", "--wait", "30", "-o", str(out),
+    """On the mirrored twin (the winding the prior gets wrong) with A's and B's heaters
+    swapped and C's dead: commissioning names all three and writes the file where ``run
+    --name est`` looks; ``run`` started on it serves A and B signed, rightly, from their
+    first frame, and C (no sign learnt) not at all."""
+    bus = sessions(listen=True)
+    heaters = Heaters(bus)
+    pouches = [a for p in "ABC" for a in ("--pouch", p)]
+    procs.start("simulate", *pouches, "--variant", "mirrored", "--truth", "--swap-heaters",
+                "A,B", "--dead-heater", "C", "--connect", hub)  # fmt: skip
+    c = procs.start("commission", *pouches, "--pouch", "ghost", "--name", "est",
+                    "--no-reach", "--watch", "2", "--wait", "30", "--pulse-max", "20",
                     "--connect", hub)  # fmt: skip
     text, _ = c.communicate(timeout=240)
-    assert c.returncode == 1, text  # a verdict needs fixing
-    rows = {r[0]: r for r in map(str.split, text.splitlines()) if r and r[0] in ("A", "B", "ghost")}
-    assert rows["A"][1:3] == ["swapped_heater", "B"] and rows["B"][1:3] == ["swapped_heater", "A"]
-    assert rows["ghost"][1] == "no_frames"
+    assert c.returncode == 1, text  # verdicts need fixing
+    rows = {r[0]: r for r in map(str.split, text.splitlines())
+            if r and r[0] in ("A", "B", "C", "ghost")}  # fmt: skip
+    assert rows["A"][1:4] == ["swapped_heater", "B", "-1"]
+    assert rows["B"][1:4] == ["swapped_heater", "A", "-1"]
+    assert rows["C"][1] == "dead_heater" and rows["ghost"][1] == "no_frames"
     assert "A: swapped_heater: it moves with lpm/B/heater" in text
-    cal = json.loads(out.read_text())
-    assert cal["name"] == "bench" and cal["written_by"] == "commission"
-    assert {p: (e["heater"], e["orientation"], e["verdict"]) for p, e in cal["pouches"].items()} \
-        == {"A": ("B", 1, "swapped_heater"), "B": ("A", 1, "swapped_heater")}  # fmt: skip
-    assert "rt-estimator actuate --pouch A --pouch B --pouch ghost --pairs 40" in text
+    assert "`rt-estimator run --name est` reads it" in text
+    assert "rt-estimator actuate --pouch A --pouch B --pouch C --pouch ghost --pairs 40" in text
+    path = EstimatorConfig(name="est").calibration_path()  # where `run --name est` looks
+    cal = load_calibration(path, "est")
+    assert cal.written_by == "commission"
+    assert {p: (e.heater, e.orientation, e.verdict) for p, e in cal.pouches.items()} \
+        == {"A": ("B", -1, "swapped_heater"), "B": ("A", -1, "swapped_heater")}  # fmt: skip
     last = heaters.last()
-    assert sorted(last) == ["A", "B", "ghost"] and not any(x.on for x in last.values())
-    assert all(x.reason == "stop" for x in last.values())
+    assert sorted(last) == ["A", "B", "C", "ghost"] and not any(x.on for x in last.values())
+
+    # `run` on that file (no --calibration: the default place for its name), then a heating
+    got = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(50_000))
+    seen: list[Truth] = []
+    bus.declare_subscriber(
+        "lpm/*/truth", lambda s: seen.append(decode(Truth, s.payload.to_bytes()))
+    )
+    d = start_daemon(procs, hub, model_file)
+    assert wait_alive(bus, timeout=60), d.poll() is not None and d.stdout.read()
+    assert wait_for(lambda: status_of(bus).calibration.sources.get("file") == 2, 20)
+    act = procs.start("actuate", "--pouch", "A", "--pouch", "B", "--schedule", "30:30",
+                      "--connect", hub)  # fmt: skip
+
+    def peak(p: str) -> float:
+        return max((t.height_mm for t in list(seen) if t.pouch == p), default=0.0)
+
+    assert wait_for(lambda: peak("A") > 0.8 and peak("B") > 0.8, 45), (peak("A"), peak("B"))
+    procs.stop(act)
+    assert procs.stop(d, signal.SIGTERM) == 0
+    served = estimates(drain(got))
+    first = {p: next(e for e in served if e.pouch == p) for p in "ABC"}
+    for p in "AB":  # signed from the very first frame, never pending
+        assert first[p].height_mm is not None and first[p].volume_ul is not None
+        mine = [e for e in served if e.pouch == p]
+        assert not any(e.flags.orientation_pending or e.flags.rest_pending for e in mine)
+        true = {t.t_ns: t.height_mm for t in seen if t.pouch == p}
+        pairs = np.array([(true[e.t_ns], e.height_mm) for e in mine if e.t_ns in true])
+        assert len(pairs) > 500
+        means = pairs[: len(pairs) // 60 * 60].reshape(-1, 60, 2).mean(axis=1)  # 0.5 s each
+        assert means[:, 0].max() > 0.8 and np.corrcoef(means.T)[0, 1] > 0.95
+        lifted = means[means[:, 0] > 0.4]  # inflated: the estimate is on the same side
+        assert len(lifted) and np.all(lifted[:, 1] > 0.2), "a wrong sign while inflated"
+    assert all(e.height_mm is None and e.flags.orientation_pending
+               for e in served if e.pouch == "C")  # fmt: skip
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

@@ -55,11 +55,15 @@ def add_commission(sub: Sub) -> None:
     p.add_argument("--pouch", action="append", type=name, default=[], metavar="ID",
                    help="a pouch to commission (repeatable; default: every pouch seen on the "
                    "bus)")  # fmt: skip
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="the estimator's TOML config: its `name` and `calibration` say where "
+                   "the file goes, the very place `run --config FILE` reads it")  # fmt: skip
     p.add_argument("--name", type=name,
-                   help="the calibration's rig name (default: the rig file's, else the one rig "
-                   "seen on the bus, else `estimator`)")  # fmt: skip
-    p.add_argument("-o", "--output", type=Path, metavar="FILE",
-                   help="calibration file (default: the rig's, where `run` looks: "
+                   help="the estimator's name, as given to `run --name` (default: the config's, "
+                   "else `estimator`): the calibration is written for it")  # fmt: skip
+    p.add_argument("-o", "--calibration", "--output", dest="output", type=Path, metavar="FILE",
+                   help="calibration file, as given to `run --calibration` (default: the "
+                   "config's `calibration`, else where `run` looks: "
                    "$XDG_STATE_HOME/rt-estimator/calibration/NAME.json)")  # fmt: skip
     g = p.add_argument_group("protocol (docs/commissioning.md)")
     g.add_argument("--watch", type=positive, default=5.0, metavar="S",
@@ -103,18 +107,36 @@ def _checked_output(path: Path) -> None:
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if path.is_dir() or not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise ValueError(f"-o {path}: cannot write a calibration file there")
+        raise ValueError(f"{path}: cannot write a calibration file there")
+
+
+def calibration_target(
+    config: Path | None, name: str | None, output: Path | None
+) -> tuple[str, Path]:
+    """The estimator name and the calibration file that ``run`` given the same ``--config``,
+    ``--name`` and ``--calibration`` reads: commissioning writes exactly there."""
+    import msgspec
+
+    from ..estimation.config import load_config
+
+    cfg = load_config(config)
+    over = {k: v for k, v in (("name", name), ("calibration", output and str(output))) if v}
+    cfg = msgspec.structs.replace(cfg, **over)
+    path = cfg.calibration_path()
+    if path is None:
+        raise ValueError(f"{config}: `calibration = \"none\"` keeps no calibration file: give "
+                         "-o FILE (and `run --calibration FILE`)")  # fmt: skip
+    return cfg.name, path
 
 
 def _commission(args: argparse.Namespace) -> int:
     if args.max_on <= 1.0:
         raise ValueError(f"--max-on {args.max_on:g}: a pulse needs more than 1 s")
-    if args.output is not None:
-        _checked_output(args.output)
+    rig_name, path = calibration_target(args.config, args.name, args.output)
+    _checked_output(path)
     from ..bus.session import open_session
     from ..estimation.calibration import (
         CalibrationError,
-        default_calibration_path,
         load_calibration,
         save_calibration,
     )
@@ -148,7 +170,7 @@ def _commission(args: argparse.Namespace) -> int:
         what = ", ".join(pouches) if pouches else "every pouch seen on the bus"
         startup.ready("commission", session, f"commissioning {what}: the heaters are pulsed in "
                       "turn on lpm/<pouch>/heater")  # fmt: skip
-        run = run_commission(session, proto, stop, rig=rig.rig if rig else None,
+        run_commission(session, proto, stop, rig=rig.rig if rig else None,
                              max_on_s=args.max_on, heartbeat_s=args.heartbeat)  # fmt: skip
     if caught:
         print(f"commission: stopped by {signal.Signals(caught[0]).name} in its "
@@ -159,10 +181,6 @@ def _commission(args: argparse.Namespace) -> int:
         print("error: no pouch seen on the bus while listening: is the capture bridge (or "
               "`rt-estimator simulate`) running on this bus?", file=sys.stderr)  # fmt: skip
         return 1
-    rig_name = args.name or (rig.rig if rig else None)
-    if rig_name is None:
-        rig_name = next(iter(run.rigs)) if len(run.rigs) == 1 else "estimator"
-    path = args.output or default_calibration_path(rig_name)
     base = None
     if path.exists():
         try:
@@ -177,7 +195,9 @@ def _commission(args: argparse.Namespace) -> int:
     if learnt or (base is not None and base.pouches != cal.pouches):
         save_calibration(path, cal)
         print(f"\ncalibration of rig {rig_name!r}: {path} ({len(learnt)} of "
-              f"{len(proto.reports)} pouches{_dropped(proto, base)})")  # fmt: skip
+              f"{len(proto.reports)} pouches{_dropped(proto, base)}); "
+              f"`rt-estimator run{_run_flags(args)}` reads it and serves each pouch in it "
+              "with its sign from the first frame")  # fmt: skip
     else:
         print("\nnothing learnt: no calibration written")
     ok = all(r.verdict == "ok" for r in proto.reports.values())
@@ -188,6 +208,14 @@ def _commission(args: argparse.Namespace) -> int:
             return 1
         return _record(args, [p for p in proto.reports])
     return 0 if ok else 1
+
+
+def _run_flags(args: argparse.Namespace) -> str:
+    """The flags that make ``run`` read the file just written."""
+    flags = [f"--config {args.config}"] if args.config else []
+    flags += [f"--name {args.name}"] if args.name else []
+    flags += [f"--calibration {args.output}"] if args.output else []
+    return "".join(f" {f}" for f in flags)
 
 
 def _dropped(proto, base) -> str:

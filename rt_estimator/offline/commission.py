@@ -93,10 +93,10 @@ class CommissionOptions:
     min_frames: int = 10
     """Fewer frames than this while listening: ``no_frames``."""
     still_s: float = 3.0
+    """A pouch is still when the medians of this window's three thirds agree to the noise."""
     rest_s: float = 6.0
     """… and this long at the start and the end, where it is taken for the rest: a pouch just
     heated looks still for a second or two at its peak."""
-    """A pouch is still when the medians of this window's three thirds agree to the noise."""
     still_k: float = 4.0
     cool_max_s: float = 120.0
     """Longest wait for every pouch to be still: at the start, and after the reach pulse."""
