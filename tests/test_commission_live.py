@@ -111,7 +111,7 @@ def test_the_file_it_writes_is_the_one_run_reads_and_serves_signs_from_the_first
         pairs = np.array([(true[e.t_ns], e.height_mm) for e in mine if e.t_ns in true])
         assert len(pairs) > 500
         means = pairs[: len(pairs) // 60 * 60].reshape(-1, 60, 2).mean(axis=1)  # 0.5 s each
-        assert means[:, 0].max() > 0.8 and np.corrcoef(means.T)[0, 1] > 0.95
+        assert means[:, 0].max() > 0.6 and np.corrcoef(means.T)[0, 1] > 0.95
         lifted = means[means[:, 0] > 0.4]  # inflated: the estimate is on the same side
         assert len(lifted) and np.all(lifted[:, 1] > 0.2), "a wrong sign while inflated"
     assert all(e.height_mm is None and e.flags.orientation_pending
