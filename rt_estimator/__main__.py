@@ -4,4 +4,5 @@ import sys
 
 from .cli.main import main
 
-sys.exit(main())
+if __name__ == "__main__":  # processes spawned from this one (Dask's workers) import it too
+    sys.exit(main())

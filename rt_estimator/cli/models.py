@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -119,6 +120,29 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--split-seed", type=int, default=0, help="seed of the split")
     p.add_argument("--config", type=Path, help="estimator TOML (pose_frames, gap_frames, …)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    c = p.add_argument_group(
+        "cluster (Dask distributed, the [cluster] extra; the model is the one a single "
+        "process writes: docs/training.md)"
+    )
+    where = c.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=positive_int, metavar="N",
+                       help="run the passes on N worker processes of this machine "
+                       "(default: this process alone)")  # fmt: skip
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run them on the Dask cluster at ADDRESS (tcp://host:8786, "
+                       "tls://…); workers read the recordings at the paths given")  # fmt: skip
+    c.add_argument("--shard-minutes", type=positive, metavar="MIN", default=30.0,
+                   help="minutes of recording per shard; the model depends on it, not on "
+                   "the workers (default: 30)")  # fmt: skip
+
+
+def _cluster(args: argparse.Namespace) -> contextlib.AbstractContextManager:
+    """The Dask cluster ``--workers``/``--scheduler`` ask for, or none (no Dask imported)."""
+    if args.workers is None and args.scheduler is None:
+        return contextlib.nullcontext()
+    from ..offline.distributed import Cluster
+
+    return Cluster(workers=args.workers, scheduler=args.scheduler)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -137,19 +161,21 @@ def _train(args: argparse.Namespace) -> int:
     split = Split(seed=args.split_seed, test=args.test_fraction, val=args.val_fraction)
     candidates, budget = _candidates(args)
 
-    def run(split: Split) -> tuple[TrainResult, ArxFit]:
+    def run(split: Split, cluster: object) -> tuple[TrainResult, ArxFit]:
         arx = ArxFit(horizons, args.washout)
         result = train(args.files, candidates, horizons=horizons, washout=args.washout,
                        split=split, config=config, progress=not args.quiet, budget_s=budget,
-                       observe=arx.add, rank=args.rank, truth=False)  # fmt: skip
+                       arx=arx, rank=args.rank, truth=False,
+                       shard_s=args.shard_minutes * 60, cluster=cluster)  # fmt: skip
         return result, arx
 
-    try:
-        result, arx = run(split)
-    except TooFewSegments as e:  # a short recording: a few heatings of one cycle
-        print(f"{e}: cutting segments at every heating instead", file=sys.stderr)
-        split = msgspec.structs.replace(split, by="heating")
-        result, arx = run(split)
+    with _cluster(args) as cluster:
+        try:
+            result, arx = run(split, cluster)
+        except TooFewSegments as e:  # a short recording: a few heatings of one cycle
+            print(f"{e}: cutting segments at every heating instead", file=sys.stderr)
+            split = msgspec.structs.replace(split, by="heating")
+            result, arx = run(split, cluster)
     model = result.model
     if len(result.search) > 1:
         print("candidates (validation NRMSE of the centre marker's height coordinate):")

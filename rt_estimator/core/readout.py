@@ -239,6 +239,32 @@ class RidgeAccumulator:
         out._joint = np.empty_like(self._joint)
         return out.merge(other)
 
+    _STATE = ("gram", "cross", "_sum_f", "_sum_y", "_sum_yy", "_shift_f", "_shift_y")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The sums as plain arrays (no copies), for another process: :meth:`from_state`.
+
+        Work buffers stay behind; a merge of two states is then exactly the merge of the
+        two accumulators (training's shards, :mod:`..offline.shards`).
+        """
+        out = {name.lstrip("_"): getattr(self, name) for name in self._STATE
+               if getattr(self, name) is not None}  # fmt: skip
+        out["counts"] = np.array([self.n_rows, self.n_segments, self.skipped], dtype=np.int64)
+        return out
+
+    @classmethod
+    def from_state(cls, state: dict[str, np.ndarray]) -> RidgeAccumulator:
+        """An accumulator holding ``state``'s sums (its arrays, not copies)."""
+        n_f, n_y = state["cross"].shape
+        acc = cls.__new__(cls)
+        for name in cls._STATE:
+            setattr(acc, name, state.get(name.lstrip("_")))
+        acc.n_rows, acc.n_segments, acc.skipped = map(int, state["counts"])
+        acc._scratch = np.empty((0, n_f + n_y + 1))
+        acc._joint = np.empty((n_f + n_y + 1,) * 2)
+        acc._eig = None
+        return acc
+
     def errors(self, w_out: np.ndarray) -> np.ndarray:
         """Sum of squared residuals (K,) of the readout ``w_out`` (F + 1, K) on the rows added.
 

@@ -31,13 +31,16 @@ from ..estimation.intake import Accepted, IntakeOptions, Rejected, repair_marker
 from ..plant.dataset import load_paper_data
 from ..recording.reader import read_raw, recording_files
 
-__all__ = ["CUTS", "MAX_SEGMENT_S", "Cut", "Segment", "encode_segment", "pouch_encoding",
-           "read_segments"]  # fmt: skip
+__all__ = ["CUTS", "END", "MAX_SEGMENT_S", "Cut", "Segment", "encode_segment",
+           "pouch_encoding", "read_segments"]  # fmt: skip
 
 Cut = Literal["none", "cycle", "heating"]
 CUTS: tuple[str, ...] = ("none", "cycle", "heating")
 """Where segments end besides gaps: nowhere else (as the daemon's reservoir runs), at each
 new heater cycle (training), or at each heating, a cycle's repeats too (few cycles)."""
+
+END = 2**63 - 1
+"""A position after every message of a recording."""
 
 MAX_SEGMENT_S = 600.0
 """Training segments are also cut after this long: a recording without heater cycles
@@ -72,6 +75,12 @@ class Segment:
     """(T, 5, 3) the twin's noise-free markers in the same local frame (NaN where missing)."""
     true_height_mm: np.ndarray | None = None
     """(T,) the twin's true centre height (NaN where missing)."""
+    opened_at: int = 0
+    """Where it starts in its source: the log time (ns) of the message that opened it; for
+    a .npy, the experiment. Training's shards are ranges of this (:mod:`.shards`)."""
+    complete_before: int = END
+    """When this segment is yielded, every segment of its source that opened before this
+    position has been yielded already (END: every segment)."""
 
     def __len__(self) -> int:
         return len(self.seq)
@@ -105,6 +114,7 @@ def read_segments(
     cut: Cut = "cycle",
     counts: Counter | None = None,
     truth: bool = True,
+    window: tuple[int, int] | None = None,
 ) -> Iterator[Segment]:
     """The segments of one recording: an MCAP file, a directory of them, or a paper-shaped .npy.
 
@@ -114,7 +124,10 @@ def read_segments(
     ``"none"`` a segment runs until a gap, as the daemon's reservoir does (evaluation).
     ``counts`` receives what the intake rejected or repaired. ``truth=False`` leaves
     the twin's truth out (training never looks at it, and decoding it is a third of
-    the reading).
+    the reading). ``window = (lo, hi)`` yields only the segments that open in it
+    (:attr:`Segment.opened_at`), each exactly as a whole read gives it: a recording is read
+    from its start (the intake's state there is what the daemon's would be) and no
+    further than the window's last segment; a .npy skips the experiments outside it.
     """
     config = config or EstimatorConfig()
     counts = Counter() if counts is None else counts
@@ -122,22 +135,36 @@ def read_segments(
     if not path.exists():
         raise ValueError(f"{path}: no such recording")
     if path.suffix == ".npy":
-        yield from _npy_segments(path, config, fps)
+        yield from _npy_segments(path, config, fps, window)
         return
     if not recording_files(path):
         raise ValueError(f"{path}: no MCAP recording there")
     if cut not in CUTS:
         raise ValueError(f"cut must be one of {', '.join(CUTS)}, got {cut!r}")
-    yield from _Reader(str(source), config, fps, cut, counts).segments(truth)
+    reader = _Reader(str(source), config, fps, cut, counts)
+    if window is None:
+        yield from reader.segments(truth)
+        return
+    lo, hi = window
+    for seg in reader.segments(truth, skip_before=lo):
+        if seg.opened_at < hi:
+            yield seg
+        if seg.complete_before >= hi and hi != END:
+            return  # the rest of the recording opens no segment of the window
 
 
 class _Open:
     """The frames of a segment still being read, in arrays that grow by doubling."""
 
     def __init__(
-        self, index: int, heating: tuple[int | None, int | None], calibration: Calibration
+        self,
+        index: int,
+        heating: tuple[int | None, int | None],
+        calibration: Calibration,
+        opened_at: int,
     ) -> None:
         self.index, self.heating, self.calibration, self.n = index, heating, calibration, 0
+        self.opened_at = opened_at
         self.seq = np.empty(0, dtype=np.int64)
         self.t_ns = np.empty(0, dtype=np.int64)
         self.markers = np.empty((0, 5, 3))
@@ -198,11 +225,18 @@ class _Reader:
         self.intake = intake_for(config, fps)
         self.heater = HeaterTrack()
         self.pouches: dict[str, _Pouch] = {}
+        self.now = 0
+        """Log time of the message being read."""
+        self.skip_before = 0
 
-    def segments(self, truth: bool = True) -> Iterator[Segment]:
+    def segments(self, truth: bool = True, skip_before: int = 0) -> Iterator[Segment]:
+        """Every segment as it ends; those opened before ``skip_before`` are read (the
+        intake and the segment numbering need them) but not built or yielded."""
+        self.skip_before = skip_before
         topics = ["lpm/*/markers", "lpm/rig/*/markers", "lpm/*/heater"]
         topics += ["lpm/*/truth"] if truth else []
-        for topic, payload, _, _ in read_raw(self.source, topics):
+        for topic, payload, now, _ in read_raw(self.source, topics):
+            self.now = now
             kind = topic.rsplit("/", 1)[-1]
             if kind == "markers":
                 if topic.startswith("lpm/rig/"):
@@ -223,9 +257,10 @@ class _Reader:
                 self.heater.add(msg.pouch, msg.t_ns, msg.level, (msg.cycle, msg.repeat))
             else:
                 self._truth(self.pouches.setdefault(msg.pouch, _Pouch()), msg)
+        self.now = END
         for name, p in self.pouches.items():
             if p.segment is not None:
-                yield self._close(name, p)
+                yield from self._close(name, p)
         self.counts.update(self.intake.counts)
 
     @staticmethod
@@ -244,7 +279,7 @@ class _Reader:
         if p.early_truth:  # what is older than this frame never gets one
             p.early_truth = {q: r for q, r in p.early_truth.items() if q > a.seq}
         if a.reset and p.segment is not None:
-            yield self._close(a.pouch, p)
+            yield from self._close(a.pouch, p)
         if not a.settled:
             return  # the daemon's estimates of these frames are all warming up
         cmd = self.heater.command_at(a.pouch, a.t_ns)
@@ -254,16 +289,19 @@ class _Reader:
         s = p.segment
         if (s is not None and self.cut != "none"
                 and (heating != s.heating or s.n >= self.max_frames)):  # fmt: skip
-            yield self._close(a.pouch, p)
+            yield from self._close(a.pouch, p)
         if p.segment is None:
-            p.segment = _Open(p.next_index, heating, a.calibration)
+            p.segment = _Open(p.next_index, heating, a.calibration, self.now)
             p.next_index += 1
         p.segment.append(a, a.height_mm - a.calibration.rest_height_mm, level, truth)
 
-    def _close(self, pouch: str, p: _Pouch) -> Segment:
+    def _close(self, pouch: str, p: _Pouch) -> Iterator[Segment]:
         s, n = p.segment, p.segment.n
         cal = s.calibration
         p.segment = None
+        if s.opened_at < self.skip_before:
+            return
+        still_open = (q.segment.opened_at for q in self.pouches.values() if q.segment is not None)
         seg = Segment(
             source=self.source,
             pouch=pouch,
@@ -276,11 +314,13 @@ class _Reader:
             local=to_local(s.markers[:n], cal.rot, cal.origin),
             height_mm=s.height[:n].copy(),
             heater=s.heater[:n].copy(),
+            opened_at=s.opened_at,
+            complete_before=min((*still_open, self.now)),
         )
         if s.has_truth:
             seg.true_local = to_local(s.true[:n], cal.rot, cal.origin)
             seg.true_height_mm = s.true_h[:n].copy()
-        return seg
+        yield seg
 
 
 @nb.njit(cache=True)
@@ -300,7 +340,9 @@ def _repair_series(m: np.ndarray, margin: float) -> int:
     return first
 
 
-def _npy_segments(path: Path, config: EstimatorConfig, fps: float) -> Iterator[Segment]:
+def _npy_segments(
+    path: Path, config: EstimatorConfig, fps: float, window: tuple[int, int] | None = None
+) -> Iterator[Segment]:
     """One segment per experiment of a paper-shaped array (E, F, 16): coordinates, heater.
 
     The mislabelled experiments are left out (:func:`load_paper_data`). Frames carry
@@ -312,7 +354,8 @@ def _npy_segments(path: Path, config: EstimatorConfig, fps: float) -> Iterator[S
     n_frames = data.shape[1]
     seq = np.arange(n_frames, dtype=np.int64)
     t_ns = np.round(seq * (1e9 / fps)).astype(np.int64)
-    for e in range(len(data)):
+    lo, hi = window or (0, len(data))
+    for e in range(max(lo, 0), min(hi, len(data))):
         if e in dropped:
             continue
         m = np.array(data[e, :, :N_COORDS], dtype=np.float64).reshape(n_frames, 5, 3)
@@ -334,6 +377,8 @@ def _npy_segments(path: Path, config: EstimatorConfig, fps: float) -> Iterator[S
             local=to_local(m[rest], cal.rot, cal.origin),
             height_mm=heights(m[rest]) - cal.rest_height_mm,
             heater=np.array(data[e, rest, N_COORDS], dtype=np.float64),
+            opened_at=e,
+            complete_before=e + 1,
         )
         if truth is not None:
             seg.true_height_mm = np.array(truth[e, rest], dtype=np.float64)

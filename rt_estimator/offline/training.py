@@ -37,14 +37,15 @@ from ..core.readout import (
     N_COORDS,
     InputEncoding,
     RidgeAccumulator,
-    accumulate,
     select_beta,
 )
 from ..core.reservoir import Reservoir, ReservoirSpec, input_weights
 from ..core.seeds import derive_rng
 from ..estimation.config import EstimatorConfig
+from . import shards
 from .grid import Grid
-from .segments import Segment, encode_segment, read_segments
+from .segments import Segment, read_segments
+from .shards import SHARD_S
 
 __all__ = [
     "DEFAULT_BETAS",
@@ -158,6 +159,9 @@ def train(
     observe: Callable[[Segment, str], None] | None = None,
     rank: Rank = 0,
     truth: bool = True,
+    arx: Any = None,
+    shard_s: float | None = SHARD_S,
+    cluster: Any = None,
 ) -> TrainResult:
     """Fit the readout of every candidate on the training segments; keep the best on validation.
 
@@ -172,13 +176,20 @@ def train(
     fits on the same frames this way). ``rank``: a reduced-rank readout
     (:func:`..core.lowrank.fit_rank`), for every candidate, before it is scored.
     ``truth=False``: the segments ``observe`` sees carry no twin truth (the fits never
-    use it; its decoding is a third of the reading).
+    use it; its decoding is a third of the reading). ``arx``: an
+    :class:`.evaluation.ArxFit` fitted on the first pass's frames, shard by shard as the
+    candidates are. ``shard_s``: seconds of recording per shard window (:mod:`.shards`);
+    the model depends on it, not on where the shards run. ``cluster``: a
+    :class:`.distributed.Cluster` to run the passes on (the split's roles only, no
+    ``observe``); without one, this process runs them.
     """
     if not candidates:
         raise ValueError("no candidates to train")
     if budget_s is not None and not budget_s > 0:
         raise ValueError(f"budget must be > 0 seconds, got {budget_s}")
     split = split or Split()
+    if cluster is not None and (role is not None or observe is not None):
+        raise ValueError("a cluster runs the split's roles and no observe callback")
     role = role or split.role
     horizons = tuple(int(h) for h in horizons)
     started = time.monotonic()
@@ -192,8 +203,9 @@ def train(
         seen, rests, rest_heights, counts, cost = _pass(sources, fits, horizons, washout,
                                                         config, fps, role, progress,
                                                         observe if first is None else None,
-                                                        desc, split.by,
-                                                        truth)  # fmt: skip
+                                                        desc, split, truth,
+                                                        arx if first is None else None,
+                                                        shard_s, cluster)  # fmt: skip
         if first is None:
             first = (seen, rests, rest_heights, counts)
         for fit, seconds in zip(fits, cost, strict=True):
@@ -279,42 +291,39 @@ class TooFewSegments(ValueError):
     """The split left no training or no validation frames."""
 
 
-def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut, truth):
+def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, split,
+          truth, arx=None, shard_s=SHARD_S, cluster=None):  # fmt: skip
     """One pass over the recordings: every training and validation segment through ``fits``.
 
-    Returns the segments seen, the training pouches' rest poses and heights, the
-    intake counts and the seconds spent on each fit (the rest of the pass is reading).
-    The twin's truth is read only for ``observe`` (and not at all without ``truth``).
+    Shard by shard (:mod:`.shards`): each window's sums, merged as a fixed tree, in this
+    process or on ``cluster``'s workers, to the same bits. Fills each fit's (and
+    ``arx``'s) accumulators; returns the segments seen, the training pouches' rest poses
+    and heights, the intake counts and the seconds spent on each fit (on a cluster, its
+    workers' seconds over their number: what the budget spends). The twin's truth is
+    read only for ``observe`` (and not at all without ``truth``).
     """
-    seen: list[dict[str, Any]] = []
-    rests: list[np.ndarray] = []
-    rest_heights: list[float] = []
-    counts: Counter = Counter()
-    cost = [0.0] * len(fits)
-    read = ((src, seg) for src in sources
-            for seg in read_segments(src, config=config, fps=fps, counts=counts,
-                                     cut=cut, truth=truth and observe is not None))  # fmt: skip
-    with (threadpool_limits(_blas_threads(), user_api="blas"),
-          tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
-        for src, seg in _read_ahead(read):
-            r = role(seg)
-            seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
-                         "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
-            if observe is not None:
-                observe(seg, r)
-            if r == "train":
-                rests.append(seg.calibration.rest_local)
-                rest_heights.append(seg.calibration.rest_height_mm)
-            if r in ("train", "val"):  # test segments are never run here
-                for i, fit in enumerate(fits):
-                    t0 = time.monotonic()
-                    u, z = encode_segment(seg, fit.encoding)
-                    fit.acc[r] = accumulate(fit.reservoir, [(u, z)], horizons,
-                                            washout=washout,
-                                            direct_input=fit.candidate.direct_input,
-                                            progress=False, into=fit.acc[r])  # fmt: skip
-                    cost[i] += time.monotonic() - t0
-            bar.update(len(seg))
+    if cluster is None:
+        root, counts, cost = _local_pass(sources, fits, horizons, washout, config, fps, role,
+                                         progress, observe, desc, split.by, truth, arx,
+                                         shard_s)  # fmt: skip
+    else:
+        root, counts, worker_s, _ = cluster.run_pass(
+            sources, [f.candidate for f in fits], horizons=horizons, washout=washout,
+            split=split, config=config, fps=fps, cut=split.by, shard_s=shard_s, arx=arx,
+            progress=progress, desc=desc,
+        )  # fmt: skip
+        cost = [s / cluster.n_workers for s in worker_s]
+    accs = shards.accumulators(root)
+    for i, fit in enumerate(fits):
+        fit.acc = {r: accs.get(f"c{i}.{r}") for r in ("train", "val")}
+    meta = msgspec.json.decode(root["meta"])
+    if arx is not None:
+        arx.acc = {(r, j): accs[f"a{j}.{r}"] for j in range(len(arx.options)) for r in
+                   ("train", "val") if f"a{j}.{r}" in accs}  # fmt: skip
+        arx.frames = {"train": 0, "val": 0, **meta.get("arx_frames", {})}
+    seen = meta["seen"]
+    rests = list(root["rests"])
+    rest_heights = root["rest_heights"].tolist()
     for r in ("train", "val"):
         if not any(fit.acc[r] is not None and fit.acc[r].n_rows for fit in fits):
             raise TooFewSegments(
@@ -323,6 +332,32 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
                 f"record longer, add recordings or change the split"
             )
     return seen, rests, rest_heights, counts, cost
+
+
+def _local_pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut,
+                truth, arx, shard_s):  # fmt: skip
+    """This process's pass: each source read once, its segments summed window by window."""
+    counts: Counter = Counter()
+    cost: dict[int, float] = {}
+    runners = {i: shards.Runner(f.reservoir, f.encoding, f.candidate.direct_input)
+               for i, f in enumerate(fits)}  # fmt: skip
+    roots = shards.DyadicTree(len(sources), shards.merge_sums)
+    with (threadpool_limits(_blas_threads(), user_api="blas"),
+          tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
+        for s, src in enumerate(sources):
+            sums = shards.WindowSums(str(src), shards.plan_windows(src, shard_s, fps), runners,
+                                     horizons, washout, arx=arx, cost=cost)  # fmt: skip
+            read = read_segments(src, config=config, fps=fps, counts=counts, cut=cut,
+                                 truth=truth and observe is not None)  # fmt: skip
+            for seg in _read_ahead(read):
+                r = role(seg)
+                if observe is not None:
+                    observe(seg, r)
+                sums.add(seg, r)
+                bar.update(len(seg))
+            (root,) = sums.finish().values()
+            roots.add(0, s, root)
+    return roots.root(), counts, [cost.get(i, 0.0) for i in range(len(fits))]
 
 
 def _blas_threads() -> int:
