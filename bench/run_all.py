@@ -9,7 +9,7 @@ Each benchmark runs in its own process (so its peak memory is its own) and write
 ``BENCHMARKS.md`` is rebuilt from the JSON files there. Paper-scale training takes
 ≈ 2.5 min on 2 cores, so ``all`` runs ``bench_train.py --small`` (a quick check that
 prints and keeps the last full result) unless ``--full-train`` is given. The long
-ones (control, faults, fuzz, soak: minutes each) run only by name.
+ones (control, faults, fuzz, soak, train_cluster: minutes each) run only by name.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ LONG = {
     "faults": "bench_faults.py",
     "fuzz": "bench_fuzz.py",
     "soak": "bench_soak.py",
+    "train_cluster": "bench_train_cluster.py",
 }
 """Run by name only, not by ``all``: minutes each (the soak alone is 10)."""
 SCRIPTS = BENCHES | LONG

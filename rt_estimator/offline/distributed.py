@@ -31,6 +31,7 @@ import logging
 import math
 import operator
 import os
+import socket
 import time
 import uuid
 from collections import Counter
@@ -87,6 +88,8 @@ class Cluster:
         self.workers, self.scheduler, self.timeout_s = workers, scheduler, timeout_s
         self.local = None
         self.client = None
+        self.profiles: list[dict[str, Any]] = []
+        """Per pass run here: its tasks and merges, as :meth:`run_pass` returns them."""
 
     def __enter__(self) -> Cluster:
         if self.workers is not None:
@@ -97,6 +100,7 @@ class Cluster:
             address = self.local.scheduler_address
         else:
             address = self.scheduler
+            _reachable(address, self.timeout_s)
         try:
             self.client = distributed.Client(address, timeout=self.timeout_s,
                                              serializers=SERIALIZERS,
@@ -110,6 +114,8 @@ class Cluster:
             except TimeoutError:
                 self.__exit__(None, None, None)
                 raise ClusterError(f"the scheduler at {address} has no worker") from None
+        self.client.get_task_stream(count=0)  # the scheduler records the tasks from now on
+        self.client.run(_warm)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -147,9 +153,9 @@ class Cluster:
         seen_by = self._who_sees(sources)
         plans = [plan_windows(s, shard_s, fps) for s in sources]
         groups = _groups(sources, plans, n_workers)
-        n_cg = 1
-        if len(groups) < 2 * n_workers:
-            n_cg = min(len(candidates), math.ceil(2 * n_workers / len(groups)))
+        n_cg = 1  # fewer shards than workers: the candidates are shared out too
+        if len(groups) < n_workers:
+            n_cg = min(len(candidates), math.ceil(n_workers / len(groups)))
         cgroups = [list(range(len(candidates)))[k::n_cg] for k in range(n_cg)]
         common = {"horizons": list(horizons), "washout": washout, "fps": fps, "cut": cut,
                   "split": msgspec.to_builtins(split),
@@ -196,6 +202,7 @@ class Cluster:
                                                     if k not in ("counts", "cost")}
                                                    for i in infos],
                    "stream": stream}  # fmt: skip
+        self.profiles.append(profile)
         return root, counts, cost, profile
 
     def _who_sees(self, sources: Sequence[str | Path]) -> list[list[str] | None]:
@@ -220,6 +227,34 @@ class Cluster:
             hosts = sorted({urlsplit(addr).hostname for addr in have})
             out.append(None if len(have) == len(seen) else hosts)
         return out
+
+
+def _warm() -> None:
+    """On each worker at start-up: every reservoir kernel and the ridge sums, from Numba's
+    cache, before the first shard's clock starts."""
+    import numpy as np
+
+    from ..core.readout import accumulate
+    from ..core.reservoir import Reservoir, input_weights
+
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(40, 16))
+    for variant in ("physres", "esn", "leaky-physres"):
+        spec = ReservoirSpec(variant=variant, n_units=16)
+        accumulate(Reservoir(spec, input_weights(spec, 16)), [(u, u[:, :15])], (1,),
+                   washout=5, progress=False)  # fmt: skip
+
+
+def _reachable(address: str, timeout_s: float) -> None:
+    """A TCP scheduler address that nothing listens on fails at once, not after Dask's
+    retries for the whole timeout."""
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in ("tcp", "tls") or parts.port is None:
+        return
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ClusterError(f"no Dask scheduler at {address}: {exc}") from None
 
 
 def _sizes(paths: list[str]) -> list[int | None]:
