@@ -161,15 +161,46 @@ def test_two_workers_write_the_model_one_process_writes(recording, one_process, 
     out = tmp_path / "m.npz"
     loud = [a for a in TRAIN if a != "-q"]
     assert main(["train", str(recording), "-o", str(out), *loud, "--workers", "2"]) == 0
-    # The progress bar counts shard tasks: 6 windows of 15 s in a run per worker.
-    bars = re.findall(r"(\d+)/(\d+) \[[^\]]*shard/s\]", capsys.readouterr().err)
+    # The progress bar counts shard tasks: 6 windows of 15 s in a run per worker (its rate
+    # reads shard/s or, below one a second, s/shard).
+    bars = re.findall(r"(\d+)/(\d+) \[[^\]]*(?:shard/s|s/shard)\]", capsys.readouterr().err)
     assert bars and bars[-1] == ("2", "2"), bars
     model = load_model(out)
     assert model.model_id == one_process.model_id
     assert np.array_equal(model.w_out, one_process.w_out)
-    for key in ("segments", "intake", "rows", "frames", "beta_per_output"):
+    for key in ("segments", "intake", "rows", "frames", "beta_per_output", "data", "warnings"):
         assert model.provenance[key] == one_process.provenance[key], key
+    assert model.provenance["warnings"]  # a short recording: the workers' counts said so too
+    info, alone = model.provenance["search_info"], one_process.provenance["search_info"]
+    for key in ("chosen", "persistence_val_nrmse_centre_z", "val_target_std_mm"):
+        assert info[key] == alone[key], key
+    assert same_choice(model) == same_choice(one_process)
     assert model.metrics == one_process.metrics  # the ARX baseline's sums too
+
+
+def same_choice(model) -> list[tuple]:
+    """What the choice rests on, per candidate: scores, modelled cost, chosen (not timings)."""
+    return [(r["score"], r["val_nrmse_centre_z"], r["cost_model_us"], r.get("chosen"))
+            for r in model.provenance["search"]]  # fmt: skip
+
+
+@needs_dask
+def test_the_serving_cost_tie_break_chooses_the_same_on_workers(recording, tmp_path):
+    # N = 10 and N = 150 within 50 % of each other on validation: the cheaper one to serve
+    # wins, in one process and on two workers alike.
+    grid = ["--variant", "esn", "--units", "150,10", "--horizons", "1,12", "--tolerance", "0.5",
+            "--shard-minutes", "0.25", "-q"]  # fmt: skip
+    models = []
+    for where, extra in (("one", []), ("two", ["--workers", "2"])):
+        out = tmp_path / f"{where}.npz"
+        assert main(["train", str(recording), "-o", str(out), *grid, *extra]) == 0
+        models.append(load_model(out))
+    one, two = models
+    assert one.provenance["search_info"]["chosen"]["by"] == "serving cost"
+    assert one.spec.n_units == 10
+    assert two.model_id == one.model_id
+    assert two.provenance["search_info"]["chosen"] == one.provenance["search_info"]["chosen"]
+    assert same_choice(two) == same_choice(one)
 
 
 @needs_dask

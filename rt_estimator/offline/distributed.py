@@ -145,9 +145,11 @@ class Cluster:
         arx: Any,
         progress: bool,
         desc: str,
+        summary: bool = False,
     ) -> tuple[Sums, Counter, list[float], dict[str, Any]]:
         """One training pass: the root sums, the intake's counts, each candidate's worker
-        seconds, and the profile (per task and per merge: worker, start, seconds)."""
+        seconds, and the profile (per task and per merge: worker, start, seconds).
+        ``summary``: the root also holds the first pass's summary (:func:`.shards.summary_of`)."""
         started = time.time()
         n_workers = self.n_workers
         seen_by = self._who_sees(sources)
@@ -171,6 +173,7 @@ class Cluster:
                     job = {**common, "source": str(src), "windows": plans[s], "first": a,
                            "stop": b, "counts": b == len(plans[s]) and k == 0,
                            "arx": None if arx is None or k else _arx_spec(arx),
+                           "summary": summary and k == 0,
                            "candidates": {str(i): _candidate_builtins(candidates[i])
                                           for i in idx}}  # fmt: skip
                     fut = submit(shard_task, msgspec.json.encode(job), key=f"shard-{token}-c{k}-"
@@ -364,7 +367,8 @@ def shard_task(job: bytes) -> dict[str, Any]:
     first, stop = d["first"], d["stop"]
     cost = dict.fromkeys(runners, 0.0)
     sums = WindowSums(d["source"], windows, runners, d["horizons"], d["washout"], arx=arx,
-                      first=first, stop=stop, cost=cost)  # fmt: skip
+                      first=first, stop=stop, cost=cost,
+                      fps=d["fps"] if d["summary"] else None)  # fmt: skip
     counts: Counter = Counter()
     window = (windows[first][0], windows[stop - 1][1])
     frames = 0

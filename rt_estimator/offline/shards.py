@@ -32,9 +32,12 @@ import numpy as np
 from ..core.readout import InputEncoding, RidgeAccumulator, accumulate
 from ..core.reservoir import Reservoir, input_weights
 from ..recording.reader import recording_files, summary
+from .cost import Scene
 from .segments import END, Segment, encode_segment
+from .sufficiency import DataSummary, Persistence
 
 __all__ = [
+    "SCENE_FRAMES",
     "SHARD_S",
     "DyadicTree",
     "Runner",
@@ -43,6 +46,7 @@ __all__ = [
     "merge_sums",
     "plan_windows",
     "runner",
+    "summary_of",
     "tree_nodes",
 ]
 
@@ -53,10 +57,16 @@ per candidate at 20 pouches, few enough windows that merging them costs nothing.
 ROLES = ("train", "val")
 """The roles whose segments are run: test segments are never looked at in training."""
 
+SCENE_FRAMES = 1200
+"""Frames of one segment the serving cost is measured on (10 s at 120 Hz)."""
+
 Sums = dict[str, Any]
 """A node's sums: ``c{i}.{role}.{field}`` arrays per candidate (``a{j}…`` for the ARX
 baseline's options), ``rests`` and ``rest_heights`` of the training segments, and
-``meta``, JSON bytes of the segments seen (in window order) and the ARX frame counts."""
+``meta``, JSON bytes of the segments seen (in window order) and the ARX frame counts.
+With the summary (training's first pass): ``p.{field}``, persistence's sums on the
+validation rows, ``meta``'s ``data`` (:class:`.sufficiency.DataSummary`'s counts) and
+``scene.{field}``, the frames the serving cost is measured on (:func:`summary_of`)."""
 
 
 def plan_windows(
@@ -158,19 +168,30 @@ def tree_nodes(n: int, first: int, stop: int) -> list[tuple[int, int]]:
 class _Leaf:
     """One window's segments: each candidate's sums per role, and what training records."""
 
-    def __init__(self, runners: dict[int, Runner], horizons, washout, arx) -> None:
+    def __init__(self, runners: dict[int, Runner], horizons, washout, arx, fps=None) -> None:
         self.runners, self.horizons, self.washout = runners, horizons, washout
         self.acc: dict[tuple[int, str], RidgeAccumulator] = {}
         self.seen: list[dict[str, Any]] = []
         self.rests: list[np.ndarray] = []
         self.heights: list[float] = []
         self.arx = arx
+        self.summary = fps is not None
+        if self.summary:
+            self.persistence = Persistence(tuple(horizons), washout)
+            self.data = DataSummary(fps)
+            self.scene: Scene | None = None
 
     def add(self, source: str, seg: Segment, role: str, cost: dict[int, float] | None) -> None:
         self.seen.append({"source": source, "pouch": seg.pouch, "index": seg.index,
                           "cycle": seg.cycle, "frames": len(seg), "role": role})  # fmt: skip
         if self.arx is not None:
             self.arx.add(seg, role)
+        if self.summary:
+            self.persistence.add(seg, role)
+            self.data.add(seg, role)
+            shorter = self.scene is None or len(self.scene.local) < min(len(seg), SCENE_FRAMES)
+            if role in ROLES and shorter:
+                self.scene = _scene(seg)
         if role == "train":
             self.rests.append(seg.calibration.rest_local.ravel())
             self.heights.append(seg.calibration.rest_height_mm)
@@ -195,10 +216,43 @@ class _Leaf:
             for (role, j), acc in self.arx.acc.items():
                 _put(out, f"a{j}.{role}", acc)
             meta["arx_frames"] = dict(self.arx.frames)
+        if self.summary:
+            meta["data"] = self.data.state()
+            out.update({f"p.{k}": v for k, v in self.persistence.state().items()})
+            if self.scene is not None:
+                out.update(_scene_state(self.scene))
         out["meta"] = msgspec.json.encode(meta)
         out["rests"] = np.array(self.rests, dtype=np.float64).reshape(-1, 15)
         out["rest_heights"] = np.array(self.heights, dtype=np.float64)
         return out
+
+
+def _scene(seg: Segment) -> Scene:
+    """The first :data:`SCENE_FRAMES` of a segment, to serve when measuring costs."""
+    cal, frames = seg.calibration, slice(0, SCENE_FRAMES)
+    return Scene(seg.local[frames].copy(), seg.heater[frames].copy(), cal.rest_local.ravel(),
+                 cal.rest_height_mm)  # fmt: skip
+
+
+def _scene_state(scene: Scene) -> Sums:
+    return {"scene.local": scene.local, "scene.heater": scene.heater,
+            "scene.rest_local": scene.rest_local,
+            "scene.rest_height_mm": np.array([scene.rest_height_mm])}  # fmt: skip
+
+
+def summary_of(
+    sums: Sums, horizons: tuple[int, ...], washout: int, fps: float
+) -> tuple[Persistence, DataSummary, Scene | None]:
+    """The first pass's summary in ``sums``: persistence on the validation rows, the data
+    per pouch, and the scene to measure serving costs on (None without a long enough one)."""
+    p = Persistence.from_state({k[2:]: v for k, v in sums.items() if k.startswith("p.")},
+                               horizons, washout)  # fmt: skip
+    data = DataSummary.from_state(msgspec.json.decode(sums["meta"])["data"], fps)
+    scene = None
+    if "scene.local" in sums:
+        scene = Scene(sums["scene.local"], sums["scene.heater"], sums["scene.rest_local"],
+                      float(sums["scene.rest_height_mm"][0]))  # fmt: skip
+    return p, data, scene
 
 
 def _put(out: Sums, prefix: str, acc: RidgeAccumulator) -> None:
@@ -230,6 +284,19 @@ def merge_sums(left: Sums, right: Sums) -> Sums:
     if "arx_frames" in ml or "arx_frames" in mr:
         fl, fr = ml.get("arx_frames", {}), mr.get("arx_frames", {})
         meta["arx_frames"] = {r: fl.get(r, 0) + fr.get(r, 0) for r in fl.keys() | fr.keys()}
+    if "data" in ml:  # the summary: in every node of a pass or in none
+        fps = 120.0  # DataSummary's counts do not depend on it
+        data = DataSummary.from_state(ml["data"], fps).merge(
+            DataSummary.from_state(mr["data"], fps)
+        )
+        meta["data"] = data.state()
+        out.update({f"p.{k}": left[f"p.{k}"] + right[f"p.{k}"] for k in ("n", "sum", "sum_sq",
+                                                                           "sse")})  # fmt: skip
+        # The first scene of the longest (up to SCENE_FRAMES), as one process picks it.
+        lo = len(left["scene.local"]) if "scene.local" in left else -1
+        hi = len(right["scene.local"]) if "scene.local" in right else -1
+        pick = left if lo >= hi else right
+        out.update({k: v for k, v in pick.items() if k.startswith("scene.")})
     out["meta"] = msgspec.json.encode(meta)
     out["rests"] = np.concatenate([left["rests"], right["rests"]])
     out["rest_heights"] = np.concatenate([left["rest_heights"], right["rest_heights"]])
@@ -244,7 +311,8 @@ class WindowSums:
     tree as a leaf. ``finish`` returns the nodes left: the source's root when it holds
     every window, else the nodes of its part of the tree (:func:`tree_nodes`).
     ``arx``: an :class:`.evaluation.ArxFit` to fit per window too (its options and
-    horizons; it is not changed).
+    horizons; it is not changed). ``fps``: also keep the summary at this frame rate
+    (persistence, the data per pouch, the scene: :func:`summary_of`).
     """
 
     def __init__(
@@ -259,9 +327,11 @@ class WindowSums:
         first: int = 0,
         stop: int | None = None,
         cost: dict[int, float] | None = None,
+        fps: float | None = None,
     ) -> None:
         self.source, self.windows, self.runners = source, list(windows), runners
         self.horizons, self.washout, self.arx, self.cost = horizons, washout, arx, cost
+        self.fps = fps
         self.los = [lo for lo, _ in self.windows]
         self.next, self.stop = first, len(self.windows) if stop is None else stop
         self.tree = DyadicTree(len(self.windows), merge_sums)
@@ -286,7 +356,7 @@ class WindowSums:
         arx = self.arx
         if arx is not None:
             arx = type(arx)(arx.horizons, arx.washout, arx.options, arx.betas)
-        return _Leaf(self.runners, self.horizons, self.washout, arx)
+        return _Leaf(self.runners, self.horizons, self.washout, arx, self.fps)
 
     def _complete(self, position: int) -> None:
         while self.next < self.stop and self.windows[self.next][1] <= position:
