@@ -129,6 +129,45 @@ class DataSummary:
         d = d[np.isfinite(d)]
         p.steps += (len(d), np.square(d).sum())
 
+    def merge(self, other: DataSummary) -> DataSummary:
+        """Add ``other``'s segments (a later shard's, :mod:`.shards`); return self."""
+        for name, o in other.pouches.items():
+            p = self.pouches.setdefault(name, _Pouch())
+            p.frames.update(o.frames)
+            for key, roles in o.cycles.items():
+                p.cycles.setdefault(key, set()).update(roles)
+            p.heatings.update(o.heatings)
+            for role, s in o.longest_s.items():
+                p.longest_s[role] = max(p.longest_s.get(role, 0.0), s)
+            p.shortest_s = min(p.shortest_s, o.shortest_s)
+            p.height = p.height + o.height
+            p.steps = p.steps + o.steps
+        return self
+
+    def state(self) -> dict[str, Any]:
+        """Every count as JSON-ready data, for another process: :meth:`from_state`."""
+        return {name: {"frames": dict(p.frames), "heatings": dict(p.heatings),
+                       "cycles": [[src, c, sorted(r)] for (src, c), r in p.cycles.items()],
+                       "longest_s": p.longest_s,
+                       "shortest_s": None if p.shortest_s == float("inf") else p.shortest_s,
+                       "height": p.height.tolist(), "steps": p.steps.tolist()}
+                for name, p in self.pouches.items()}  # fmt: skip
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], fps: float = 120.0) -> DataSummary:
+        out = cls(fps)
+        for name, d in state.items():
+            out.pouches[name] = _Pouch(
+                frames=Counter(d["frames"]),
+                cycles={(src, c): set(r) for src, c, r in d["cycles"]},
+                heatings=Counter(d["heatings"]),
+                longest_s=dict(d["longest_s"]),
+                shortest_s=float("inf") if d["shortest_s"] is None else d["shortest_s"],
+                height=np.array(d["height"], dtype=np.float64),
+                steps=np.array(d["steps"], dtype=np.float64),
+            )
+        return out
+
     def cycles(self) -> dict[str, int]:
         """Heater cycles seen per pouch (a cycle cut by a gap counts once)."""
         return {name: len(p.cycles) for name, p in self.pouches.items()}
@@ -224,6 +263,21 @@ class Persistence:
         self._sum_sq += other._sum_sq
         self._sse += other._sse
         return self
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The sums as plain arrays, for another process: :meth:`from_state`."""
+        return {"n": np.array([self.n], dtype=np.int64), "sum": self._sum,
+                "sum_sq": self._sum_sq, "sse": self._sse}  # fmt: skip
+
+    @classmethod
+    def from_state(
+        cls, state: dict[str, np.ndarray], horizons: tuple[int, ...], washout: int
+    ) -> Persistence:
+        out = cls(horizons, washout)
+        out.n = int(state["n"][0])
+        out._sum, out._sum_sq, out._sse = (np.array(state[k], dtype=np.float64)
+                                           for k in ("sum", "sum_sq", "sse"))  # fmt: skip
+        return out
 
     def std_mm(self) -> np.ndarray:
         """The targets' standard deviation per horizon, mm: what NRMSE divides by."""
