@@ -38,16 +38,17 @@ from ..core.readout import (
     N_COORDS,
     InputEncoding,
     RidgeAccumulator,
-    accumulate,
     select_beta,
 )
 from ..core.reservoir import Reservoir, ReservoirSpec, input_weights
 from ..core.seeds import derive_rng
 from ..estimation.config import EstimatorConfig
+from . import shards
 from .cost import SERVING_P, Scene, measure_us, model_us, served_precision
 from .grid import COST_BAND, TOLERANCE, Grid
-from .segments import Segment, encode_segment, read_segments
-from .sufficiency import DataSummary, Persistence, warnings
+from .segments import Segment, read_segments
+from .shards import SHARD_S
+from .sufficiency import DataSummary, warnings
 
 __all__ = [
     "COST_BAND",
@@ -189,6 +190,9 @@ def train(
     truth: bool = True,
     tolerance: float = TOLERANCE,
     measure: bool = True,
+    arx: Any = None,
+    shard_s: float | None = SHARD_S,
+    cluster: Any = None,
 ) -> TrainResult:
     """Fit the readout of every candidate on the training segments; choose one on validation.
 
@@ -206,7 +210,14 @@ def train(
     use it; its decoding is a third of the reading). ``tolerance``: validation scores
     within it of the best are tied, and the cheapest to serve wins (:func:`choose`; 0:
     the best score alone). ``measure``: also time each candidate as served here
-    (:func:`.cost.measure_us`; reported, never chosen by).
+    (:func:`.cost.measure_us`; reported, never chosen by). ``arx``: an
+    :class:`.evaluation.ArxFit` fitted on the first pass's frames, shard by shard as the
+    candidates are. ``shard_s``: seconds of recording per shard window (:mod:`.shards`);
+    the model depends on it, not on where the shards run. ``cluster``: a
+    :class:`.distributed.Cluster` to run the passes on (the split's roles only, no
+    ``observe``); without one, this process runs them. The first pass also sums
+    persistence, the data per pouch and the scene costs are measured on, shard by
+    shard, so a cluster's warnings and choice are one process's.
     """
     if not candidates:
         raise ValueError("no candidates to train")
@@ -215,35 +226,26 @@ def train(
     if not 0 <= tolerance < 1:
         raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
     split = split or Split()
+    if cluster is not None and (role is not None or observe is not None):
+        raise ValueError("a cluster runs the split's roles and no observe callback")
     role = role or split.role
     horizons = tuple(int(h) for h in horizons)
     started = time.monotonic()
     n_variants = len({c.spec.variant for c in candidates})
     batch = len(candidates) if budget_s is None else n_variants
     done, passes, search, tried, first = 0, [], [], [], None
-    persistence, data, scene = Persistence(horizons, washout), DataSummary(fps), []
-
-    def watch(seg: Segment, r: str) -> None:
-        persistence.add(seg, r)
-        data.add(seg, r)
-        if r in ("train", "val") and (
-            not scene or len(scene[0].local) < min(len(seg), _SCENE_FRAMES)
-        ):
-            scene[:] = [_scene(seg)]
-        if observe is not None:
-            observe(seg, r)
-
+    summary = None  # the first pass's: persistence, the data per pouch, the cost's scene
     while done < len(candidates) and batch > 0:
         t_pass = time.monotonic()
         fits = [_new_fit(c) for c in candidates[done : done + batch]]
         desc = f"pass {len(passes) + 1}: {done + 1}–{done + len(fits)} of {len(candidates)}"
-        seen, rests, rest_heights, counts, cost = _pass(sources, fits, horizons, washout,
-                                                        config, fps, role, progress,
-                                                        watch if first is None else None,
-                                                        desc, split.by,
-                                                        truth and observe is not None)  # fmt: skip
+        seen, rests, rest_heights, counts, cost, summed = _pass(
+            sources, fits, horizons, washout, config, fps, role, progress,
+            observe if first is None else None, desc, split, truth,
+            arx if first is None else None, shard_s, cluster, summary=first is None,
+        )  # fmt: skip
         if first is None:
-            first = (seen, rests, rest_heights, counts)
+            first, summary = (seen, rests, rest_heights, counts), summed
         scored = []
         for fit, seconds in zip(fits, cost, strict=True):
             w_out, beta, score = choose_beta(fit.acc["train"], fit.acc["val"], betas,
@@ -264,7 +266,8 @@ def train(
             scored.append(_Tried(row, fit, w_out, beta, rows, k, pair))
             search.append(row)
             fit.acc = {}  # the next pass needs the memory, not these sums
-        _cost(scored, fps, washout, horizons, scene[0] if measure and scene else None)
+        scene = summary[2]
+        _cost(scored, fps, washout, horizons, scene if measure else None)
         tried += scored
         best = min(t.row["score"] for t in tried)
         tried = [t for t in tried if t.row["score"] <= (1 + tolerance) * best]  # still choosable
@@ -279,6 +282,7 @@ def train(
     for c in candidates[done:]:
         search.append({**c.describe(), "skipped": "budget"})
     seen, rests, rest_heights, counts = first
+    persistence, data, _ = summary
     pick, chosen = choose([t.row["score"] for t in tried],
                           [t.row["cost_model_us"] for t in tried], tolerance)  # fmt: skip
     best = tried[pick]
@@ -341,17 +345,6 @@ def train(
     return TrainResult(model, search, seen, base.tolist(), data, notes, chosen)
 
 
-_SCENE_FRAMES = 1200
-"""Frames of one segment the serving cost is measured on (10 s at 120 Hz)."""
-
-
-def _scene(seg: Segment) -> Scene:
-    """The first :data:`_SCENE_FRAMES` of a segment, to serve when measuring costs."""
-    cal, frames = seg.calibration, slice(0, _SCENE_FRAMES)
-    return Scene(seg.local[frames].copy(), seg.heater[frames].copy(), cal.rest_local.ravel(),
-                 cal.rest_height_mm)  # fmt: skip
-
-
 def _cost(tried: list[_Tried], fps: float, washout: int, horizons: tuple[int, ...],
           scene: Scene | None) -> None:  # fmt: skip
     """Each candidate's serving cost into its row: modelled, and measured on ``scene``
@@ -404,42 +397,40 @@ class TooFewSegments(ValueError):
     """The split left no training or no validation frames."""
 
 
-def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut, truth):
+def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, split,
+          truth, arx=None, shard_s=SHARD_S, cluster=None, summary=False):  # fmt: skip
     """One pass over the recordings: every training and validation segment through ``fits``.
 
-    Returns the segments seen, the training pouches' rest poses and heights, the
-    intake counts and the seconds spent on each fit (the rest of the pass is reading).
-    The twin's truth is read only for ``observe`` (and not at all without ``truth``).
+    Shard by shard (:mod:`.shards`): each window's sums, merged as a fixed tree, in this
+    process or on ``cluster``'s workers, to the same bits. Fills each fit's (and
+    ``arx``'s) accumulators; returns the segments seen, the training pouches' rest poses
+    and heights, the intake counts and the seconds spent on each fit (on a cluster, its
+    workers' seconds over their number: what the budget spends), and with ``summary``
+    persistence, the data per pouch and the scene (:func:`.shards.summary_of`), else
+    None. The twin's truth is read only for ``observe`` (and not at all without ``truth``).
     """
-    seen: list[dict[str, Any]] = []
-    rests: list[np.ndarray] = []
-    rest_heights: list[float] = []
-    counts: Counter = Counter()
-    cost = [0.0] * len(fits)
-    read = ((src, seg) for src in sources
-            for seg in read_segments(src, config=config, fps=fps, counts=counts,
-                                     cut=cut, truth=truth and observe is not None))  # fmt: skip
-    with (threadpool_limits(_blas_threads(), user_api="blas"),
-          tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
-        for src, seg in _read_ahead(read):
-            r = role(seg)
-            seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
-                         "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
-            if observe is not None:
-                observe(seg, r)
-            if r == "train":
-                rests.append(seg.calibration.rest_local)
-                rest_heights.append(seg.calibration.rest_height_mm)
-            if r in ("train", "val"):  # test segments are never run here
-                for i, fit in enumerate(fits):
-                    t0 = time.monotonic()
-                    u, z = encode_segment(seg, fit.encoding)
-                    fit.acc[r] = accumulate(fit.reservoir, [(u, z)], horizons,
-                                            washout=washout,
-                                            direct_input=fit.candidate.direct_input,
-                                            progress=False, into=fit.acc[r])  # fmt: skip
-                    cost[i] += time.monotonic() - t0
-            bar.update(len(seg))
+    if cluster is None:
+        root, counts, cost = _local_pass(sources, fits, horizons, washout, config, fps, role,
+                                         progress, observe, desc, split.by, truth, arx,
+                                         shard_s, summary)  # fmt: skip
+    else:
+        root, counts, worker_s, _ = cluster.run_pass(
+            sources, [f.candidate for f in fits], horizons=horizons, washout=washout,
+            split=split, config=config, fps=fps, cut=split.by, shard_s=shard_s, arx=arx,
+            progress=progress, desc=desc, summary=summary,
+        )  # fmt: skip
+        cost = [s / cluster.n_workers for s in worker_s]
+    accs = shards.accumulators(root)
+    for i, fit in enumerate(fits):
+        fit.acc = {r: accs.get(f"c{i}.{r}") for r in ("train", "val")}
+    meta = msgspec.json.decode(root["meta"])
+    if arx is not None:
+        arx.acc = {(r, j): accs[f"a{j}.{r}"] for j in range(len(arx.options)) for r in
+                   ("train", "val") if f"a{j}.{r}" in accs}  # fmt: skip
+        arx.frames = {"train": 0, "val": 0, **meta.get("arx_frames", {})}
+    seen = meta["seen"]
+    rests = list(root["rests"])
+    rest_heights = root["rest_heights"].tolist()
     for r in ("train", "val"):
         if not any(fit.acc[r] is not None and fit.acc[r].n_rows for fit in fits):
             raise TooFewSegments(
@@ -447,7 +438,35 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
                 f"({dict(Counter(s['role'] for s in seen))}); "
                 f"record longer, add recordings or change the split"
             )
-    return seen, rests, rest_heights, counts, cost
+    summed = shards.summary_of(root, horizons, washout, fps) if summary else None
+    return seen, rests, rest_heights, counts, cost, summed
+
+
+def _local_pass(sources, fits, horizons, washout, config, fps, role, progress, observe, desc, cut,
+                truth, arx, shard_s, summary):  # fmt: skip
+    """This process's pass: each source read once, its segments summed window by window."""
+    counts: Counter = Counter()
+    cost: dict[int, float] = {}
+    runners = {i: shards.Runner(f.reservoir, f.encoding, f.candidate.direct_input)
+               for i, f in enumerate(fits)}  # fmt: skip
+    roots = shards.DyadicTree(len(sources), shards.merge_sums)
+    with (threadpool_limits(_blas_threads(), user_api="blas"),
+          tqdm(unit="frame", unit_scale=True, disable=not progress, desc=desc) as bar):  # fmt: skip
+        for s, src in enumerate(sources):
+            sums = shards.WindowSums(str(src), shards.plan_windows(src, shard_s, fps), runners,
+                                     horizons, washout, arx=arx, cost=cost,
+                                     fps=fps if summary else None)  # fmt: skip
+            read = read_segments(src, config=config, fps=fps, counts=counts, cut=cut,
+                                 truth=truth and observe is not None)  # fmt: skip
+            for seg in _read_ahead(read):
+                r = role(seg)
+                if observe is not None:
+                    observe(seg, r)
+                sums.add(seg, r)
+                bar.update(len(seg))
+            (root,) = sums.finish().values()
+            roots.add(0, s, root)
+    return roots.root(), counts, [cost.get(i, 0.0) for i in range(len(fits))]
 
 
 def _blas_threads() -> int:
