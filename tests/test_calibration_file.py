@@ -30,7 +30,7 @@ def test_signs_are_learnt_kept_and_served_from_the_first_frame_after_a_restart(
     bus = sessions(listen=True)
     cal = tmp_path / "rig.calibration.json"
     d = start_daemon(procs, hub, model_file, "--calibration", str(cal))
-    assert wait_alive(bus)
+    assert wait_alive(bus, timeout=120)  # a clean checkout compiles the kernels first
     ests = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(50_000))
     children = _twin(procs, hub)
     # the twin answers its heater after 5–12 s: the first heating decides both signs
@@ -50,7 +50,7 @@ def test_signs_are_learnt_kept_and_served_from_the_first_frame_after_a_restart(
 
     # restarted, the twin at rest and no heating: the file gives every sign from the first frame
     d = start_daemon(procs, hub, model_file, "--calibration", str(cal))
-    assert wait_alive(bus)
+    assert wait_alive(bus, timeout=120)  # a clean checkout compiles the kernels first
     drain(ests)
     children = _twin(procs, hub, heat=False)
     time.sleep(5)
@@ -74,7 +74,7 @@ def test_a_file_it_cannot_use_is_set_aside_and_every_pouch_learnt(
     cal = tmp_path / "rig.calibration.json"
     cal.write_text('{"format": "rt-estimator calibration", "version": 1, "name": "est", ')
     d = start_daemon(procs, hub, model_file, "--calibration", str(cal))
-    assert wait_alive(bus)
+    assert wait_alive(bus, timeout=120)  # a clean checkout compiles the kernels first
     state = status_of(bus).calibration
     assert state.error and "\n" not in state.error and cal.name in state.error
     children = _twin(procs, hub)

@@ -106,7 +106,7 @@ def _check_json_log(raw: bytes) -> None:
     refused = [x for x in ours if x.get("kind") == "malformed"]
     assert refused and refused[0]["level"] == "warning" and refused[0]["repeats"] == 1
     others = [x for x in lines if x and not x.startswith("{")]
-    assert others and all("zenoh" in x for x in others), others  # RUST_LOG=info: Zenoh's lines
+    assert others and all("zenoh" in x for x in others), [x for x in others if "zenoh" not in x]
 
 
 def test_latency_histogram_is_cumulative_and_le_inclusive():

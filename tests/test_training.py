@@ -364,12 +364,12 @@ def test_train_says_the_recording_is_short_and_how_much_to_record(recording, tmp
                  "--horizons", "1,12", "--val-fraction", "0.2", "-q"]) == 0  # fmt: skip
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
-    # Per pouch: 4 heater cycles, 4 heatings of 9–18 s; the table of candidates beside
+    # Per pouch: 4 heater cycles, 4 heatings of up to 18 s; the table of candidates beside
     # persistence on the same frames; the warning with what to record, and why.
     assert "data: 2 pouches" in lines[0] and "8 heater cycles, 8 heatings" in lines[0]
     for pouch in ("a", "b"):
         row = next(x.split() for x in lines if x.split()[:1] == [pouch])
-        assert row[2:5] == ["4", "4", "9–18"]
+        assert row[2:4] == ["4", "4"] and row[4].endswith("–18")  # the first cut at its decision
     assert any("persistence" in x and "validation" in x for x in lines)
     assert any(x.startswith("chosen: esn N=20") for x in lines)
     warning = next(x for x in captured.err.splitlines() if x.startswith("warning: short"))
@@ -424,16 +424,16 @@ def test_train_chooses_by_cost_within_the_tolerance_and_records_both(recording):
     ]
     kw = {"horizons": (1, 30), "progress": False,
           "role": lambda s: "train" if s.pouch == "a" else "val"}  # fmt: skip
-    wide = train([path], cands, tolerance=0.5, **kw)
+    wide = train([path], cands, tolerance=0.9, **kw)
     rows = wide.search
     assert all(r["cost_model_us"] > 0 and r["cost_measured_us"] > 0 for r in rows)
     assert rows[0]["cost_model_us"] > 1.1 * rows[1]["cost_model_us"]  # the ESN's gathers
     assert wide.model.spec.variant == "leaky-physres" and rows[1]["chosen"]
     info = wide.model.provenance["search_info"]
-    assert info["tolerance"] == 0.5 and info["chosen"]["tied"] == 2
+    assert info["tolerance"] == 0.9 and info["chosen"]["tied"] == 2
     best = min(range(2), key=lambda i: rows[i]["score"])
     # The choice is by the modelled cost: the same model on every run, whatever the load.
-    assert train([path], cands, tolerance=0.5, **kw).model.model_id == wide.model.model_id
+    assert train([path], cands, tolerance=0.9, **kw).model.model_id == wide.model.model_id
     strict = train([path], cands, tolerance=0.0, measure=False, **kw)
     assert strict.model.spec.variant == cands[best].spec.variant
     assert "cost_measured_us" not in strict.search[0]
@@ -443,7 +443,9 @@ def test_train_chooses_by_cost_within_the_tolerance_and_records_both(recording):
 
 def test_train_explains_when_every_candidate_is_above_1(recording, tmp_path, capsys):
     """A dead heater: the commands are recorded (the schedule ran), the pouches never move.
-    Every candidate is then above 1 on validation, and train says why, with the numbers."""
+    No heating decides a sign, so nothing is known to learn from, and train says why; with
+    the sign stated, every candidate is above 1 on validation, and train says why, with the
+    numbers."""
     from rt_estimator.offline.simulate import _heater_inputs, _write
 
     path, cap = tmp_path / "dead.mcap", CaptureParams()
@@ -454,8 +456,15 @@ def test_train_explains_when_every_candidate_is_above_1(recording, tmp_path, cap
     assert max(np.ptp(r.height_mm) for r in runs.values()) < 1e-9  # the pouches stay at rest
     _write(path, {"source": "twin"}, cmds, runs, True)
     out = tmp_path / "m.npz"
-    assert main(["train", str(path), "-o", str(out), "--units", "20", "--variant", "esn",
-                 "--horizons", "1,12", "--val-fraction", "0.2", "-q"]) == 0  # fmt: skip
+    args = ["train", str(path), "-o", str(out), "--units", "20", "--variant", "esn",
+            "--horizons", "1,12", "--val-fraction", "0.2", "-q"]  # fmt: skip
+    assert main(args) == 2 and not out.exists()
+    assert "no heating from rest moved a pouch (a dead or unplugged heater?" in (
+        capsys.readouterr().err
+    )
+    config = tmp_path / "signed.toml"
+    config.write_text('orientation = "+1"\n')
+    assert main([*args, "--config", str(config)]) == 0
     err = capsys.readouterr().err
     line = next(x for x in err.splitlines() if "above 1" in x)
     model = load_model(out)

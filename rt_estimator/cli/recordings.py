@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from pathlib import Path
 
+from ..ops.logs import ENV_FORMAT
 from .common import (
     Sub,
     add_bus_arguments,
@@ -82,7 +85,10 @@ def add_record(sub: Sub) -> None:
                 foxglove=not args.no_3d,
                 scene_hz=max(args.scene_hz, 0.0),
             )
-        print(done.summary(), flush=True)
+        if os.environ.get(ENV_FORMAT) == "json":  # one kind of line in a JSON log
+            logging.getLogger("rt_estimator.recorder").info(done.summary())
+        else:
+            print(done.summary(), flush=True)
         return 0
 
     p.set_defaults(handler=run)

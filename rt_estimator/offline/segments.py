@@ -287,6 +287,8 @@ class _Reader:
         if a.reset and p.segment is not None:
             yield from self._close(a.pouch, p)
         if not (a.settled and a.known):
+            if a.settled:
+                self.counts["sign_pending"] += 1  # no height sign known yet: nothing to learn
             return  # the daemon's estimates of these frames are warming up, or carry no height
         cmd = self.heater.command_at(a.pouch, a.t_ns)
         level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])

@@ -433,10 +433,20 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
     rest_heights = root["rest_heights"].tolist()
     for r in ("train", "val"):
         if not any(fit.acc[r] is not None and fit.acc[r].n_rows for fit in fits):
+            pending = counts.get("sign_pending", 0)
+            why = (
+                (
+                    f"; {pending} frames had no height sign yet: no heating from rest moved a "
+                    "pouch (a dead or unplugged heater? `rt-estimator commission` finds it; or "
+                    "state the sign: orientation in the config)"
+                )
+                if pending
+                else ""
+            )
             raise TooFewSegments(
                 f"no {r} frames: {len(seen)} segments read "
                 f"({dict(Counter(s['role'] for s in seen))}); "
-                f"record longer, add recordings or change the split"
+                f"record longer, add recordings or change the split{why}"
             )
     summed = shards.summary_of(root, horizons, washout, fps) if summary else None
     return seen, rests, rest_heights, counts, cost, summed
