@@ -369,8 +369,9 @@ def _window(st, p, m1, sig_avg, bt, level):
 
 @nb.njit(cache=True)
 def _confirm(st, p, r, thr, bt, level, sig_avg):
-    """The departure of a heating assumed cold: still there when the heater turns off, and
-    halfway back within ``window_s`` after, it decides; otherwise this heating decides nothing."""
+    """The departure of a heating assumed cold: still there when the heater turns off, and a
+    quarter of the way back within ``window_s`` after (a paper pause may be 5 s), it decides;
+    otherwise this heating decides nothing."""
     side, off = st[_HSIDE], not level > 0.0
     away = side * r
     if np.isnan(st[_COFF]):
@@ -384,7 +385,7 @@ def _confirm(st, p, r, thr, bt, level, sig_avg):
     if not off or bt > st[_CEND]:
         st[_WIN] = 0.0  # heated again, or it never came back
         return 0
-    if away > 0.5 * st[_COFF]:
+    if away > 0.75 * st[_COFF]:
         return 0
     st[_WIN] = 0.0
     return _decide(st, p, side, 0, sig_avg)
