@@ -11,10 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from rt_estimator.bus.session import BusOptions, open_session
+from rt_estimator.bus.session import BUS_ENV, BusOptions, open_session
 from rt_estimator.ops.logs import ENV_FORMAT, ENV_LEVEL
 
 from .harness import Procs, free_port, make_model, tmpfs
+
+# A bus of this run's own (inherited by every process it starts): two test runs on one
+# machine, or a run beside someone's rig on the default hub, never see each other's keys.
+os.environ[BUS_ENV] = f"test-{os.getpid()}"
 
 
 @pytest.fixture(autouse=True)

@@ -29,6 +29,7 @@ import time  # noqa: E402
 import pytest  # noqa: E402
 
 from rt_estimator.bus.messages import HeaterCommand, encode  # noqa: E402
+from rt_estimator.bus.session import BUS_ENV  # noqa: E402
 from rt_estimator.recording.writer import RecordingWriter  # noqa: E402
 
 from .harness import ROOT, free_port, listens, wait_for  # noqa: E402
@@ -212,8 +213,9 @@ def test_each_service_says_where_it_listens_connects_what_it_serves_and_warns_wh
     }
     lines = {name: Lines(p) for name, p in started.items()}
     ready = {}
+    bus = os.environ[BUS_ENV]
     for name, out in lines.items():
-        line = out.find(f"rt-estimator {name}: listening on ")
+        line = out.find(f"rt-estimator {name}: bus {bus}, listening on ")
         assert line and line.rstrip().endswith("; ready"), (name, out.lines)
         ready[name] = line
         port = int(line.split("listening on tcp/127.0.0.1:")[1].split(",")[0])

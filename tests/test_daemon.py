@@ -1,6 +1,7 @@
 """The estimator daemon as a real process on a real Zenoh bus (loopback, free ports)."""
 
 import contextlib
+import os
 import signal
 import time
 
@@ -8,6 +9,7 @@ import msgspec
 import zenoh
 
 from rt_estimator.bus.messages import Estimate, Health, Status, decode
+from rt_estimator.bus.session import BUS_ENV
 from rt_estimator.core.model import save_model
 from rt_estimator.recording.reader import read_messages, summary
 from rt_estimator.recording.recover import is_complete
@@ -55,6 +57,7 @@ def test_serves_one_estimate_per_frame_and_reports_health(sessions, hub, procs, 
     status = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
     assert sorted(status.pouches) == ["p1", "p2"] and status.horizons == [1, 30]
     assert status.model_path == model_file.name  # no path of this machine on the bus
+    assert status.bus == os.environ[BUS_ENV]  # the suite's own bus (conftest)
     assert procs.stop(d, signal.SIGTERM) == 0
 
 

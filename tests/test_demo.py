@@ -39,7 +39,7 @@ def test_demo_runs_everything_summarises_and_leaves_nothing_behind(model_file, t
     # decides each sign (the twin answers its heater after 5–12 s), kept in the run's file
     assert {c["decided_by"] for c in s["calibration"]["pouches"].values()} == {"heating"}
     assert set(s["calibration"]["pouches"]) == set(POUCHES)
-    assert s["bus"] in lines[0]
+    assert s["bus"] in lines[0] and f"bus {s['bus_name']} at" in lines[0]
     assert any("latency p50" in line for line in lines)
     assert set(s["pouches"]) == set(POUCHES)
     for p in s["pouches"].values():
@@ -117,7 +117,7 @@ def test_the_status_line_shows_no_prediction_while_warming_up(sessions):
     from rt_estimator.bus.messages import Estimate, Flags, Prediction, encode
     from rt_estimator.services.demo import _Live
 
-    live = _Live(sessions(listen=True), zenoh)
+    live = _Live(sessions(listen=True), zenoh, [])
     pub = sessions().declare_publisher("lpm/gripper-L/estimate")
     ahead = Prediction(horizon_frames=30, horizon_s=0.25, markers=[], height_mm=0.0,
                        volume_ul=848_943.0)  # fmt: skip

@@ -476,6 +476,8 @@ class Status(_Message):
     """Capture → publish over the last Health window."""
     receive_latency: Latency = msgspec.field(default_factory=Latency)
     """Receive → publish over the last Health window."""
+    bus: str = ""
+    """The name (Zenoh namespace) of the bus the estimator serves on."""
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (

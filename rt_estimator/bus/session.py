@@ -2,12 +2,18 @@
 
 Every process is a peer that listens on loopback only; peers find each other through
 one known endpoint, the *hub* (default ``tcp/127.0.0.1:7447``), and gossip connects
-them directly. ``docs/bus.md`` covers routers, clients, TLS and access control.
+them directly. ``docs/security.md`` covers routers, clients, TLS and access control.
+
+Every bus has a *name*, its Zenoh ``namespace``: each key goes on the wire as
+``<name>/<key>``, so processes on two buses that share a hub (two people on one
+machine, two test runs) never see each other's messages. The default name is
+``$RT_ESTIMATOR_BUS``, else the login name.
 """
 
 from __future__ import annotations
 
 import contextlib
+import getpass
 import json
 import os
 import re
@@ -20,12 +26,16 @@ from pathlib import Path
 import zenoh
 
 __all__ = [
+    "BUS_ENV",
     "DEFAULT_HUB",
     "MODES",
     "BusOptions",
+    "bus_name",
+    "check_bus_name",
     "check_endpoint",
     "child_argv",
     "connect_endpoints",
+    "default_bus_name",
     "listening_on",
     "open_session",
     "reached",
@@ -47,6 +57,33 @@ MODES = ("peer", "client", "router")
 
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 """Zenoh's link protocols; the first five name a HOST:PORT."""
+
+BUS_ENV = "RT_ESTIMATOR_BUS"
+_BUS_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_bus_name(name: str) -> str:
+    """``name`` if it can name a bus (one key chunk: 1-64 of A-Z a-z 0-9 _ . -), else why not."""
+    if not _BUS_NAME.fullmatch(name) or name in (".", ".."):
+        raise ValueError(f"bus name {name!r}: expected 1-64 of A-Z a-z 0-9 _ . - (one key chunk)")
+    return name
+
+
+def default_bus_name() -> str:
+    """``$RT_ESTIMATOR_BUS``, else the login name (made key-safe), else ``default``.
+
+    Two people on one machine then have two buses without a flag, and one person's
+    processes find each other as before.
+    """
+    if name := os.environ.get(BUS_ENV):
+        return check_bus_name(name)
+    try:
+        login = getpass.getuser()
+    except (KeyError, OSError):  # no passwd entry (a container's arbitrary uid)
+        login = f"uid{os.getuid()}" if hasattr(os, "getuid") else ""
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", login)[:64].strip(".")
+    return safe or "default"
+
 
 _ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9-]+)/(?P<addr>[^?#]+)(?P<rest>[?#].*)?$")
 
@@ -90,7 +127,8 @@ def _zenoh_text(exc: BaseException) -> str:
 
 @dataclass(frozen=True)
 class BusOptions:
-    """How a process joins the bus. The defaults are safe: loopback, no multicast."""
+    """How a process joins the bus. The defaults are safe: loopback, no multicast, a bus
+    of one's own name."""
 
     mode: str = "peer"
     connect: tuple[str, ...] = (DEFAULT_HUB,)
@@ -99,6 +137,8 @@ class BusOptions:
     lowlatency: bool = False
     explicit: frozenset[str] = field(default_factory=frozenset)
     """Options given on the command line, which win over a config file."""
+    name: str = field(default_factory=default_bus_name)
+    """The bus's name: the Zenoh namespace every key is put under (:func:`default_bus_name`)."""
 
     def sibling(self) -> BusOptions:
         """Options for another session (or child process) joining the same bus as this one.
@@ -108,7 +148,7 @@ class BusOptions:
         one is a router. A Zenoh config file is passed on as is.
         """
         wanted = self.explicit if self.config_file else {"mode", "connect", "listen", "lowlatency"}
-        explicit = set(wanted & {"mode", "lowlatency"})
+        explicit = set(wanted & {"mode", "lowlatency"}) | (self.explicit & {"name"})
         connect = self.connect
         if wanted & {"connect", "listen"}:
             dial = (*self.connect, *(e for e in self.listen if not e.endswith(":0")))
@@ -121,6 +161,7 @@ class BusOptions:
             config_file=self.config_file,
             lowlatency=self.lowlatency,
             explicit=frozenset(explicit),
+            name=self.name,
         )
 
 
@@ -133,6 +174,7 @@ def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
         check_endpoint(endpoint)
     for endpoint in opts.listen if "listen" in wanted else ():
         check_endpoint(endpoint, listen=True)
+    check_bus_name(opts.name)
     if opts.config_file:
         path = Path(opts.config_file)
         if not path.is_file():
@@ -145,6 +187,8 @@ def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("connect/retry", RECONNECT)
+    if not opts.config_file or "name" in opts.explicit or not _namespace(cfg):
+        cfg.insert_json5("namespace", json.dumps(opts.name))  # a file's own namespace stays
     try:
         _apply(cfg, opts, wanted)
     except zenoh.ZError as exc:  # what the checks above did not foresee
@@ -182,7 +226,15 @@ def open_session(opts: BusOptions = BusOptions()) -> zenoh.Session:
         raise ValueError(_open_error(cfg, _zenoh_text(exc))) from None
     _LISTENING[str(session.info.zid())] = _listen_locators(cfg, before)
     _CONNECTING[str(session.info.zid())] = tuple(_endpoints(cfg, "connect"))
+    _NAMES[str(session.info.zid())] = _namespace(cfg)
     return session
+
+
+def _namespace(cfg: zenoh.Config) -> str:
+    try:
+        return str(json.loads(cfg.get_json("namespace")) or "")
+    except (zenoh.ZError, ValueError):
+        return ""
 
 
 def _open_error(cfg: zenoh.Config, text: str) -> str:
@@ -213,6 +265,12 @@ def _endpoints(cfg: zenoh.Config, what: str) -> list[str]:
 
 _LISTENING: dict[str, tuple[str, ...]] = {}
 _CONNECTING: dict[str, tuple[str, ...]] = {}
+_NAMES: dict[str, str] = {}
+
+
+def bus_name(session: zenoh.Session) -> str:
+    """The name (Zenoh namespace) of the bus a session of :func:`open_session` is on."""
+    return _NAMES.get(str(session.info.zid()), "")
 
 
 def listening_on(session: zenoh.Session) -> tuple[str, ...]:
@@ -326,6 +384,8 @@ def child_argv(opts: BusOptions) -> list[str]:
     """Bus flags for a child process that joins the same bus as a process with ``opts``."""
     sib = opts.sibling()
     argv = ["--zenoh-config", sib.config_file] if sib.config_file else []
+    if not sib.config_file or "name" in sib.explicit:
+        argv += ["--bus", sib.name]
     if "mode" in sib.explicit:
         argv += ["--mode", sib.mode]
     if "connect" in sib.explicit:

@@ -254,7 +254,8 @@ def _table(proto) -> str:
 
 
 def _bus_flags(args: argparse.Namespace) -> str:
-    flags = [f"--connect {c}" for c in args.connect or ()]
+    flags = [f"--bus {args.bus}"] if getattr(args, "bus", None) else []
+    flags += [f"--connect {c}" for c in args.connect or ()]
     if args.zenoh_config:
         flags.append(f"--zenoh-config {args.zenoh_config}")
     return "".join(f" {f}" for f in flags)

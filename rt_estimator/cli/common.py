@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
 from ..bus.messages import NAME_PATTERN
-from ..bus.session import DEFAULT_HUB, MODES, BusOptions, check_endpoint
+from ..bus.session import BUS_ENV, DEFAULT_HUB, MODES, BusOptions, check_bus_name, check_endpoint
 
 if TYPE_CHECKING:
     from ..plant.capture_model import CaptureParams
@@ -80,6 +80,13 @@ def _endpoint(listen: bool) -> Callable[[str], str]:
     return parse
 
 
+def bus(text: str) -> str:
+    try:
+        return check_bus_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def existing_file(text: str) -> str:
     if not Path(text).is_file():
         raise argparse.ArgumentTypeError(f"no such file: {text}")
@@ -89,6 +96,13 @@ def existing_file(text: str) -> str:
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every bus-facing command shares."""
     g = parser.add_argument_group("bus")
+    g.add_argument(
+        "--bus",
+        type=bus,
+        metavar="NAME",
+        help=f"the bus's name, its Zenoh namespace: processes on other buses never see its "
+        f"messages, even through the same hub (default ${BUS_ENV}, else your login name)",
+    )
     g.add_argument(
         "--connect",
         action="append",
@@ -122,7 +136,10 @@ def bus_options(args: argparse.Namespace) -> BusOptions:
     explicit = {k for k in ("connect", "listen", "mode") if getattr(args, k, None)}
     if getattr(args, "lowlatency", False):
         explicit.add("lowlatency")
+    if getattr(args, "bus", None):
+        explicit.add("name")
     return BusOptions(
+        **({"name": args.bus} if getattr(args, "bus", None) else {}),
         mode=args.mode or "peer",
         connect=tuple(args.connect) if args.connect else (DEFAULT_HUB,),
         listen=tuple(args.listen or ()),

@@ -31,10 +31,11 @@ def add_status(sub: Sub) -> None:
 def _status(args: argparse.Namespace) -> int:
     import msgspec
 
-    from ..bus.session import open_session
+    from ..bus.session import bus_name, open_session
     from ..ops.introspect import survey, wait_connected
 
     with open_session(bus_options(args)) as session:
+        bus = bus_name(session) or "(no name)"
         connected = wait_connected(session)
         found = survey(session, wait_s=args.wait, pattern=args.name)
     if args.json:
@@ -44,12 +45,13 @@ def _status(args: argparse.Namespace) -> int:
         rows = [("KIND", "NAME", "STATE", "STATUS")]
         rows += [(s.kind.kind, s.name, s.state, s.line) for s in found]
         widths = [max(len(r[i]) for r in rows) for i in range(3)]
+        print(f"bus {bus}: {len(found)} service{'s' if len(found) != 1 else ''}")
         for r in rows:
             print("  ".join([*(r[i].ljust(widths[i]) for i in range(3)), r[3]]))
     if not found:
         where = "" if connected else " (no peer or router reached: is --connect right?)"
         what = "services" if args.name == "*" else f"services matching {args.name!r}"
-        print(f"no {what} on the bus{where}", file=sys.stderr)
+        print(f"no {what} on bus {bus}{where}", file=sys.stderr)
         return 1
     return 0 if all(s.state == "ok" for s in found) else 1
 

@@ -47,6 +47,8 @@ class _Section(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
 
 
 class BusConfig(_Section):
+    name: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_.-]{1,64}$")] | None = None
+    """The bus's name, its Zenoh namespace (None: ``$RT_ESTIMATOR_BUS``, else the login name)."""
     mode: Literal["peer", "client", "router"] = "peer"
     connect: list[Endpoint] = msgspec.field(default_factory=lambda: [DEFAULT_HUB])
     listen: list[Endpoint] = []
@@ -61,7 +63,8 @@ class BusConfig(_Section):
             listen=tuple(self.listen),
             config_file=self.zenoh_config,
             lowlatency=self.lowlatency,
-            explicit=frozenset(),
+            explicit=frozenset({"name"} if self.name else ()),
+            **({"name": self.name} if self.name else {}),
         )
 
 

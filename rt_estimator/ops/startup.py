@@ -13,7 +13,7 @@ import threading
 
 import zenoh
 
-from ..bus.session import connect_endpoints, listening_on, warn_if_unreachable
+from ..bus.session import bus_name, connect_endpoints, listening_on, warn_if_unreachable
 from .logs import JsonFormatter
 
 __all__ = ["announce", "bus_line", "ready"]
@@ -34,10 +34,11 @@ def announce(command: str, text: str) -> None:
 
 
 def bus_line(session: zenoh.Session) -> str:
-    """``listening on …, connecting to …`` of a session of :func:`bus.session.open_session`."""
+    """``bus NAME, listening on …, connecting to …`` of a session of
+    :func:`bus.session.open_session`: which bus first, since two can share a hub."""
     listen = ", ".join(listening_on(session)) or "nothing"
     connect = ", ".join(connect_endpoints(session)) or "nothing"
-    return f"listening on {listen}, connecting to {connect}"
+    return f"bus {bus_name(session) or '(no name)'}, listening on {listen}, connecting to {connect}"
 
 
 def ready(command: str, session: zenoh.Session, serves: str) -> threading.Timer | None:

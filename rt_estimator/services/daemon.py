@@ -39,7 +39,7 @@ from ..bus.messages import (
     decode,
     encode,
 )
-from ..bus.session import BusOptions, open_session
+from ..bus.session import BusOptions, bus_name, open_session
 from ..core.model import ModelError, load_model
 from ..estimation.calibration import (
     CalibrationError,
@@ -94,6 +94,7 @@ class Daemon:
             ) from None
         self.config = config
         self.bus = bus
+        self.bus_name = bus.name
         self.model_path = Path(config.model)
         self.calibration_path = config.calibration_path()
         self.calibration_error: str | None = None
@@ -153,6 +154,7 @@ class Daemon:
                      signal.SIGHUP: self._reload_asked.set}  # fmt: skip
         metrics = self._serve_metrics()
         with handle_signals(on_signal), open_session(self.bus) as out:
+            self.bus_name = bus_name(out)
             # The bus first, so a bad one fails at once; the warm-up (minutes on a cold Numba
             # cache) before anything subscribes, so the first frame is not the slow one.
             self.estimator.warm()
@@ -607,6 +609,7 @@ class Daemon:
             late=self.late,
             latency=last.latency if last else Latency(),
             receive_latency=last.receive_latency if last else Latency(),
+            bus=self.bus_name,
         )
 
     # ---- hot reload -------------------------------------------------------------------------

@@ -51,7 +51,7 @@ class _Pouch:
 class _Live:
     """Everything the demo hears on the bus; a thread stamps estimates as they arrive."""
 
-    def __init__(self, session, zenoh) -> None:
+    def __init__(self, session, zenoh, readers: list[threading.Thread]) -> None:
         ring = zenoh.handlers.RingChannel
         self._zenoh = zenoh
         self._est = session.declare_subscriber("lpm/*/estimate", ring(1 << 14))
@@ -66,7 +66,8 @@ class _Live:
         self.horizons: tuple[float, ...] = ()
         self._arrived: list[tuple[int, bytes]] = []
         self._lock = threading.Lock()
-        threading.Thread(target=self._receive, name="estimates", daemon=True).start()
+        readers.append(threading.Thread(target=self._receive, name="estimates", daemon=True))
+        readers[-1].start()
 
     def _receive(self) -> None:
         while True:
@@ -200,13 +201,13 @@ def run_demo(
     pouch_args = [a for p in POUCHES for a in ("--pouch", p)]
     started = time.monotonic()
     with Launcher(out / "logs") as run:
-        live = _Live(run.session, zenoh)
+        live = _Live(run.session, zenoh, run.readers)
         # The run's own calibration file: each demo learns its signs and rests afresh.
         calibration = out / "calibration.json"
         calibration.unlink(missing_ok=True)
         run.start("estimator", "run", "--model", str(model), "--name", NAME,
                   "--record", str(out / "rec"), "--calibration", str(calibration))  # fmt: skip
-        status(f"bus {run.hub}: starting the estimator (model {m.model_id}, "
+        status(f"bus {run.bus} at {run.hub}: starting the estimator (model {m.model_id}, "
                f"N = {m.spec.n_units}) …")  # fmt: skip
         # Compiling the kernels on a fresh machine takes a while: each waits for the one before.
         run.wait_for(lambda: stop.is_set() or run.alive(f"lpm/@estimator/{NAME}"),
@@ -237,6 +238,7 @@ def run_demo(
     files = sorted((out / "rec").glob("*.mcap"))
     summary = _summary(live, m, ran_s, time.monotonic() - started, files, stop.is_set())
     summary["bus"] = run.hub
+    summary["bus_name"] = run.bus
     summary["calibration"] = _calibration(calibration)
     if plot and files:
         from ..viz.plots import plot_live

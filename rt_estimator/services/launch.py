@@ -16,12 +16,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..bus.session import BusOptions, open_session
+from ..bus.session import BusOptions, default_bus_name, open_session
 
 __all__ = ["Child", "ChildDied", "Launcher", "free_endpoint"]
 
@@ -83,18 +84,23 @@ class Launcher:
     low-latency transport (DESIGN §12). Logs go to ``log_dir``.
     """
 
-    def __init__(self, log_dir: str | Path, *, lowlatency: bool = False) -> None:
+    def __init__(
+        self, log_dir: str | Path, *, lowlatency: bool = False, bus: str | None = None
+    ) -> None:
         self.hub = free_endpoint()
+        self.bus = bus or default_bus_name()
         self.lowlatency = lowlatency
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
+        self.readers: list[threading.Thread] = []
+        """Threads that receive from :attr:`session`: joined once it is closed."""
         self.session = None
 
     def __enter__(self) -> Launcher:
         explicit = frozenset({"listen", "connect", "lowlatency"})
         opts = BusOptions(listen=(self.hub,), connect=(), lowlatency=self.lowlatency,
-                          explicit=explicit)  # fmt: skip
+                          explicit=explicit, name=self.bus)  # fmt: skip
         self.session = open_session(opts)
         return self
 
@@ -103,8 +109,9 @@ class Launcher:
 
     @property
     def bus_args(self) -> list[str]:
-        """The bus flags of every child: connect to the hub, same transport."""
-        return ["--connect", self.hub, *(["--lowlatency"] if self.lowlatency else [])]
+        """The bus flags of every child: its name, connect to the hub, same transport."""
+        low = ["--lowlatency"] if self.lowlatency else []
+        return ["--bus", self.bus, "--connect", self.hub, *low]
 
     def start(
         self, name: str, *args: str, script: str | Path | None = None, finite: bool = False
@@ -178,3 +185,7 @@ class Launcher:
         if self.session is not None:
             self.session.close()
             self.session = None
+        # A thread still inside Zenoh's receive when the interpreter exits is torn down in
+        # Rust code: an abort ("FATAL: exception not rethrown") instead of the exit code.
+        for t in self.readers:
+            t.join(5.0)
