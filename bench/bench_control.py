@@ -74,7 +74,7 @@ def free_port_endpoint() -> str:
 def make_model() -> None:
     """Record random-duty twin runs and train the control model on them."""
     from rt_estimator.offline.simulate import record_offline
-    from rt_estimator.plant.control import RandomDuty
+    from rt_estimator.plant.schedule import RandomDuty
 
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "duty.mcap"

@@ -25,10 +25,10 @@ from rt_estimator.offline.closed_loop import simulate_closed_loop
 from rt_estimator.plant.control import (
     ControlConfig,
     Predictive,
-    RandomDuty,
     Thermostat,
     step_response,
 )
+from rt_estimator.plant.schedule import RandomDuty
 from rt_estimator.services.controller import ControlTrace, grasp_sequence
 
 from .harness import ROOT, wait_for

@@ -120,13 +120,18 @@ class HeaterCommand(_Message):
     reason: Literal["transition", "heartbeat", "max_on_time", "stop", "control", "deadman"] = (
         "transition"
     )
-    source: Literal["schedule", "explicit", "control", "manual"] = "schedule"
+    source: Literal["schedule", "explicit", "control", "manual", "excitation"] = "schedule"
+    """What decided it: the paper's ``schedule``, an ``explicit`` one, a volume ``control``ler,
+    an ``excitation`` for a control model's training data (random duty, PRBS, chirp)."""
     cycle: int | None = None
-    """Index of the (t_on, t_off) pair in the schedule."""
+    """Index of the (t_on, t_off) pair in the schedule (an excitation's: of its cycle)."""
     repeat: int | None = None
     """Repetition of the pair within its cycle (0 … m−1)."""
     t_on_s: float | None = None
     t_off_s: float | None = None
+    schedule: Annotated[str, msgspec.Meta(max_length=32)] | None = None
+    """The named schedule that decided it (``paper``, ``random-duty``, ``prbs``, ``chirp``;
+    None: an explicit schedule or a controller): ``train`` records which it learnt from."""
 
     @property
     def level(self) -> float:
@@ -252,24 +257,44 @@ class ControlState(_Message):
     pouch: PouchId
     t_ns: TimeNs
     """Capture time of the estimate this answers (or the time of a refused target)."""
-    controller: Literal["predictive", "thermostat"]
-    status: Literal["tracking", "released", "invalid", "over_volume", "refused"]
-    """``invalid``: the estimate was flagged (warming up, gap), heater off; ``refused``: the
-    last target was not taken (``note`` says why); ``over_volume``: above the cut-off."""
+    controller: Literal["predictive", "thermostat", "mpc"]
+    status: Literal[
+        "tracking", "released", "invalid", "over_volume", "refused", "undecided", "no_response"
+    ]
+    """``invalid``: the estimate was flagged (warming up, gap), heater off; ``undecided``: the
+    pouch's orientation or rest is pending, so its volume is unknown: heater off (or the
+    bounded exploratory pulse); ``refused``: the last target was not taken (``note`` says
+    why); ``over_volume``: above the cut-off; ``no_response``: heated without the volume
+    rising, heater off until a new target."""
     target_ul: float | None
     reference_ul: float | None
     """Where the controller steers now (a ramp towards the target)."""
-    measured_ul: float
-    predicted_ul: float
+    measured_ul: float | None
+    """None while the estimate's volume is unknown (``undecided``)."""
+    predicted_ul: float | None
     """The volume the decision rests on: the filtered prediction ``horizon_s`` ahead."""
     horizon_s: float
     """0 for a controller on the measured volume."""
     error_ul: float
-    """target − predicted (0 when released)."""
+    """target − predicted (0 when released or unknown)."""
     duty: Duty
     """The heater duty the controller asks for (the actuator's safety may still cut it)."""
     heater_on: bool
     note: str | None = None
+    off_reason: (
+        Literal["released", "invalid", "undecided", "over_volume", "timeout", "no_response",
+                "at_target", "refused"] | None
+    ) = None  # fmt: skip
+    """Why the heater is off when it is (None while it heats): ``at_target`` when the
+    controller itself chose duty 0, the status otherwise, ``timeout`` without estimates."""
+    plan: list[Duty] = []
+    """The MPC's chosen duty plan, one duty per step of ``plan_step_s`` (empty for others)."""
+    plan_step_s: float = 0.0
+    plan_volume_ul: list[float] = []
+    """The volume the model predicts under that plan at each of ``plan_horizons_s``."""
+    plan_horizons_s: list[float] = []
+    undecided_count: int = 0
+    """Estimates of this pouch refused so far because its orientation or rest was pending."""
 
 
 class Latency(_Message):

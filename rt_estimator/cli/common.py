@@ -18,7 +18,7 @@ from ..bus.session import DEFAULT_HUB, MODES, BusOptions, check_endpoint
 
 if TYPE_CHECKING:
     from ..plant.capture_model import CaptureParams
-    from ..plant.schedule import Schedule
+    from ..plant.schedule import Excitation, Schedule
 
 Sub = argparse._SubParsersAction
 
@@ -160,26 +160,42 @@ def setup_logging(verbose: bool, args: argparse.Namespace | None = None) -> None
 
 
 def add_schedule_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("schedule (random from --seed and the pouch id, or explicit)")
+    g = p.add_argument_group(
+        "schedule (the paper's, random from --seed and the pouch id; an excitation for a "
+        "control model; or explicit pairs)"
+    )
     g.add_argument("--pairs", type=positive_int, default=1000,
                    help="random (t_on, t_off) pairs")  # fmt: skip
-    g.add_argument("--schedule", metavar="T_ON:T_OFF,…", help='explicit pairs, e.g. "10:5,20:8"')
+    g.add_argument("--schedule", metavar="NAME|T_ON:T_OFF,…",
+                   help="paper (the default), random-duty, prbs or chirp (excitations for a "
+                   "control model, docs/control.md), or explicit pairs, e.g. "
+                   "\"10:5,20:8\"")  # fmt: skip
     g.add_argument("--schedule-file", type=Path, help="explicit pairs, T_ON:T_OFF per line")
     g.add_argument("--repeats", type=positive_int, default=5, help="repeats of each pair")
     g.add_argument("--pause", type=non_negative, default=7.5,
                    help="s off after each pair's repeats")  # fmt: skip
 
 
-def schedule_of(args: argparse.Namespace, pouch: str) -> Schedule:
-    """The explicit schedule if one was given (same for every pouch), else the random one."""
-    from ..plant.schedule import Schedule
+def schedule_of(args: argparse.Namespace, pouch: str) -> Schedule | Excitation:
+    """The named schedule or excitation, the explicit schedule if one was given (same for
+    every pouch), else the paper's random one (ValueError: pairs that do not parse)."""
+    from ..plant.schedule import EXCITATIONS, Schedule, excitation
 
     kw = {"repeats": args.repeats, "pause_s": args.pause}
-    text = " ".join(
-        [args.schedule or "", args.schedule_file.read_text() if args.schedule_file else ""]
-    )
+    name = (args.schedule or "").strip()
+    if name in EXCITATIONS:
+        if args.schedule_file:
+            raise ValueError("--schedule-file: not with an excitation (--schedule " + name + ")")
+        return excitation(name, args.seed, pouch)
+    if name == "paper":
+        name = ""
+    text = " ".join([name, args.schedule_file.read_text() if args.schedule_file else ""])
     if text.strip():
-        return Schedule.parse(text, **kw)
+        try:
+            return Schedule.parse(text, **kw)
+        except ValueError as exc:
+            names = ", ".join(("paper", *EXCITATIONS))
+            raise ValueError(f"--schedule: {exc}, or one of the names {names}") from None
     return Schedule.random(args.seed, pouch, args.pairs, **kw)
 
 

@@ -28,21 +28,48 @@ from .common import (
 log = logging.getLogger("rt_estimator.cli")
 
 
+def _pouch_target(text: str) -> tuple[str, float | None]:
+    """``POUCH=UL`` (or ``POUCH=release``) of ``--target``."""
+    pouch, eq, value = text.partition("=")
+    if not eq:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected POUCH=UL, e.g. gripper-L=900")
+    return name(pouch), _volume(value)
+
+
 def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> None:
     g = p.add_argument_group("closed-loop volume control (docs/control.md)")
     g.add_argument("--target-volume", type=non_negative, metavar="UL", required=grasp,
                    help="hold this volume (µL) from the pouch's estimates instead of a schedule; "
                    "change it at run time with a Target on lpm/<pouch>/target")  # fmt: skip
+    if not grasp:
+        g.add_argument("--target", type=_pouch_target, action="append", default=[],
+                       metavar="POUCH=UL", help="one pouch's target (repeatable; the pouch "
+                       "need not be given with --pouch)")  # fmt: skip
+        g.add_argument("--targets", type=Path, metavar="FILE",
+                       help='per-pouch targets: a JSON object {"pouch": UL} or lines '
+                       "POUCH=UL")  # fmt: skip
     g.add_argument(
         "--controller",
-        choices=("predictive", "thermostat"),
+        choices=("predictive", "thermostat", "mpc"),
         default="predictive",
-        help="on the predicted volume, or bang-bang on the measured",
+        help="on the predicted volume (predictive), over candidate duty plans on the model "
+        "(mpc: needs --model), or bang-bang on the measured (thermostat)",
     )
+    g.add_argument("--model", type=Path, help="mpc: the control model (docs/control.md)")
+    g.add_argument("--calibration", type=Path, metavar="FILE",
+                   help="the rig's calibration (rt-estimator commission): each pouch's largest "
+                   "volume, delay and gain set its limits and tuning (default: the --rig "
+                   "name's file, if there is one)")  # fmt: skip
+    g.add_argument("--rig", type=name, default="twin", metavar="NAME",
+                   help="whose calibration file to read by default (twin)")  # fmt: skip
     g.add_argument("--min-volume", type=non_negative, metavar="UL",
                    help="reachable range, low (100)")  # fmt: skip
     g.add_argument("--max-volume", type=positive, metavar="UL",
-                   help="reachable range, high (2200)")  # fmt: skip
+                   help="reachable range, high: overrides the calibration's (88 %% of the "
+                   "largest volume commissioning reached; 2200 without one)")  # fmt: skip
+    g.add_argument("--cutoff", type=positive, metavar="UL",
+                   help="heater off above this volume: overrides the calibration's (104 %% "
+                   "of the largest volume reached; 2600 without one)")  # fmt: skip
     g.add_argument("--timeout", type=positive, metavar="S",
                    help="heater off without estimates (1)")  # fmt: skip
 
@@ -54,14 +81,59 @@ def _add_safety_arguments(p: argparse.ArgumentParser, max_on: str) -> None:
     p.add_argument("--heartbeat", type=positive, default=0.5, help="heartbeat period, s")
 
 
-def _controllers(args: argparse.Namespace, target: float | None) -> list:
-    """The controllers of ``actuate --target-volume`` / ``grasp`` (ValueError: a bad target)."""
-    from ..plant.control import CONTROLLERS, ControlConfig
+def _targets(args: argparse.Namespace) -> dict[str, float | None] | None:
+    """Every pouch's target of ``actuate`` (None: no control flags, the schedule mode)."""
+    from ..services.controller import read_targets
+
+    targets: dict[str, float | None] = {}
+    given = args.target_volume is not None or args.target or args.targets
+    if not given:
+        return None
+    for p in args.pouch or []:
+        targets[p] = args.target_volume
+    if args.targets:
+        targets.update(read_targets(args.targets))
+    targets.update(dict(args.target))
+    return targets
+
+
+def _calibration(args: argparse.Namespace):
+    """The calibration the controllers are tuned from (None: none, the twin's defaults)."""
+    from ..estimation.calibration import default_calibration_path, load_calibration
+
+    path = args.calibration
+    if path is None:
+        path = default_calibration_path(args.rig)
+        if not path.exists():
+            log.warning("no calibration file (%s): limits and tuning are the twin's; run "
+                        "`rt-estimator commission` first (docs/real-rig.md)", path)  # fmt: skip
+            return None
+    cal = load_calibration(path)
+    log.info("calibration %s (rig %s, %d pouches)", path, cal.name, len(cal.pouches))
+    return cal
+
+
+def _controllers(args: argparse.Namespace, targets: dict[str, float | None]) -> tuple:
+    """The controllers of ``actuate`` / ``grasp``, the model and the estimator configuration
+    an MPC runs (ValueError: a bad target, a calibration or model that does not load)."""
+    from ..core.model import load_model
+    from ..estimation.config import EstimatorConfig
+    from ..services.controller import make_controllers
 
     over = {k: v for k, v in (("min_ul", args.min_volume), ("max_ul", args.max_volume),
+                              ("cutoff_ul", args.cutoff),
                               ("timeout_s", args.timeout)) if v is not None}  # fmt: skip
-    kind = CONTROLLERS[args.controller]
-    return [kind(p, ControlConfig(**over), target) for p in args.pouch]
+    cal = _calibration(args)
+    model = load_model(args.model) if args.model is not None else None
+    if model is not None and model.provenance.get("purpose") != "control":
+        log.warning("%s was not trained for control (trained on %s): train one on an "
+                    "excitation run (docs/control.md)", args.model,
+                    model.provenance.get("schedules", "unknown schedules"))  # fmt: skip
+    controllers = make_controllers(args.controller, targets, cal, model=model, **over)
+    signs = {}
+    if cal is not None:
+        signs = {p: ("+1" if pc.orientation > 0 else "-1") for p, pc in cal.pouches.items()}
+    return controllers, model, EstimatorConfig(orientation_by_pouch=signs)
 
 
 def _safety(args: argparse.Namespace, mode: str) -> dict:
@@ -74,13 +146,17 @@ def _safety(args: argparse.Namespace, mode: str) -> dict:
 def add_actuate(sub: Sub) -> None:
     p = sub.add_parser(
         "actuate",
-        help="drive pouch heaters on the paper's schedule (lpm/<pouch>/heater)",
+        help="drive pouch heaters on a schedule, an excitation, or to target volumes "
+        "(lpm/<pouch>/heater)",
         description="Publish HeaterCommands on every transition plus a heartbeat, with a "
         "maximum continuous on-time; the last command is always OFF (end, SIGINT, SIGTERM, "
-        "error). Random schedule: t_on 1-40 s, t_off 5-15 s, each pair 5 times, then 7.5 s off.",
+        "error). The paper's random schedule: t_on 1-40 s, t_off 5-15 s, each pair 5 times, "
+        "then 7.5 s off. --schedule random-duty / prbs / chirp: an excitation for a control "
+        "model, within the same limits (no heating past 40 s without 5 s off). With "
+        "--target-volume, --target or --targets: closed-loop volume control instead.",
     )
-    p.add_argument("--pouch", action="append", type=name, required=True, metavar="ID",
-                   help="(repeatable)")  # fmt: skip
+    p.add_argument("--pouch", action="append", type=name, default=[], metavar="ID",
+                   help="(repeatable; or the pouches of --target / --targets)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the random schedules")
     _add_safety_arguments(p, "45; control: 300")
     add_verbose(p)
@@ -99,31 +175,38 @@ def _actuate(args: argparse.Namespace) -> int:
     from ..bus.session import open_session
     from ..ops import startup
     from ..plant.actuator import Actuator
-    from ..plant.schedule import ScheduleSource
+    from ..plant.schedule import EXCITATIONS, Schedule, ScheduleSource
     from ..services.actuator import run_actuators
     from ..services.controller import run_control
     from ..services.signals import stop_on_signals
 
     setup_logging(args.verbose, args)
-    if args.target_volume is not None:
-        controllers = _controllers(args, args.target_volume)
+    targets = _targets(args)
+    if targets is not None:
+        controllers, model, config = _controllers(args, targets)
+        what = ", ".join(f"{p} to {'release' if v is None else f'{v:g} µL'}"
+                         for p, v in targets.items())  # fmt: skip
         with stop_on_signals() as stop, open_session(bus_options(args)) as session:
-            log.info("%s control of %s to %g µL", args.controller,
-                     ", ".join(c.pouch for c in controllers), args.target_volume)  # fmt: skip
+            log.info("%s control of %s", args.controller, what)
             startup.ready("actuate", session, f"{args.controller} control of "
-                          f"{_pouches(c.pouch for c in controllers)} to "
-                          f"{args.target_volume:g} µL on lpm/<pouch>/heater")  # fmt: skip
-            run_control(session, controllers, stop, actuator=_safety(args, "control"))
+                          f"{_pouches(targets)} on lpm/<pouch>/heater")  # fmt: skip
+            run_control(session, controllers, stop, actuator=_safety(args, "control"),
+                        model=model, estimator=config)  # fmt: skip
         log.info("heaters off, stopped")
         return 0
     t0_ns = time.time_ns()
     safety = _safety(args, "schedule")
-    actuators = [Actuator(p, ScheduleSource(schedule_of(args, p)), t0_ns=t0_ns, **safety)
-                 for p in args.pouch]  # fmt: skip
+    if not args.pouch:
+        print("error: give --pouch ID (repeatable), or --target POUCH=UL", file=sys.stderr)
+        return 2
+    sources = {p: schedule_of(args, p) for p in args.pouch}
+    actuators = [Actuator(p, ScheduleSource(s) if isinstance(s, Schedule) else s, t0_ns=t0_ns,
+                          **safety) for p, s in sources.items()]  # fmt: skip
+    what = args.schedule if args.schedule in EXCITATIONS else "the schedule"
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         log.info("driving %s", ", ".join(a.key for a in actuators))
         startup.ready("actuate", session, f"driving the heaters of {_pouches(args.pouch)} "
-                      "on the schedule (lpm/<pouch>/heater)")  # fmt: skip
+                      f"on {what} (lpm/<pouch>/heater)")  # fmt: skip
         run_actuators(session, actuators, stop)
     log.info("heaters off, stopped")
     return 0
@@ -301,13 +384,15 @@ def _grasp(args: argparse.Namespace) -> int:
     setup_logging(args.verbose, args)
     args.pouch = args.pouch or ["gripper-L", "gripper-R"]
     target = args.target_volume
-    controllers = _controllers(args, None)  # the sequence sets the target, once the bus is up
+    # the sequence sets the target, once the bus is up
+    controllers, model, config = _controllers(args, dict.fromkeys(args.pouch))
     for c in controllers:
         c.check_target(target)
     with stop_on_signals() as stop, open_session(bus_options(args)) as session:
         traces, phases = run_grasp(session, controllers, target, stop, hold_s=args.hold,
                                    close_timeout_s=args.close_timeout, release_s=args.release,
-                                   actuator=_safety(args, "control"))  # fmt: skip
+                                   actuator=_safety(args, "control"), model=model,
+                                   estimator=config)  # fmt: skip
     if not any(t.states for t in traces.values()):
         print("error: no estimates arrived: is the estimator running?", file=sys.stderr)
         return 1

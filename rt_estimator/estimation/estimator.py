@@ -11,6 +11,7 @@ offline one of the same frame are the same numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import msgspec
 import numba as nb
@@ -35,7 +36,7 @@ from .config import EstimatorConfig
 from .heater import HeaterTrack
 from .intake import GAP, RELABELLED, RESET, UNSETTLED, Batch, Intake, Rejected
 
-__all__ = ["MAX_BATCH", "Estimator", "Stepped", "intake_for"]
+__all__ = ["MAX_BATCH", "Estimator", "PouchState", "Stepped", "intake_for"]
 
 MAX_BATCH = 1024
 """Frames the model steps in one call at most (its scratch is sized for it)."""
@@ -81,6 +82,22 @@ class Stepped:
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
                (-10.0, -10.0, 0.0))  # fmt: skip
 """A 20 mm pouch at rest, 1 mm high: the synthetic frames of :meth:`Estimator.warm`."""
+
+
+class PouchState(NamedTuple):
+    """One pouch's reservoir state and pose, copied (:meth:`Estimator.pouch_state`)."""
+
+    ring: np.ndarray
+    """(τ, N) the reservoir's delay line."""
+    t: int
+    """Frames since its reset."""
+    pose: np.ndarray
+    """(4, 3): the local axes (rows), then the origin, in capture coordinates."""
+    rest_local: np.ndarray
+    """(15,) rest markers in the local frame."""
+    rest_height_mm: float
+    dv_dh: float
+    """µL per mm of centre height."""
 
 
 class Estimator:
@@ -142,6 +159,16 @@ class Estimator:
                 raise RuntimeError(f"warm-up rig frame {k} refused")
             encode(scratch.rig_estimate("warm-up", stepped, markers=True))
             scratch.estimates(stepped)
+
+    def pouch_state(self, pouch: str) -> PouchState | None:
+        """A copy of one pouch's reservoir state and pose (None: not seen, or reset since its
+        last frame): what a model-predictive controller rolls forward under its plans."""
+        slot, st = self.intake.slot(pouch), self._stream
+        if slot is None or st.states.t[slot] == 0:
+            return None
+        return PouchState(st.states.ring[slot].copy(), int(st.states.t[slot]),
+                          st.poses[slot].copy(), st.rest_locals[slot].copy(),
+                          float(st.rest_heights[slot]), float(self._dv_dh[slot]))  # fmt: skip
 
     # ---- frames in -------------------------------------------------------------------------
 

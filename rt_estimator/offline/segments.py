@@ -72,6 +72,9 @@ class Segment:
     """(T, 5, 3) the twin's noise-free markers in the same local frame (NaN where missing)."""
     true_height_mm: np.ndarray | None = None
     """(T,) the twin's true centre height (NaN where missing)."""
+    schedule: str | None = None
+    """The named schedule in force at its first frame (``HeaterCommand.schedule``: ``paper``,
+    ``random-duty``, …; None: not named)."""
 
     def __len__(self) -> int:
         return len(self.seq)
@@ -135,7 +138,10 @@ class _Open:
     """The frames of a segment still being read, in arrays that grow by doubling."""
 
     def __init__(
-        self, index: int, heating: tuple[int | None, int | None], calibration: Calibration
+        self,
+        index: int,
+        heating: tuple[int | None, int | None, str | None],
+        calibration: Calibration,
     ) -> None:
         self.index, self.heating, self.calibration, self.n = index, heating, calibration, 0
         self.seq = np.empty(0, dtype=np.int64)
@@ -220,11 +226,13 @@ class _Reader:
                 self.counts[f"invalid_{kind}"] += 1
                 continue
             if kind == "heater":
+                # Recordings older than HeaterCommand.schedule: "schedule" was the paper's.
+                named = msg.schedule or ("paper" if msg.source == "schedule" else None)
                 self.heater.add(
                     msg.pouch,
                     msg.t_ns,
                     msg.level,
-                    (msg.cycle, msg.repeat),
+                    (msg.cycle, msg.repeat, named),
                     heartbeat=msg.reason == "heartbeat",
                 )
             else:
@@ -254,9 +262,9 @@ class _Reader:
         if not (a.settled and a.known):
             return  # the daemon's estimates of these frames are warming up, or carry no height
         cmd = self.heater.command_at(a.pouch, a.t_ns)
-        level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])
+        level, heating = (0.0, (None, None, None)) if cmd is None else (cmd[1], cmd[2])
         if self.cut == "cycle":
-            heating = (heating[0], None)  # the repeats of one cycle stay together
+            heating = (heating[0], None, heating[2])  # the repeats of one cycle stay together
         s = p.segment
         if (s is not None and self.cut != "none"
                 and (heating != s.heating or s.n >= self.max_frames)):  # fmt: skip
@@ -276,6 +284,7 @@ class _Reader:
             index=s.index,
             cycle=s.heating[0],
             repeat=s.heating[1],
+            schedule=s.heating[2],
             calibration=cal,
             seq=s.seq[:n].copy(),
             t_ns=s.t_ns[:n].copy(),

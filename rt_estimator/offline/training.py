@@ -288,9 +288,11 @@ def train(
     enc = msgspec.structs.replace(
         fit.encoding, rest=tuple(map(float, np.mean(rests, axis=0).ravel()))
     )
-    frames = Counter()
+    frames, schedules = Counter(), Counter()
     for s in seen:
         frames[s["role"]] += s["frames"]
+        if s["role"] == "train":
+            schedules[s.get("schedule") or "unnamed"] += s["frames"]
     base = persistence.nrmse()
     scores = [r["score"] for r in search if "score" in r]
     notes = warnings(data, np.array(best.row["val_nrmse_centre_z"]), base,
@@ -313,6 +315,8 @@ def train(
             "recordings": [str(s) for s in sources],
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "frames": dict(frames),
+            "schedules": dict(schedules),
+            "purpose": purpose(schedules),
             "rows": best.rows,
             "split": msgspec.to_builtins(split) if role == split.role else {"by": "caller"},
             "segments": seen,
@@ -394,6 +398,19 @@ def choose(
     return pick, why
 
 
+CONTROL_SHARE = 0.2
+"""The least share of training frames from excitations (random duty, PRBS, chirp) that makes a
+model one for control: it has then seen the partial duties a controller holds."""
+
+
+def purpose(schedules: dict[str, int]) -> str:
+    """What a model trained on these frames per schedule is for: ``control`` when at least
+    :data:`CONTROL_SHARE` of them come from an excitation, else ``estimation``."""
+    total = sum(schedules.values())
+    excited = sum(n for name, n in schedules.items() if name not in ("paper", "unnamed"))
+    return "control" if total and excited >= CONTROL_SHARE * total else "estimation"
+
+
 def _new_fit(c: Candidate) -> _Fit:
     enc = c.encoding()
     res = Reservoir(c.spec, input_weights(c.spec, enc.n_inputs))
@@ -424,7 +441,8 @@ def _pass(sources, fits, horizons, washout, config, fps, role, progress, observe
         for src, seg in _read_ahead(read):
             r = role(seg)
             seen.append({"source": str(src), "pouch": seg.pouch, "index": seg.index,
-                         "cycle": seg.cycle, "frames": len(seg), "role": r})  # fmt: skip
+                         "cycle": seg.cycle, "schedule": seg.schedule, "frames": len(seg),
+                         "role": r})  # fmt: skip
             if observe is not None:
                 observe(seg, r)
             if r == "train":

@@ -100,6 +100,7 @@ class Actuator:
             repeat=d.repeat,
             t_on_s=d.t_on_s,
             t_off_s=d.t_off_s,
+            schedule=d.schedule,
         )
         self._seq += 1
         self._sent_s = t_s

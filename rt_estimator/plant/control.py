@@ -4,9 +4,16 @@ The plant is slow, delayed and hysteretic, so a thermostat on the measured volum
 (:class:`Thermostat`, the baseline) overshoots. :class:`Predictive` is a predictive PI
 controller in the spirit of a Smith predictor: proportional on the filtered prediction
 ``horizon_s`` ahead, integral on the measured volume (it learns each pouch's holding
-duty), a reference ramped towards a new target. Both are decision sources for the
-:class:`.actuator.Actuator`, which keeps all the heater safety. ``docs/control.md``
-explains the design and the numbers.
+duty), a reference ramped towards a new target. :class:`MPC` re-plans every period over
+a few candidate duty plans, each rolled forward on a copy of the pouch's reservoir state
+(:class:`.planner.Planner`), and takes the first step of the plan whose predicted volumes
+follow the reference best. All are decision sources for the :class:`.actuator.Actuator`,
+which keeps all the heater safety. ``docs/control.md`` explains the design and the numbers.
+
+A controller never acts on a volume it does not know (DESIGN §16): while an estimate's
+volume is null, or its orientation or rest is pending, the heater is off (status
+``undecided``), but for a bounded exploratory pulse if the configuration (commissioning's
+delay) gives one.
 """
 
 from __future__ import annotations
@@ -14,21 +21,24 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
+from collections import deque
+from collections.abc import Callable
 from typing import ClassVar, NamedTuple
 
 import msgspec
 import numpy as np
 
 from ..bus.messages import ControlState, Estimate
-from ..core.seeds import derive_rng
+from .planner import Planner, constant_plans
 from .schedule import Decision
 
 __all__ = [
     "CONTROLLERS",
+    "MPC",
     "ControlConfig",
     "Controller",
     "Predictive",
-    "RandomDuty",
     "StepResponse",
     "Thermostat",
     "step_response",
@@ -38,16 +48,21 @@ log = logging.getLogger(__name__)
 
 _OFF = Decision(False, 0.0, "control")
 
+TWIN_MAX_UL = 2500.0
+"""The largest volume of the smallest twin pouch (saturation at 2.7 mm ≈ 2490 µL): the limits'
+basis when no calibration gives the pouch's own (``ControlConfig.tuned``)."""
+
 
 class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """How a controller behaves. The defaults were tuned on the twin (bench/bench_control.py)."""
+    """How a controller behaves. :meth:`tuned` derives the limits and gains from what
+    commissioning measured of the pouch; the plain defaults are the twin's."""
 
     min_ul: float = 100.0
     """Smallest target: below it the capture noise (≈ 180 µL per frame) swamps the volume."""
-    max_ul: float = 2200.0
-    """Largest target: 88 % of the smallest pouch's saturation (2.7 mm ≈ 2490 µL), where
-    the film's tension has not yet flattened the response to heat."""
-    cutoff_ul: float = 2600.0
+    max_ul: float = 0.88 * TWIN_MAX_UL
+    """Largest target: :data:`MAX_FRACTION` of the largest volume, where the film's tension
+    has not yet flattened the response to heat."""
+    cutoff_ul: float = 1.04 * TWIN_MAX_UL
     """Heater off whenever the current volume (the shortest horizon's estimate) is above this."""
     timeout_s: float = 1.0
     """Heater off when no valid estimate has arrived for this long."""
@@ -68,16 +83,94 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     # thermostat
     band_ul: float = 0.0
     """Thermostat hysteresis: on below target − band/2, off above target + band/2."""
+    # mpc
+    plan_step_s: float = 0.5
+    """Length of one step of a candidate plan."""
+    plan_steps: int = 4
+    """Steps per plan: the plans look plan_steps × plan_step_s (+ the model's horizons) ahead."""
+    duties: tuple[float, ...] = (0.0, 0.2, 0.4, 0.55, 0.7, 0.85, 1.0)
+    """The candidate duties: each held over the plan, and each for one step then off."""
+    move_penalty: float = 0.05
+    """Cost of a duty change of 1 against a tracking error of the whole target."""
+    overshoot_weight: float = 3.0
+    """A predicted volume above the reference costs this many times one below it."""
+    integral_s: float = 8.0
+    """The reference is shifted by the integral of the measured error over this time."""
+    # unknown volume, no response
+    explore_duty: float = 0.0
+    """Duty of the exploratory pulse while the pouch is undecided (0: heater off)."""
+    explore_s: float = 0.0
+    """Length of that pulse; at most one per ``explore_every_s``."""
+    explore_every_s: float = 30.0
+    stall_s: float = 30.0
+    """Heated (mean duty ≥ 0.5) this long without the measured volume rising by ``stall_ul``
+    while below the target: the pouch does not respond, heater off until a new target."""
+    stall_ul: float = 150.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_ul <= self.max_ul <= self.cutoff_ul:
-            raise ValueError("need 0 <= min_ul <= max_ul <= cutoff_ul")
-        positive = ("timeout_s", "period_s", "filter_s", "span_ul")
+            raise ValueError(
+                f"need 0 <= min_ul <= max_ul <= cutoff_ul, got {self.min_ul:g}, "
+                f"{self.max_ul:g}, {self.cutoff_ul:g}"
+            )
+        positive = ("timeout_s", "period_s", "filter_s", "span_ul", "plan_step_s",
+                    "integral_s", "explore_every_s", "stall_s")  # fmt: skip
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not (0 <= self.hold_duty <= 1 and self.ramp_ul_s >= 0 and self.band_ul >= 0):
             raise ValueError("need 0 <= hold_duty <= 1, ramp_ul_s >= 0 and band_ul >= 0")
+        if not (self.plan_steps >= 1 and self.duties and all(0 <= d <= 1 for d in self.duties)):
+            raise ValueError("need plan_steps >= 1 and candidate duties in [0, 1]")
+        if not (0 <= self.explore_duty <= 1 and self.explore_s >= 0 and self.stall_ul >= 0):
+            raise ValueError("need 0 <= explore_duty <= 1, explore_s >= 0 and stall_ul >= 0")
+
+    @classmethod
+    def tuned(
+        cls,
+        max_volume_ul: float | None = None,
+        *,
+        delay_s: float | None = None,
+        gain_ul_per_s: float | None = None,
+        **overrides: object,
+    ) -> ControlConfig:
+        """The configuration for a pouch whose commissioning measured its largest volume
+        within the safety limits, its response delay and its rise rate at full duty
+        (None: not measured, the twin's values); ``overrides`` win over all of it.
+
+        - largest target ``max_ul`` = :data:`MAX_FRACTION` × the largest volume, cut-off
+          :data:`CUTOFF_FRACTION` × it: never asked beyond what the pouch was seen to reach;
+        - the reference ramps at :data:`RAMP_FRACTION` of the full-duty rise rate, the
+          proportional band is what full duty adds over :data:`SPAN_S` s;
+        - the exploratory pulse for an undecided pouch is the delay + 2 s at full duty
+          (enough for the centre to move beyond the noise), a stall is 3 × the delay + 15 s
+          without a rise.
+        """
+        kw: dict[str, object] = {}
+        if max_volume_ul is not None:
+            if not max_volume_ul > 0:
+                raise ValueError(f"the largest volume must be > 0 µL, got {max_volume_ul:g}")
+            kw.update(max_ul=MAX_FRACTION * max_volume_ul,
+                      cutoff_ul=CUTOFF_FRACTION * max_volume_ul,
+                      stall_ul=max(100.0, 0.06 * max_volume_ul))  # fmt: skip
+        if gain_ul_per_s is not None and gain_ul_per_s > 0:
+            kw.update(ramp_ul_s=RAMP_FRACTION * gain_ul_per_s, span_ul=SPAN_S * gain_ul_per_s)
+        if delay_s is not None:
+            kw.update(explore_duty=1.0, explore_s=delay_s + 2.0, stall_s=3 * delay_s + 15.0)
+        kw.update(overrides)
+        if "max_ul" in overrides and "cutoff_ul" not in overrides:
+            kw["cutoff_ul"] = max(float(kw.get("cutoff_ul", cls.cutoff_ul)), float(kw["max_ul"]))
+        return cls(**kw)
+
+
+MAX_FRACTION = 0.88
+"""Largest target, as a fraction of the largest volume commissioning reached."""
+CUTOFF_FRACTION = 1.04
+"""Heater cut-off, as a fraction of the largest volume commissioning reached."""
+RAMP_FRACTION = 0.25
+"""The reference ramps at this fraction of the full-duty rise rate."""
+SPAN_S = 8.0
+"""The predictive controller's proportional band: the volume full duty adds in this time."""
 
 
 class Controller:
@@ -97,10 +190,15 @@ class Controller:
         self.config = config or ControlConfig()
         self.target_ul: float | None = None
         self.state: ControlState | None = None
+        self.undecided = 0
+        """Estimates refused so far because the pouch's volume was not known."""
         self._lock = threading.Lock()
         self._decision = _OFF
         self._valid_s = -math.inf
         self._timed_out = False
+        self._explore_from = -math.inf
+        self._stalled = False
+        self._heat: deque[tuple[float, float, float]] = deque()
         if target_ul is not None:
             self.set_target(target_ul)
 
@@ -110,8 +208,9 @@ class Controller:
         if volume_ul is not None and not c.min_ul <= volume_ul <= c.max_ul:
             raise ValueError(
                 f"{self.pouch}: target {volume_ul:g} µL is outside the reachable range "
-                f"{c.min_ul:g}–{c.max_ul:g} µL (the capture noise below, the film's "
-                "saturation above; see ControlConfig.min_ul/max_ul)"
+                f"{c.min_ul:g}–{c.max_ul:g} µL (the capture noise below; above, "
+                f"{MAX_FRACTION:.0%} of the largest volume commissioning reached: see "
+                "--max-volume and docs/control.md)"
             )
 
     def set_target(self, volume_ul: float | None) -> None:
@@ -119,28 +218,52 @@ class Controller:
         self.check_target(volume_ul)
         with self._lock:
             self.target_ul = volume_ul
+            self._stalled = False
+            self._heat.clear()
 
     def refused(self, t_ns: int, note: str) -> ControlState:
         """The state to publish when a target was refused: as before, with the reason."""
         with self._lock:
-            base = self.state or self._state(t_ns, 0.0, 0.0, 0.0, 0.0, "released")
+            base = self.state or self._state(t_ns, None, None, 0.0, 0.0, "released")
             return msgspec.structs.replace(base, t_ns=t_ns, status="refused", note=note)
 
     def observe(self, est: Estimate, t_s: float) -> ControlState:
         """Take one estimate (arrived at ``t_s``); the decision and state it leads to."""
         with self._lock:
             target = self.target_ul
-            unknown = est.volume_ul is None or any(p.volume_ul is None for p in est.predictions)
-            if est.flags.warming_up or est.flags.gap or unknown:
-                status, duty = "invalid", 0.0  # no volume to act on: unknown is not a number
+            f = est.flags
+            known = not (
+                est.volume_ul is None
+                or f.orientation_pending
+                or f.rest_pending
+                or any(p.volume_ul is None for p in est.predictions)
+            )
+            note = None
+            if f.warming_up or f.gap:
+                status, duty = "invalid", 0.0
                 self.reset()
-                est = _as_zero(est) if unknown else est
+            elif not known:
+                self.undecided += 1
+                status, duty = "undecided", self._explore(target, t_s)
+                note = (
+                    "orientation pending"
+                    if f.orientation_pending
+                    else ("rest pending" if f.rest_pending else "volume unknown")
+                )
+                self.reset()
             elif target is None:
                 status, duty = "released", 0.0
                 self.reset()
+            elif self._stalled:
+                status, duty = "no_response", 0.0
             else:
                 status, duty = "tracking", self._duty(target, est, t_s)
-            if duty > 0 and est.predictions[0].volume_ul > self.config.cutoff_ul:
+                if self._stall(duty, est.volume_ul, target, t_s):
+                    log.warning("%s: heated %.0f s without the volume rising: heater off until "
+                                "a new target", self.pouch, self.config.stall_s)  # fmt: skip
+                    status, duty = "no_response", 0.0
+            now = est.predictions[0].volume_ul if est.predictions else est.volume_ul
+            if known and now is not None and now > self.config.cutoff_ul and duty > 0:
                 status, duty = "over_volume", 0.0
             if status != "invalid":
                 self._valid_s = t_s
@@ -148,8 +271,10 @@ class Controller:
                     log.info("%s: estimates again", self.pouch)
                     self._timed_out = False
             self._decision = Decision(duty > 0, duty, "control") if duty > 0 else _OFF
-            predicted, horizon_s = self._prediction(est)
-            self.state = self._state(est.t_ns, est.volume_ul, predicted, horizon_s, duty, status)
+            predicted, horizon_s = self._prediction(est) if known else (None, 0.0)
+            measured = est.volume_ul if known else None
+            self.state = self._state(est.t_ns, measured, predicted, horizon_s, duty, status,
+                                     note=note)  # fmt: skip
             return self.state
 
     def decide(self, t_s: float) -> Decision:
@@ -169,6 +294,36 @@ class Controller:
     def next_change(self, t_s: float) -> float:
         return t_s + self.config.period_s
 
+    @property
+    def timed_out(self) -> bool:
+        """No valid estimate for ``timeout_s``: the heater is off."""
+        return self._timed_out
+
+    # ---- safety of the unknown -------------------------------------------------------------
+
+    def _explore(self, target: float | None, t_s: float) -> float:
+        """The bounded exploratory pulse for an undecided pouch (0 without one, or released)."""
+        c = self.config
+        if target is None or not (c.explore_s > 0 and c.explore_duty > 0):
+            return 0.0
+        if t_s - self._explore_from >= c.explore_every_s:
+            self._explore_from = t_s
+        return c.explore_duty if t_s - self._explore_from < c.explore_s else 0.0
+
+    def _stall(self, duty: float, volume: float, target: float, t_s: float) -> bool:
+        """Latch ``no_response`` once the pouch was heated ``stall_s`` without rising."""
+        c, h = self.config, self._heat
+        h.append((t_s, duty, volume))
+        while h and h[0][0] < t_s - c.stall_s:
+            h.popleft()
+        if h[-1][0] - h[0][0] < 0.95 * c.stall_s:
+            return False
+        t, d, v = (np.array(x) for x in zip(*h, strict=True))
+        early, late = float(np.mean(v[t < t[0] + 2.0])), float(np.mean(v[t > t[-1] - 2.0]))
+        far_below = target - late > max(2 * c.stall_ul, 0.2 * target)
+        self._stalled = float(np.mean(d)) >= 0.5 and late - early < c.stall_ul and far_below
+        return self._stalled
+
     # ---- what a controller decides ----------------------------------------------------------
 
     def _duty(self, target: float, est: Estimate, t_s: float) -> float:
@@ -184,8 +339,16 @@ class Controller:
     def reset(self) -> None:
         """Forget the transient state (estimates stopped or went invalid); keep what was learned."""
 
-    def _state(self, t_ns, measured, predicted, horizon_s, duty, status) -> ControlState:
+    def _extra(self) -> dict:
+        """Fields a controller adds to its ControlState (the MPC's plan)."""
+        return {}
+
+    def _state(self, t_ns, measured, predicted, horizon_s, duty, status, note=None) -> ControlState:
         target = self.target_ul
+        known = target is not None and predicted is not None
+        off = None
+        if duty <= 0:
+            off = "at_target" if status == "tracking" else status
         return ControlState(
             pouch=self.pouch,
             t_ns=t_ns,
@@ -196,17 +359,14 @@ class Controller:
             measured_ul=measured,
             predicted_ul=predicted,
             horizon_s=horizon_s,
-            error_ul=target - predicted if target is not None else 0.0,
+            error_ul=target - predicted if known else 0.0,
             duty=duty,
             heater_on=duty > 0,
+            note=note,
+            off_reason=off,
+            undecided_count=self.undecided,
+            **(self._extra() if status == "tracking" else {}),
         )
-
-
-def _as_zero(est: Estimate) -> Estimate:
-    """An estimate without volumes (its pouch's sign or rest pending), with 0 in their place
-    for the ControlState's numbers (its status says they are not measurements)."""
-    preds = [msgspec.structs.replace(p, height_mm=0.0, volume_ul=0.0) for p in est.predictions]
-    return msgspec.structs.replace(est, height_mm=0.0, volume_ul=0.0, predictions=preds)
 
 
 class Thermostat(Controller):
@@ -291,51 +451,123 @@ class Predictive(Controller):
         return self._duty_now
 
 
-CONTROLLERS: dict[str, type[Controller]] = {"predictive": Predictive, "thermostat": Thermostat}
+class MPC(Controller):
+    """Model-predictive control over a few candidate duty plans (see the module docstring).
 
-
-class RandomDuty:
-    """Random duty levels held for random times (seeded): training data for a control model.
-
-    A controller holds a duty between 0 and 1 for seconds at a time; the paper's
-    schedule only switches between 0 and 1. A model meant for control must have seen
-    the inputs it will get, so its training recordings follow this source
-    (``twin.record_offline(..., schedules={p: RandomDuty(seed, p)})``): a quarter of
-    the stretches off, a sixth at full power, the rest uniform in ``levels`` (where the
-    twin's pouches hold a volume). Every ``cycle_every`` stretches start a new
-    ``cycle``, so training can split the recording into segments.
+    Every ``period_s`` it asks ``state()`` (bound with :meth:`bind`; the estimator's copy of
+    this pouch's reservoir state) and rolls each plan forward (:class:`.planner.Planner`);
+    the cost of a plan is its predicted volumes' squared distance from the reference at
+    the times they are predicted for (above it ``overshoot_weight`` times more), plus
+    ``move_penalty`` per duty change. The reference ramps to the target as the
+    predictive controller's does, and is shifted by the integral of the measured error
+    (over ``integral_s``): the model's bias on a plant it was not trained on is taken
+    out by what is measured, not by what is predicted.
     """
 
-    def __init__(
-        self,
-        seed: int,
-        pouch: str = "",
-        *,
-        hold_s: tuple[float, float] = (2.0, 15.0),
-        levels: tuple[float, float] = (0.55, 1.0),
-        n: int = 4000,
-        cycle_every: int = 8,
-    ) -> None:
-        rng = derive_rng(seed, "duty", pouch)
-        self._ends = np.cumsum(rng.uniform(*hold_s, n))
-        kind = rng.uniform(size=n)
-        level = np.round(rng.uniform(*levels, n), 2)
-        self._duty = np.where(kind < 0.25, 0.0, np.where(kind < 0.4, 1.0, level))
-        self._cycle_every = cycle_every
+    name = "mpc"
 
-    def _index(self, t_s: float) -> int:
-        return int(np.searchsorted(self._ends, t_s + 1e-6, side="right"))
+    def __init__(self, *args, planner: Planner | None = None, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.planner = planner
+        self._source: Callable[[], object | None] | None = None
+        self.plan_s = 0.0
+        """Seconds spent planning, in all (the cost of the MPC)."""
+        self.plans = 0
+        self.reset()
 
-    def decide(self, t_s: float) -> Decision | None:
-        i = self._index(t_s)
-        if i >= len(self._ends):
-            return None
-        d = float(self._duty[i])
-        return Decision(d > 0, d, "control", cycle=i // self._cycle_every)
+    def bind(self, state: Callable[[], object | None], planner: Planner | None = None) -> None:
+        """Where the pouch's reservoir state comes from: a callable giving an
+        :class:`..estimation.estimator.PouchState`-like object (ring, t, pose, rest_local,
+        rest_height_mm, dv_dh), or None while there is none."""
+        self._source = state
+        if planner is not None:
+            self.planner = planner
 
-    def next_change(self, t_s: float) -> float:
-        i = self._index(t_s)
-        return float(self._ends[i]) if i < len(self._ends) else math.inf
+    @staticmethod
+    def planner_for(model, config: ControlConfig) -> Planner:
+        """The planner of ``config``'s candidate plans on ``model``."""
+        frames = max(1, round(config.plan_step_s * model.fps))
+        return Planner(model, constant_plans(config.duties, config.plan_steps), frames)
+
+    def reset(self) -> None:
+        self._ref: float | None = None
+        self._tick_s = -math.inf
+        self._integral = 0.0
+        self._measured_sum, self._measured_n = 0.0, 0
+        self._duty_now = 0.0
+        self._plan: list[float] = []
+        self._plan_volume: list[float] = []
+        self._predicted: float | None = None
+
+    def _reference(self) -> float | None:
+        return self._ref
+
+    def _prediction(self, est: Estimate) -> tuple[float, float]:
+        if self._predicted is None:
+            return est.predictions[-1].volume_ul, est.predictions[-1].horizon_s
+        return self._predicted, self.config.plan_step_s
+
+    def _extra(self) -> dict:
+        if not self._plan or self.planner is None:
+            return {}
+        return {"plan": self._plan, "plan_step_s": self.planner.step_s,
+                "plan_volume_ul": self._plan_volume,
+                "plan_horizons_s": [round(float(a), 4)
+                                    for a in self.planner.ahead_s[:, -1]]}  # fmt: skip
+
+    def _duty(self, target: float, est: Estimate, t_s: float) -> float:
+        c = self.config
+        self._measured_sum += est.volume_ul
+        self._measured_n += 1
+        first = self._ref is None
+        if first:
+            self._ref = max(0.0, est.volume_ul) if c.ramp_ul_s else target
+            self._tick_s = t_s
+        dt = t_s - self._tick_s
+        if dt < c.period_s and not first:
+            return self._duty_now
+        self._tick_s = t_s
+        step = c.ramp_ul_s * dt if c.ramp_ul_s else math.inf
+        self._ref = float(np.clip(target, self._ref - step, self._ref + step))
+        measured = self._measured_sum / self._measured_n
+        self._measured_sum, self._measured_n = 0.0, 0
+        if self._ref == target and abs(target - measured) < 0.25 * target:
+            self._integral += (target - measured) * dt / c.integral_s
+            self._integral = float(np.clip(self._integral, -0.3 * target, 0.3 * target))
+        st = self._source() if self._source is not None else None
+        if st is None or self.planner is None:
+            self._plan, self._predicted = [], None
+            self._duty_now = 0.0
+            return 0.0
+        started = time.perf_counter()
+        pose = st.pose
+        markers = np.asarray(est.predictions[0].markers, dtype=np.float64)
+        local = (markers - pose[3]) @ pose[:3].T
+        u = self.planner.encode(local, st.rest_local, self._duty_now)
+        vol = self.planner.predict(st.ring, st.t, u, st.rest_local, st.rest_height_mm, st.dv_dh)
+        ahead = self.planner.ahead_s
+        # the reference at each predicted time: on its ramp towards the target
+        r = c.ramp_ul_s
+        ref = np.clip(target, self._ref - r * ahead, self._ref + r * ahead) if r else target + 0 * ahead
+        err = (vol - (ref + self._integral)[None]) / max(target, 1.0)
+        err = np.where(err > 0, np.sqrt(c.overshoot_weight) * err, err)
+        cost = np.mean(err * err, axis=(1, 2))
+        plans = self.planner.plans
+        moves = np.diff(np.concatenate([np.full((len(plans), 1), self._duty_now), plans], 1), 1)
+        cost += c.move_penalty * np.mean(moves * moves, axis=1)
+        best = int(np.argmin(cost))
+        self._plan = [float(d) for d in plans[best]]
+        self._plan_volume = [round(float(v), 1) for v in vol[best, :, -1]]
+        self._predicted = float(vol[best, 0, 0])
+        self._duty_now = round(float(plans[best, 0]), 2)
+        self.plan_s += time.perf_counter() - started
+        self.plans += 1
+        return self._duty_now
+
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    "predictive": Predictive, "thermostat": Thermostat, "mpc": MPC,
+}  # fmt: skip
 
 
 class StepResponse(NamedTuple):

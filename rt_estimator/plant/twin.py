@@ -397,6 +397,10 @@ class Twin:
         """The second half of :meth:`step`: heat at ``duty`` for one frame period."""
         _integrate(self._s, self._p, float(duty), self.dt, self._nsub)
 
+    def set_room(self, room_c: float) -> None:
+        """Change the ambient temperature from now on (a disturbance, for the closed loop)."""
+        self._p[TA] = room_c + 273.15
+
     height_mm = property(lambda self: float(self.aux[AUX_HEIGHT]))
     volume_ul = property(lambda self: float(self.aux[_V]))
     plate_c = property(lambda self: float(self.aux[_TPC]))

@@ -103,6 +103,7 @@ __all__ = [
     "VARIANTS",
     "RoughCapture",
     "Variant",
+    "VariantPlant",
     "VariantRun",
     "draw_variant_pouch",
     "label_permutation",
@@ -492,3 +493,68 @@ def simulate_variant(
     np.maximum(t_ns, 0, out=t_ns)
     a = aux.T
     return VariantRun(t_ns, noisy, true, a[0], a[1], heater, a[2], a[3], a[4], delivered, params)
+
+
+class VariantPlant:
+    """One pouch of a variant, frame by frame (the closed loop's plant; the twin's
+    :class:`.twin.Twin` interface): ``step(duty)`` heats one frame and returns its markers.
+
+    The same kernel as :func:`simulate_variant`, one frame per call, so a run driven
+    frame by frame with the same duties gives the same frames. ``room_c`` may be changed
+    mid-run (an ambient step); ``delivered`` is False for a frame the capture never sent.
+    """
+
+    def __init__(
+        self,
+        variant: Variant | str,
+        *,
+        seed: int = 0,
+        pouch: str = "",
+        capture: CaptureParams | None = None,
+    ) -> None:
+        v = VARIANTS[variant] if isinstance(variant, str) else variant
+        capture = capture or CaptureParams()
+        if v.noise_mm is not None:
+            capture = msgspec.structs.replace(capture, noise_mm=v.noise_mm)
+        self.variant, self.capture = v, capture
+        self.params, self._x = draw_variant_pouch(v, seed, pouch)
+        self._p = self.params.vector()
+        self._s = np.empty(_NS)
+        _rest_v(self._p, self._x, self._s)
+        self._cs = np.zeros(_NCS, dtype=np.int64)
+        self._fs = np.zeros(_NFS)
+        self._rng = cap.new_rng(seed, zlib.crc32(pouch.encode()), zlib.crc32(v.name.encode()))
+        self._c = capture.vector()
+        self._quiet = self._c.copy()
+        self._quiet[:2] = 0.0
+        self._r = v.rough.vector(capture.rate_hz)
+        self._labels = np.argsort(label_permutation(v.labels))
+        self._kind = _PHYS[v.physics]
+        self.dt = 1.0 / capture.rate_hz
+        self._nsub = max(1, math.ceil(self.dt / MAX_SUBSTEP_S))
+        self._heater = np.zeros(1)
+        self._noisy, self._true = np.empty((1, 5, 3)), np.empty((1, 5, 3))
+        self._aux = np.zeros((1, _NAUX))
+        self._jitter = np.zeros(1, dtype=np.int64)
+        self._delivered = np.ones(1, dtype=np.bool_)
+        self.markers = self._noisy[0]
+        self.frame = 0
+
+    def step(self, duty: float) -> np.ndarray:
+        """Observe this frame, then heat at ``duty`` until the next; its markers (5, 3)."""
+        self._heater[0] = duty
+        _run_v(self._p, self._x, self._kind, self._labels, self._c, self._quiet, self._r,
+               self.variant.capture == "rough", self._heater, self.dt, self._nsub, self._s,
+               self._cs, self._fs, self._rng, self._noisy, self._true, self._aux, self._jitter,
+               self._delivered)  # fmt: skip
+        self.frame += 1
+        return self.markers
+
+    def set_room(self, room_c: float) -> None:
+        """Change the ambient temperature from now on (a disturbance)."""
+        self._p[TA] = room_c + 273.15
+
+    volume_ul = property(lambda self: float(self._aux[0, 1]))
+    height_mm = property(lambda self: float(self._aux[0, 0]))
+    jitter_ns = property(lambda self: int(self._jitter[0]))
+    delivered = property(lambda self: bool(self._delivered[0]))

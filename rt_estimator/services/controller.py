@@ -9,24 +9,127 @@ sources, so the safety and the final OFF are the schedule mode's.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
+import math
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import NamedTuple
 
 import zenoh
 
 from ..bus.keys import controller_key, key
-from ..bus.messages import ControlState, Estimate, MessageError, Target, Truth, decode, encode
+from ..bus.messages import (
+    NAME_PATTERN,
+    ControlState,
+    Estimate,
+    HeaterCommand,
+    MessageError,
+    Target,
+    Truth,
+    decode,
+    encode,
+)
+from ..core.geometry import volume_per_mm
+from ..core.model import Model
+from ..estimation.calibration import RigCalibration
+from ..estimation.config import EstimatorConfig
+from ..estimation.estimator import Estimator
+from ..estimation.intake import Rejected
 from ..plant.actuator import Actuator
-from ..plant.control import Controller
+from ..plant.control import CONTROLLERS, MPC, ControlConfig, Controller
 from .actuator import run_actuators
 
-__all__ = ["ControlTrace", "Phase", "grasp_sequence", "run_control", "run_grasp", "send_target"]
+__all__ = [
+    "ControlTrace",
+    "Phase",
+    "config_for",
+    "grasp_sequence",
+    "make_controllers",
+    "read_targets",
+    "run_control",
+    "run_grasp",
+    "send_target",
+]
 
 log = logging.getLogger(__name__)
+
+
+def config_for(pouch: str, calibration: RigCalibration | None, **overrides) -> ControlConfig:
+    """A pouch's controller configuration from its calibration (largest volume, delay, gain;
+    the twin's where none was measured) and the command line's ``overrides``."""
+    pc = calibration.pouches.get(pouch) if calibration is not None else None
+    if pc is None:
+        return ControlConfig.tuned(**overrides)
+    gain = None
+    if pc.gain_mm_per_s is not None:
+        # rise rate in µL/s: mm/s × µL per mm (the paper pouch's geometry; Eq. 7 is linear)
+        gain = pc.gain_mm_per_s * volume_per_mm()
+    return ControlConfig.tuned(pc.max_volume_ul, delay_s=pc.delay_s, gain_ul_per_s=gain,
+                               **overrides)  # fmt: skip
+
+
+def make_controllers(
+    kind: str,
+    targets: dict[str, float | None],
+    calibration: RigCalibration | None = None,
+    *,
+    model: Model | None = None,
+    **overrides,
+) -> list[Controller]:
+    """One controller of ``kind`` per pouch of ``targets`` (None: no target yet), each
+    configured from its calibration (:func:`config_for`). ``mpc`` needs the ``model``.
+    ValueError for a target out of a pouch's range (saying which and why)."""
+    out = []
+    for pouch, target in targets.items():
+        config = config_for(pouch, calibration, **overrides)
+        if kind == "mpc":
+            if model is None:
+                raise ValueError("--controller mpc needs --model (the control model)")
+            out.append(MPC(pouch, config, target, planner=MPC.planner_for(model, config)))
+        else:
+            out.append(CONTROLLERS[kind](pouch, config, target))
+    return out
+
+
+def read_targets(path: Path) -> dict[str, float | None]:
+    """Per-pouch targets from a file: a JSON object {"pouch": µL or null}, or lines
+    ``POUCH=UL`` (``#`` starts a comment). ValueError naming the file and the line."""
+    text = path.read_text()
+    if text.lstrip().startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not JSON: {exc}") from None
+        items = list(data.items())
+    else:
+        items = []
+        for n, line in enumerate(text.splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            pouch, eq, value = line.partition("=")
+            if not eq:
+                raise ValueError(f"{path}:{n}: expected POUCH=UL, got {line!r}")
+            items.append((pouch.strip(), value.strip()))
+    out: dict[str, float | None] = {}
+    for pouch, value in items:
+        if not re.fullmatch(NAME_PATTERN, str(pouch)):
+            raise ValueError(f"{path}: {pouch!r} is not a pouch name")
+        try:
+            v = None if value in (None, "release") else float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: {pouch}: {value!r} is not a volume in µL") from None
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{path}: {pouch}: {value!r} is not a volume in µL")
+        out[pouch] = v
+    if not out:
+        raise ValueError(f"{path}: no targets in it")
+    return out
 
 
 @dataclass
@@ -47,6 +150,54 @@ def _receive(sub, handle: Callable[[bytes], None]) -> None:
             log.exception("handling a message on %s failed", sample.key_expr)
 
 
+class _OwnEstimator:
+    """The MPC's estimator, in the controller's process: the markers and heater commands of
+    its pouches in, estimates out, and each pouch's reservoir state for the planner.
+
+    The estimator on the bus publishes predictions, not its reservoir state (N floats a
+    frame per pouch, and a model change would swap it under the controller's feet); one
+    more estimator per controlled pouch costs what the daemon spends on it (docs/control.md).
+    """
+
+    def __init__(self, model: Model, config: EstimatorConfig, mpcs: dict[str, MPC]) -> None:
+        self.est = Estimator(model, config)
+        self.est.warm()
+        self.mpcs = mpcs
+        self.lock = threading.Lock()
+        for pouch, c in mpcs.items():
+            c.bind(self._state(pouch))
+            if c.planner is not None:
+                c.planner.warm()
+
+    def _state(self, pouch: str) -> Callable[[], object | None]:
+        return lambda: self.est.pouch_state(pouch)
+
+    def frames(self, key_expr: str, payload: bytes) -> list[Estimate]:
+        """Estimates of the controlled pouches in one frame (per-pouch or a rig's)."""
+        with self.lock:
+            if key_expr.startswith("lpm/rig/"):
+                st = self.est.process_rig(key_expr, payload, time.time_ns())
+                if isinstance(st, Rejected):
+                    return []
+                return [e for e in self.est.estimates(st) if e.pouch in self.mpcs]
+            out = self.est.process(key_expr, payload, time.time_ns())
+            return [out] if isinstance(out, Estimate) else []
+
+    def heater(self, payload: bytes) -> None:
+        cmd = decode(HeaterCommand, payload)
+        with self.lock:
+            self.est.heater.add(cmd.pouch, cmd.t_ns, cmd.level)
+
+
+def _receive_samples(sub, handle: Callable[[object], None]) -> None:
+    """Hand every sample to ``handle`` until the session closes."""
+    for sample in sub:
+        try:
+            handle(sample)
+        except Exception:  # a bad frame or a bug must not stop the heater's safety
+            log.exception("handling a message on %s failed", sample.key_expr)
+
+
 def run_control(
     session: zenoh.Session,
     controllers: Sequence[Controller],
@@ -54,6 +205,8 @@ def run_control(
     *,
     actuator: dict | None = None,
     traces: dict[str, ControlTrace] | None = None,
+    model: Model | None = None,
+    estimator: EstimatorConfig | None = None,
 ) -> None:
     """Run ``controllers`` live until ``stop``: estimates and targets in, heater and state out.
 
@@ -63,11 +216,24 @@ def run_control(
     ``lpm/<pouch>/control``. The heaters are driven by :func:`run_actuators` with the
     controllers as decision sources, so the safety and the final OFF are the schedule
     mode's. ``traces``, if given, collects states (and truth) per pouch for a plot.
+
+    An :class:`..plant.control.MPC` needs its pouch's reservoir state: its estimates come
+    from an estimator of ``model`` in this process (``estimator``: its configuration),
+    fed the pouch's markers (``lpm/<pouch>/markers`` and ``lpm/rig/*/markers``) and
+    heater commands, not from ``lpm/<pouch>/estimate``.
     """
     t0 = time.monotonic()
 
     def clock() -> float:
         return time.monotonic() - t0
+
+    mpcs = {c.pouch: c for c in controllers if isinstance(c, MPC)}
+    own = None
+    if mpcs:
+        if model is None:
+            raise ValueError("the MPC needs the control model (--model)")
+        own = _OwnEstimator(model, estimator or EstimatorConfig(), mpcs)
+    pubs: dict[str, zenoh.Publisher] = {}
 
     def on_estimate(c: Controller, pub, trace: ControlTrace | None) -> Callable[[bytes], None]:
         def handle(payload: bytes) -> None:
@@ -107,17 +273,32 @@ def run_control(
 
         return handle
 
+    def on_frames() -> Callable:
+        def handle(sample) -> None:
+            for est in own.frames(str(sample.key_expr), sample.payload.to_bytes()):
+                c = mpcs[est.pouch]
+                state = c.observe(est, clock())
+                pubs[c.pouch].put(encode(state))
+                if traces is not None:
+                    traces[c.pouch].states.append(state)
+
+        return handle
+
     ring = zenoh.handlers.RingChannel
     jobs = []
     for c in controllers:
-        pub = session.declare_publisher(key(c.pouch, "control"))
+        pub = pubs[c.pouch] = session.declare_publisher(key(c.pouch, "control"))
         trace = traces.setdefault(c.pouch, ControlTrace()) if traces is not None else None
-        jobs.append(
-            (
-                session.declare_subscriber(key(c.pouch, "estimate"), ring(16)),
-                on_estimate(c, pub, trace),
+        if c.pouch in mpcs:
+            jobs.append((session.declare_subscriber(key(c.pouch, "heater"), ring(64)),
+                         own.heater))  # fmt: skip
+        else:
+            jobs.append(
+                (
+                    session.declare_subscriber(key(c.pouch, "estimate"), ring(16)),
+                    on_estimate(c, pub, trace),
+                )
             )
-        )
         jobs.append(
             (session.declare_subscriber(key(c.pouch, "target"), ring(16)), on_target(c, pub))
         )
@@ -127,6 +308,11 @@ def run_control(
             )
     for sub, handle in jobs:
         threading.Thread(target=_receive, args=(sub, handle), daemon=True).start()
+    if own is not None:
+        frames = on_frames()
+        for expr in [key(p, "markers") for p in mpcs] + ["lpm/rig/*/markers"]:
+            sub = session.declare_subscriber(expr, ring(256))
+            threading.Thread(target=_receive_samples, args=(sub, frames), daemon=True).start()
     # One token per pouch (`rt-estimator status` lists them), once its subscriptions are in.
     tokens = [session.liveliness().declare_token(controller_key(c.pouch)) for c in controllers]
     actuators = [
@@ -241,6 +427,8 @@ def run_grasp(
     close_timeout_s: float = 90.0,
     release_s: float = 15.0,
     actuator: dict | None = None,
+    model: Model | None = None,
+    estimator: EstimatorConfig | None = None,
 ) -> tuple[dict[str, ControlTrace], list[Phase]]:
     """:func:`grasp_sequence` beside :func:`run_control`: what each finger did, and the phases."""
     traces: dict[str, ControlTrace] = {}
@@ -254,6 +442,7 @@ def run_grasp(
 
     worker = threading.Thread(target=sequence, daemon=True)
     worker.start()
-    run_control(session, controllers, stop, actuator=actuator, traces=traces)
+    run_control(session, controllers, stop, actuator=actuator, traces=traces, model=model,
+                estimator=estimator)  # fmt: skip
     worker.join(5)
     return traces, phases
