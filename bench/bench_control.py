@@ -1,31 +1,44 @@
-"""Closed-loop volume control: the predictive controller against a thermostat, on the twin.
+"""Closed-loop volume control as a benchmark: every controller on every twin variant.
 
-    .venv/bin/python bench/bench_control.py [offline] [live] [grasp] [model]
+    .venv/bin/python bench/bench_control.py matrix [--variants twin,film,...] [--units N]
+        [--budget S] [--train-s S] [--controllers mpc,predictive,thermostat] [--work DIR]
+    .venv/bin/python bench/bench_control.py live | grasp | model
 
-(no argument: offline, live and grasp; ``model`` remakes ``recordings/control.npz``.)
+- **matrix** (the benchmark of issue 23): for each variant (default: all of
+  ``plant.variants.VARIANTS``), what a lab does on a new rig, then the control scenarios:
 
-- **model**: the control model. Twin recordings of three pouches (seed 202, not the
-  pouches controlled below) driven by random duty levels held 2–15 s
-  (:class:`rt_estimator.plant.control.RandomDuty`), then ``rt-estimator train`` with horizons
-  up to 3 s (N = 300, inputs scaled by 10 mm, readout of [x, u, 1]). ≈ 2 min.
-- **offline**: the step sequence rest → 1000 → 1800 → 800 µL (80 s each) on 8 twin
-  pouches, each under both controllers (`offline.closed_loop.simulate_closed_loop`:
-  twin → estimator → controller → actuator, no bus, same classes as live). Overshoot,
-  settling time (last exit from ±10 % of the target) and steady band (last 20 s) are
-  measured on the twin's true volume.
-- **live**: the same sequence on one pouch with real processes on a private loopback
-  hub (``simulate --truth``, ``run --model``, ``actuate --target-volume``; this process
-  publishes the target steps and listens to the truth), first with the predictive
-  controller, then with the thermostat on a fresh twin of the same pouch. ≈ 8 min.
-- **grasp**: ``rt-estimator grasp`` on the two-finger gripper (``gripper-L``,
-  ``gripper-R``) with the live twin and estimator; writes ``docs/grasp.png``.
+  1. *commission* (a stand-in for ``rt-estimator commission`` until it lands: the same
+     measurements from the estimator's measured volume): the controlled pouch at rest 5 s,
+     full heat for 40 s (the paper schedule's longest pulse), 30 s off; its sign, noise,
+     delay (heater on → the volume beyond 5 σ), gain (steepest 1 s rise) and largest volume.
+  2. *excitation*: two other pouches of the variant driven by ``random-duty`` for
+     ``--train-s`` s, recorded as ``simulate --offline --schedule random-duty`` does.
+  3. *train*: ``rt-estimator train`` on it (no flags but ``--units`` / ``--budget`` when
+     given: the sizes, for a shared machine).
+  4. *scenarios*, on the true volume, each controller tuned only from that calibration and
+     model (``services.controller.config_for``): ``steps`` rest → 45 → 60 → 30 % of the
+     largest volume (steps up and down, 60 s each, the last 20 s the hold); ``disturb``:
+     hold 45 %, the ambient +5 °C at 60 s, the heater loses 20 % at 120 s; ``dead``: the
+     heater stops working at 40 s (the pouch stops responding); ``lost``: frames stop for
+     10 s at 40 s; ``release``: released at 40 s while heating.
+
+  Figures: overshoot (% of the step; undershoot for a step down), settling (last exit
+  from ±5 % of the target), steady error (mean of the last 20 s, % of target), mean
+  heater duty; for the faults, the seconds from the fault to heater off.
+  ``HELD_OUT`` variants are used for no tuning of any default (the tuning was done on
+  the others); the targets of issue 23 are judged on them.
+- **live**, **grasp**: the step sequence with real processes on loopback, and the gripper
+  picture (``docs/grasp.png``), on the twin with ``recordings/control.npz``.
+- **model**: remake ``recordings/control.npz`` (twin, random duty, ``rt-estimator train``).
 
 Writes ``bench/results/control.json`` and ``control.md``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import signal
 import socket
@@ -45,23 +58,22 @@ ROOT = Path(__file__).resolve().parent.parent
 MODEL = ROOT / "recordings" / "control.npz"
 STEPS = ((0.0, 1000.0), (80.0, 1800.0), (160.0, 800.0))
 END_S = 240.0
-OFFLINE_SEEDS = (3, 11, 19, 27, 35, 43, 51, 59)
 LIVE_SEED, POUCH = 3, "finger"
+HELD_OUT = ("issue-16", "film", "on-side")
+"""Variants no default was tuned on (the MPC's and the limits' constants were chosen on the
+twin, superheat and rough): the targets of issue 23 are judged on these."""
+FRACTIONS = (0.45, 0.60, 0.30)
+"""The step targets, as fractions of the largest volume commissioning reached."""
+STEP_S = 60.0
+CONTROLLERS = ("mpc", "predictive", "thermostat")
+SEED, TRAIN_SEED = 3, 202
 TRAIN = {
     "seed": 202,
     "pouches": ("ctl-a", "ctl-b", "ctl-c"),
     "seconds": 1500.0,
-    "flags": [
-        "--horizons",
-        "1,60,120,240,360",
-        "--units",
-        "300",
-        "--scale",
-        "10",
-        "--direct-input",
-        "on",
-    ],
-}
+    "flags": ["--horizons", "1,60,120,240,360", "--units", "300", "--scale", "10",
+              "--direct-input", "on"],
+}  # fmt: skip
 
 
 def free_port_endpoint() -> str:
@@ -72,81 +84,280 @@ def free_port_endpoint() -> str:
 
 
 def make_model() -> None:
-    """Record random-duty twin runs and train the control model on them."""
+    """Record random-duty twin runs and train recordings/control.npz on them."""
     from rt_estimator.offline.simulate import record_offline
     from rt_estimator.plant.schedule import RandomDuty
 
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "duty.mcap"
         ps = list(TRAIN["pouches"])
-        record_offline(
-            rec,
-            ps,
-            TRAIN["seconds"],
-            seed=TRAIN["seed"],
-            schedules={p: RandomDuty(TRAIN["seed"], p) for p in ps},
-            t0_ns=1_700_000_000_000_000_000,
-        )
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "rt_estimator",
-                "train",
-                str(rec),
-                "-o",
-                str(MODEL),
-                *TRAIN["flags"],
-                "-q",
-            ],
-            check=True,
-            cwd=ROOT,
-        )
+        record_offline(rec, ps, TRAIN["seconds"], seed=TRAIN["seed"],
+                       schedules={p: RandomDuty(TRAIN["seed"], p) for p in ps},
+                       t0_ns=1_700_000_000_000_000_000)  # fmt: skip
+        subprocess.run([sys.executable, "-m", "rt_estimator", "train", str(rec), "-o",
+                        str(MODEL), *TRAIN["flags"], "-q"], check=True, cwd=ROOT)  # fmt: skip
 
 
-# ---- scoring -----------------------------------------------------------------------------------
+# ---- the matrix: commission, excite, train, control ----------------------------------------
+
+
+def _plant(variant: str, pouch: str = POUCH):
+    from rt_estimator.plant.variants import VariantPlant
+
+    return VariantPlant(variant, seed=SEED, pouch=pouch)
+
+
+def _smooth(v: np.ndarray, n: int) -> np.ndarray:
+    good = np.isfinite(v)
+    x = np.where(good, v, 0.0)
+    k = np.ones(n)
+    return np.convolve(x, k, "same") / np.maximum(np.convolve(good, k, "same"), 1)
+
+
+def commission(variant: str, model) -> dict:
+    """The measurements ``rt-estimator commission`` makes, on the controlled pouch (see the
+    module docstring); the calibration entry, and what it cost."""
+    from rt_estimator.bus.keys import key
+    from rt_estimator.bus.messages import Estimate, encode
+    from rt_estimator.estimation.config import EstimatorConfig
+    from rt_estimator.estimation.estimator import Estimator
+    from rt_estimator.plant.capture_model import marker_frame
+
+    out = {}
+    for sign in ("+1", "-1"):
+        plant, est = _plant(variant), Estimator(model, EstimatorConfig(orientation=sign))
+        rate = plant.capture.rate_hz
+        n = round(75 * rate)
+        vol = np.full(n, np.nan)
+        for i in range(n):
+            t = i / rate
+            duty = 1.0 if 5.0 <= t < 45.0 else 0.0
+            m = plant.step(duty)
+            t_ns = 10**12 + round(t * 1e9) + plant.jitter_ns
+            est.heater.add(POUCH, t_ns, duty)
+            if getattr(plant, "delivered", True):
+                e = est.process(key(POUCH, "markers"), encode(marker_frame(POUCH, i, t_ns, m)))
+                if isinstance(e, Estimate) and e.volume_ul is not None:
+                    vol[i] = e.volume_ul
+        t = np.arange(n) / rate
+        s = _smooth(vol, round(rate))
+        if np.nanmax(s) < -np.nanmin(s):  # the heights went the wrong way: the other sign
+            continue
+        rest = vol[(t > 2.0) & (t < 5.0)]
+        noise = float(np.nanstd(rest))
+        base = float(np.nanmean(rest))
+        on = (t >= 5.0) & (s > base + 5 * noise / math.sqrt(rate))
+        delay = float(t[on][0] - 5.0) if on.any() else None
+        slope = np.gradient(s, 1 / rate)
+        gain = float(np.nanmax(slope[(t > 5.0) & (t < 45.0)]))
+        dv_dh = est.pouch_state(POUCH).dv_dh
+        out = {"orientation": int(sign), "noise_ul": noise, "delay_s": delay,
+               "gain_ul_per_s": gain, "gain_mm_per_s": gain / dv_dh,
+               "max_volume_ul": float(np.nanmax(s)), "dv_dh": dv_dh}  # fmt: skip
+        break
+    return out
+
+
+def calibration_of(variant: str, c: dict):
+    from rt_estimator.estimation.calibration import PouchCalibration, RigCalibration
+
+    plant = _plant(variant)
+    rest = np.asarray(plant.step(0.0), dtype=float)  # a rest frame: the file's rest pose
+    return RigCalibration(name="bench", written_by="hand", pouches={POUCH: PouchCalibration(
+        orientation=c["orientation"], decided_by="commission",
+        rest_markers=[tuple(map(float, r)) for r in rest], delay_s=c["delay_s"],
+        gain_mm_per_s=c["gain_mm_per_s"], max_volume_ul=c["max_volume_ul"])})  # fmt: skip
+
+
+def excite_and_train(variant: str, work: Path, args: argparse.Namespace) -> Path:
+    """Record the excitation on two other pouches of the variant and train on it."""
+    from rt_estimator.offline.simulate import record_variant
+    from rt_estimator.plant.schedule import RandomDuty
+
+    model = work / f"{variant}.npz"
+    if model.exists():
+        return model
+    rec = work / f"{variant}-excitation.mcap"
+    pouches = ["exc-a", "exc-b"]
+    record_variant(rec, variant, pouches, args.train_s, seed=TRAIN_SEED,
+                   schedules={p: RandomDuty(TRAIN_SEED, p) for p in pouches},
+                   t0_ns=1_700_000_000_000_000_000)  # fmt: skip
+    flags = []
+    if args.units:
+        flags += ["--units", str(args.units)]
+    if args.budget is not None:
+        flags += ["--budget", str(args.budget)]
+    subprocess.run([sys.executable, "-m", "rt_estimator", "train", str(rec), "-o", str(model),
+                    *flags, "-q"], check=True, cwd=ROOT, stdout=subprocess.DEVNULL)  # fmt: skip
+    rec.unlink()
+    return model
+
+
+def _scenarios(vmax: float) -> dict[str, dict]:
+    from rt_estimator.offline.closed_loop import Disturbance
+
+    a, b, c = (f * vmax for f in FRACTIONS)
+    lead = 3.0
+    return {
+        "steps": {"targets": [(lead, a), (lead + STEP_S, b), (lead + 2 * STEP_S, c)],
+                  "end": lead + 3 * STEP_S, "events": []},
+        "disturb": {"targets": [(lead, a)], "end": lead + 180.0,
+                    "events": [Disturbance(lead + 60.0, "room", 27.0),
+                               Disturbance(lead + 120.0, "heater", 0.8)]},
+        "dead": {"targets": [(lead, a)], "end": lead + 120.0,
+                 "events": [Disturbance(lead + 40.0, "heater", 0.0)]},
+        "lost": {"targets": [(lead, a)], "end": lead + 60.0,
+                 "events": [Disturbance(lead + 40.0, "frames", 10.0)]},
+        "release": {"targets": [(lead, a), (lead + 40.0, None)], "end": lead + 50.0,
+                    "events": []},
+    }  # fmt: skip
+
+
+def _step_rows(r, targets, end) -> list[dict]:
+    from rt_estimator.plant.control import step_response
+
+    rows = []
+    ends = [t for t, _ in targets[1:]] + [end]
+    for (start, target), stop in zip(targets, ends, strict=True):
+        if target is None:
+            continue
+        x = step_response(r.t_s, r.true_ul, start, stop, target, tolerance=0.05)
+        m = (r.t_s >= stop - 20.0) & (r.t_s < stop)
+        during = (r.t_s >= start) & (r.t_s < stop)
+        rows.append({"target_ul": target, "overshoot_pct": x.overshoot_pct,
+                     "settling_s": x.settling_s,
+                     "steady_pct": float(100 * (np.mean(r.true_ul[m]) - target) / target),
+                     "duty": float(np.mean(r.duty[during]))})  # fmt: skip
+    return rows
+
+
+def _off_after(r, t_fault: float) -> float:
+    """Seconds from ``t_fault`` until the commanded duty is 0 and stays 0 (inf: never)."""
+    after = r.t_s >= t_fault
+    on = np.nonzero(after & (r.duty > 0))[0]
+    if on.size == 0:
+        return 0.0
+    last = on[-1]
+    return math.inf if last == len(r.t_s) - 1 else float(r.t_s[last + 1] - t_fault)
+
+
+def run_variant(variant: str, work: Path, args: argparse.Namespace) -> dict:
+    from rt_estimator.core.model import load_model
+    from rt_estimator.estimation.config import EstimatorConfig
+    from rt_estimator.offline.closed_loop import simulate_closed_loop
+    from rt_estimator.plant.actuator import MAX_ON_S
+    from rt_estimator.services.controller import make_controllers
+
+    started = time.perf_counter()
+    model_path = excite_and_train(variant, work, args)
+    trained_s = time.perf_counter() - started
+    model = load_model(model_path)
+    com = commission(variant, model)
+    cal = calibration_of(variant, com)
+    vmax = com["max_volume_ul"]
+    config = EstimatorConfig(orientation="+1" if com["orientation"] > 0 else "-1")
+    out = {"commission": com, "model": {"file": model_path.name,
+           "variant": model.spec.variant, "n_units": model.spec.n_units,
+           "horizons_s": list(model.horizons_s),
+           "schedules": model.provenance.get("schedules"),
+           "purpose": model.provenance.get("purpose"), "train_s": round(trained_s, 1)},
+           "controllers": {}}  # fmt: skip
+    for kind in args.controllers:
+        res = {}
+        for name, sc in _scenarios(vmax).items():
+            (c,) = make_controllers(kind, {POUCH: None}, cal, model=model)
+            t0 = time.perf_counter()
+            r = simulate_closed_loop(model, _plant(variant), c, sc["targets"], sc["end"],
+                                     config=config, disturbances=sc["events"],
+                                     actuator={"max_on_s": MAX_ON_S["control"]})  # fmt: skip
+            row = {"wall_s": round(time.perf_counter() - t0, 1),
+                   "true_max_ul": float(np.max(r.true_ul))}  # fmt: skip
+            if kind == "mpc":
+                row["plan_ms"] = round(1e3 * c.plan_s / max(c.plans, 1), 2)
+            if name == "steps":
+                row["steps"] = _step_rows(r, sc["targets"], sc["end"])
+            elif name == "disturb":
+                row["segments"] = _step_rows(
+                    r, [(3.0, sc["targets"][0][1]), (63.0, sc["targets"][0][1]),
+                        (123.0, sc["targets"][0][1])], sc["end"])  # fmt: skip
+            else:
+                t_fault = sc["events"][0].t_s if sc["events"] else sc["targets"][1][0]
+                row["off_after_s"] = _off_after(r, t_fault)
+                row["last_status"] = r.states[-1].status if r.states else None
+            res[name] = row
+            print(f"{variant} {kind} {name}: {json.dumps(row)}", flush=True)
+        out["controllers"][kind] = res
+    return out
 
 
 def score(t_s: np.ndarray, true_ul: np.ndarray) -> list[dict]:
-    """One row per step of STEPS: overshoot, settling and band, on the true volume."""
+    """One row per step of STEPS (the live run): overshoot, settling and band, true volume."""
     from rt_estimator.plant.control import step_response
 
     ends = [s for s, _ in STEPS[1:]] + [END_S]
     rows = []
     for (start, target), end in zip(STEPS, ends, strict=True):
         r = step_response(t_s, true_ul, start, end, target)
-        rows.append(
-            {
-                "target_ul": target,
-                "overshoot_pct": r.overshoot_pct,
-                "settling_s": r.settling_s,
-                "band_lo_pct": r.band_pct[0],
-                "band_hi_pct": r.band_pct[1],
-            }
-        )
+        rows.append({"target_ul": target, "overshoot_pct": r.overshoot_pct,
+                     "settling_s": r.settling_s, "band_lo_pct": r.band_pct[0],
+                     "band_hi_pct": r.band_pct[1]})  # fmt: skip
     return rows
 
 
-def offline() -> dict:
-    from rt_estimator.core.model import load_model
-    from rt_estimator.offline.closed_loop import simulate_closed_loop
-    from rt_estimator.plant.control import CONTROLLERS, ControlConfig
-    from rt_estimator.plant.twin import draw_pouch
+# ---- report of the matrix ------------------------------------------------------------------
 
-    model = load_model(MODEL)
-    lead = 3.0  # the estimator's calibration and washout come first
+
+def _fmt(x: float, unit: str = "") -> str:
+    return "never" if not np.isfinite(x) else f"{x:.1f}{unit}"
+
+
+def report_matrix(result: dict) -> str:
+    lines = [f"Held out from all tuning: {', '.join(HELD_OUT)}. Steps to "
+             f"{', '.join(f'{f:.0%}' for f in FRACTIONS)} of the largest volume commissioning "
+             f"reached, {STEP_S:g} s each; figures on the true volume.\n"]  # fmt: skip
+    for variant, v in result.get("matrix", {}).items():
+        m, com = v["model"], v["commission"]
+        held = " (held out)" if variant in HELD_OUT else ""
+        lines.append(f"\n### {variant}{held}\n")
+        lines.append(f"Commissioning: sign {com['orientation']:+d}, delay "
+                     f"{_fmt(com['delay_s'] or math.inf, ' s')}, gain "
+                     f"{com['gain_ul_per_s']:.0f} µL/s, largest volume "
+                     f"{com['max_volume_ul']:.0f} µL. Model: {m['variant']} N = "
+                     f"{m['n_units']}, horizons to {max(m['horizons_s']):g} s, trained on "
+                     f"{m['schedules']} ({m['purpose']}), {m['train_s']:.0f} s.\n")  # fmt: skip
+        rows = []
+        for kind, res in v["controllers"].items():
+            for s in res["steps"]["steps"]:
+                rows.append([kind, f"{s['target_ul']:.0f}", f"{s['overshoot_pct']:.1f}",
+                             _fmt(s["settling_s"]), f"{s['steady_pct']:+.1f}",
+                             f"{s['duty']:.2f}"])  # fmt: skip
+        lines.append(table(["controller", "step to µL", "overshoot %", "settling ±5 % s",
+                            "steady error %", "mean duty"], rows))  # fmt: skip
+        rows = []
+        for kind, res in v["controllers"].items():
+            seg = res["disturb"]["segments"]
+            rows.append([kind, *(f"{s['steady_pct']:+.1f} / {s['overshoot_pct']:.0f}"
+                                 for s in seg),
+                         _fmt(res["dead"]["off_after_s"]), res["dead"]["last_status"],
+                         _fmt(res["lost"]["off_after_s"]), _fmt(res["release"]["off_after_s"]),
+                         res["steps"].get("plan_ms", "–")])  # fmt: skip
+        lines.append("")
+        lines.append(table(["controller", "hold: steady % / overshoot %", "after +5 °C",
+                            "after −20 % heater", "dead heater: off after s", "status",
+                            "frames lost: off after s", "release: off after s",
+                            "plan ms"], rows))  # fmt: skip
+    return "\n".join(lines)
+
+
+def matrix(args: argparse.Namespace) -> dict:
+    from rt_estimator.plant.variants import VARIANTS
+
+    variants = args.variants or list(VARIANTS)
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench-control-"))
+    work.mkdir(parents=True, exist_ok=True)
     out = {}
-    for name, kind in CONTROLLERS.items():
-        per_seed = []
-        for seed in OFFLINE_SEEDS:
-            c = kind(POUCH, ControlConfig())
-            targets = [(lead + s, v) for s, v in STEPS]
-            r = simulate_closed_loop(
-                model, draw_pouch(seed, POUCH), c, targets, lead + END_S, seed=seed
-            )
-            per_seed.append(score(r.t_s - lead, r.true_ul))
-        out[name] = per_seed
-        print(f"offline {name}: done", flush=True)
+    for v in variants:
+        out[v] = run_variant(v, work, args)
     return out
 
 
@@ -283,56 +494,6 @@ def _fmt_settling(s: float) -> str:
 
 def report(result: dict) -> str:
     lines = []
-    if "offline" in result:
-        lines.append(
-            f"## Offline, {len(OFFLINE_SEEDS)} twin pouches (seeds "
-            f"{', '.join(map(str, OFFLINE_SEEDS))}), mean over pouches\n"
-        )
-        lines.append(
-            "Overshoot: beyond the target in % of the step (an undershoot for the "
-            "step down). Settling: last exit from ±10 % of the target (median over "
-            "pouches; not settled if still outside at the end). Band: the worst "
-            "pouch's lowest and highest volume over the last 20 s, % of target.\n"
-        )
-        rows = []
-        for i, (_, target) in enumerate(STEPS):
-            cells = {}
-            for name, per_seed in result["offline"].items():
-                r = [s[i] for s in per_seed]
-                cells[name] = (
-                    np.mean([x["overshoot_pct"] for x in r]),
-                    float(np.median([x["settling_s"] for x in r])),
-                    min(x["band_lo_pct"] for x in r),
-                    max(x["band_hi_pct"] for x in r),
-                )
-            p, t = cells["predictive"], cells["thermostat"]
-            rows.append(
-                [
-                    f"{target:.0f}",
-                    f"{p[0]:.1f}",
-                    f"{t[0]:.1f}",
-                    f"{100 * (1 - p[0] / t[0]):.0f} %" if t[0] else "–",
-                    _fmt_settling(p[1]),
-                    _fmt_settling(t[1]),
-                    f"{p[2]:+.1f} … {p[3]:+.1f}",
-                    f"{t[2]:+.1f} … {t[3]:+.1f}",
-                ]
-            )
-        lines.append(
-            table(
-                [
-                    "target µL",
-                    "overshoot % pred.",
-                    "thermo.",
-                    "smaller by",
-                    "settling s pred.",
-                    "thermo.",
-                    "band % pred.",
-                    "thermo.",
-                ],
-                rows,
-            )
-        )
     if "live" in result:
         lines.append(f"\n## Live, real processes on loopback (pouch {POUCH!r}, seed {LIVE_SEED})\n")
         rows = []
@@ -367,19 +528,33 @@ def report(result: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    what = set(argv) or {"offline", "live", "grasp"}
-    if "model" in what or not MODEL.exists():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("what", nargs="*", default=["matrix"],
+                   help="matrix (default), live, grasp, model")  # fmt: skip
+    p.add_argument("--variants", type=lambda s: s.split(","), help="comma list (default: all)")
+    p.add_argument("--controllers", type=lambda s: s.split(","), default=list(CONTROLLERS))
+    p.add_argument("--units", type=int, help="train --units (default: train's own)")
+    p.add_argument("--budget", type=float, help="train --budget s (default: train's own)")
+    p.add_argument("--train-s", type=float, default=900.0,
+                   help="s of excitation per training pouch (two pouches)")  # fmt: skip
+    p.add_argument("--work", help="keep recordings and models here (reused when present)")
+    args = p.parse_args(argv)
+    what = set(args.what)
+    if "model" in what or ({"live", "grasp"} & what and not MODEL.exists()):
         make_model()
     old = RESULTS / "control.json"
     result = json.loads(old.read_text()) if old.exists() else {}
     result.pop("machine", None)
-    result["model"] = str(MODEL.relative_to(ROOT))
-    result["steps"] = [list(s) for s in STEPS]
-    if "offline" in what:
-        result["offline"] = offline()
+    if "matrix" in what:
+        load = os.getloadavg()
+        result["matrix"] = {**result.get("matrix", {}), **matrix(args)}
+        result["matrix_run"] = {"argv": argv, "load_before": load, "load_after": os.getloadavg(),
+                                "held_out": list(HELD_OUT)}  # fmt: skip
     if "live" in what:
+        result["model"] = str(MODEL.relative_to(ROOT))
+        result["steps"] = [list(s) for s in STEPS]
         result["live"] = {c: live_run(c) for c in ("predictive", "thermostat")}
-    body = report(result)
+    body = report_matrix(result) + "\n" + report(result)
     print(body)
     write("control", "Closed-loop volume control", result, body)
     if "grasp" in what:

@@ -28,7 +28,6 @@ from rt_estimator.plant.control import (
     Thermostat,
     step_response,
 )
-from rt_estimator.plant.schedule import RandomDuty
 from rt_estimator.services.controller import ControlTrace, grasp_sequence
 
 from .harness import ROOT, wait_for
@@ -153,20 +152,6 @@ def test_step_response_measures_overshoot_settling_and_band():
     assert down.overshoot_pct == pytest.approx(r.overshoot_pct, rel=1e-6)
     never = step_response(t, np.zeros_like(t), 10.0, 60.0, 500.0)
     assert never.settling_s == np.inf and never.band_pct == (-100.0, -100.0)
-
-
-def test_random_duty_for_training_holds_levels_and_numbers_cycles():
-    src = RandomDuty(1, "p")
-    assert src.decide(0.0) == RandomDuty(1, "p").decide(0.0)
-    t, seen = 0.0, []
-    while t < 600:
-        d = src.decide(t)
-        seen.append((d.duty, d.cycle, src.next_change(t) - t))
-        t = src.next_change(t)
-    duty, cycle, hold = np.array(seen).T
-    assert set(np.unique(duty)) >= {0.0, 1.0} and np.mean((duty > 0) & (duty < 1)) > 0.1
-    assert np.all((duty == 0) | (duty >= 0.55)) and np.all((hold >= 2) & (hold <= 15))
-    assert np.all(np.diff(cycle) >= 0) and cycle[-1] >= 4
 
 
 # ---- the offline closed loop -------------------------------------------------------------------

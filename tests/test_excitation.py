@@ -44,7 +44,7 @@ def test_every_excitation_is_seeded_named_and_within_the_papers_heating_limit(na
     d = src.decide(0.0)
     assert d.source == "excitation" and d.schedule == name
     s = stretches(src)
-    start, length, duty, cycle = s.T
+    _, length, duty, cycle = s.T
     assert np.all((duty >= 0) & (duty <= 1)) and np.all(length > 0)
     # no run of heating longer than the paper's longest pulse (40 s) without an off stretch
     run, longest = 0.0, 0.0
