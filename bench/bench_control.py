@@ -148,7 +148,11 @@ def commission(variant: str, model) -> dict:
         base = float(np.nanmean(rest))
         on = (t >= 5.0) & (s > base + 5 * noise / math.sqrt(rate))
         delay = float(t[on][0] - 5.0) if on.any() else None
-        slope = np.gradient(s, 1 / rate)
+        # the steepest rise of the 1 s means over 2 s: a frame-to-frame slope of the noisy
+        # volume (≈ 200 µL a frame) would be mostly noise (it read 4× the twin's true rise)
+        k = round(rate)
+        slope = np.full(n, np.nan)
+        slope[k:-k] = (s[2 * k :] - s[: -2 * k]) / (2 * k / rate)
         gain = float(np.nanmax(slope[(t > 5.0) & (t < 45.0)]))
         dv_dh = est.pouch_state(POUCH).dv_dh
         out = {"orientation": int(sign), "noise_ul": noise, "delay_s": delay,
@@ -265,6 +269,8 @@ def run_variant(variant: str, work: Path, args: argparse.Namespace) -> dict:
     for kind in args.controllers:
         res = {}
         for name, sc in _scenarios(vmax).items():
+            if args.scenarios and name not in args.scenarios:
+                continue
             (c,) = make_controllers(kind, {POUCH: None}, cal, model=model)
             t0 = time.perf_counter()
             r = simulate_closed_loop(model, _plant(variant), c, sc["targets"], sc["end"],
@@ -327,7 +333,7 @@ def report_matrix(result: dict) -> str:
                      f"{m['schedules']} ({m['purpose']}), {m['train_s']:.0f} s.\n")  # fmt: skip
         rows = []
         for kind, res in v["controllers"].items():
-            for s in res["steps"]["steps"]:
+            for s in res.get("steps", {}).get("steps", []):
                 rows.append([kind, f"{s['target_ul']:.0f}", f"{s['overshoot_pct']:.1f}",
                              _fmt(s["settling_s"]), f"{s['steady_pct']:+.1f}",
                              f"{s['duty']:.2f}"])  # fmt: skip
@@ -335,6 +341,8 @@ def report_matrix(result: dict) -> str:
                             "steady error %", "mean duty"], rows))  # fmt: skip
         rows = []
         for kind, res in v["controllers"].items():
+            if not {"steps", "disturb", "dead", "lost", "release"} <= set(res):
+                continue  # a run of some scenarios only (--scenarios)
             seg = res["disturb"]["segments"]
             rows.append([kind, *(f"{s['steady_pct']:+.1f} / {s['overshoot_pct']:.0f}"
                                  for s in seg),
@@ -537,6 +545,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--budget", type=float, help="train --budget s (default: train's own)")
     p.add_argument("--train-s", type=float, default=900.0,
                    help="s of excitation per training pouch (two pouches)")  # fmt: skip
+    p.add_argument("--scenarios", type=lambda s: s.split(","),
+                   help="comma list of steps,disturb,dead,lost,release (default: all)")  # fmt: skip
     p.add_argument("--work", help="keep recordings and models here (reused when present)")
     args = p.parse_args(argv)
     what = set(args.what)

@@ -21,6 +21,7 @@ from rt_estimator.bus.messages import (
     Truth,
     decode,
 )
+from rt_estimator.estimation.config import EstimatorConfig
 from rt_estimator.offline.closed_loop import simulate_closed_loop
 from rt_estimator.plant.control import (
     ControlConfig,
@@ -164,10 +165,19 @@ def test_offline_the_predictive_controller_overshoots_far_less_than_the_thermost
 
     model = load_model(CONTROL_MODEL)
     steps = [(3.0, 1000.0), (78.0, 500.0)]
+    # A fresh pouch's height sign is undecided until a heating from rest answers, and the
+    # controller never acts on an undecided pouch: its heater stays off.
+    fresh = simulate_closed_loop(
+        model, draw_pouch(3, "finger"), Predictive("finger"), steps[:1], 20.0, seed=3
+    )
+    assert all(s.status in ("invalid", "undecided") for s in fresh.states)
+    assert fresh.duty.max() == 0 and fresh.states[-1].undecided_count > 0  # counted
+    # Commissioned (the twin's winding is the paper's: the sign is stated), it steers.
+    told = EstimatorConfig(orientation="+1")
     result = {}
     for kind in (Predictive, Thermostat):
         run = simulate_closed_loop(
-            model, draw_pouch(3, "finger"), kind("finger"), steps, 150.0, seed=3
+            model, draw_pouch(3, "finger"), kind("finger"), steps, 150.0, seed=3, config=told
         )
         result[kind.name] = [
             step_response(run.t_s, run.true_ul, a, b, v)
@@ -240,12 +250,17 @@ class Listener:
 
 @needs_model
 def test_live_loop_holds_the_target_refuses_the_unreachable_and_survives_an_estimator_death(
-    sessions, hub, procs
+    sessions, hub, procs, tmp_path
 ):
     pouch, target = "finger", 600.0
     bus = sessions(listen=True)
     heard = Listener(bus, pouch)
-    est_args = ("run", "--model", str(CONTROL_MODEL), "--connect", hub, "--name", "ctl")
+    # The pouch's sign is stated (as commissioning would have found it: the twin's winding is
+    # the paper's); the controller never heats a pouch whose sign is undecided.
+    config = tmp_path / "est.toml"
+    config.write_text('orientation = "+1"\n')
+    est_args = ("run", "--model", str(CONTROL_MODEL), "--connect", hub, "--name", "ctl",
+                "--config", str(config))  # fmt: skip
     procs.start("simulate", "--pouch", pouch, "--seed", "3", "--truth", "--connect", hub)
     est = procs.start(*est_args)
     procs.start("actuate", "--pouch", pouch, "--target-volume", str(target), "--connect", hub)

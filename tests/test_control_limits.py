@@ -93,6 +93,9 @@ def test_the_exploratory_pulse_is_bounded():
     on = [c.observe(estimate(None, orientation_pending=True), t).duty > 0
           for t in np.arange(0, 30, 0.1)]  # fmt: skip
     assert np.sum(on) == pytest.approx(3 * 20, abs=3)  # 2 s of every 10 s
+    warm = Thermostat("p", ControlConfig(explore_duty=1.0, explore_s=2.0), 900)
+    pending = {"orientation_pending": True, "rest_pending": True}
+    assert all(warm.observe(estimate(None, **pending), t).duty == 0 for t in np.arange(0, 5, 0.1))
     c.set_target(None)
     assert c.observe(estimate(None, orientation_pending=True), 30.0).duty == 0  # released: none
 
@@ -128,16 +131,16 @@ def test_the_planner_rolls_the_estimators_own_path():
     assert plans.shape == (5, 2) and planner.ahead_s.shape == (2, 3)
     held = rest + 0.01
     u = planner.encode(held, stream.rest_locals[0], 0.0)
-    ring, t = stream.states.ring[0].copy(), int(stream.states.t[0])
+    ring, t = stream.ring_of(0), int(stream.t[0])
     vol = planner.predict(ring, t, u, stream.rest_locals[0], float(stream.rest_heights[0]), 2.0)
     for c, plan in enumerate(plans):
         copy = StreamingModel(model, 1, precision="float64")
-        copy.states.ring[0], copy.states.t[0] = ring, t
+        copy.ring[0, :, :, 0], copy.t[0] = ring, t
         for s, duty in enumerate(plan):
             for _ in range(6):
                 _, h = copy.update(0, held, duty)
             np.testing.assert_allclose(vol[c, s], 2.0 * h, rtol=1e-9, atol=1e-9)
-    assert np.array_equal(stream.states.ring[0], ring)  # the pouch's own state untouched
+    assert np.array_equal(stream.ring_of(0), ring)  # the pouch's own state untouched
 
 
 def test_the_mpc_takes_the_plan_that_follows_the_reference_and_shows_it():
@@ -161,7 +164,7 @@ def test_the_mpc_takes_the_plan_that_follows_the_reference_and_shows_it():
         dv_dh: float
 
     pose = np.vstack([np.eye(3), np.zeros(3)])
-    st = State(stream.states.ring[0].copy(), 5, pose, stream.rest_locals[0].copy(), 0.0, 1.0)
+    st = State(stream.ring_of(0), 5, pose, stream.rest_locals[0].copy(), 0.0, 1.0)
     c.bind(lambda: st)
     s = c.observe(estimate(100.0), 1.0)
     vol = planner.predict(st.ring, st.t, planner.encode(np.array(REST), st.rest_local, 0.0),

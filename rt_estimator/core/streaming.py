@@ -547,6 +547,11 @@ class StreamingModel:
         tau = self.ring.shape[1]
         return self.ring[slot // LANES, (max(self.t[slot], 1) - 1) % tau, :, slot % LANES]
 
+    def ring_of(self, slot: int) -> np.ndarray:
+        """A float64 copy (τ, N) of ``slot``'s ring out of its tile (row t % τ holds x(t − τ)):
+        the state a model-predictive controller rolls forward (:mod:`..plant.planner`)."""
+        return np.array(self.ring[slot // LANES, :, :, slot % LANES], dtype=np.float64)
+
     def copy_slot(self, other: StreamingModel, slot: int, into: int = 0) -> None:
         """Slot ``into`` ← ``other``'s slot ``slot``: state (converted), frames, pose and rest."""
         tile, lane = into // LANES, into % LANES

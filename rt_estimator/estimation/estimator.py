@@ -164,9 +164,9 @@ class Estimator:
         """A copy of one pouch's reservoir state and pose (None: not seen, or reset since its
         last frame): what a model-predictive controller rolls forward under its plans."""
         slot, st = self.intake.slot(pouch), self._stream
-        if slot is None or st.states.t[slot] == 0:
+        if slot is None or st.t[slot] == 0:
             return None
-        return PouchState(st.states.ring[slot].copy(), int(st.states.t[slot]),
+        return PouchState(st.ring_of(slot), int(st.t[slot]),
                           st.poses[slot].copy(), st.rest_locals[slot].copy(),
                           float(st.rest_heights[slot]), float(self._dv_dh[slot]))  # fmt: skip
 

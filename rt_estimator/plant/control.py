@@ -98,7 +98,8 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     """The reference is shifted by the integral of the measured error over this time."""
     # unknown volume, no response
     explore_duty: float = 0.0
-    """Duty of the exploratory pulse while the pouch is undecided (0: heater off)."""
+    """Duty of the exploratory pulse while the pouch's sign is undecided (0: heater off; never
+    while its rest is pending: heat would keep a warm pouch from cooling to its rest)."""
     explore_s: float = 0.0
     """Length of that pulse; at most one per ``explore_every_s``."""
     explore_every_s: float = 30.0
@@ -244,7 +245,9 @@ class Controller:
                 self.reset()
             elif not known:
                 self.undecided += 1
-                status, duty = "undecided", self._explore(target, t_s)
+                # A pulse can decide a sign; it would only keep a warm pouch from its rest.
+                explore = f.orientation_pending and not f.rest_pending
+                status, duty = "undecided", self._explore(target, t_s) if explore else 0.0
                 note = (
                     "orientation pending"
                     if f.orientation_pending
@@ -319,9 +322,14 @@ class Controller:
         if h[-1][0] - h[0][0] < 0.95 * c.stall_s:
             return False
         t, d, v = (np.array(x) for x in zip(*h, strict=True))
-        early, late = float(np.mean(v[t < t[0] + 2.0])), float(np.mean(v[t > t[-1] - 2.0]))
+        # the highest 2 s mean of the window, not its last: a pouch that rose and fell back
+        # (duty cut on a prediction above target) did respond
+        bins = ((t - t[0]) // 2.0).astype(np.int64)
+        means = np.bincount(bins, v) / np.maximum(np.bincount(bins), 1)
+        early, late = float(means[0]), float(means[-1])
         far_below = target - late > max(2 * c.stall_ul, 0.2 * target)
-        self._stalled = float(np.mean(d)) >= 0.5 and late - early < c.stall_ul and far_below
+        rose = float(np.max(means[1:])) - early >= c.stall_ul if len(means) > 1 else False
+        self._stalled = float(np.mean(d)) >= 0.5 and not rose and far_below
         return self._stalled
 
     # ---- what a controller decides ----------------------------------------------------------
@@ -548,7 +556,9 @@ class MPC(Controller):
         ahead = self.planner.ahead_s
         # the reference at each predicted time: on its ramp towards the target
         r = c.ramp_ul_s
-        ref = np.clip(target, self._ref - r * ahead, self._ref + r * ahead) if r else target + 0 * ahead
+        ref = target + 0 * ahead
+        if r:
+            ref = np.clip(target, self._ref - r * ahead, self._ref + r * ahead)
         err = (vol - (ref + self._integral)[None]) / max(target, 1.0)
         err = np.where(err > 0, np.sqrt(c.overshoot_weight) * err, err)
         cost = np.mean(err * err, axis=(1, 2))

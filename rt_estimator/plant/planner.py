@@ -137,7 +137,8 @@ class Planner:
               np.ascontiguousarray(rest_local, dtype=np.float64).reshape(-1),
               float(rest_height_mm), float(dv_dh), np.ascontiguousarray(ring), int(t),
               np.ascontiguousarray(u, dtype=np.float64), self.plans, self.step_frames,
-              self.feedback, self._ring, self._t, self._u, self._z, self._feat, self._local, self.out)  # fmt: skip
+              self.feedback, self._ring, self._t, self._u, self._z, self._feat, self._local,
+              self.out)  # fmt: skip
         return self.out
 
     def warm(self) -> None:
