@@ -235,9 +235,13 @@ def _step_rows(r, targets, end) -> list[dict]:
     return rows
 
 
-def _off_after(r, t_fault: float) -> float:
-    """Seconds from ``t_fault`` until the commanded duty is 0 and stays 0 (inf: never)."""
+def _off_after(r, t_fault: float, first: bool = False) -> float:
+    """Seconds from ``t_fault`` until the commanded duty is 0 and stays 0 (inf: never);
+    ``first``: until it is first 0 (frames that come back may rightly heat again)."""
     after = r.t_s >= t_fault
+    if first:
+        off = np.nonzero(after & (r.duty <= 0))[0]
+        return float(r.t_s[off[0]] - t_fault) if off.size else math.inf
     on = np.nonzero(after & (r.duty > 0))[0]
     if on.size == 0:
         return 0.0
@@ -288,7 +292,7 @@ def run_variant(variant: str, work: Path, args: argparse.Namespace) -> dict:
                         (123.0, sc["targets"][0][1])], sc["end"])  # fmt: skip
             else:
                 t_fault = sc["events"][0].t_s if sc["events"] else sc["targets"][1][0]
-                row["off_after_s"] = _off_after(r, t_fault)
+                row["off_after_s"] = _off_after(r, t_fault, first=name == "lost")
                 row["last_status"] = r.states[-1].status if r.states else None
             res[name] = row
             print(f"{variant} {kind} {name}: {json.dumps(row)}", flush=True)

@@ -303,7 +303,8 @@ def test_live_loop_holds_the_target_refuses_the_unreachable_and_survives_an_esti
     n = len(heard.control)
     procs.start(*est_args)
     back = wait_for(lambda: [s for s in heard.control[n:] if s.status == "tracking"], 60)
-    assert back and any(s.status == "invalid" for s in heard.control[n:])
+    seen = [(s.status, s.note) for s in heard.control[n:]]
+    assert back and any(s.status == "invalid" for s in heard.control[n:]), sorted(set(seen))
 
 
 def test_the_cli_refuses_an_unreachable_target(procs, hub):

@@ -115,6 +115,17 @@ def test_a_pouch_that_does_not_respond_is_given_up_until_a_new_target():
     # holding near the target is not a stall
     c = Thermostat("p", ControlConfig(stall_s=10.0, stall_ul=100.0), target_ul=1000)
     assert all(c.observe(estimate(990.0), k * 0.05).status == "tracking" for k in range(300))
+    # a pouch that rose and fell back responded; and no stall is judged across a stop (an
+    # estimator restart: the heating before it is forgotten)
+    c = Thermostat("p", ControlConfig(stall_s=10.0, stall_ul=100.0), target_ul=1000)
+    rise = [c.observe(estimate(50.0 + 400 * (5 < k * 0.05 < 7)), k * 0.05).status
+            for k in range(240)]  # fmt: skip
+    assert set(rise) == {"tracking"}
+    c = Thermostat("p", ControlConfig(stall_s=10.0, stall_ul=100.0), target_ul=1000)
+    for k in range(160):
+        c.observe(estimate(50.0), k * 0.05)
+    c.observe(estimate(None, rest_pending=True), 8.0)
+    assert all(c.observe(estimate(50.0), 8.0 + k * 0.05).status == "tracking" for k in range(160))
 
 
 def test_the_planner_rolls_the_estimators_own_path():

@@ -242,7 +242,7 @@ class Controller:
             note = None
             if f.warming_up or f.gap:
                 status, duty = "invalid", 0.0
-                self.reset()
+                self._forget()
             elif not known:
                 self.undecided += 1
                 # A pulse can decide a sign; it would only keep a warm pouch from its rest.
@@ -253,10 +253,10 @@ class Controller:
                     if f.orientation_pending
                     else ("rest pending" if f.rest_pending else "volume unknown")
                 )
-                self.reset()
+                self._forget()
             elif target is None:
                 status, duty = "released", 0.0
-                self.reset()
+                self._forget()
             elif self._stalled:
                 status, duty = "no_response", 0.0
             else:
@@ -291,7 +291,7 @@ class Controller:
                     self.config.timeout_s,
                 )
                 self._timed_out = True
-                self.reset()
+                self._forget()
             return _OFF
 
     def next_change(self, t_s: float) -> float:
@@ -312,6 +312,12 @@ class Controller:
         if t_s - self._explore_from >= c.explore_every_s:
             self._explore_from = t_s
         return c.explore_duty if t_s - self._explore_from < c.explore_s else 0.0
+
+    def _forget(self) -> None:
+        """Not tracking (flagged, undecided, released, timed out): forget the transient state
+        and the heating history, so a stall is never judged across a stop."""
+        self._heat.clear()
+        self.reset()
 
     def _stall(self, duty: float, volume: float, target: float, t_s: float) -> bool:
         """Latch ``no_response`` once the pouch was heated ``stall_s`` without rising."""
