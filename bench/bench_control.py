@@ -353,6 +353,8 @@ def report_matrix(result: dict) -> str:
                          _fmt(res["dead"]["off_after_s"]), res["dead"]["last_status"],
                          _fmt(res["lost"]["off_after_s"]), _fmt(res["release"]["off_after_s"]),
                          res["steps"].get("plan_ms", "–")])  # fmt: skip
+        if not rows:
+            continue
         lines.append("")
         lines.append(table(["controller", "hold: steady % / overshoot %", "after +5 °C",
                             "after −20 % heater", "dead heater: off after s", "status",
@@ -539,6 +541,17 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
+def merge(old: dict, new: dict) -> dict:
+    """``old`` results with ``new`` ones in: per variant and controller, scenario by scenario
+    (a run of some scenarios keeps the others' last figures)."""
+    out = {**old}
+    for variant, v in new.items():
+        kept = out.get(variant, {}).get("controllers", {})
+        runs = {k: {**kept.get(k, {}), **res} for k, res in v["controllers"].items()}
+        out[variant] = {**v, "controllers": {**kept, **runs}}
+    return out
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("what", nargs="*", default=["matrix"],
@@ -561,7 +574,7 @@ def main(argv: list[str]) -> int:
     result.pop("machine", None)
     if "matrix" in what:
         load = os.getloadavg()
-        result["matrix"] = {**result.get("matrix", {}), **matrix(args)}
+        result["matrix"] = merge(result.get("matrix", {}), matrix(args))
         result["matrix_run"] = {"argv": argv, "load_before": load, "load_after": os.getloadavg(),
                                 "held_out": list(HELD_OUT)}  # fmt: skip
     if "live" in what:

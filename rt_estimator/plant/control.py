@@ -332,8 +332,9 @@ class Controller:
         # (duty cut on a prediction above target) did respond
         bins = ((t - t[0]) // 2.0).astype(np.int64)
         means = np.bincount(bins, v) / np.maximum(np.bincount(bins), 1)
-        early, late = float(means[0]), float(means[-1])
-        far_below = target - late > max(2 * c.stall_ul, 0.2 * target)
+        # far below the target all along (not a dip of a held pouch: that is noise or load)
+        early, top = float(means[0]), float(np.max(means))
+        far_below = target - top > max(2 * c.stall_ul, 0.2 * target)
         rose = float(np.max(means[1:])) - early >= c.stall_ul if len(means) > 1 else False
         self._stalled = float(np.mean(d)) >= 0.5 and not rose and far_below
         return self._stalled
