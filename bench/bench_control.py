@@ -102,9 +102,9 @@ def make_model() -> None:
 
 
 def _plant(variant: str, pouch: str = POUCH):
-    from rt_estimator.plant.variants import VariantPlant
+    from rt_estimator.plant.variants import VariantTwin
 
-    return VariantPlant(variant, seed=SEED, pouch=pouch)
+    return VariantTwin(variant, seed=SEED, pouch=pouch)
 
 
 def _smooth(v: np.ndarray, n: int) -> np.ndarray:

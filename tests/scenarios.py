@@ -339,6 +339,51 @@ def payloads(kind: type) -> st.SearchStrategy[bytes]:
     )
 
 
+RIG_IDS = ("a", "b", "c", "p-1", "x_2", "", "no id", "é")
+_COORD = (st.floats(-1e6, 1e6) | st.integers(-(10**6), 10**6)
+          | st.floats(allow_nan=False, allow_infinity=False))  # fmt: skip
+_MARKER = st.none() | st.lists(_COORD, min_size=3, max_size=3) | json_values
+RIG_POUCH = st.fixed_dictionaries(
+    {"pouch": st.sampled_from(RIG_IDS) | json_values,
+     "markers": st.lists(_MARKER, min_size=5, max_size=5)
+     | st.lists(_MARKER, min_size=0, max_size=7)},
+) | json_values  # fmt: skip
+
+
+@st.composite
+def respelled(draw, payload: bytes) -> bytes:
+    """``payload`` with its numbers spelt otherwise (exponents, zeros) and spaces between."""
+
+    def spell(m: re.Match) -> bytes:
+        x = float(m.group())
+        how = draw(st.integers(0, 3))
+        return (m.group() if how == 0 else f"{x:e}".encode() if how == 1
+                else f"{x:.17g}".encode() if how == 2 else f"{x!r}".encode().upper())  # fmt: skip
+
+    out = NUMBER.sub(spell, payload)
+    return out.replace(b",", draw(st.sampled_from((b",", b" ,\n", b"\t,\r "))))
+
+
+@st.composite
+def rig_payloads(draw) -> bytes:
+    """Rig frames, valid and not: pouches good and bad, listed twice, respelt, mutated."""
+    doc = {"rig": draw(st.sampled_from(("r", "r-2", "bad name"))),
+           "seq": draw(st.integers(0, 2**63 - 1) | st.integers(-5, 5)),
+           "t_ns": draw(st.integers(0, 2**64)),
+           "pouches": draw(st.lists(RIG_POUCH, max_size=6))}  # fmt: skip
+    if draw(st.booleans()):
+        doc[draw(st.text(max_size=4))] = draw(json_values)
+    payload = msgspec.json.encode(doc)
+    how = draw(st.integers(0, 4))
+    if how == 1:
+        return draw(respelled(payload))
+    if how == 2:
+        return draw(mutated(doc))
+    if how == 3:
+        return draw(damaged(payload) | non_finite(payload))
+    return payload
+
+
 def judge_payload(kind: type, payload: bytes) -> str:
     """``decoded`` or ``rejected``; any exception other than MessageError is a bug and escapes."""
     try:
@@ -400,7 +445,8 @@ def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
     """Frames of p1 with garbage in between get exactly the estimates they get alone.
 
     Whatever arrives is answered or rejected (never an exception), every payload is
-    counted once by reason, every estimate is finite, and p1's state is not touched by
+    counted once by reason, every estimate is finite (or null, flagged, while its pouch's
+    height sign is undecided), and p1's state is not touched by
     anything that was not a p1 frame: estimate for estimate, p1 matches an estimator that
     only ever saw p1's frames.
     """
@@ -426,8 +472,13 @@ def test_garbage_between_frames_changes_nothing_and_is_counted(model, data):
                 OUTCOMES[f"frame path: rejected {out.reason}"] += 1
                 continue
             OUTCOMES["frame path: estimated (pouch g)"] += 1
-            assert out.pouch == "g" and np.isfinite(out.height_mm)
-            assert all(math.isfinite(p.height_mm) for p in out.predictions)
+            assert out.pouch == "g"
+            # Finite numbers, or null (and flagged) while g's height sign is undecided.
+            pending = out.flags.orientation_pending or out.flags.rest_pending
+            values = [out.height_mm, out.volume_ul]
+            values += [v for p in out.predictions for v in (p.height_mm, p.volume_ul)]
+            assert all((v is None) == pending for v in values)
+            assert all(v is None or math.isfinite(v) for v in values)
     counts = est.intake.counts
     assert sum(counts[r] for r in REJECTIONS) + counts["accepted"] == n_sent
 

@@ -2,7 +2,7 @@
 
 The frames and heater commands carry the timestamps a live run would, so this is the
 live loop minus the transport, with the same classes, about 100× faster than real time.
-The plant is the twin or any twin variant (:class:`..plant.variants.VariantPlant`), and
+The plant is the twin or any twin variant (:class:`..plant.variants.VariantTwin`), and
 disturbances can be scheduled: an ambient step, a heater that loses power, a heater that
 stops working, frames that stop arriving.
 """
@@ -89,7 +89,7 @@ def simulate_closed_loop(
     """Plant → estimator → controller → actuator, frame by frame, without a bus.
 
     ``params``: the twin's pouch (a fresh :class:`Twin` of it), or a plant object
-    (:class:`Plant`: a twin or a :class:`..plant.variants.VariantPlant`). ``targets`` are
+    (:class:`Plant`: a twin or a :class:`..plant.variants.VariantTwin`). ``targets`` are
     (time s, volume µL or None) in time order. The frames and heater commands carry the
     same timestamps a live run would (capture and command times on one clock, the
     estimator's heater lookup included), so this is the live loop minus the transport,
