@@ -165,13 +165,6 @@ def test_offline_the_predictive_controller_overshoots_far_less_than_the_thermost
 
     model = load_model(CONTROL_MODEL)
     steps = [(3.0, 1000.0), (78.0, 500.0)]
-    # A fresh pouch's height sign is undecided until a heating from rest answers, and the
-    # controller never acts on an undecided pouch: its heater stays off.
-    fresh = simulate_closed_loop(
-        model, draw_pouch(3, "finger"), Predictive("finger"), steps[:1], 20.0, seed=3
-    )
-    assert all(s.status in ("invalid", "undecided") for s in fresh.states)
-    assert fresh.duty.max() == 0 and fresh.states[-1].undecided_count > 0  # counted
     # Commissioned (the twin's winding is the paper's: the sign is stated), it steers.
     told = EstimatorConfig(orientation="+1")
     result = {}
@@ -187,6 +180,33 @@ def test_offline_the_predictive_controller_overshoots_far_less_than_the_thermost
     for pred, thermo in zip(result["predictive"], result["thermostat"], strict=True):
         assert pred.overshoot_pct <= 0.5 * thermo.overshoot_pct, (pred, thermo)
         assert pred.band_pct[0] >= -10 and pred.band_pct[1] <= 10, pred
+
+
+@needs_model
+def test_offline_an_uncommissioned_pouch_is_decided_by_one_exploratory_pulse_then_tracked():
+    """No calibration file, no stated sign: the volume is null until a heating from rest
+    decides the sign, and only the controller's bounded pulse can give that heating."""
+    from rt_estimator.core.model import load_model
+    from rt_estimator.plant.twin import draw_pouch
+
+    model = load_model(CONTROL_MODEL)
+    c = Predictive("finger")  # the defaults: what `actuate` runs without a calibration
+    run = simulate_closed_loop(model, draw_pouch(3, "finger"), c, [(3.0, 1000.0)], 70.0, seed=3)
+    st = run.states
+    t = np.array([s.t_ns for s in st]) / 1e9 - 1000.0  # capture time since the start
+    first = next(i for i, s in enumerate(st) if s.status == "tracking")
+    undecided = [s for s in st[:first] if s.status == "undecided"]
+    assert undecided and all(s.measured_ul is None for s in undecided)
+    pulsed = [s for s in undecided if s.heater_on]
+    assert pulsed and all(s.duty == 1.0 and "exploratory pulse 1" in s.note for s in pulsed)
+    # one pulse within its bound (explore_s of full duty) decided the sign, then it tracks
+    on_s = np.sum(run.duty[: round(t[first] * 120)] > 0) / 120
+    assert on_s <= c.config.explore_s + 0.1 and st[-1].explore_count == 1
+    assert st[first].undecided_count > 0 and t[first] < 3.0 + c.config.explore_every_s
+    assert all(s.status == "tracking" for s in st[first:]), {s.status for s in st[first:]}
+    assert run.true_ul.max() < 1150  # the pulse alone stays far below the cut-off
+    tail = run.true_ul[-20 * 120 :]
+    assert abs(tail.mean() - 1000) < 50, tail.mean()
 
 
 def test_grasp_closes_holds_then_releases(tmp_path):

@@ -48,6 +48,8 @@ def test_the_limits_come_from_the_largest_volume_commissioning_reached():
     over = config_for("big", cal, max_ul=4400.0)
     assert over.max_ul == 4400 and over.cutoff_ul >= 4400
     assert config_for("unknown", cal) == ControlConfig()  # nothing measured: the twin's
+    assert config_for("unknown", cal, max_ul=2400.0).cutoff_ul == 2600  # the twin's cut-off
+    assert config_for("unknown", cal, max_ul=2700.0).cutoff_ul == 2700
 
 
 def test_per_pouch_targets_from_a_file_or_lines(tmp_path):
@@ -74,7 +76,8 @@ def test_per_pouch_targets_from_a_file_or_lines(tmp_path):
 @pytest.mark.parametrize("flags", [{"orientation_pending": True}, {"rest_pending": True}, {}])
 @pytest.mark.parametrize("kind", [Predictive, Thermostat])
 def test_an_undecided_pouch_gets_no_heat_and_is_counted(kind, flags):
-    c = kind("p", ControlConfig(), target_ul=1000)
+    # without the exploratory pulse (the next test): nothing but a known volume heats
+    c = kind("p", ControlConfig(explore_duty=0.0), target_ul=1000)
     for i in range(5):
         s = c.observe(estimate(None, **flags), i * 0.1)
         assert s.status == "undecided" and not s.heater_on and s.off_reason == "undecided"
@@ -89,10 +92,19 @@ def test_an_undecided_pouch_gets_no_heat_and_is_counted(kind, flags):
 
 
 def test_the_exploratory_pulse_is_bounded():
-    c = Thermostat("p", ControlConfig(explore_duty=1.0, explore_s=2.0, explore_every_s=10.0), 900)
-    on = [c.observe(estimate(None, orientation_pending=True), t).duty > 0
-          for t in np.arange(0, 30, 0.1)]  # fmt: skip
-    assert np.sum(on) == pytest.approx(3 * 20, abs=3)  # 2 s of every 10 s
+    c = Thermostat("p", ControlConfig(explore_s=2.0, explore_every_s=10.0, explore_max=3), 900)
+    states = [c.observe(estimate(None, orientation_pending=True), t)
+              for t in np.arange(0, 50, 0.1)]  # fmt: skip
+    on = np.array([s.duty > 0 for s in states])
+    assert np.sum(on[:300]) == pytest.approx(3 * 20, abs=3)  # 2 s of every 10 s
+    assert not on[300:].any() and states[-1].explore_count == 3  # then spent: off
+    assert "exploratory pulse 2" in states[105].note and states[105].status == "undecided"
+    assert "no sign after 3 exploratory pulses" in states[-1].note
+    c.set_target(1000)  # a new target: the pulses again
+    assert c.observe(estimate(None, orientation_pending=True), 50.0).duty == 1.0
+    assert ControlConfig().explore_duty == 1.0 and ControlConfig().explore_s == 14.0
+    with pytest.raises(ValueError, match="explore_s < explore_every_s"):
+        ControlConfig(explore_s=30.0)
     warm = Thermostat("p", ControlConfig(explore_duty=1.0, explore_s=2.0), 900)
     pending = {"orientation_pending": True, "rest_pending": True}
     assert all(warm.observe(estimate(None, **pending), t).duty == 0 for t in np.arange(0, 5, 0.1))

@@ -295,6 +295,9 @@ class ControlState(_Message):
     plan_horizons_s: list[float] = []
     undecided_count: int = 0
     """Estimates of this pouch refused so far because its orientation or rest was pending."""
+    explore_count: int = 0
+    """Exploratory pulses the controller gave this pouch so far while its sign was undecided
+    (a heating from rest decides it: without one an uncommissioned pouch is never heated)."""
 
 
 class Latency(_Message):

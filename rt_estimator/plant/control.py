@@ -12,8 +12,8 @@ which keeps all the heater safety. ``docs/control.md`` explains the design and t
 
 A controller never acts on a volume it does not know (DESIGN §16): while an estimate's
 volume is null, or its orientation or rest is pending, the heater is off (status
-``undecided``), but for a bounded exploratory pulse if the configuration (commissioning's
-delay) gives one.
+``undecided``), but for a bounded exploratory pulse: a heating from rest is what decides a
+sign, so without one an uncommissioned pouch would never be heated and never decided.
 """
 
 from __future__ import annotations
@@ -51,6 +51,12 @@ _OFF = Decision(False, 0.0, "control")
 TWIN_MAX_UL = 2500.0
 """The largest volume of the smallest twin pouch (saturation at 2.7 mm ≈ 2490 µL): the limits'
 basis when no calibration gives the pouch's own (``ControlConfig.tuned``)."""
+
+
+EXPLORE_DELAY_S = 12.0
+"""The response delay assumed without a calibration: the twin's, as commissioning measures it
+(heater on at full duty to a height rise beyond the noise: 11.5–12.5 s,
+``bench/results/commission.json``)."""
 
 
 class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -97,12 +103,16 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     integral_s: float = 8.0
     """The reference is shifted by the integral of the measured error over this time."""
     # unknown volume, no response
-    explore_duty: float = 0.0
+    explore_duty: float = 1.0
     """Duty of the exploratory pulse while the pouch's sign is undecided (0: heater off; never
     while its rest is pending: heat would keep a warm pouch from cooling to its rest)."""
-    explore_s: float = 0.0
-    """Length of that pulse; at most one per ``explore_every_s``."""
+    explore_s: float = EXPLORE_DELAY_S + 2.0
+    """Length of that pulse (the response delay + 2 s: the centre then moves beyond the
+    noise); at most one per ``explore_every_s``."""
     explore_every_s: float = 30.0
+    explore_max: int = 4
+    """Pulses per target at most: a pouch still undecided after them (a dead or unplugged
+    heater) is left alone until a new target."""
     stall_s: float = 30.0
     """Heated (mean duty ≥ 0.5) this long without the measured volume rising by ``stall_ul``
     while below the target: the pouch does not respond, heater off until a new target."""
@@ -125,6 +135,8 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
             raise ValueError("need plan_steps >= 1 and candidate duties in [0, 1]")
         if not (0 <= self.explore_duty <= 1 and self.explore_s >= 0 and self.stall_ul >= 0):
             raise ValueError("need 0 <= explore_duty <= 1, explore_s >= 0 and stall_ul >= 0")
+        if not (self.explore_max >= 0 and self.explore_s < self.explore_every_s):
+            raise ValueError("need explore_max >= 0 and explore_s < explore_every_s")
 
     @classmethod
     def tuned(
@@ -144,10 +156,12 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
         - the reference ramps at :data:`RAMP_FRACTION` of the full-duty rise rate, the
           proportional band is what full duty adds over :data:`SPAN_S` s;
         - the exploratory pulse for an undecided pouch is the delay + 2 s at full duty
-          (enough for the centre to move beyond the noise), a stall is 3 × the delay + 15 s
-          without a rise.
+          (enough for the centre to move beyond the noise), then off at least as long (a
+          sign may be decided on the way back), a stall is 3 × the delay + 15 s without a
+          rise.
         """
         kw: dict[str, object] = {}
+        base = cls()  # the twin's defaults (a Struct's class attributes are its slots)
         if max_volume_ul is not None:
             if not max_volume_ul > 0:
                 raise ValueError(f"the largest volume must be > 0 µL, got {max_volume_ul:g}")
@@ -157,10 +171,11 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
         if gain_ul_per_s is not None and gain_ul_per_s > 0:
             kw.update(ramp_ul_s=RAMP_FRACTION * gain_ul_per_s, span_ul=SPAN_S * gain_ul_per_s)
         if delay_s is not None:
-            kw.update(explore_duty=1.0, explore_s=delay_s + 2.0, stall_s=3 * delay_s + 15.0)
+            kw.update(explore_duty=1.0, explore_s=delay_s + 2.0, stall_s=3 * delay_s + 15.0,
+                      explore_every_s=max(base.explore_every_s, 2 * (delay_s + 2.0)))  # fmt: skip
         kw.update(overrides)
         if "max_ul" in overrides and "cutoff_ul" not in overrides:
-            kw["cutoff_ul"] = max(float(kw.get("cutoff_ul", cls.cutoff_ul)), float(kw["max_ul"]))
+            kw["cutoff_ul"] = max(float(kw.get("cutoff_ul", base.cutoff_ul)), float(kw["max_ul"]))
         return cls(**kw)
 
 
@@ -193,11 +208,14 @@ class Controller:
         self.state: ControlState | None = None
         self.undecided = 0
         """Estimates refused so far because the pouch's volume was not known."""
+        self.explored = 0
+        """Exploratory pulses started so far (at most ``explore_max`` per target)."""
         self._lock = threading.Lock()
         self._decision = _OFF
         self._valid_s = -math.inf
         self._timed_out = False
         self._explore_from = -math.inf
+        self._explore_budget = self.config.explore_max
         self._stalled = False
         self._heat: deque[tuple[float, float, float]] = deque()
         if target_ul is not None:
@@ -220,6 +238,7 @@ class Controller:
         with self._lock:
             self.target_ul = volume_ul
             self._stalled = False
+            self._explore_budget = self.config.explore_max
             self._heat.clear()
 
     def refused(self, t_ns: int, note: str) -> ControlState:
@@ -253,6 +272,11 @@ class Controller:
                     if f.orientation_pending
                     else ("rest pending" if f.rest_pending else "volume unknown")
                 )
+                if duty > 0:
+                    note += f": exploratory pulse {self.explored}"
+                elif explore and target is not None and self._explore_budget == 0:
+                    note += (f": no sign after {self.explored} exploratory pulses (a dead heater? "
+                             "`rt-estimator commission`)")  # fmt: skip
                 self._forget()
             elif target is None:
                 status, duty = "released", 0.0
@@ -305,12 +329,21 @@ class Controller:
     # ---- safety of the unknown -------------------------------------------------------------
 
     def _explore(self, target: float | None, t_s: float) -> float:
-        """The bounded exploratory pulse for an undecided pouch (0 without one, or released)."""
+        """The bounded exploratory pulse for an undecided pouch: ``explore_duty`` for
+        ``explore_s`` at most once per ``explore_every_s``, at most ``explore_max`` times per
+        target (0 without one, released, or spent)."""
         c = self.config
         if target is None or not (c.explore_s > 0 and c.explore_duty > 0):
             return 0.0
-        if t_s - self._explore_from >= c.explore_every_s:
+        if t_s - self._explore_from >= c.explore_every_s and self._explore_budget > 0:
             self._explore_from = t_s
+            self._explore_budget -= 1
+            self.explored += 1
+            log.info("%s: sign undecided: exploratory pulse %d (%.0f %% for %.1f s)",
+                     self.pouch, self.explored, 100 * c.explore_duty, c.explore_s)  # fmt: skip
+            if self._explore_budget == 0:
+                log.warning("%s: last exploratory pulse; heater off after it until a new "
+                            "target if the sign stays undecided", self.pouch)  # fmt: skip
         return c.explore_duty if t_s - self._explore_from < c.explore_s else 0.0
 
     def _forget(self) -> None:
@@ -380,6 +413,7 @@ class Controller:
             note=note,
             off_reason=off,
             undecided_count=self.undecided,
+            explore_count=self.explored,
             **(self._extra() if status == "tracking" else {}),
         )
 
