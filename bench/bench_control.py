@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_control.py matrix [--variants twin,film,...] [--units N]
         [--budget S] [--train-s S] [--controllers mpc,predictive,thermostat] [--work DIR]
+    .venv/bin/python bench/bench_control.py matrix --quick     # ≈ 8 min on 2 busy cores
     .venv/bin/python bench/bench_control.py live | grasp | model
 
 - **matrix** (the benchmark of issue 23): for each variant (default: all of
@@ -27,6 +28,9 @@
   heater duty; for the faults, the seconds from the fault to heater off.
   ``HELD_OUT`` variants are used for no tuning of any default (the tuning was done on
   the others); the targets of issue 23 are judged on them.
+  ``--quick``: :data:`QUICK` — the twin and one held-out variant, the steps and the stops,
+  short models (300 s of excitation per pouch, N = 100, a 20 s search budget): the figures
+  of a full run are the same measurements, on models a no-flags ``train`` would make larger.
 - **live**, **grasp**: the step sequence with real processes on loopback, and the gripper
   picture (``docs/grasp.png``), on the twin with ``recordings/control.npz``.
 - **model**: remake ``recordings/control.npz`` (twin, random duty, ``rt-estimator train``).
@@ -74,6 +78,16 @@ TRAIN = {
     "flags": ["--horizons", "1,60,120,240,360", "--units", "300", "--scale", "10",
               "--direct-input", "on"],
 }  # fmt: skip
+
+
+QUICK = {
+    "variants": ["twin", "film"],
+    "scenarios": ["steps", "lost", "release"],
+    "train_s": 300.0,
+    "units": 100,
+    "budget": 20.0,
+}
+"""What ``--quick`` runs (a shared 2-core machine's budget: ≈ 8 min)."""
 
 
 def free_port_endpoint() -> str:
@@ -321,10 +335,47 @@ def _fmt(x: float, unit: str = "") -> str:
     return "never" if not np.isfinite(x) else f"{x:.1f}{unit}"
 
 
+def _worst(res: dict) -> tuple[float, float, float, float] | None:
+    """The worst overshoot, settling and |steady error| over a run's steps, and the longest
+    heater-on after a stop (frames lost, released); None without steps."""
+    steps = res.get("steps", {}).get("steps")
+    if not steps:
+        return None
+    stops = [res[k]["off_after_s"] for k in ("lost", "release") if k in res]
+    off = max(stops) if stops else math.nan
+    return (max(s["overshoot_pct"] for s in steps), max(s["settling_s"] for s in steps),
+            max(abs(s["steady_pct"]) for s in steps), off)  # fmt: skip
+
+
+def _ratio(base: float, x: float) -> str:
+    if not np.isfinite(base):
+        return "∞" if np.isfinite(x) else "–"
+    return f"{base / x:.1f}×" if x > 0 else "∞"
+
+
 def report_matrix(result: dict) -> str:
     lines = [f"Held out from all tuning: {', '.join(HELD_OUT)}. Steps to "
              f"{', '.join(f'{f:.0%}' for f in FRACTIONS)} of the largest volume commissioning "
              f"reached, {STEP_S:g} s each; figures on the true volume.\n"]  # fmt: skip
+    rows = []
+    for variant, v in result.get("matrix", {}).items():
+        worst = {k: _worst(res) for k, res in v["controllers"].items()}
+        base = worst.get("thermostat")
+        for kind, w in worst.items():
+            if w is None:
+                continue
+            ratio = "–"
+            if base is not None and kind != "thermostat":
+                ratio = " / ".join(_ratio(b, x) for b, x in zip(base[:3], w[:3], strict=True))
+            rows.append([variant + (" (held out)" if variant in HELD_OUT else ""), kind,
+                         *(_fmt(x) for x in w), ratio])  # fmt: skip
+    if rows:
+        lines.append("Worst step of each run against the targets of issue 23 (overshoot ≤ 10 %, "
+                     "settling ≤ 20 s, steady error ≤ 3 %, heater off ≤ 1 s after a stop, ≥ 3× "
+                     "the thermostat):\n")  # fmt: skip
+        lines.append(table(["variant", "controller", "overshoot %", "settling s",
+                            "|steady error| %", "off after a stop s",
+                            "thermostat ÷ it (overshoot / settling / error)"], rows))  # fmt: skip
     for variant, v in result.get("matrix", {}).items():
         m, com = v["model"], v["commission"]
         held = " (held out)" if variant in HELD_OUT else ""
@@ -345,14 +396,18 @@ def report_matrix(result: dict) -> str:
                             "steady error %", "mean duty"], rows))  # fmt: skip
         rows = []
         for kind, res in v["controllers"].items():
-            if not {"steps", "disturb", "dead", "lost", "release"} <= set(res):
-                continue  # a run of some scenarios only (--scenarios)
-            seg = res["disturb"]["segments"]
+            if not {"disturb", "dead", "lost", "release"} & set(res):
+                continue  # a run of the steps only (--scenarios)
+            seg = res.get("disturb", {}).get("segments") or [None] * 3
+
+            def off(name: str, res=res) -> str:
+                return _fmt(res[name]["off_after_s"]) if name in res else "–"
+
             rows.append([kind, *(f"{s['steady_pct']:+.1f} / {s['overshoot_pct']:.0f}"
-                                 for s in seg),
-                         _fmt(res["dead"]["off_after_s"]), res["dead"]["last_status"],
-                         _fmt(res["lost"]["off_after_s"]), _fmt(res["release"]["off_after_s"]),
-                         res["steps"].get("plan_ms", "–")])  # fmt: skip
+                                 if s else "–" for s in seg),
+                         off("dead"), res.get("dead", {}).get("last_status", "–"),
+                         off("lost"), off("release"),
+                         res.get("steps", {}).get("plan_ms", "–")])  # fmt: skip
         if not rows:
             continue
         lines.append("")
@@ -565,7 +620,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--scenarios", type=lambda s: s.split(","),
                    help="comma list of steps,disturb,dead,lost,release (default: all)")  # fmt: skip
     p.add_argument("--work", help="keep recordings and models here (reused when present)")
+    p.add_argument("--quick", action="store_true", help=f"short form: {QUICK}")
     args = p.parse_args(argv)
+    if args.quick:
+        for k, v in QUICK.items():
+            if getattr(args, k) in (None, p.get_default(k)):
+                setattr(args, k, v)
     what = set(args.what)
     if "model" in what or ({"live", "grasp"} & what and not MODEL.exists()):
         make_model()
@@ -574,7 +634,8 @@ def main(argv: list[str]) -> int:
     result.pop("machine", None)
     if "matrix" in what:
         load = os.getloadavg()
-        result["matrix"] = merge(result.get("matrix", {}), matrix(args))
+        new = matrix(args)  # --quick: one run's figures only, never mixed with older ones
+        result["matrix"] = new if args.quick else merge(result.get("matrix", {}), new)
         result["matrix_run"] = {"argv": argv, "load_before": load, "load_after": os.getloadavg(),
                                 "held_out": list(HELD_OUT)}  # fmt: skip
     if "live" in what:

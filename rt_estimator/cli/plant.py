@@ -61,7 +61,7 @@ def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> N
                    "volume, delay and gain set its limits and tuning (default: the --rig "
                    "name's file, if there is one)")  # fmt: skip
     g.add_argument("--rig", type=name, default="twin", metavar="NAME",
-                   help="whose calibration file to read by default (twin)")  # fmt: skip
+                   help="whose calibration file to read without --calibration")  # fmt: skip
     g.add_argument("--min-volume", type=non_negative, metavar="UL",
                    help="reachable range, low (100)")  # fmt: skip
     g.add_argument("--max-volume", type=positive, metavar="UL",
@@ -71,7 +71,7 @@ def _add_control_arguments(p: argparse.ArgumentParser, grasp: bool = False) -> N
                    help="heater off above this volume: overrides the calibration's (104 %% "
                    "of the largest volume reached; 2600 without one)")  # fmt: skip
     g.add_argument("--timeout", type=positive, metavar="S",
-                   help="heater off without estimates (1)")  # fmt: skip
+                   help="heater off without estimates, s (0.9)")  # fmt: skip
 
 
 def _add_safety_arguments(p: argparse.ArgumentParser, max_on: str) -> None:

@@ -70,8 +70,10 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     has not yet flattened the response to heat."""
     cutoff_ul: float = 1.04 * TWIN_MAX_UL
     """Heater off whenever the current volume (the shortest horizon's estimate) is above this."""
-    timeout_s: float = 1.0
-    """Heater off when no valid estimate has arrived for this long."""
+    timeout_s: float = 0.9
+    """Heater off when no valid estimate has arrived for this long (0.9 s: off within 1 s of
+    the last estimate, the frame period and the actuator's poll included; 1.0 measured
+    1.008 s)."""
     period_s: float = 0.25
     """The duty changes at most this often."""
     # predictive
