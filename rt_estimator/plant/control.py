@@ -181,6 +181,8 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
         return cls(**kw)
 
 
+STALL_CHUNK_S = 0.25
+"""The stall watch's resolution (its 2 s means are means of these chunks' estimates)."""
 MAX_FRACTION = 0.88
 """Largest target, as a fraction of the largest volume commissioning reached."""
 CUTOFF_FRACTION = 1.04
@@ -219,7 +221,9 @@ class Controller:
         self._explore_from = -math.inf
         self._explore_budget = self.config.explore_max
         self._stalled = False
-        self._heat: deque[tuple[float, float, float]] = deque()
+        self._heat: deque[tuple[float, float, float, int]] = deque()
+        """Chunks of ``STALL_CHUNK_S``: (start, mean duty, mean volume, estimates)."""
+        self._chunk = [0.0, 0.0, 0.0, 0]
         if target_ul is not None:
             self.set_target(target_ul)
 
@@ -241,7 +245,7 @@ class Controller:
             self.target_ul = volume_ul
             self._stalled = False
             self._explore_budget = self.config.explore_max
-            self._heat.clear()
+            self._clear_heat()
 
     def refused(self, t_ns: int, note: str) -> ControlState:
         """The state to publish when a target was refused: as before, with the reason."""
@@ -351,27 +355,43 @@ class Controller:
     def _forget(self) -> None:
         """Not tracking (flagged, undecided, released, timed out): forget the transient state
         and the heating history, so a stall is never judged across a stop."""
-        self._heat.clear()
+        self._clear_heat()
         self.reset()
 
+    def _clear_heat(self) -> None:
+        self._heat.clear()
+        self._chunk = [0.0, 0.0, 0.0, 0]
+
     def _stall(self, duty: float, volume: float, target: float, t_s: float) -> bool:
-        """Latch ``no_response`` once the pouch was heated ``stall_s`` without rising."""
-        c, h = self.config, self._heat
-        h.append((t_s, duty, volume))
+        """Latch ``no_response`` once the pouch was heated ``stall_s`` without rising.
+
+        Estimates are summed in chunks of :data:`STALL_CHUNK_S` and judged once per chunk:
+        a window of every frame (3,600 at 120 Hz) rebuilt per estimate cost more than the
+        rest of the controller."""
+        c, h, k = self.config, self._heat, self._chunk
+        if k[3] == 0:
+            k[0] = t_s
+        k[1] += duty
+        k[2] += volume
+        k[3] += 1
+        if t_s - k[0] < STALL_CHUNK_S:
+            return self._stalled
+        h.append((k[0], k[1] / k[3], k[2] / k[3], k[3]))
+        self._chunk = [0.0, 0.0, 0.0, 0]
         while h and h[0][0] < t_s - c.stall_s:
             h.popleft()
-        if h[-1][0] - h[0][0] < 0.95 * c.stall_s:
+        if t_s - h[0][0] < 0.95 * c.stall_s:
             return False
-        t, d, v = (np.array(x) for x in zip(*h, strict=True))
+        t, d, v, n = (np.array(x) for x in zip(*h, strict=True))
         # the highest 2 s mean of the window, not its last: a pouch that rose and fell back
         # (duty cut on a prediction above target) did respond
         bins = ((t - t[0]) // 2.0).astype(np.int64)
-        means = np.bincount(bins, v) / np.maximum(np.bincount(bins), 1)
+        means = np.bincount(bins, v * n) / np.maximum(np.bincount(bins, n), 1)
         # far below the target all along (not a dip of a held pouch: that is noise or load)
         early, top = float(means[0]), float(np.max(means))
         far_below = target - top > max(2 * c.stall_ul, 0.2 * target)
         rose = float(np.max(means[1:])) - early >= c.stall_ul if len(means) > 1 else False
-        self._stalled = float(np.mean(d)) >= 0.5 and not rose and far_below
+        self._stalled = float(np.average(d, weights=n)) >= 0.5 and not rose and far_below
         return self._stalled
 
     # ---- what a controller decides ----------------------------------------------------------
