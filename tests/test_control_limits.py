@@ -40,6 +40,7 @@ def test_the_limits_come_from_the_largest_volume_commissioning_reached():
     big = config_for("big", cal)
     assert big.max_ul == pytest.approx(0.88 * 4500) and big.cutoff_ul == pytest.approx(1.04 * 4500)
     assert big.explore_s == 8.0 and big.stall_s == 33.0 and big.ramp_ul_s > 0
+    assert big.approach_s == 6.0 and ControlConfig().approach_s == 0  # the delay; off
     c = Predictive("big", big)
     c.set_target(0.6 * 4500)  # 60 % of a 4.5 mL pouch: refused with the twin's fixed limits
     with pytest.raises(ValueError, match="outside the reachable range"):
@@ -211,3 +212,14 @@ def test_a_calibration_file_sets_the_cli_limits(tmp_path, procs, hub):
     p = procs.start("actuate", "--target", "gripper-L", "--connect", hub)
     out, _ = p.communicate(timeout=60)
     assert p.returncode == 2 and "expected POUCH=UL" in out
+
+
+def test_the_reference_slows_near_the_target_over_the_approach_time():
+    from rt_estimator.plant.control import _ramp
+
+    c = ControlConfig(ramp_ul_s=100.0, approach_s=5.0)
+    assert _ramp(0.0, 1000.0, 1.0, c) == 100.0  # far: the ramp
+    assert _ramp(900.0, 1000.0, 1.0, c) == 920.0  # 100 µL left over 5 s
+    assert _ramp(995.0, 1000.0, 1.0, c) == 1000.0  # at least a tenth of the ramp: arrives
+    assert _ramp(1000.0, 500.0, 1.0, c) == 900.0  # down alike
+    assert _ramp(900.0, 1000.0, 1.0, ControlConfig(ramp_ul_s=100.0)) == 1000.0  # off

@@ -88,6 +88,8 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
     """First guess of the holding duty, before the integral has learned the pouch's."""
     ramp_ul_s: float = 30.0
     """The reference moves at most this fast towards a new target (0: jumps)."""
+    approach_s: float = 0.0
+    """And no faster than the distance left over this time (0: off)."""
     # thermostat
     band_ul: float = 0.0
     """Thermostat hysteresis: on below target − band/2, off above target + band/2."""
@@ -156,7 +158,8 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
         - largest target ``max_ul`` = :data:`MAX_FRACTION` × the largest volume, cut-off
           :data:`CUTOFF_FRACTION` × it: never asked beyond what the pouch was seen to reach;
         - the reference ramps at :data:`RAMP_FRACTION` of the full-duty rise rate, the
-          proportional band is what full duty adds over :data:`SPAN_S` s;
+          proportional band is what full duty adds over :data:`SPAN_S` s, and near the
+          target the reference slows to the distance left over the delay (``approach_s``);
         - the exploratory pulse for an undecided pouch is the delay + 2 s at full duty
           (enough for the centre to move beyond the noise), then off at least as long (a
           sign may be decided on the way back), a stall is 3 × the delay + 15 s without a
@@ -174,6 +177,7 @@ class ControlConfig(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fi
             kw.update(ramp_ul_s=RAMP_FRACTION * gain_ul_per_s, span_ul=SPAN_S * gain_ul_per_s)
         if delay_s is not None:
             kw.update(explore_duty=1.0, explore_s=delay_s + 2.0, stall_s=3 * delay_s + 15.0,
+                      approach_s=APPROACH_DELAYS * delay_s,
                       explore_every_s=max(base.explore_every_s, 2 * (delay_s + 2.0)))  # fmt: skip
         kw.update(overrides)
         if "max_ul" in overrides and "cutoff_ul" not in overrides:
@@ -189,6 +193,11 @@ CUTOFF_FRACTION = 1.04
 """Heater cut-off, as a fraction of the largest volume commissioning reached."""
 RAMP_FRACTION = 0.25
 """The reference ramps at this fraction of the full-duty rise rate."""
+APPROACH_DELAYS = 1.0
+"""``approach_s`` in response delays. Measured (bench_control --quick models, predictive,
+steps to 45/60/30 %): held-out film overshoot 18/55/37 % without, 11/16/23 % at 5 s,
+10/10/9 % at the delay (9.6 s); twin 23/53/24 %, 18/27/11 % at 5 s, 17/18/7 % at 10 s, and
+13/102/11 % at 20 s."""
 SPAN_S = 8.0
 """The predictive controller's proportional band: the volume full duty adds in this time."""
 
@@ -440,6 +449,20 @@ class Controller:
         )
 
 
+def _ramp(ref: float, target: float, dt: float, c: ControlConfig) -> float:
+    """The reference ``dt`` later: towards the target at ``ramp_ul_s``, and with
+    ``approach_s``, no faster than the remaining distance over ``approach_s`` (a delayed
+    plant still rising after its heat is cut arrives without a run past the target; at
+    least a tenth of the ramp rate, so the target is reached)."""
+    if not c.ramp_ul_s:
+        return target
+    rate = c.ramp_ul_s
+    if c.approach_s:
+        rate = min(rate, max(abs(target - ref) / c.approach_s, 0.1 * rate))
+    step = rate * dt
+    return float(np.clip(target, ref - step, ref + step))
+
+
 class Thermostat(Controller):
     """The baseline: full heat below the target, none above, on the measured volume."""
 
@@ -509,8 +532,7 @@ class Predictive(Controller):
         if dt < c.period_s and not first:
             return self._duty_now
         self._tick_s = t_s
-        step = c.ramp_ul_s * dt if c.ramp_ul_s else math.inf
-        self._ref = float(np.clip(target, self._ref - step, self._ref + step))
+        self._ref = _ramp(self._ref, target, dt, c)
         raw = self.hold + (self._ref - self._ahead) / c.span_ul
         measured = self._measured_sum / self._measured_n
         self._measured_sum, self._measured_n = 0.0, 0
@@ -598,8 +620,7 @@ class MPC(Controller):
         if dt < c.period_s and not first:
             return self._duty_now
         self._tick_s = t_s
-        step = c.ramp_ul_s * dt if c.ramp_ul_s else math.inf
-        self._ref = float(np.clip(target, self._ref - step, self._ref + step))
+        self._ref = _ramp(self._ref, target, dt, c)
         measured = self._measured_sum / self._measured_n
         self._measured_sum, self._measured_n = 0.0, 0
         if self._ref == target and abs(target - measured) < 0.25 * target:
