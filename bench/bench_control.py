@@ -28,8 +28,8 @@
   heater duty; for the faults, the seconds from the fault to heater off.
   ``HELD_OUT`` variants are used for no tuning of any default (the tuning was done on
   the others); the targets of issue 23 are judged on them.
-  ``--quick``: :data:`QUICK` — the twin and one held-out variant, the steps and the stops,
-  short models (300 s of excitation per pouch, N = 100, a 20 s search budget): the figures
+  ``--quick``: :data:`QUICK` — the twin and two held-out variants, every scenario, short
+  models (300 s of excitation per pouch, N = 100, a 20 s search budget): the figures
   of a full run are the same measurements, on models a no-flags ``train`` would make larger.
 - **live**, **grasp**: the step sequence with real processes on loopback, and the gripper
   picture (``docs/grasp.png``), on the twin with ``recordings/control.npz``.
@@ -81,8 +81,7 @@ TRAIN = {
 
 
 QUICK = {
-    "variants": ["twin", "film"],
-    "scenarios": ["steps", "lost", "release"],
+    "variants": ["twin", "film", "issue-16"],
     "train_s": 300.0,
     "units": 100,
     "budget": 20.0,
@@ -245,6 +244,7 @@ def _step_rows(r, targets, end) -> list[dict]:
         rows.append({"target_ul": target, "overshoot_pct": x.overshoot_pct,
                      "settling_s": x.settling_s,
                      "steady_pct": float(100 * (np.mean(r.true_ul[m]) - target) / target),
+                     "peak_pct": float(100 * (np.max(r.true_ul[during]) - target) / target),
                      "duty": float(np.mean(r.duty[during]))})  # fmt: skip
     return rows
 
@@ -403,7 +403,7 @@ def report_matrix(result: dict) -> str:
             def off(name: str, res=res) -> str:
                 return _fmt(res[name]["off_after_s"]) if name in res else "–"
 
-            rows.append([kind, *(f"{s['steady_pct']:+.1f} / {s['overshoot_pct']:.0f}"
+            rows.append([kind, *(f"{s['steady_pct']:+.1f} / {s['peak_pct']:+.0f}"
                                  if s else "–" for s in seg),
                          off("dead"), res.get("dead", {}).get("last_status", "–"),
                          off("lost"), off("release"),
@@ -411,7 +411,7 @@ def report_matrix(result: dict) -> str:
         if not rows:
             continue
         lines.append("")
-        lines.append(table(["controller", "hold: steady % / overshoot %", "after +5 °C",
+        lines.append(table(["controller", "hold: steady % / peak % of target", "after +5 °C",
                             "after −20 % heater", "dead heater: off after s", "status",
                             "frames lost: off after s", "release: off after s",
                             "plan ms"], rows))  # fmt: skip
@@ -636,7 +636,10 @@ def main(argv: list[str]) -> int:
         load = os.getloadavg()
         new = matrix(args)  # --quick: one run's figures only, never mixed with older ones
         result["matrix"] = new if args.quick else merge(result.get("matrix", {}), new)
-        result["matrix_run"] = {"argv": argv, "load_before": load, "load_after": os.getloadavg(),
+        shown = [
+            "DIR" if prev == "--work" else a for prev, a in zip(["", *argv], argv, strict=False)
+        ]
+        result["matrix_run"] = {"argv": shown, "load_before": load, "load_after": os.getloadavg(),
                                 "held_out": list(HELD_OUT)}  # fmt: skip
     if "live" in what:
         result["model"] = str(MODEL.relative_to(ROOT))
