@@ -75,6 +75,9 @@ class Segment:
     """(T, 5, 3) the twin's noise-free markers in the same local frame (NaN where missing)."""
     true_height_mm: np.ndarray | None = None
     """(T,) the twin's true centre height (NaN where missing)."""
+    schedule: str | None = None
+    """The named schedule in force at its first frame (``HeaterCommand.schedule``: ``paper``,
+    ``random-duty``, …; None: not named)."""
     opened_at: int = 0
     """Where it starts in its source: the log time (ns) of the message that opened it; for
     a .npy, the experiment. Training's shards are ranges of this (:mod:`.shards`)."""
@@ -159,7 +162,7 @@ class _Open:
     def __init__(
         self,
         index: int,
-        heating: tuple[int | None, int | None],
+        heating: tuple[int | None, int | None, str | None],
         calibration: Calibration,
         opened_at: int,
     ) -> None:
@@ -254,11 +257,13 @@ class _Reader:
                 self.counts[f"invalid_{kind}"] += 1
                 continue
             if kind == "heater":
+                # Recordings older than HeaterCommand.schedule: "schedule" was the paper's.
+                named = msg.schedule or ("paper" if msg.source == "schedule" else None)
                 self.heater.add(
                     msg.pouch,
                     msg.t_ns,
                     msg.level,
-                    (msg.cycle, msg.repeat),
+                    (msg.cycle, msg.repeat, named),
                     heartbeat=msg.reason == "heartbeat",
                 )
             else:
@@ -291,9 +296,9 @@ class _Reader:
                 self.counts["sign_pending"] += 1  # no height sign known yet: nothing to learn
             return  # the daemon's estimates of these frames are warming up, or carry no height
         cmd = self.heater.command_at(a.pouch, a.t_ns)
-        level, heating = (0.0, (None, None)) if cmd is None else (cmd[1], cmd[2])
+        level, heating = (0.0, (None, None, None)) if cmd is None else (cmd[1], cmd[2])
         if self.cut == "cycle":
-            heating = (heating[0], None)  # the repeats of one cycle stay together
+            heating = (heating[0], None, heating[2])  # the repeats of one cycle stay together
         s = p.segment
         if (s is not None and self.cut != "none"
                 and (heating != s.heating or s.n >= self.max_frames)):  # fmt: skip
@@ -316,6 +321,7 @@ class _Reader:
             index=s.index,
             cycle=s.heating[0],
             repeat=s.heating[1],
+            schedule=s.heating[2],
             calibration=cal,
             seq=s.seq[:n].copy(),
             t_ns=s.t_ns[:n].copy(),

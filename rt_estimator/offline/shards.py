@@ -183,7 +183,8 @@ class _Leaf:
 
     def add(self, source: str, seg: Segment, role: str, cost: dict[int, float] | None) -> None:
         self.seen.append({"source": source, "pouch": seg.pouch, "index": seg.index,
-                          "cycle": seg.cycle, "frames": len(seg), "role": role})  # fmt: skip
+                          "cycle": seg.cycle, "schedule": seg.schedule, "frames": len(seg),
+                          "role": role})  # fmt: skip
         if self.arx is not None:
             self.arx.add(seg, role)
         if self.summary:

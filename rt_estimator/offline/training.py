@@ -292,9 +292,11 @@ def train(
     enc = msgspec.structs.replace(
         fit.encoding, rest=tuple(map(float, np.mean(rests, axis=0).ravel()))
     )
-    frames = Counter()
+    frames, schedules = Counter(), Counter()
     for s in seen:
         frames[s["role"]] += s["frames"]
+        if s["role"] == "train":
+            schedules[s.get("schedule") or "unnamed"] += s["frames"]
     base = persistence.nrmse()
     scores = [r["score"] for r in search if "score" in r]
     notes = warnings(data, np.array(best.row["val_nrmse_centre_z"]), base,
@@ -317,6 +319,8 @@ def train(
             "recordings": [str(s) for s in sources],
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "frames": dict(frames),
+            "schedules": dict(schedules),
+            "purpose": purpose(schedules),
             "rows": best.rows,
             "split": msgspec.to_builtins(split) if role == split.role else {"by": "caller"},
             "segments": seen,
@@ -385,6 +389,19 @@ def choose(
         why |= {"behind_best": float(scores[pick] / scores[best] - 1),
                 "cost_us": float(costs[pick]), "best_cost_us": float(costs[best])}  # fmt: skip
     return pick, why
+
+
+CONTROL_SHARE = 0.2
+"""The least share of training frames from excitations (random duty, PRBS, chirp) that makes a
+model one for control: it has then seen the partial duties a controller holds."""
+
+
+def purpose(schedules: dict[str, int]) -> str:
+    """What a model trained on these frames per schedule is for: ``control`` when at least
+    :data:`CONTROL_SHARE` of them come from an excitation, else ``estimation``."""
+    total = sum(schedules.values())
+    excited = sum(n for name, n in schedules.items() if name not in ("paper", "unnamed"))
+    return "control" if total and excited >= CONTROL_SHARE * total else "estimation"
 
 
 def _new_fit(c: Candidate) -> _Fit:

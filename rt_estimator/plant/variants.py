@@ -519,6 +519,10 @@ class VariantTwin:
         self.heat(duty)
         return self.markers
 
+    def set_room(self, room_c: float) -> None:
+        """Change the ambient temperature from now on (a disturbance, for the closed loop)."""
+        self._p[TA] = room_c + 273.15
+
     height_mm = property(lambda self: float(self.aux[0]))
     volume_ul = property(lambda self: float(self.aux[1]))
 
