@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 
 __all__ = [
+    "AdaptState",
     "BridgeStatus",
     "ControlState",
     "Estimate",
@@ -293,6 +294,40 @@ class RecorderStatus(_Message):
     """Bytes of recordings in the directory (the open file included) after the last check."""
 
 
+class AdaptState(_Message):
+    """Learning while serving (``run --adapt``), folded into Health and Status: what the
+    readout has learnt from the live frames, and what was decided with it."""
+
+    space: str
+    """What is re-fitted: ``full`` (the readout from the reservoir's states) or ``modes``."""
+    root_model_id: str
+    """The model the adaptation started from (every adopted readout descends from it)."""
+    pairs: int = 0
+    """(features at t, measured target at t + H) pairs accumulated since start."""
+    dropped: int = 0
+    """Pairs the background did not take in time (it fell behind the frames)."""
+    train_weight: float = 0.0
+    """The training sums' rows, weighted by the forgetting."""
+    held_weight: float = 0.0
+    """The held-back window's rows, weighted likewise."""
+    solves: int = 0
+    last_solve_t_ns: int = 0
+    """Capture time of the newest frame the last solve used (0: none yet)."""
+    last_outcome: str | None = None
+    """``adopted: …`` or ``kept: …`` and why, of the last solve."""
+    swaps: int = 0
+    last_swap_t_ns: int = 0
+    last_swap_reason: str | None = None
+    last_swap_model_id: str | None = None
+    last_swap_file: str | None = None
+    """The adopted readout's model file (its name only)."""
+    nrmse_serving: list[float] = []
+    """Per horizon, on the held-back window at the last solve: the centre height coordinate's
+    NRMSE of the serving readout, of the candidate, of persistence."""
+    nrmse_candidate: list[float] = []
+    nrmse_persistence: list[float] = []
+
+
 class BridgeStatus(_Message):
     """A bridge's state (``lpm/@bridge/<name>/status``, 1 Hz, JSON). Counters are since start."""
 
@@ -402,6 +437,8 @@ class Health(_Message):
     latency: Latency = msgspec.field(default_factory=Latency)
     """Capture → publish latency over the last reporting window."""
     recording: RecorderStatus | None = None
+    adapt: AdaptState | None = None
+    """Learning while serving (``run --adapt``); None when off."""
 
 
 class Status(_Message):
@@ -423,6 +460,7 @@ class Status(_Message):
     rejected: dict[str, int]
     reloads: int
     last_reload_error: str | None = None
+    adapt: AdaptState | None = None
 
 
 MESSAGE_TYPES: tuple[type[msgspec.Struct], ...] = (

@@ -199,6 +199,19 @@ class RidgeAccumulator:
         self.n_rows += len(f)
         self._eig = None
 
+    def forget(self, factor: float) -> None:
+        """Weigh every row added so far by ``factor`` in (0, 1]: exponential forgetting.
+
+        A stream's old rows then count less than its new ones (``n_rows`` becomes the
+        rows' total weight); the shift stays, so the sums stay centred on the same point.
+        """
+        if not 0 < factor <= 1:
+            raise ValueError(f"a forgetting factor must be in (0, 1], got {factor}")
+        for a in (self.gram, self.cross, self._sum_f, self._sum_y, self._sum_yy):
+            a *= factor
+        self.n_rows *= factor
+        self._eig = None
+
     def merge(self, other: RidgeAccumulator) -> RidgeAccumulator:
         """Add ``other``'s rows (disjoint data, e.g. validation into training); return self.
 

@@ -467,3 +467,34 @@ class StreamingModel:
         for _ in range(res.spec.tau + 1):
             self._run(*args, slots[:1], markers[:1], np.zeros(1), tuple(o[:1] for o in outs))
             self._run(*args, slots, markers, np.zeros(n), outs)
+
+    # ---- learning while serving (estimation/adapt.py) ---------------------------------------
+
+    def features(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last call's features [x, (u,) 1] (rows, F) and, for a reduced-rank readout, its
+        modes [h, 1] (rows, modes padded; no columns otherwise), in the readout's dtype: row i
+        is the i-th frame the call admitted. Views of scratch, overwritten by the next call."""
+        x, h = self._serial[-4], self._serial[-3]
+        return x, h
+
+    def with_readout(self, model: Model) -> StreamingModel:
+        """A stream serving ``model``'s readout over this stream's pouches, their state shared
+        (not copied, not restarted): swap it in for this one between two calls.
+
+        ``model`` must have this model's reservoir, encoding and horizons (a readout adapted
+        to it); the precision stays this stream's.
+        """
+        old = self.model
+        if (model.spec != old.spec or model.encoding != old.encoding
+                or model.horizons != old.horizons or model.direct_input != old.direct_input
+                or not np.array_equal(model.w_in, old.w_in)):  # fmt: skip
+            raise ValueError("with_readout takes a model of the same reservoir, encoding and "
+                             "horizons")  # fmt: skip
+        new = StreamingModel(model, self.capacity, self.precision, max_batch=self.max_batch,
+                             threads=self.threads)  # fmt: skip
+        new.states, new.poses = self.states, self.poses
+        new.rest_heights, new.rest_locals = self.rest_heights, self.rest_locals
+        new._serial, new._parallel = new._bind(
+            new.states, new.poses, new.rest_locals, new.rest_heights, new.max_batch
+        )
+        return new

@@ -24,6 +24,7 @@ from ..core.geometry import PouchGeometry
 from .intake import IntakeOptions
 
 __all__ = [
+    "AdaptConfig",
     "BusConfig",
     "ConfigError",
     "EstimatorConfig",
@@ -77,6 +78,36 @@ class RecordingConfig(_Section):
     """Retention: delete closed files older than this many days (None: no limit)."""
     foxglove: bool = True
     """Add the Foxglove 3D channels (scenes, pouch frames, log lines) to every file."""
+
+
+class AdaptConfig(_Section):
+    """Learning while serving (``run --adapt``, docs/adapt.md): the readout follows the rig."""
+
+    enabled: bool = False
+    space: Literal["auto", "full", "modes"] = "auto"
+    """What is re-fitted: "full", the whole readout from the reservoir's states (then reduced
+    to the served rank); "modes", only the map from a reduced-rank readout's r modes to the
+    outputs (r + 1 features: tiny, but it cannot leave the served modes); "auto": full."""
+    every: Annotated[int, msgspec.Meta(ge=0, le=1200)] = 0
+    """Frames between two rows a pouch adds (0: 8 for "full", 1 for "modes"): 120 Hz frames
+    a few ms apart are nearly the same row, and a full row costs O(N²)."""
+    forget_s: Annotated[float, msgspec.Meta(ge=10, le=1e7)] = 3600.0
+    """Time constant of the forgetting: a row this old weighs 1/e of a new one."""
+    window_s: Annotated[float, msgspec.Meta(ge=10, le=1e7)] = 900.0
+    """Time constant of the held-back window a new readout is judged on."""
+    solve_s: Annotated[float, msgspec.Meta(ge=1, le=1e6)] = 60.0
+    """Seconds of frames between two solves (in the background, off the frame path)."""
+    block_s: Annotated[float, msgspec.Meta(ge=0.5, le=3600)] = 10.0
+    """Frames are dealt out in blocks this long, per pouch, in turn: 4 to train, 1 to
+    choose β on, 1 held back to judge on (a frame never serves two of them)."""
+    min_held_s: Annotated[float, msgspec.Meta(ge=1, le=1e6)] = 60.0
+    """Held-back frames (seconds' worth, all pouches) needed before a first judgement."""
+    min_gain: Annotated[float, msgspec.Meta(ge=0, lt=1)] = 0.01
+    """A new readout must beat the serving one by this much (relative RMSE of the centre
+    height coordinate over the horizons) on the held-back window."""
+    dir: str | None = None
+    """Where every adopted readout is kept as a model file (None: ``adapted/`` beside the
+    model); a restart serves the latest one adapted from the same model."""
 
 
 Orientation = Literal["auto", "+1", "-1"]
@@ -133,6 +164,7 @@ class EstimatorConfig(_Section):
     orientation_by_pouch: dict[PouchId, Orientation] = {}
     bus: BusConfig = msgspec.field(default_factory=BusConfig)
     recording: RecordingConfig = msgspec.field(default_factory=RecordingConfig)
+    adapt: AdaptConfig = msgspec.field(default_factory=AdaptConfig)
 
     def geometry_of(self, pouch: str) -> PouchGeometry:
         return self.geometry_by_pouch.get(pouch, self.geometry)
@@ -209,6 +241,7 @@ def _rules(c: EstimatorConfig) -> list[str]:
         ("model", c.model),
         ("metrics", c.metrics),
         ("recording.dir", c.recording.dir),
+        ("adapt.dir", c.adapt.dir),
     ):
         if value is not None and not value.strip():
             problems.append(f"`{what}` is empty: leave it out instead")

@@ -80,6 +80,9 @@ _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 1
 class Estimator:
     """Frames in, estimates out; one reservoir slot per pouch (the intake's slot)."""
 
+    adapt = None
+    """A :class:`.adapt.Tap` that sees every estimated frame (None: no learning while serving)."""
+
     def __init__(self, model: Model, config: EstimatorConfig | None = None) -> None:
         self.config = config or EstimatorConfig()
         self.intake = intake_for(self.config, model.fps)
@@ -107,6 +110,20 @@ class Estimator:
         self._horizons_s = [h / model.fps for h in model.horizons]
         self._heated = model.encoding.heater
         self.intake.forget()
+        if self.adapt is not None:
+            self.adapt.forget()
+
+    def prepare_readout(self, model: Model) -> StreamingModel:
+        """The served stream with ``model``'s readout, for :meth:`use_readout` (slow only here)."""
+        return self._stream.with_readout(model)
+
+    def use_readout(self, model: Model, stream: StreamingModel) -> None:
+        """Serve ``model``, a readout adapted to the served reservoir, from the next frame on,
+        every pouch's state kept (``stream``: :meth:`StreamingModel.with_readout` of the
+        stream serving now, built off the frame path)."""
+        if stream.states is not self._stream.states:
+            raise ValueError("the stream does not carry the served pouches' state")
+        self.model, self._stream = model, stream
 
     def warm(self) -> None:
         """Send synthetic frames down every path once (per-pouch and rig), on scratch state.
@@ -190,13 +207,15 @@ class Estimator:
                 stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
                 self._since_reset[s] = 0
                 self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
-        markers, heights = self._update(
-            slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
-        )
-        return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
-                                             stream.rest_heights, self._dv_dh,
-                                             self.intake.orientation_pending, ints,
-                                             batch.height_mm, markers, heights))  # fmt: skip
+        frames = batch.markers if every else batch.markers[rows]
+        markers, heights = self._update(slots, frames, self._heater(batch, rows))
+        st = Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
+                                           stream.rest_heights, self._dv_dh,
+                                           self.intake.orientation_pending, ints,
+                                           batch.height_mm, markers, heights))  # fmt: skip
+        if self.adapt is not None:
+            self.adapt.observe(stream, slots, frames, st.frames)
+        return st
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
@@ -215,16 +234,20 @@ class Estimator:
     def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
         """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (up to that,
         views of the model's buffers, which are its next call's: :func:`_settle` copies)."""
-        n = len(slots)
+        n, tap = len(slots), self.adapt
         if n <= MAX_BATCH:
-            _, m, h = self._stream.update_many(slots, markers, heater)
+            ok, m, h = self._stream.update_many(slots, markers, heater)
+            if tap is not None:
+                tap.collect(self._stream, ok, 0, n)
             return m, h
         n_h = len(self.model.horizons)
         out_m, out_h = np.empty((n, n_h, 5, 3)), np.empty((n, n_h))
         for a in range(0, n, MAX_BATCH):
             b = min(n, a + MAX_BATCH)
-            _, m, h = self._stream.update_many(slots[a:b], markers[a:b], heater[a:b])
+            ok, m, h = self._stream.update_many(slots[a:b], markers[a:b], heater[a:b])
             out_m[a:b], out_h[a:b] = m, h
+            if tap is not None:
+                tap.collect(self._stream, ok, a, n)
         return out_m, out_h
 
     # ---- estimates out ---------------------------------------------------------------------

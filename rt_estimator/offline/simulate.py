@@ -19,6 +19,7 @@ from ..bus.messages import HeaterCommand, encode
 from ..ops.progress import Progress
 from ..plant.actuator import Actuator
 from ..plant.capture_model import CaptureParams, marker_frame
+from ..plant.drift import DRIFTS, Drift, simulate_drifting
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
 from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
 from ..plant.variants import VARIANTS, Variant, VariantRun, simulate_variant
@@ -104,6 +105,7 @@ def record_offline(
     truth: bool = True,
     t0_ns: int | None = None,
     progress: Progress | None = None,
+    drift: Drift | str | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
 
@@ -111,7 +113,8 @@ def record_offline(
     train a model for control). The heater follows the commands the actuator would
     publish (heartbeats and safety included); ``.mcap`` gets markers, heater (and truth)
     on their key expressions with log time = capture time; ``.npz`` gets the arrays
-    (:func:`save_runs`).
+    (:func:`save_runs`). ``drift``: the pouches' parameters change over the run
+    (:mod:`..plant.drift`).
     """
     path = Path(path)
     if path.suffix not in (".mcap", ".npz"):
@@ -121,8 +124,12 @@ def record_offline(
     cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
     runs = {}
     for p in pouches:
-        runs[p] = simulate_offline(draw_pouch(seed, p), heater[p], capture=capture, seed=seed,
-                                   pouch=p, t0_ns=t0_ns)  # fmt: skip
+        if drift is None:
+            runs[p] = simulate_offline(draw_pouch(seed, p), heater[p], capture=capture,
+                                       seed=seed, pouch=p, t0_ns=t0_ns)  # fmt: skip
+        else:
+            runs[p] = simulate_drifting(draw_pouch(seed, p), heater[p], drift, capture=capture,
+                                        seed=seed, pouch=p, t0_ns=t0_ns)  # fmt: skip
         if progress is not None and progress.due():
             progress.show(f"simulated {len(runs)} of {len(pouches)} pouches")
     if path.suffix == ".npz":
@@ -135,6 +142,9 @@ def record_offline(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
+    if drift is not None:
+        d = DRIFTS[drift] if isinstance(drift, str) else drift
+        meta["drift"] = msgspec.json.encode(d).decode()
     _write(path, meta, cmds, runs, truth, progress)
     return runs
 

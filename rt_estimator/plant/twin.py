@@ -369,6 +369,15 @@ class Twin:
         self.aux = np.zeros(N_AUX)
         self.reset()
 
+    def set_params(self, params: PouchParams) -> None:
+        """Go on with ``params`` from the next frame, the state as it is (a plant that drifts:
+        :mod:`.drift`). The trapped air is an amount, not a condition: it stays what it was
+        (a warmer room expands it; it does not leak out)."""
+        air = self._p[NA]
+        self.params = params
+        self._p = params.vector()
+        self._p[NA] = air
+
     def reset(self) -> None:
         """Back to rest, and restart the capture's random stream."""
         self._s = np.empty(3)
