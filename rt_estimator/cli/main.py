@@ -8,7 +8,18 @@ import sys
 from collections.abc import Callable
 
 from .. import __version__
-from . import capture, heater, introspect, models, plant, recordings, serve, tools, view
+from . import (
+    capture,
+    commission,
+    heater,
+    introspect,
+    models,
+    plant,
+    recordings,
+    serve,
+    tools,
+    view,
+)
 from .common import Parser, Sub
 
 COMMANDS: list[Callable[[Sub], None]] = [
@@ -17,6 +28,7 @@ COMMANDS: list[Callable[[Sub], None]] = [
     plant.add_simulate,
     capture.add_capture,
     heater.add_heater_bridge,
+    commission.add_commission,
     plant.add_actuate,
     introspect.add_status,
     introspect.add_topics,
@@ -108,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
         return 141  # 128 + SIGPIPE, what the shell reports for a program stopped by it
     except (OSError, ValueError) as exc:  # bad input or a file that does not load, said plainly
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except MemoryError as exc:  # the checks before allocating should make this unreachable
+        print(f"error: out of memory ({exc or 'MemoryError'})", file=sys.stderr)
         return 2
 
 

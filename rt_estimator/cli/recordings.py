@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from pathlib import Path
 
+from ..ops.logs import ENV_FORMAT
 from .common import (
     Sub,
     add_bus_arguments,
@@ -65,7 +68,7 @@ def add_record(sub: Sub) -> None:
             print(f"error: --meta expects KEY=VALUE, got {bad[0]!r}", file=sys.stderr)
             return 2
         with stop_on_signals() as stop:
-            record(
+            done = record(
                 args.dir,
                 args.key,
                 bus_options(args),
@@ -82,6 +85,10 @@ def add_record(sub: Sub) -> None:
                 foxglove=not args.no_3d,
                 scene_hz=max(args.scene_hz, 0.0),
             )
+        if os.environ.get(ENV_FORMAT) == "json":  # one kind of line in a JSON log
+            logging.getLogger("rt_estimator.recorder").info(done.summary())
+        else:
+            print(done.summary(), flush=True)
         return 0
 
     p.set_defaults(handler=run)

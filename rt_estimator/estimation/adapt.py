@@ -79,7 +79,9 @@ def space_of(config: AdaptConfig, model: Model) -> Space:
     """The space ``config`` asks for on ``model`` ("modes" needs a reduced-rank readout)."""
     if config.space == "modes" and not model.readout_rank:
         raise ValueError("adapt.space = 'modes' needs a model with a reduced-rank readout")
-    return "modes" if config.space == "modes" else "full"
+    if config.space == "auto":
+        return "modes" if model.readout_rank else "full"
+    return config.space
 
 
 def _every(config: AdaptConfig, space: Space) -> int:
@@ -108,21 +110,28 @@ class Pairs:
 class Tap:
     """The frame path's part: rings of each pouch's recent frames, and the pairs they complete.
 
-    :meth:`collect` (after each kernel call) and :meth:`observe` (after each batch) are
-    what :class:`.estimator.Estimator` calls, under the lock that serialises its frames;
-    :meth:`drain` is the background's, under this tap's own lock. :meth:`forget` (a model
-    reload) stops it until the adaptation is built again for the new model.
+    :meth:`observe` (after each batch) is what :class:`.estimator.Estimator` calls, under
+    the lock that serialises its frames; it reads each pouch's features from the served
+    stream's state (x(t) after the frame, the encoded inputs with a direct-input readout;
+    through the left factor in the mode space). :meth:`drain` is the background's, under
+    this tap's own lock. :meth:`forget` (a model reload) stops it until the adaptation is
+    built again for the new model.
     """
 
-    def __init__(self, model: Model, capacity: int, space: Space, every: int) -> None:
+    def __init__(self, model: Model, capacity: int, space: Space, every: int,
+                 max_pairs: int = MAX_PAIRS) -> None:  # fmt: skip
         self.space, self.every = space, every
         self.horizons = np.asarray(model.horizons, dtype=np.int64)
         h_max = int(self.horizons.max())
         ring, f_ring = h_max + 1, h_max // every + 1
-        self.n_features = model.readout_rank if space == "modes" else len(model.w_out) - 1
+        n_full = len(model.w_out) - 1
+        self.n_features = model.readout_rank if space == "modes" else n_full
         k = N_COORDS * (len(self.horizons) + 1)
         enc = model.encoding
-        self._scale = np.asarray([*enc.scale[:N_COORDS]], dtype=np.float64)
+        self._scale = np.asarray([*enc.scale[:N_COORDS], enc.heater_scale], dtype=np.float64)
+        self._direct = n_full - model.spec.n_units  # encoded inputs in the features (0: none)
+        self._left = (np.ascontiguousarray(model.readout_factors[0]) if space == "modes"
+                      else np.zeros((0, 0)))  # fmt: skip
         # Per slot (np.zeros: pages of slots never used are never touched).
         self._seq = np.full((capacity, ring), -1, dtype=np.int64)
         self._t = np.zeros((capacity, ring), dtype=np.int64)
@@ -133,16 +142,13 @@ class Tap:
         self._fepoch = np.zeros((capacity, f_ring), dtype=np.int64)
         self._f = np.zeros((capacity, f_ring, self.n_features))
         self._epoch = np.zeros(capacity, dtype=np.int64)
+        self._last = np.full(capacity, -1, dtype=np.int64)
+        self._work = np.zeros(n_full)
         # The pairs waiting for the background, and the counts: [waiting, dropped, total].
-        self._out_f = np.zeros((MAX_PAIRS, self.n_features))
-        self._out_y = np.zeros((MAX_PAIRS, k))
-        self._out_m = np.zeros((2, MAX_PAIRS), dtype=np.int64)
+        self._out_f = np.zeros((max_pairs, self.n_features))
+        self._out_y = np.zeros((max_pairs, k))
+        self._out_m = np.zeros((2, max_pairs), dtype=np.int64)
         self._n = np.zeros(3, dtype=np.int64)
-        self._feats: np.ndarray | None = None
-        self._ok: np.ndarray | None = None
-        self._stage_f = np.empty((0, self.n_features))
-        self._stage_ok = np.empty(0, dtype=np.bool_)
-        self._staged = 0
         self.lock = threading.Lock()
         self.stale = False
         """Set by :meth:`forget`: the model changed, this tap no longer fits it."""
@@ -159,39 +165,34 @@ class Tap:
     def forget(self) -> None:
         self.stale = True
 
-    def _view(self, stream: StreamingModel) -> np.ndarray:
-        x, h = stream.features()
-        return h[:, : self.n_features] if self.space == "modes" else x[:, : self.n_features]
-
-    def collect(self, stream: StreamingModel, ok: np.ndarray, start: int, total: int) -> None:
-        """The features of one kernel call (rows ``start`` … of a batch of ``total``)."""
-        if start == 0 and len(ok) == total:  # the whole batch in one call: views, no copy
-            self._feats, self._ok = self._view(stream), ok
+    def observe(self, stream: StreamingModel, slots: np.ndarray, markers: np.ndarray,
+                heater: np.ndarray, frames: np.ndarray) -> None:  # fmt: skip
+        """A batch's estimated frames (:attr:`.estimator.Stepped.frames`) into the rings,
+        after the stream stepped them (each slot at most once a batch for its features)."""
+        if self.stale:
             return
-        if start == 0:
-            if len(self._stage_ok) < total:
-                self._stage_f = np.empty((total, self.n_features))
-                self._stage_ok = np.empty(total, dtype=np.bool_)
-            self._staged = 0
-        q = int(ok.sum())
-        self._stage_f[self._staged : self._staged + q] = self._view(stream)[:q]
-        self._stage_ok[start : start + len(ok)] = ok
-        self._staged += q
-        self._feats, self._ok = self._stage_f, self._stage_ok
+        self._observe(slots, frames, markers, heater, stream.ring, stream.t, stream.poses,
+                      stream.rest_locals)
 
-    def observe(
-        self, stream: StreamingModel, slots: np.ndarray, markers: np.ndarray, frames: np.ndarray
-    ) -> None:
-        """A batch's estimated frames (:attr:`.estimator.Stepped.frames`) into the rings."""
-        if self.stale or self._feats is None:
-            return
+    def _observe(self, slots, frames, markers, heater, ring, t, poses, rest_locals) -> None:
+        # One type per argument (a read-only or strided array would compile anew).
+        slots, frames = np.require(slots, np.int64, "CW"), np.require(frames, np.int64, "CW")
+        markers, heater = np.require(markers, np.float64, "CW"), np.require(heater, np.float64, "CW")
         with self.lock:
-            _observe(slots, frames, markers, self._ok, self._feats, stream.poses,
-                     stream.rest_locals, self._scale, self.horizons, self.every, self._seq,
-                     self._t, self._epoch_at, self._good, self._z, self._fseq, self._fepoch,
-                     self._f, self._epoch, self._out_f, self._out_y, self._out_m,
-                     self._n)  # fmt: skip
-        self._feats = None
+            _observe(slots, frames, markers, heater, ring, t, poses,
+                     rest_locals, self._left, self._direct, self._scale, self.horizons,
+                     self.every, self._seq, self._t, self._epoch_at, self._good, self._z,
+                     self._fseq, self._fepoch, self._f, self._epoch, self._last, self._work,
+                     self._out_f, self._out_y, self._out_m, self._n)  # fmt: skip
+
+    def warm(self, stream: StreamingModel) -> None:
+        """Compile (or load) the frame path's kernel for both arithmetics a stream may hold
+        (a precision check can fall back to float64): not on the first frame. Changes nothing."""
+        empty = np.zeros(0, dtype=np.int64)
+        for dtype in (np.float32, np.float64):
+            self._observe(empty, np.zeros((7, 0), dtype=np.int64), np.zeros((0, 5, 3)),
+                          np.zeros(0), stream.ring[:0].astype(dtype), stream.t, stream.poses,
+                          stream.rest_locals)  # fmt: skip
 
     def drain(self) -> Pairs:
         """The pairs completed since the last drain (copies), and the buffer emptied."""
@@ -204,27 +205,55 @@ class Tap:
 
 
 @nb.njit(cache=True)
-def _observe(slots, frames, markers, ok, feats, poses, rest_l, scale, horizons, every, seq_r, t_r,
-             epoch_r, good_r, z_r, fseq_r, fepoch_r, f_r, epoch, out_f, out_y, out_m, n):  # fmt: skip
+def _features(ring, t, slot, u, left, direct, work, out):
+    """Slot ``slot``'s readout features after its frame: [x(t), (u)] into ``work``; into
+    ``out`` as they are (full space), or through the left factor's first modes."""
+    tau, n_units, lanes = ring.shape[1], ring.shape[2], ring.shape[3]
+    tile, lane, r = slot // lanes, slot % lanes, (max(t[slot], 1) - 1) % tau
+    for c in range(n_units):
+        work[c] = ring[tile, r, c, lane]
+    for d in range(direct):
+        work[n_units + d] = u[d]
+    if left.shape[0] == 0:
+        for c in range(out.shape[0]):
+            out[c] = work[c]
+        return
+    n_f = work.shape[0]
+    for k in range(out.shape[0]):
+        v = left[n_f, k]  # the bias row
+        for c in range(n_f):
+            v += work[c] * left[c, k]
+        out[k] = v
+
+
+@nb.njit(cache=True)
+def _observe(slots, frames, markers, heater, ring, t, poses, rest_l, left, direct, scale,
+             horizons, every, seq_r, t_r, epoch_r, good_r, z_r, fseq_r, fepoch_r, f_r, epoch,
+             last, work, out_f, out_y, out_m, n):  # fmt: skip
     """Each estimated frame j (slot ``slots[j]``, ``frames[:, j]``: seq, t_ns, flags, filled,
     then flags that each make it unmeasured) into its slot's rings; then the pair whose last
     target it is, if every frame of it is there, of this slot's current run, and measured."""
-    ring, f_ring, n_f = seq_r.shape[1], f_r.shape[1], f_r.shape[2]
+    ring_n, f_ring, n_f = seq_r.shape[1], f_r.shape[1], f_r.shape[2]
     h_max = 0
     for h in horizons:
         h_max = max(h_max, h)
-    q = -1
     for j in range(slots.shape[0]):
-        if not ok[j]:
-            continue
-        q += 1
+        last[slots[j]] = j
+    u = np.empty(scale.shape[0])
+    for j in range(slots.shape[0]):
         s, seq, flags = slots[j], frames[0, j], frames[2, j]
+        finite = np.isfinite(heater[j])
+        for k in range(5):
+            for a in range(3):
+                finite = finite and np.isfinite(markers[j, k, a])
+        if not finite:  # refused by the model: its slot did not step
+            continue
         if flags & RESET:
             epoch[s] += 1  # a new run of the reservoir: nothing before pairs with what follows
         measured = (flags & GAP) == 0
         for r in range(4, frames.shape[0]):
             measured = measured and frames[r, j] == 0
-        i = seq % ring
+        i = seq % ring_n
         seq_r[s, i], t_r[s, i], epoch_r[s, i] = seq, frames[1, j], epoch[s]
         good_r[s, i] = measured and frames[3, j] == 0  # a target must be seen, not filled
         rot, org = poses[s, :3], poses[s, 3]
@@ -233,21 +262,22 @@ def _observe(slots, frames, markers, ok, feats, poses, rest_l, scale, horizons, 
                 v = 0.0
                 for c in range(3):
                     v += (markers[j, k, c] - org[c]) * rot[a, c]
-                z_r[s, i, 3 * k + a] = (v - rest_l[s, 3 * k + a]) / scale[3 * k + a]
-        if measured and seq % every == 0:
+                z_r[s, i, 3 * k + a] = u[3 * k + a] = (v - rest_l[s, 3 * k + a]) / scale[3 * k + a]
+        if scale.shape[0] > N_COORDS:
+            u[N_COORDS] = heater[j] / scale[N_COORDS]
+        if measured and seq % every == 0 and last[s] == j:
             fi = (seq // every) % f_ring
             fseq_r[s, fi], fepoch_r[s, fi] = seq, epoch[s]
-            for c in range(n_f):
-                f_r[s, fi, c] = feats[q, c]
+            _features(ring, t, s, u, left, direct, work, f_r[s, fi])
         o = seq - h_max
         if o < 0 or o % every != 0:
             continue
-        fi, io, e = (o // every) % f_ring, o % ring, epoch[s]
+        fi, io, e = (o // every) % f_ring, o % ring_n, epoch[s]
         if fseq_r[s, fi] != o or fepoch_r[s, fi] != e:
             continue
         complete = seq_r[s, io] == o and epoch_r[s, io] == e and good_r[s, io]
         for h in horizons:
-            ih = (o + h) % ring
+            ih = (o + h) % ring_n
             complete = complete and seq_r[s, ih] == o + h and epoch_r[s, ih] == e and good_r[s, ih]
         if not complete:
             continue
@@ -259,13 +289,15 @@ def _observe(slots, frames, markers, ok, feats, poses, rest_l, scale, horizons, 
         for c in range(n_f):
             out_f[p, c] = f_r[s, fi, c]
         for k in range(horizons.shape[0]):
-            ih = (o + horizons[k]) % ring
-            for c in range(15):
-                out_y[p, 15 * k + c] = z_r[s, ih, c]
-        for c in range(15):
-            out_y[p, 15 * horizons.shape[0] + c] = z_r[s, io, c]
+            ih = (o + horizons[k]) % ring_n
+            for c in range(N_COORDS):
+                out_y[p, N_COORDS * k + c] = z_r[s, ih, c]
+        for c in range(N_COORDS):
+            out_y[p, N_COORDS * horizons.shape[0] + c] = z_r[s, io, c]
         out_m[0, p], out_m[1, p] = s, t_r[s, io]
         n[0] = p + 1
+    for j in range(slots.shape[0]):
+        last[slots[j]] = -1
 
 
 # ---- the background --------------------------------------------------------------------------
@@ -422,7 +454,9 @@ class Adaptation:
 
     def __init__(self, estimator: Any, config: AdaptConfig, root: Model | None = None) -> None:
         self.estimator, self.config = estimator, config
-        self.root_id = (root or estimator.model).model_id
+        served = estimator.model
+        self.root_id = root.model_id if root is not None else str(
+            served.provenance.get("adapted", {}).get("root_model_id", served.model_id))
         self.solves = self.swaps = 0
         self.last_solve_t_ns = self.last_swap_t_ns = 0
         self.last: Judgement | None = None
@@ -431,9 +465,12 @@ class Adaptation:
         self._pairs_before = self._dropped_before = 0
         self.attach()
 
-    def attach(self) -> None:
-        """A tap and a learner for the model the estimator serves now (at start, after a reload)."""
+    def attach(self, root_from_serving: bool = False) -> None:
+        """A tap and a learner for the model the estimator serves now (at start; after a
+        reload, with ``root_from_serving``: the reloaded model is the new root)."""
         est = self.estimator
+        if root_from_serving:
+            self.root_id = est.model.model_id
         old = est.adapt
         if old is not None:
             self._pairs_before += old.pairs
@@ -446,6 +483,7 @@ class Adaptation:
                                self.config, self.every)  # fmt: skip
         self.serving = model
         self._next_solve_ns: int | None = None
+        tap.warm(est._stream)
         est.adapt = self.tap = tap
 
     @property
@@ -514,10 +552,12 @@ class Adaptation:
         return base.replace(w_out=j.readout, readout_rank=base.readout_rank, provenance=prov,
                             metrics={})  # fmt: skip
 
-    def adopt(self, model: Model, stream: StreamingModel, file: str | None = None) -> None:
+    def adopt(self, model: Model, prepared: tuple[np.ndarray, np.ndarray] | None = None,
+              file: str | None = None) -> None:  # fmt: skip
         """Serve ``model`` (from :meth:`candidate`) from the next frame on, every pouch's state
-        kept: call under the lock that serialises the estimator's frames."""
-        self.estimator.use_readout(model, stream)
+        kept: call under the lock that serialises the estimator's frames (``prepared``:
+        :meth:`.estimator.Estimator.prepare_readout`'s, made before, off the frame path)."""
+        self.estimator.use_readout(model, prepared)
         self.serving = model
         self.swaps += 1
         self.last_swap_t_ns = self.learner.t_ns or 0

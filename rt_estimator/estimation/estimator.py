@@ -30,6 +30,7 @@ from ..bus.messages import (
 from ..core.geometry import volume_per_mm
 from ..core.model import Model
 from ..core.streaming import StreamingModel
+from .calibration import RigCalibration
 from .config import EstimatorConfig
 from .heater import HeaterTrack
 from .intake import GAP, RELABELLED, RESET, UNSETTLED, Batch, Intake, Rejected
@@ -40,9 +41,11 @@ MAX_BATCH = 1024
 """Frames the model steps in one call at most (its scratch is sized for it)."""
 
 
-def intake_for(config: EstimatorConfig, fps: float) -> Intake:
-    """The intake an estimator with ``config`` judges frames with (the offline reader's too)."""
-    return Intake(config.intake_options(fps))
+def intake_for(config: EstimatorConfig, fps: float,
+               calibration: RigCalibration | None = None) -> Intake:  # fmt: skip
+    """The intake an estimator with ``config`` judges frames with (the offline reader's too);
+    ``calibration``: what a calibration file knows of the pouches."""
+    return Intake(config.intake_options(fps, calibration))
 
 
 @dataclass(slots=True)
@@ -59,8 +62,10 @@ class Stepped:
     heights: np.ndarray
     """(k, n_h) predicted centre heights above the rest height."""
     frames: np.ndarray
-    """(6, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1),
-    orientation pending (0/1: the pouch's height sign still rests on a prior)."""
+    """(7, k) int64: each frame's seq, t_ns, flags, filled markers (bits), warming up (0/1),
+    orientation pending (0/1: the pouch's height sign still rests on a prior), rest pending
+    (0/1: it sank below its rest, which is taken again once it cools). Where either is
+    pending, the measured and predicted heights and volumes are NaN (null on the wire)."""
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -70,6 +75,7 @@ class Stepped:
     dv_dh = property(lambda self: self.measured[2])
     warming_up = property(lambda self: self.frames[4] != 0)
     orientation_pending = property(lambda self: self.frames[5] != 0)
+    rest_pending = property(lambda self: self.frames[6] != 0)
 
 
 _WARM_POUCH = ((10.0, 10.0, 0.0), (10.0, -10.0, 0.0), (0.0, 0.0, 1.0), (-10.0, 10.0, 0.0),
@@ -83,10 +89,11 @@ class Estimator:
     adapt = None
     """A :class:`.adapt.Tap` that sees every estimated frame (None: no learning while serving)."""
 
-    def __init__(self, model: Model, config: EstimatorConfig | None = None) -> None:
+    def __init__(self, model: Model, config: EstimatorConfig | None = None,
+                 calibration: RigCalibration | None = None) -> None:  # fmt: skip
         self.config = config or EstimatorConfig()
-        self.intake = intake_for(self.config, model.fps)
-        self.heater = HeaterTrack(self.config.max_pouches)
+        self.intake = intake_for(self.config, model.fps, calibration)
+        self.heater = self.intake.heater = HeaterTrack(self.config.max_pouches)
         n = self.config.max_pouches
         self._since_reset = np.zeros(n, dtype=np.int64)
         self._dv_dh = np.zeros(n)
@@ -107,23 +114,23 @@ class Estimator:
     def use(self, model: Model, stream: StreamingModel | None = None) -> None:
         """Serve ``model`` from the next frame on; every pouch starts again with a washout."""
         self.model, self._stream = model, stream or self.prepare(model)
+        self._horizons = list(model.horizons)
         self._horizons_s = [h / model.fps for h in model.horizons]
         self._heated = model.encoding.heater
         self.intake.forget()
         if self.adapt is not None:
             self.adapt.forget()
 
-    def prepare_readout(self, model: Model) -> StreamingModel:
-        """The served stream with ``model``'s readout, for :meth:`use_readout` (slow only here)."""
-        return self._stream.with_readout(model)
+    def prepare_readout(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
+        """``model``'s readout as the served stream takes it, for :meth:`use_readout`
+        (slow only here: call it off the frame path)."""
+        return self._stream.prepare_readout(model)
 
-    def use_readout(self, model: Model, stream: StreamingModel) -> None:
-        """Serve ``model``, a readout adapted to the served reservoir, from the next frame on,
-        every pouch's state kept (``stream``: :meth:`StreamingModel.with_readout` of the
-        stream serving now, built off the frame path)."""
-        if stream.states is not self._stream.states:
-            raise ValueError("the stream does not carry the served pouches' state")
-        self.model, self._stream = model, stream
+    def use_readout(self, model: Model, prepared: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Serve ``model``, a readout of the served reservoir (learning while serving,
+        :mod:`.adapt`), from the next frame on, every pouch's state kept: no washout."""
+        self._stream.use_readout(model, prepared)
+        self.model = model
 
     def warm(self) -> None:
         """Send synthetic frames down every path once (per-pouch and rig), on scratch state.
@@ -197,6 +204,10 @@ class Estimator:
         whatever its size: the per-pouch work is in the kernels.
         """
         rows, ints = batch.accepted, batch.ints
+        if not len(rows):  # an empty tick, or every pouch refused: the model is not called
+            n_h = len(self.model.horizons)
+            return Stepped(batch, rows, np.empty((3, 0)), np.empty((0, n_h, 5, 3)),
+                           np.empty((0, n_h)), np.empty((7, 0), dtype=np.int64))  # fmt: skip
         every = not batch.events or len(rows) == len(batch.pouches)
         slots = ints[0] if every else ints[0][rows]
         stream = self._stream
@@ -207,47 +218,41 @@ class Estimator:
                 stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
                 self._since_reset[s] = 0
                 self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
-        frames = batch.markers if every else batch.markers[rows]
-        markers, heights = self._update(slots, frames, self._heater(batch, rows))
+        frames, heater = batch.markers if every else batch.markers[rows], self._heater(batch, rows)
+        markers, heights = self._update(slots, frames, heater)
         st = Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
                                            stream.rest_heights, self._dv_dh,
-                                           self.intake.orientation_pending, ints,
+                                           self.intake.orientation_pending,
+                                           self.intake.rest_pending, ints,
                                            batch.height_mm, markers, heights))  # fmt: skip
         if self.adapt is not None:
-            self.adapt.observe(stream, slots, frames, st.frames)
+            self.adapt.observe(stream, slots, frames, heater, st.frames)
         return st
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""
-        if not (self._heated and len(self.heater)):
+        if not self._heated or batch.heater is None or not len(self.heater):
             n = len(rows)
             zeros = self._no_heat.get(n)
             if zeros is None:
                 zeros = self._no_heat[n] = np.zeros(n)
                 zeros.flags.writeable = False
             return zeros
-        at, pouches = self.heater.at, batch.pouches
-        return np.array([at(pouches[r], t) for r, t in zip(rows.tolist(),
-                                                            batch.t_ns[rows].tolist(),
-                                                            strict=True)])  # fmt: skip
+        return np.nan_to_num(batch.heater[rows], nan=0.0)
 
     def _update(self, slots, markers, heater) -> tuple[np.ndarray, np.ndarray]:
         """The model's predictions for the batch, in chunks of :data:`MAX_BATCH` (up to that,
         views of the model's buffers, which are its next call's: :func:`_settle` copies)."""
-        n, tap = len(slots), self.adapt
+        n = len(slots)
         if n <= MAX_BATCH:
-            ok, m, h = self._stream.update_many(slots, markers, heater)
-            if tap is not None:
-                tap.collect(self._stream, ok, 0, n)
+            _, m, h = self._stream.update_many(slots, markers, heater)
             return m, h
         n_h = len(self.model.horizons)
         out_m, out_h = np.empty((n, n_h, 5, 3)), np.empty((n, n_h))
         for a in range(0, n, MAX_BATCH):
             b = min(n, a + MAX_BATCH)
-            ok, m, h = self._stream.update_many(slots[a:b], markers[a:b], heater[a:b])
+            _, m, h = self._stream.update_many(slots[a:b], markers[a:b], heater[a:b])
             out_m[a:b], out_h[a:b] = m, h
-            if tap is not None:
-                tap.collect(self._stream, ok, a, n)
         return out_m, out_h
 
     # ---- estimates out ---------------------------------------------------------------------
@@ -259,69 +264,81 @@ class Estimator:
         # One tolist() per block: indexing and float() per value cost more than the readout.
         heights, markers = st.heights.tolist(), st.markers.tolist()
         h_now, v_now, dv_dh = st.measured.tolist()
-        seq, t_ns, flags, filled, warming, pending = st.frames.tolist()
+        seq, t_ns, flags, filled, warming, pending, rest = st.frames.tolist()
         every = not b.events or len(st.rows) == len(b.pouches)
         pouches = b.pouches if every else [b.pouches[r] for r in st.rows.tolist()]
         for j, pouch in enumerate(pouches):
             k, f, bits = dv_dh[j], flags[j], filled[j]
+            unknown = pending[j] == 1 or rest[j] == 1  # no height a subscriber could take
             preds = [
-                Prediction(horizon_frames=h, horizon_s=hs, markers=m, height_mm=z, volume_ul=z * k)
+                Prediction(horizon_frames=h, horizon_s=hs, markers=m,
+                           height_mm=None if unknown else z,
+                           volume_ul=None if unknown else z * k)
                 for h, hs, m, z in zip(horizons, horizons_s, markers[j], heights[j], strict=True)
-            ]
+            ]  # fmt: skip
             out.append(Estimate(
                 pouch=pouch, seq=seq[j], t_ns=t_ns[j], publish_ns=0, model_id=model_id,
-                height_mm=h_now[j], volume_ul=v_now[j], predictions=preds,
+                height_mm=None if unknown else h_now[j], volume_ul=None if unknown else v_now[j],
+                predictions=preds,
                 flags=Flags(warming_up=warming[j] == 1, gap=bool(f & GAP),
                             filled=[i for i in range(5) if bits >> i & 1] if bits else [],
                             relabelled=bool(f & RELABELLED),
-                            orientation_pending=pending[j] == 1),
+                            orientation_pending=pending[j] == 1, rest_pending=rest[j] == 1),
             ))  # fmt: skip
         return out
 
     def rig_estimate(self, rig: str, st: Stepped, *, markers: bool) -> RigEstimate:
-        """The one message of a rig frame: columns per pouch (``markers``: predicted markers)."""
-        b = st.batch
-        rows = st.rows
-        refused: dict[str, list[str]] = {}
-        for r in b.rejected:
-            if r.pouch is not None:
-                refused.setdefault(r.reason, []).append(r.pouch)
-        seq = int(b.seq[0]) if len(b.seq) else 0
-        t_ns = int(b.t_ns[0]) if len(b.t_ns) else 0
+        """The one message of a rig frame: columns per pouch (``markers``: predicted markers).
+
+        Built from the arrays: one ``tolist()`` per column, the index lists from
+        ``nonzero``, the pouch list the tick's own when every pouch was estimated. NaN (an
+        unknown height: docs/intake.md) is encoded as JSON null.
+        """
+        b, rows = st.batch, st.rows
+        every = not b.events or len(rows) == len(b.pouches)
+        seq, t_ns = b.tick if b.tick is not None else (
+            (int(b.seq[0]), int(b.t_ns[0])) if len(b.seq) else (0, 0))  # fmt: skip
+        flags = st.frames[2]
         return RigEstimate(
             rig=rig, seq=seq, t_ns=t_ns, publish_ns=0, model_id=self.model.model_id,
-            horizons_frames=list(self.model.horizons), horizons_s=self._horizons_s,
-            pouches=[b.pouches[r] for r in rows.tolist()],
+            horizons_frames=self._horizons, horizons_s=self._horizons_s,
+            pouches=b.pouches if every else [b.pouches[r] for r in rows.tolist()],
             height_mm=st.height_mm.tolist(), volume_ul=st.volume_ul.tolist(),
             predicted_height_mm=st.heights.tolist(),
             predicted_volume_ul=(st.heights * st.dv_dh[:, None]).tolist(),
             predicted_markers=st.markers.tolist() if markers else None,
-            warming_up=st.warming_up.nonzero()[0].tolist(),
-            gap=b.has(GAP)[rows].nonzero()[0].tolist() if b.events else [],
-            filled=b.filled[rows].nonzero()[0].tolist(),
-            relabelled=b.has(RELABELLED)[rows].nonzero()[0].tolist(),
-            orientation_pending=st.orientation_pending.nonzero()[0].tolist(),
-            refused=refused,
+            warming_up=np.flatnonzero(st.frames[4]).tolist(),
+            gap=np.flatnonzero(flags & GAP).tolist() if b.events else [],
+            filled=np.flatnonzero(st.frames[3]).tolist(),
+            relabelled=np.flatnonzero(flags & RELABELLED).tolist(),
+            orientation_pending=np.flatnonzero(st.frames[5]).tolist(),
+            rest_pending=np.flatnonzero(st.frames[6]).tolist(),
+            refused=b.refused(),
         )  # fmt: skip
 
 
 @nb.njit(cache=True)
-def _settle(since_reset, washout, rows, rest_heights, dv_dh, pending, ints, height_mm, markers,
-            heights):  # fmt: skip
+def _settle(since_reset, washout, rows, rest_heights, dv_dh, pending, rest_pending, ints,
+            height_mm, markers, heights):  # fmt: skip
     """What a batch's estimates need but the model, in one pass over its k estimated frames
     (rows of :attr:`Batch.ints`): (measured (3, k), markers and heights copied out of the
-    model's buffers, frames (6, k)); each frame counted since its slot's reset, in order
-    (a slot may come twice in one batch)."""
+    model's buffers, frames (7, k)); each frame counted since its slot's reset, in order
+    (a slot may come twice in one batch). A pouch whose sign or rest is pending gets NaN
+    heights and volumes, measured and predicted: unknown is not a number."""
     k = rows.shape[0]
-    measured, frames = np.empty((3, k)), np.empty((6, k), dtype=np.int64)
+    measured, frames = np.empty((3, k)), np.empty((7, k), dtype=np.int64)
+    out_h = heights[:k].copy()
     for j in range(k):
         r = rows[j]
         s = ints[0, r]
         since_reset[s] += 1
         h = height_mm[r] - rest_heights[s]
-        measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
         frames[0, j], frames[1, j] = ints[1, r], ints[2, r]  # seq, t_ns
         frames[2, j], frames[3, j] = ints[4, r], ints[5, r]  # flags, filled
         frames[4, j] = since_reset[s] <= washout or (ints[4, r] & UNSETTLED) != 0
-        frames[5, j] = pending[s]
-    return measured, markers[:k].copy(), heights[:k].copy(), frames
+        frames[5, j], frames[6, j] = pending[s], rest_pending[s]
+        if pending[s] or rest_pending[s]:
+            h = np.nan
+            out_h[j, :] = np.nan
+        measured[0, j], measured[1, j], measured[2, j] = h, h * dv_dh[s], dv_dh[s]
+    return measured, markers[:k].copy(), out_h, frames

@@ -12,17 +12,22 @@ through the same kernel (:func:`_judge`); nothing here does I/O.
 from __future__ import annotations
 
 import math
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numba as nb
 import numpy as np
 
 from ..bus.keys import parse_key, parse_rig_key
-from ..bus.messages import CORNERS, MarkerFrame, MessageError, RigFrame, decode
-from ..core.geometry import Calibration, calibrate, height, to_global
-from ..core.orientation import STATE, Orientation, OrientationOptions, decide_step, flip
+from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, decode
+from ..bus.rigframe import RigColumns, decode_rig
+from ..core import orientation as ori
+from ..core.geometry import Calibration, calibrate, height, pouch_frame, to_global
+from ..core.orientation import BLOCK_MAX, RING, WATCH, OrientationOptions, flip, lift, watch_step
+from .calibration import PouchCalibration
+from .heater import HeaterTrack
 
 __all__ = [
     "GAP",
@@ -30,6 +35,7 @@ __all__ = [
     "RELABELLED",
     "REPAIRS",
     "RESET",
+    "SOURCES",
     "UNSETTLED",
     "Accepted",
     "Batch",
@@ -58,6 +64,10 @@ REJECTIONS = (
 """Reasons a frame gets no estimate."""
 REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump", "reoriented")
 """Things put right on frames that still get an estimate."""
+SOURCES = ("winding", "rest", "heating", "departure", "config", "file", "kept")
+"""Where a pouch's height sign comes from: the first two are priors (the sign is pending,
+heights and volumes are not published), the others decide it."""
+_WINDING, _REST_PRIOR, _HEATING, _DEPARTURE, _CONFIG, _FILE, _KEPT = range(len(SOURCES))
 
 _CORNERS = np.array(CORNERS)
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -78,10 +88,15 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
 (_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_REORIENTED, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
-_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _DECIDED = (
-    1 << i for i in range(8)
+_RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _WATCHED, _UNFIT = (
+    1 << i for i in range(9)
 )
 RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
+_MALFORMED, _UNKNOWN_POUCH, _CAPACITY = (
+    REJECTIONS.index(r) + 1 for r in ("malformed", "unknown_pouch", "capacity")
+)
+_WORDS = {"capacity": "no slot free, nor one silent long enough to give",
+          "unknown_pouch": "not served here"}  # fmt: skip
 _KEYS = 4096
 """Key expressions remembered by :meth:`Intake.decode_frame` (then it starts afresh)."""
 
@@ -120,10 +135,30 @@ class IntakeOptions:
     """The height sign: learnt from each pouch's first inflation ("auto"), or fixed ("+1":
     the paper's corner winding, "-1": its mirror image); :mod:`..core.orientation`."""
     orientation_by_pouch: Mapping[str, str] = field(default_factory=dict)
+    calibration: Mapping[str, PouchCalibration] = field(default_factory=dict)
+    """What a calibration file knows of pouches (sign, rest pose, heater): served from their
+    first frame, unless their markers no longer fit it (moved: then learnt again)."""
+    heater_of: Mapping[str, str] = field(default_factory=dict)
+    """The pouch whose heater commands move this one, where it is not its own (wiring)."""
+    orientation_options: OrientationOptions | None = None
+    """The sign's and the rest's thresholds (None: the defaults at ``fps``)."""
     idle_s: float = 2.0
     """A pouch silent this long gives its slot to a new one when all slots are taken."""
     expire_s: float = 60.0
     """A pouch silent this long is forgotten (its next frame starts it again)."""
+    max_source_pouches: int | None = None
+    """Slots one source may hold: a rig (by name), or the per-pouch frames together. None:
+    ``max_pouches`` less a sixteenth, so a flood from one source leaves room for the others
+    (a NatNet rig is ≤ 870 pouches: DESIGN.md §14)."""
+    max_rigs: int = 256
+    """Rig names remembered (least recently heard forgotten first: a rig's entry is only
+    what its last tick taught, its pouches keep their slots)."""
+
+    @property
+    def source_pouches(self) -> int:
+        if self.max_source_pouches is not None:
+            return max(1, min(self.max_source_pouches, self.max_pouches))
+        return max(1, self.max_pouches - self.max_pouches // 16)
 
 
 @dataclass(slots=True)
@@ -148,6 +183,10 @@ class Accepted:
     relabelled: bool
     height_mm: float
     """Measured centre height above the corner plane (rest value not yet subtracted)."""
+    known: bool = True
+    """The pouch's height sign and rest are decided (else its estimates carry no height)."""
+    heater: float = 0.0
+    """The heater level in force (0 when no command is known)."""
 
 
 @dataclass(slots=True)
@@ -166,16 +205,23 @@ class Batch:
     """
 
     pouches: list[str]
+    """Each row's pouch ("" for a rig frame's pouch without a valid id)."""
     ints: np.ndarray
     """(6, P) int64, a column per frame: slot, seq, t_ns, code, flags, filled markers (bits)
     — one array, so a batch of one frame costs as few array operations as a large one."""
     markers: np.ndarray
     """(P, 5, 3) as repaired (rows of rejected frames are left as they came)."""
     height_mm: np.ndarray
-    rejected: list[Rejected]
     events: int
     """Rows that are not plain accepted frames (a rejection, a reset, a calibration): when
     0, every row is accepted and none needs a reset, the common case of a rig's tick."""
+    heater: np.ndarray | None = None
+    """(P,) the heater level in force for each frame (NaN: no command known; None: none is
+    known for any pouch)."""
+    details: dict[int, str] = field(default_factory=dict)
+    """Words for refused rows, where the code alone does not say it (a bad pouch's)."""
+    tick: tuple[int, int] | None = None
+    """A rig frame's (seq, t_ns): its answer's, even when it lists no pouch."""
 
     slots = property(lambda self: self.ints[0])
     seq = property(lambda self: self.ints[1])
@@ -189,6 +235,43 @@ class Batch:
         if not self.events:
             return _every_row(len(self.pouches))
         return (self.ints[3] == 0).nonzero()[0]
+
+    @property
+    def rejected(self) -> list[Rejected]:
+        """The refused rows, in order, as :class:`Rejected` (made when asked: a flood's tick
+        has thousands, and what they cost is counted already)."""
+        if not self.events:
+            return []
+        return [self._rejected_row(i) for i in np.flatnonzero(self.ints[3]).tolist()]
+
+    def refused(self) -> dict[str, list[str]]:
+        """The refused pouches by reason (a pouch without a valid id is counted, not named)."""
+        if not self.events:
+            return {}
+        code, out = self.ints[3], {}
+        for c in np.unique(code[code > 0]).tolist():
+            names = [self.pouches[i] for i in np.flatnonzero(code == c).tolist()]
+            if named := [n for n in names if n]:
+                out[REJECTIONS[c - 1]] = named
+        return out
+
+    def first_refusals(self) -> list[Rejected]:
+        """One refused row per reason (what a rate-limited log needs of a flood's tick)."""
+        if not self.events:
+            return []
+        code = self.ints[3]
+        reasons, first = np.unique(code, return_index=True)
+        return [self._rejected_row(int(i)) for c, i in zip(reasons.tolist(), first.tolist(),
+                                                          strict=True) if c]  # fmt: skip
+
+    def _rejected_row(self, i: int) -> Rejected:
+        seq, t_ns, reason = self.ints[1, i], self.ints[2, i], REJECTIONS[self.ints[3, i] - 1]
+        pouch = self.pouches[i] or None
+        detail = self.details.get(i)
+        if detail is None:
+            words = _WORDS.get(reason)
+            detail = f"{pouch!r}: {words}" if words else f"seq {seq} at {t_ns} ns"
+        return Rejected(reason, detail, pouch)
 
     def has(self, flag: int) -> np.ndarray:
         """Rows with ``flag`` (:data:`RESET`, :data:`GAP`, :data:`RELABELLED`,
@@ -225,10 +308,17 @@ def _every_row(n: int) -> np.ndarray:
 
 
 class Intake:
-    """Judges frames pouch by pouch, each pouch in a slot; counts every decision by reason."""
+    """Judges frames pouch by pouch, each pouch in a slot; counts every decision by reason.
+
+    It also learns each pouch's calibration — its height sign, rest pose and rest height
+    (:mod:`..core.orientation`) — for which it needs the heater commands: set
+    :attr:`heater` to the track they go into.
+    """
 
     def __init__(self, options: IntakeOptions | None = None) -> None:
         self.options = opts = options or IntakeOptions()
+        self.heater: HeaterTrack | None = None
+        """The heater commands heard (the estimator's or the offline reader's track)."""
         self._tally = np.zeros(len(COUNTED) + 1, dtype=np.int64)
         """Counts by :data:`COUNTED` (shifted by one: index 0 is unused), kept by the kernel."""
         self._other: Counter = Counter()
@@ -242,20 +332,42 @@ class Intake:
         self._fill_age = np.zeros((n, 5), dtype=np.int64)
         self._cal_sum = np.zeros((n, 5, 3))
         self._cal_frames = np.zeros((n, opts.pose_frames, 5, 3))
-        """The calibration's rest frames (the height sign's noise is measured on them)."""
-        self._orientation: list[Orientation | None] = [None] * n
+        """The calibration's rest frames, then (settled) a ring of the latest frames: a rest
+        taken again is their mean."""
         self._sign = np.ones(n)
         """Each slot's height sign (+1, −1): the winding's heights times this."""
         self._pending = np.zeros(n, dtype=bool)
+        """The sign still rests on a prior (no heating from rest has decided it)."""
+        self._rest_pending = np.zeros(n, dtype=bool)
+        """The pouch sank below its rest with the heater off: it started warm, and its rest
+        is taken again once it has cooled."""
         self._pending_view = self._pending.view()
         self._pending_view.flags.writeable = False
-        self._watch = np.zeros(n, dtype=bool)
-        """Slots whose sign the next frames may still decide (settled, auto, undecided)."""
-        self._orient = np.zeros((n, STATE))
-        """Each slot's :attr:`Orientation.state`, which the kernel steps while it watches."""
+        self._rest_pending_view = self._rest_pending.view()
+        self._rest_pending_view.flags.writeable = False
+        self._source = np.zeros(n, dtype=np.int8)
+        """Where each slot's sign comes from (:data:`SOURCES`)."""
+        self._watching = np.zeros(n, dtype=bool)
+        """Slots whose calibration has settled: the kernel watches their sign and rest."""
+        self._wst = np.zeros((n, WATCH))
+        self._wblk = np.zeros((n, BLOCK_MAX))
+        self._wring = np.zeros((n, RING, 2))
+        self.orientation_options = (opts.orientation_options
+                                    or OrientationOptions(fps=opts.fps))  # fmt: skip
+        self._wparams = self.orientation_options.vector()
         self._decided: OrderedDict[str, int] = OrderedDict()
         """Signs learnt of pouches no longer in a slot (bounded: ``max_pouches``)."""
-        self._orientation_options = OrientationOptions(fps=opts.fps)
+        self._known: OrderedDict[str, tuple[PouchCalibration, int]] = OrderedDict(
+            (p, (c, _FILE)) for p, c in opts.calibration.items()
+        )
+        """Calibrations to serve pouches with from their first frame: the file's (until one
+        no longer fits its markers), and those learnt of pouches that left their slots (a
+        reload, a long silence), with where they came from (:data:`SOURCES`)."""
+        self.dirty: set[str] = set()
+        """Pouches whose learnt calibration changed since :meth:`learnt` was last called."""
+        self.notices: deque[tuple[str, str, str]] = deque(maxlen=256)
+        """(what, pouch, detail) worth a log line: a sign decided or doubted, a warm start,
+        a rest taken again, a calibration that no longer fits (the daemon logs them)."""
         self._rest = np.full((n, 5, 3), np.nan)
         """Each slot's calibrated markers at rest, in capture coordinates (the moved test)."""
         self._calibration: list[Calibration | None] = [None] * n
@@ -270,6 +382,18 @@ class Intake:
         self._sweep_ns = 0
         self._key_pouch: dict[str, str | None] = {}
         """Key expression → the pouch whose markers it carries (None: not a markers key)."""
+        self._no_heat: dict[int, np.ndarray] = {}
+        self._source_of: list[str | None] = [None] * n
+        """Each slot's source: its rig's name, or "" for per-pouch frames."""
+        self._held: Counter = Counter()
+        """Slots held, by source (bounded: ``options.source_pouches`` each)."""
+        self._rigs: OrderedDict[str, _Rig] = OrderedDict()
+        """What each rig's last tick taught (bounded: ``options.max_rigs``)."""
+        self._rig_keys: dict[str, str | None] = {}
+        """Key expression → the rig whose frames it carries (None: not a rig markers key)."""
+        self._generation = 0
+        """Moves on whenever a slot is given or taken back: a rig's cached slots hold while
+        it stays the same."""
 
     @property
     def pouches(self) -> list[str]:
@@ -288,6 +412,18 @@ class Intake:
 
     def slot(self, pouch: str) -> int | None:
         return self._slot_of.get(pouch)
+
+    def slot_accounting(self) -> dict[str, int]:
+        """How the slots stand: ``held`` (by a pouch), ``active`` (held by a pouch that has
+        had a frame accepted), ``free``, ``by_source`` (the most one source holds). A slot is
+        held exactly when it is active, and held + free is every slot: no slot leaks."""
+        return {"held": len(self._slot_of), "free": len(self._free),
+                "active": int(np.count_nonzero(self._ints[:, _ACTIVE])),
+                "by_source": max(self._held.values(), default=0),
+                "sources": sum(self._held.values()),
+                "consistent": int(all(self._pouch_of[s] == p and self._ints[s, _ACTIVE]
+                                      for p, s in self._slot_of.items())),
+                "rigs": len(self._rigs)}  # fmt: skip
 
     def forget(self) -> None:
         """Drop every pouch's history (after a model reload, say): next frames restart."""
@@ -333,33 +469,110 @@ class Intake:
     # ---- many frames at once ---------------------------------------------------------------
 
     def judge_rig(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Batch | Rejected:
-        """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch."""
-        parsed = parse_rig_key(key_expr)
-        if parsed is None:
+        """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch.
+
+        Each pouch is judged on its own: a pouch that is not valid, or listed twice, is
+        refused (``malformed``, ``duplicate``) and touches no slot; the others go on. The
+        tick's stamp gets the per-pouch frames' checks (``future``, ``stale``; an empty
+        tick also ``duplicate``, ``out_of_order``, ``backwards`` against the rig's last).
+        """
+        rig = self._rig_keys.get(key_expr, self._rig_keys)
+        if rig is self._rig_keys:
+            if len(self._rig_keys) >= _KEYS:
+                self._rig_keys.clear()
+            parsed = parse_rig_key(key_expr)
+            rig = parsed[0] if parsed and parsed[1] == "markers" else None
+            self._rig_keys[key_expr] = rig
+        if rig is None:
             return self._reject("bad_key", f"a rig frame on {key_expr!r}")
         try:
-            frame = decode(RigFrame, payload)
+            cols = decode_rig(payload)
         except MessageError as exc:
             return self._reject("malformed", str(exc))
-        if parsed != (frame.rig, "markers"):
-            return self._reject("bad_key", f"frame of rig {frame.rig!r} on {key_expr!r}")
+        if cols.rig != rig:
+            return self._reject("bad_key", f"frame of rig {cols.rig!r} on {key_expr!r}")
+        stamp = _stamp(self._params, cols.t_ns, now_ns)
+        if stamp:
+            return self._reject(REJECTIONS[stamp - 1], f"rig {rig!r} tick {cols.seq} at "
+                                f"{cols.t_ns} ns, the receiver's clock {now_ns} ns")  # fmt: skip
         self._sweep(now_ns)
-        pouches, get = [p.pouch for p in frame.pouches], self._slot_of.get
-        known = [get(p, -1) for p in pouches]
-        ints = np.zeros((6, len(pouches)), dtype=np.int64)
-        ints[0], ints[1], ints[2] = known, frame.seq, frame.t_ns
-        markers = _marker_array([p.markers for p in frame.pouches])
-        return self._judge_arrays(pouches, known, ints, markers, now_ns)
+        src = self._rig(rig)
+        if not cols.pouches:
+            return self._empty_tick(src, cols)
+        return self._judge_rig(src, cols, now_ns)
+
+    def _rig(self, rig: str) -> _Rig:
+        rigs = self._rigs
+        src = rigs.get(rig)
+        if src is None:
+            while len(rigs) >= self.options.max_rigs:
+                rigs.popitem(last=False)  # only a cache: its pouches keep their slots
+            src = rigs[rig] = _Rig(rig)
+        else:
+            rigs.move_to_end(rig)
+        return src
+
+    def _empty_tick(self, src: _Rig, cols: RigColumns) -> Batch | Rejected:
+        """A tick that lists no pouch: judged against the rig's last tick, as a frame is."""
+        seq, t_ns = cols.seq, cols.t_ns
+        if src.seq >= 0:
+            why = ("duplicate" if seq == src.seq else
+                   "out_of_order" if seq < src.seq and t_ns - src.t_ns < self._params[1] else
+                   "backwards" if seq > src.seq and t_ns <= src.t_ns else "")  # fmt: skip
+            if why:
+                return self._reject(why, f"rig {src.name!r} tick {seq} at {t_ns} ns after "
+                                    f"tick {src.seq} at {src.t_ns} ns")  # fmt: skip
+        src.seq, src.t_ns = seq, t_ns
+        ints = np.zeros((6, 0), dtype=np.int64)
+        return Batch([], ints, cols.markers, np.empty(0), 0, tick=(seq, t_ns))
+
+    def _judge_rig(self, src: _Rig, cols: RigColumns, now_ns: int) -> Batch:
+        pouches, n = cols.pouches, len(cols.pouches)
+        ints = np.zeros((6, n), dtype=np.int64)
+        ints[1], ints[2] = cols.seq, cols.t_ns
+        bad = cols.bad.any()
+        if cols.ids == src.ids and src.generation == self._generation and not bad:
+            ints[0], ints[3] = src.slots, src.codes  # the same pouches, the same slots
+            events, details, admitted = src.events, src.details, []
+            if events:  # pouches listed twice, again
+                np.add.at(self._tally, src.codes[src.codes > 0], 1)
+        else:
+            slots, codes = ints[0], ints[3]
+            details = {}
+            if bad:
+                rows = np.flatnonzero(cols.bad).tolist()
+                codes[rows] = _MALFORMED
+                details = {i: f"rig {src.name!r} pouch {i}: {cols.detail(i)}" for i in rows}
+            if len(set(pouches)) < n:  # listed twice: which one is the pouch's? Neither.
+                seen = Counter(pouches)
+                for i in (i for i, p in enumerate(pouches) if p and seen[p] > 1):
+                    codes[i] = _DUPLICATE
+                    details[i] = f"{pouches[i]!r} is listed {seen[pouches[i]]} times in the tick"
+            get = self._slot_of.get
+            slots[:] = [get(p, -1) for p in pouches]
+            new = np.flatnonzero((slots < 0) & (codes == 0)).tolist()
+            admitted = self._admit_many(src, [pouches[i] for i in new], new, slots, codes,
+                                        now_ns) if new else []  # fmt: skip
+            refused = codes != 0
+            events = int(np.count_nonzero(refused))
+            if events:
+                slots[refused] = -1
+                np.add.at(self._tally, codes[refused], 1)
+            if not (admitted or new or bad):  # refusals for room may end, bad rows vary
+                src.ids, src.generation = cols.ids, self._generation
+                src.slots, src.codes = slots.copy(), codes.copy()
+                src.events, src.details = events, details
+            else:
+                src.ids = b"\1"  # what no tick's ids are
+        src.seq, src.t_ns = cols.seq, cols.t_ns
+        return self._judge_arrays(pouches, ints, cols.markers, now_ns, events, admitted,
+                                  details, (cols.seq, cols.t_ns))  # fmt: skip
 
     def judge_many(self, frames: Sequence[MarkerFrame], now_ns: int = 0) -> Batch:
         """Decoded per-pouch frames (keys checked) in one kernel call: row i is ``frames[i]``."""
-        self._sweep(now_ns)
-        get = self._slot_of.get
-        pouches = [f.pouch for f in frames]
-        known = [get(p, -1) for p in pouches]
-        ints = _int_columns(known, [f.seq for f in frames], [f.t_ns for f in frames])
-        markers = _marker_array([f.markers for f in frames])
-        return self._judge_arrays(pouches, known, ints, markers, now_ns)
+        return self.judge_frames([f.pouch for f in frames], [f.seq for f in frames],
+                                 [f.t_ns for f in frames], [f.markers for f in frames],
+                                 now_ns)  # fmt: skip
 
     def judge_frames(
         self,
@@ -374,67 +587,69 @@ class Intake:
         pouches, get = list(pouches), self._slot_of.get
         known = [get(p, -1) for p in pouches]
         ints = _int_columns(known, list(seq), list(t_ns))
-        return self._judge_arrays(pouches, known, ints, _marker_array(markers), now_ns)
-
-    def _judge_arrays(
-        self, pouches: list[str], known: list[int], ints: np.ndarray, m: np.ndarray, now_ns: int
-    ) -> Batch:
-        """Frames on arrays: new pouches their slots, then the kernel, then what is rare.
-
-        ``known``: each frame's slot (−1: none yet), as in ``ints[0]``. A batch of one frame
-        is the common case live: a fixed number of array operations, whatever the batch,
-        and the per-frame work in the kernel.
-        """
-        rejected: list[Rejected] = []
+        events, admitted = 0, []
         if -1 in known:  # new pouches (in order: one may come twice in drained frames)
-            slots, code, get = ints[0], ints[3], self._slot_of.get
-            for i in (slots < 0).nonzero()[0].tolist():
+            slots, codes = ints[0], ints[3]
+            first: dict[str, int] = {}
+            for i in np.flatnonzero(slots < 0).tolist():
+                first.setdefault(pouches[i], i)
+            new = list(first.values())
+            admitted = self._admit_many(None, list(first), new, slots, codes, now_ns)
+            for i in np.flatnonzero(slots < 0).tolist():  # a pouch's later frames in the batch
                 s = get(pouches[i])
-                if s is None:
-                    s, why = self._admit(pouches[i], now_ns)
-                    if s is None:
-                        rejected.append(self._reject(why[0], why[1], pouches[i]))
-                        code[i] = REJECTIONS.index(why[0]) + 1
-                        s = -1
-                slots[i] = s
+                slots[i] = -1 if s is None else s
+                if s is None and not codes[i]:
+                    codes[i] = codes[first[pouches[i]]]
+            refused = codes != 0
+            events = int(np.count_nonzero(refused))
+            np.add.at(self._tally, codes[refused], 1)
+        return self._judge_arrays(pouches, ints, _marker_array(markers), now_ns, events,
+                                  admitted, {})  # fmt: skip
+
+    def _judge_arrays(self, pouches: list[str], ints: np.ndarray, m: np.ndarray, now_ns: int,
+                      events: int, admitted: list[int], details: dict[int, str],
+                      tick: tuple[int, int] | None = None) -> Batch:  # fmt: skip
+        """Frames on arrays, their slots given (−1: refused already, ``events`` of them): the
+        kernel, then what is rare. A slot given for this batch whose pouch was refused on
+        its first frame is taken back: a slot is held only by a pouch it has accepted.
+        """
+        heater = self._heater_states(pouches, ints[2])
         heights = np.empty(len(pouches))
-        events, calibrated = _judge(self._params, self._ints, self._last, self._fill_age,
-                                    self._cal_sum, self._cal_frames, self._rest, self._watch,
-                                    self._orient, self._sign, self._pending, ints, m, now_ns,
-                                    heights, self._tally)  # fmt: skip
-        events += len(rejected)
-        batch = Batch(pouches, ints, m, heights, rejected, events)
-        if events:  # calibrations to compute, rejections to describe, signs decided: rare
-            slots, seq, t_ns, code, flags = ints[:5]
-            for i in np.flatnonzero(flags & _CALIBRATE):
-                self._calibrate(int(slots[i]))
-            for i in np.flatnonzero(flags & _DECIDED).tolist():  # by the kernel's watch
-                flags[i] &= ~_DECIDED
-                batch.events += self._decided_sign(
-                    i, int(slots[i]), int(self._sign[slots[i]]), flags
-                )
-            for i in np.flatnonzero((code > 0) & (slots >= 0)):
-                s = int(slots[i])
-                rejected.append(Rejected(REJECTIONS[code[i] - 1],
-                                         f"seq {seq[i]} at {t_ns[i]} ns", pouches[i]))  # fmt: skip
-                if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
-                    self._release(pouches[i])
-        if calibrated:  # the kernel left the watch and the signs to Python (as the rare case)
-            if self._watch.any():  # pouches that have not inflated yet: does this frame decide?
-                batch.events += self._watch_orientation(batch)
-            heights *= self._sign[ints[0]]  # the winding's heights, turned by each pouch's sign
+        wev = np.zeros(len(pouches), dtype=np.int64)
+        judged = _judge(self._params, self._ints, self._last, self._fill_age, self._cal_sum,
+                        self._cal_frames, self._rest, ints, m, now_ns, heights, self._tally,
+                        self._watching, heater, self._wst, self._wblk, self._wring,
+                        self._wparams, wev)  # fmt: skip
+        events += judged
+        batch = Batch(pouches, ints, m, heights, events, heater[0], details, tick)
+        if judged:  # calibrations to compute, rejections to describe, signs decided: rare
+            slots, flags = ints[0], ints[4]
+            for i in np.flatnonzero(flags & _UNFIT).tolist():
+                self._unfit(pouches[i], int(slots[i]))
+            for i in np.flatnonzero(flags & _CALIBRATE).tolist():
+                self._calibrate(int(slots[i]), heater[0, i])
+            for i in np.flatnonzero(flags & _WATCHED).tolist():
+                self._watched(i, int(slots[i]), int(wev[i]), flags)
+        for s in admitted:
+            if self._ints[s, _ACTIVE] == 0:  # refused on its first frame: no slot kept
+                self._release(self._pouch_of[s])
+        heights *= self._sign[np.maximum(ints[0], 0)]  # the winding's, turned by each sign
         return batch
 
     def accepted(self, batch: Batch) -> list[Accepted]:
         """The accepted rows of a batch as :class:`Accepted` (for one frame, and offline)."""
         out = []
+        levels = batch.heater
         for i in batch.accepted:
             s = int(batch.slots[i])
+            level = 0.0 if levels is None or not levels[i] > 0 else float(levels[i])
             out.append(Accepted(batch.pouches[i], int(batch.seq[i]), int(batch.t_ns[i]), s,
                                 batch.markers[i], batch.reset(i), self._calibration[s],
                                 not batch.flags[i] & _UNSETTLED, batch.gap(i),
                                 batch.filled_markers(i),
-                                batch.relabelled(i), float(batch.height_mm[i])))  # fmt: skip
+                                batch.relabelled(i), float(batch.height_mm[i]),
+                                not (self._pending[s] or self._rest_pending[s]),
+                                level))  # fmt: skip
         return out
 
     def calibration(self, slot: int) -> Calibration:
@@ -448,82 +663,336 @@ class Intake:
         """Each slot's: its height sign still rests on a prior (read-only view)."""
         return self._pending_view
 
+    @property
+    def rest_pending(self) -> np.ndarray:
+        """Each slot's: it sank below its rest, which is taken again once it cools (view)."""
+        return self._rest_pending_view
+
     def orientation_pending_many(self, slots: np.ndarray) -> np.ndarray:
         """Slots whose height sign still rests on a prior (the pouch has not inflated yet)."""
         return self._pending[slots]
 
-    def orientation(self, slot: int) -> Orientation:
-        return self._orientation[slot]
+    def source(self, pouch: str) -> str | None:
+        """Where ``pouch``'s height sign comes from (:data:`SOURCES`), None if not served."""
+        s = self._slot_of.get(pouch)
+        return None if s is None else SOURCES[self._source[s]]
 
-    def _watch_orientation(self, batch: Batch) -> int:
-        """Feed the watched slots' accepted frames to their :class:`Orientation`; a frame that
-        overturns the prior flips the calibration and restarts the slot (RESET). Returns how
-        many did."""
-        turned = 0
-        ok = (batch.code == 0) & (batch.slots >= 0) & ((batch.flags & _CALIBRATE) == 0)
-        for i in np.flatnonzero(ok & self._watch[np.maximum(batch.slots, 0)]).tolist():
-            s = int(batch.slots[i])
-            o = self._orientation[s]
-            if o.update(batch.markers[i]):
-                turned += self._turn(i, s, batch.flags)
-            if not o.watching:
-                self._watch[s], self._pending[s] = False, o.pending
-                self._sign[s] = o.sign
-        return turned
+    def pending_pouches(self) -> list[str]:
+        """Pouches served whose height sign or rest is not decided (their heights are null)."""
+        return [p for p, s in self._slot_of.items() if self._pending[s] or self._rest_pending[s]]
 
-    def _decided_sign(self, i: int, s: int, side: int, flags: np.ndarray) -> int:
-        """Row ``i`` decided slot ``s``'s sign in the kernel's watch (which set the slot's
-        sign, pending and watch already): its :class:`Orientation` settles; 1 if it turned."""
-        return self._turn(i, s, flags) if self._orientation[s].conclude(side) else 0
+    def sources(self) -> Counter:
+        """Pouches served, by where their height sign comes from (:data:`SOURCES`)."""
+        return Counter(SOURCES[self._source[s]] for s in self._slot_of.values())
 
-    def _turn(self, i: int, s: int, flags: np.ndarray) -> int:
-        """The sign turned on row ``i``: the calibration flips, the slot restarts."""
-        self._set_calibration(s, flip(self._calibration[s]))
+    def state(self, pouch: str) -> dict | None:
+        """What is known of ``pouch`` now (for ``status``): sign, where from, pending flags."""
+        s = self._slot_of.get(pouch)
+        if s is None:
+            return None
+        return {"sign": int(self._sign[s]), "by": SOURCES[self._source[s]],
+                "orientation_pending": bool(self._pending[s]),
+                "rest_pending": bool(self._rest_pending[s]),
+                "settled": self.settled(s)}  # fmt: skip
+
+    def learnt(self) -> dict[str, PouchCalibration]:
+        """What the pouches' calibrations are now, for the calibration file: every pouch
+        whose sign is decided and whose rest is not in doubt (and those remembered after
+        they left their slots). Clears :attr:`dirty`."""
+        self.dirty.clear()
+        out = {p: e for p, (e, src) in self._known.items() if src == _KEPT}
+        for pouch, s in self._slot_of.items():
+            entry = self._entry(s)
+            if entry is not None:
+                out[pouch] = entry
+        return out
+
+    def _entry(self, s: int) -> PouchCalibration | None:
+        """Slot ``s``'s calibration as a file entry, or None while its sign or rest is not
+        decided (or the config fixes the sign: that is the config's, not the rig's)."""
+        cal, pouch = self._calibration[s], self._pouch_of[s]
+        if (cal is None or self._pending[s] or self._rest_pending[s] or not self.settled(s)
+                or self._source[s] == _CONFIG):  # fmt: skip
+            return None
+        rest = to_global(cal.rest_local, cal.rot, cal.origin)
+        old = self._known.get(pouch, (None, 0))[0] or self.options.calibration.get(pouch)
+        by = SOURCES[self._source[s]]
+        entry = PouchCalibration(
+            orientation=int(self._sign[s]),
+            decided_by=old.decided_by if by in ("file", "kept") and old else by,
+            rest_markers=[tuple(map(float, r)) for r in rest],
+            rest_height_mm=float(cal.rest_height_mm),
+            noise_mm=(ori.noise_mm(self._wst[s], self.orientation_options)
+                      if self._watching[s] else None),
+            heater=self.options.heater_of.get(pouch),
+        )  # fmt: skip
+        if old is None:
+            return entry
+        return msgspec.structs.replace(  # what commissioning measured stays
+            old, orientation=entry.orientation, decided_by=entry.decided_by,
+            rest_markers=entry.rest_markers, rest_height_mm=entry.rest_height_mm,
+            noise_mm=entry.noise_mm or old.noise_mm)  # fmt: skip
+
+    # ---- the sign and the rest -------------------------------------------------------------
+
+    def _heater_states(self, pouches: list[str], t_ns: np.ndarray) -> np.ndarray:
+        """(3, P): each frame's heater level, phase and quiet time (:meth:`HeaterTrack.states`;
+        NaN for pouches without commands)."""
+        track = self.heater
+        if track is None or not len(track):
+            n = len(pouches)
+            out = self._no_heat.get(n)
+            if out is None:
+                if len(self._no_heat) > 64:
+                    self._no_heat.clear()
+                out = self._no_heat[n] = np.full((3, n), np.nan)
+                out.flags.writeable = False
+            return out
+        of = self.options.heater_of
+        return track.states([of.get(p, p) for p in pouches] if of else pouches, t_ns)
+
+    def _watched(self, i: int, s: int, ev: int, flags: np.ndarray) -> None:
+        """Row ``i``'s frame made slot ``s``'s watch report ``ev``; each change of what is
+        known restarts the reservoir (a segment offline), so live and offline agree."""
+        pouch, mode = self._pouch_of[s], self._mode(self._pouch_of[s])
         flags[i] |= _RESET
+        if ev & ori.DECIDED:
+            self._other["decided"] += 1
+            side = 1 if ev & ori.UP else -1
+            self._source[s] = _DEPARTURE if ev & ori.BY_DEPARTURE else _HEATING
+            self._pending[s] = False
+            if side != self._sign[s]:
+                self._turn(s)
+            self.dirty.add(pouch)
+            self.notices.append(("decided", pouch, f"height sign {side:+d} by the "
+                                                   f"{SOURCES[self._source[s]]}"))  # fmt: skip
+            if ev & ori.REST_AT_BASE:
+                self._rest_at_base(s)
+                self.notices.append(("rest", pouch, "rested below its first frames before "
+                                     "that heating (started warm): rest taken there"))  # fmt: skip
+        if ev & ori.CONTRADICTED:
+            self._other["contradicted"] += 1
+            if mode == "auto":
+                self._pending[s], self._source[s] = True, _WINDING
+                self.notices.append(("contradicted", pouch, "a heating from rest moved it the "
+                                     "other way: its sign is learnt again (check the heater "
+                                     "wiring: `rt-estimator commission`)"))  # fmt: skip
+            else:
+                ori.set_side(self._wst[s], int(self._sign[s]))
+                self.notices.append(("contradicted", pouch, f"a heating from rest moved it "
+                                     f"against its configured sign ({mode}): check the "
+                                     "config and the heater wiring"))  # fmt: skip
+        if ev & ori.REST_OK:
+            self._rest_pending[s] = False
+        if ev & ori.REST_LOW:
+            self._rest_pending[s] = True
+            self._other["rest_low"] += 1
+            self.notices.append(
+                (
+                    "rest_low",
+                    pouch,
+                    "sinks below its rest with the heater off: "
+                    "it started warm; its rest is taken again once it cools",
+                )
+            )
+        if ev & ori.RECALIBRATE:
+            self._other["rest_recalibrated"] += 1
+            self._rest_again(s)
+            self.dirty.add(pouch)
+            self.notices.append(("rest", pouch, "rest taken again, cooled"))
+
+    def _turn(self, s: int) -> None:
+        """The sign turned: the calibration flips (the slot restarts)."""
+        self._sign[s] = -self._sign[s]
+        self._set_calibration(s, flip(self._calibration[s]))
         self._tally[_N_REORIENTED + 1] += 1
-        return 1
+
+    def _rest_at_base(self, s: int) -> None:
+        """The rest moves to where the pouch rested before the heating that decided (lower
+        than its first frames): only the centre's height changes, along the local z."""
+        st = self._wst[s]
+        shift = int(self._sign[s]) * (ori.base(st) - ori.d_rest(st))
+        cal = self._calibration[s]
+        local = cal.rest_local.copy()
+        local[CENTRE, 2] += shift
+        self._set_calibration(
+            s, cal._replace(rest_local=local, rest_height_mm=cal.rest_height_mm + shift)
+        )
+        ori.rest_moved(st, ori.base(st))
+        self._rest_pending[s] = False
+
+    def _rest_again(self, s: int) -> None:
+        """Calibrate slot ``s`` again from its latest frames (it has cooled to rest)."""
+        frames = self._cal_frames[s]
+        mean = frames.mean(axis=0)
+        self._cal_sum[s] = mean * self.options.pose_frames
+        self._set_calibration(s, calibrate(mean, int(self._sign[s])))
+        ori.rest_moved(self._wst[s], float(np.mean([lift(f, self._wst[s, :3]) for f in frames])))
+        self._rest_pending[s] = False
+
+    def _mode(self, pouch: str) -> str:
+        opts = self.options
+        return opts.orientation_by_pouch.get(pouch, opts.orientation)
 
     # ---- slots -----------------------------------------------------------------------------
 
-    def _admit(self, pouch: str, now_ns: int) -> tuple[int | None, tuple[str, str]]:
+    def _admit_many(self, src: _Rig | None, names: list[str], rows: list[int],
+                    slots: np.ndarray, codes: np.ndarray, now_ns: int) -> list[int]:  # fmt: skip
+        """Slots for new pouches ``names`` (rows ``rows`` of the batch; each once), in
+        ``slots``, or why not in ``codes``. Returns the slots given.
+
+        A source (a rig, or the per-pouch frames) holds at most ``source_pouches`` slots;
+        when none is free, a newcomer takes the slot of a pouch silent for ``idle_s``, or of
+        one silent for longer than a gap before it ever settled (a flood of new ids each
+        tick): never a pouch being served. Pouches refused for room last tick go first, so a
+        real pouch that keeps coming gets a slot before a flood's ids that come once. The
+        Python runs per slot given; the refused cost one array operation.
+        """
         opts = self.options
-        if opts.allow and pouch not in opts.allow:
-            return None, ("unknown_pouch", f"{pouch!r} is not served here")
-        if not self._free:
-            idle = self._ints[:, _SEEN]
-            oldest = int(
-                np.argmin(np.where(self._ints[:, _ACTIVE] > 0, idle, np.iinfo(np.int64).max))
-            )
-            if now_ns and now_ns - idle[oldest] > opts.idle_s * 1e9:
-                self._other["evicted"] += 1
-                self._release(self._pouch_of[oldest])
+        source = "" if src is None else src.name
+        order = list(range(len(names)))
+        if opts.allow:
+            for k in (k for k in order if names[k] not in opts.allow):
+                codes[rows[k]] = _UNKNOWN_POUCH
+            order = [k for k in order if names[k] in opts.allow]
+        if src is not None and src.waiting:
+            first = [k for k in order if names[k] in src.waiting]
+            if first:
+                order = first + [k for k in order if names[k] not in src.waiting]
+        free, held, limit = self._free, self._held, opts.source_pouches
+        victims: list | None = None  # evictable slots, the longest silent first
+        own: list | None = None  # the source's own
+        admitted: list[int] = []
+        given = set()
+        refused = len(order)
+        for j, k in enumerate(order):
+            if held[source] >= limit:
+                if own is None:
+                    own = self._evictable(now_ns, source)
+                s = self._evict(own, given)
+            elif free:
+                s = free[-1]
             else:
-                return None, ("capacity", f"already {opts.max_pouches} pouches, none idle")
+                if victims is None:
+                    victims = self._evictable(now_ns, None)
+                s = self._evict(victims, given)
+            if s is None:
+                refused = j
+                break
+            s = self._occupy(names[k], source, now_ns)
+            given.add(s)
+            admitted.append(s)
+            slots[rows[k]] = s
+        if refused < len(order):
+            rest = [rows[k] for k in order[refused:]]
+            codes[rest] = _CAPACITY
+            if src is not None:
+                src.waiting = {names[k] for k in order[refused:]}
+        elif src is not None:
+            src.waiting = set()
+        return admitted
+
+    def _evictable(self, now_ns: int, source: str | None) -> list[tuple[int, str]]:
+        """(slot, pouch) of the slots a newcomer may take (of ``source`` only, unless None),
+        the longest silent first: silent for ``idle_s``, or unsettled and silent longer
+        than a gap. Offline (no clock) nothing is."""
+        if not now_ns:
+            return []
+        st, opts = self._ints, self.options
+        silent = now_ns - st[:, _SEEN]
+        probation = (opts.gap_frames + 1) / opts.fps * 1e9
+        ok = (st[:, _ACTIVE] > 0) & ((silent > opts.idle_s * 1e9) | (
+            (st[:, _CAL_N] < opts.pose_frames) & (silent > probation)))  # fmt: skip
+        cand = np.flatnonzero(ok)
+        cand = cand[np.argsort(st[cand, _SEEN], kind="stable")].tolist()
+        of, by = self._pouch_of, self._source_of
+        return [(s, of[s]) for s in reversed(cand) if source is None or by[s] == source]
+
+    def _evict(self, victims: list[tuple[int, str]], given: set[int]) -> int | None:
+        """Free the next of ``victims`` still held as it was; its slot, or None if none is."""
+        while victims:
+            s, pouch = victims.pop()
+            if s not in given and self._pouch_of[s] == pouch:
+                self._other["evicted"] += 1
+                self._release(pouch)
+                return s
+        return None
+
+    def _occupy(self, pouch: str, source: str, now_ns: int) -> int:
+        """A free slot for ``pouch``, from ``source``."""
         s = self._free.pop()
         self._slot_of[pouch] = s
         self._pouch_of[s] = pouch
+        self._source_of[s] = source
+        self._held[source] += 1
+        self._generation += 1
         self._ints[s] = 0
         self._ints[s, _SEEN] = now_ns
-        mode = opts.orientation_by_pouch.get(pouch, opts.orientation)
-        known = self._decided.pop(pouch, None) if mode == "auto" else None
-        o = (Orientation(mode, self._orientation_options, self._orient[s]) if known is None
-             else Orientation.decided_as(known, self._orientation_options))  # fmt: skip
-        self._orientation[s] = o
-        self._sign[s], self._pending[s], self._watch[s] = o.sign, o.pending, False
-        return s, ("", "")
+        self._watching[s] = self._rest_pending[s] = False
+        mode = self._mode(pouch)
+        entry, whence = self._known.get(pouch, (None, 0)) if mode == "auto" else (None, 0)
+        kept = self._decided.pop(pouch, None) if mode == "auto" else None
+        if mode != "auto":
+            self._sign[s], self._source[s], self._pending[s] = int(mode), _CONFIG, False
+        elif entry is not None:
+            self._sign[s], self._source[s], self._pending[s] = entry.orientation, whence, False
+            self._from_file(s, entry)
+        elif kept is not None:
+            self._sign[s], self._source[s], self._pending[s] = kept, _KEPT, False
+        else:
+            self._sign[s], self._source[s], self._pending[s] = 1, _WINDING, True
+        return s
+
+    def _from_file(self, s: int, entry: PouchCalibration) -> None:
+        """Serve slot ``s`` from its calibration file entry from the first frame on (the
+        kernel checks that frame fits it)."""
+        rest = np.array(entry.rest_markers, dtype=np.float64)
+        k = self.options.pose_frames
+        self._ints[s, _CAL_N], self._ints[s, _KNOWN] = k, 1
+        self._cal_frames[s] = rest
+        self._cal_sum[s] = rest * k
+        self._set_calibration(s, entry.calibration())
+        normal = np.ascontiguousarray(pouch_frame(rest)[0][2])
+        ori.watch_start(self._wst[s], normal, rest[None], int(self._sign[s]), True,
+                        self.orientation_options, sigma=entry.noise_mm)  # fmt: skip
+        self._wblk[s], self._wring[s] = 0.0, 0.0
+        self._watching[s] = True
+
+    def _unfit(self, pouch: str, s: int) -> None:
+        """The first frame does not fit the file's rest pose: learn the rest again (the sign
+        is the labelling's, which moving a pouch does not change)."""
+        self._other["unfit"] += 1
+        self._known.pop(pouch, None)
+        self._watching[s] = False
+        self.dirty.add(pouch)
+        self.notices.append(("unfit", pouch, "its markers no longer fit the calibration file "
+                             f"(moved more than {self.options.moved_mm:g} mm?): calibrating "
+                             "it again"))  # fmt: skip
 
     def _release(self, pouch: str) -> None:
-        s = self._slot_of.pop(pouch)
-        o = self._orientation[s]
-        if o is not None and o.mode == "auto" and o.decided:  # the sign is the labelling's
-            self._decided[pouch] = o.sign
+        s = self._slot_of[pouch]
+        entry = self._entry(s) if self._mode(pouch) == "auto" else None
+        if entry is not None:  # served again from its first frame, if it still fits
+            self._known[pouch] = (entry, _KEPT)
+            self._known.move_to_end(pouch)
+            while len(self._known) > self.options.max_pouches + len(self.options.calibration):
+                self._known.popitem(last=False)
+        elif self._mode(pouch) == "auto" and not self._pending[s] and self._source[s] != _CONFIG:
+            self._decided[pouch] = int(self._sign[s])  # the sign is the labelling's
             while len(self._decided) > self.options.max_pouches:
                 self._decided.popitem(last=False)
+        del self._slot_of[pouch]
+        source = self._source_of[s]
+        self._held[source] -= 1
+        if not self._held[source]:
+            del self._held[source]
+        self._generation += 1
         self._pouch_of[s] = None
+        self._source_of[s] = None
         self._ints[s] = 0
         self._calibration[s] = None
-        self._orientation[s] = None
-        self._watch[s] = False
+        self._watching[s] = False
+        self._pending[s] = self._rest_pending[s] = False
         self._free.append(s)
 
     def _sweep(self, now_ns: int) -> None:
@@ -539,16 +1008,30 @@ class Intake:
             self._other["expired"] += 1
             self._release(self._pouch_of[s])
 
-    def _calibrate(self, s: int) -> None:
+    def _calibrate(self, s: int, level: float) -> None:
         """The calibration from the frames summed so far (the kernel asked for it): once
-        settled, with the height sign's prior, and the sign's watch begins."""
-        n, o = int(self._ints[s, _CAL_N]), self._orientation[s]
-        settled = n >= self.options.pose_frames
-        if settled:
-            o.settle(self._cal_frames[s, :n])
-        self._watch[s] = settled and o.watching
-        self._sign[s], self._pending[s] = o.sign, o.pending
-        self._set_calibration(s, calibrate(self._cal_sum[s] / n, o.sign))
+        settled, the rest-height prior and the watch of the sign and the rest begin."""
+        n = int(self._ints[s, _CAL_N])
+        pouch = self._pouch_of[s]
+        frames = self._cal_frames[s, :n]
+        if n >= self.options.pose_frames:
+            normal = np.ascontiguousarray(pouch_frame(frames)[0][2])
+            decided = 0 if self._pending[s] else int(self._sign[s])
+            heard = not np.isnan(level)
+            d_rest, sigma = ori.watch_start(self._wst[s], normal, frames, decided, heard,
+                                            self.orientation_options)  # fmt: skip
+            self._wblk[s], self._wring[s] = 0.0, 0.0
+            o = self.orientation_options
+            if self._pending[s]:  # the prior: a provisional frame for the reservoir only
+                clear = abs(d_rest) >= max(o.prior_k * sigma, o.prior_min_mm)
+                self._sign[s] = (1 if d_rest > 0 else -1) if clear else 1
+                self._source[s] = _REST_PRIOR if clear else _WINDING
+            self._watching[s] = True
+        else:
+            self._watching[s] = False  # until it settles again
+        self._set_calibration(s, calibrate(self._cal_sum[s] / n, int(self._sign[s])))
+        if n >= self.options.pose_frames and pouch is not None:
+            self.dirty.add(pouch)
 
     def _set_calibration(self, s: int, cal: Calibration) -> None:
         rest = self.options.rest_height_mm.get(self._pouch_of[s])
@@ -558,6 +1041,36 @@ class Intake:
     def _reject(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
         self._tally[COUNTED.index(reason) + 1] += 1
         return Rejected(reason, detail, pouch)
+
+
+@dataclass(slots=True, eq=False)
+class _Rig:
+    """What a rig's last tick taught the intake: its clock, and its pouches' slots (reused
+    while the tick lists the same pouches and no slot changed hands)."""
+
+    name: str
+    seq: int = -1
+    t_ns: int = 0
+    ids: bytes = b"\1"
+    generation: int = -1
+    slots: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    codes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    events: int = 0
+    details: dict[int, str] = field(default_factory=dict)
+    waiting: set[str] = field(default_factory=set)
+    """Pouches refused for room on the last tick: first in line on this one."""
+
+
+def _stamp(params: np.ndarray, t_ns: int, now_ns: int) -> int:
+    """A stamp's code against the receiver's clock (0, ``future``, ``stale``): the rule of
+    :func:`_judge_one`, for a whole tick."""
+    if now_ns > 0:
+        future, stale = params[9], params[10]
+        if future >= 0.0 and t_ns - now_ns > future:
+            return _FUTURE
+        if stale >= 0.0 and now_ns - t_ns > stale:
+            return _STALE
+    return 0
 
 
 def _int_columns(slots: list[int], seq: list[int], t_ns: list[int]) -> np.ndarray:
@@ -578,27 +1091,26 @@ def _marker_array(markers: Sequence[Sequence[tuple[float, float, float] | None]]
 
 # ---- the kernel ------------------------------------------------------------------------------
 
-_ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N = range(8)
-_NINT = 8
+_ACTIVE, _SEQ, _T, _SEEN, _CAND_SEQ, _CAND_T, _CAND_N, _CAL_N, _KNOWN, _RING_I = range(10)
+_NINT = 10
 """Columns of the per-slot int64 state."""
 
 
 @nb.njit(cache=True)
-def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, sign, pending,
-           frames, m, now_ns, heights, tally):  # fmt: skip
-    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order; then, unless a
-    frame asks for a calibration, watch the height signs and turn the heights by them.
+def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, frames, m, now_ns, heights, tally,
+           watching, heater, wst, wblk, wring, wp, wev):  # fmt: skip
+    """Judge frame i of pouch slot ``frames[0, i]`` for every i, in order, and watch the
+    settled pouches' height signs and rests (:func:`..core.orientation.watch_step`).
 
     ``frames`` is :attr:`Batch.ints` (slot, seq, t_ns; code, flags and filled bits are
-    written here, code 0 = accepted), ``heights`` gets the measured heights (NaN unless
-    accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
-    ``tally``. A slot of −1 (a frame already refused) is skipped. Frames of one slot in one
-    batch are judged in order. Returns how many frames need Python afterwards (a
-    calibration to compute, a rejection to describe, a slot to reset, a sign decided:
-    :data:`_DECIDED`), and whether a calibration left the watch and the signs to Python
-    (:meth:`Intake._watch_orientation`: a calibration starts a watch).
+    written here, code 0 = accepted), ``heights`` gets the winding's measured heights (NaN
+    unless accepted); ``m`` is repaired in place, each slot's state moved on, counts go into
+    ``tally``, what a watch reports into ``wev``. A slot of −1 (a frame already refused) is
+    skipped. Frames of one slot in one batch are judged in order. Returns how many frames
+    need Python afterwards (a calibration to compute, a rejection to describe, a slot to
+    reset, a watch's report).
     """
-    events, calibrated = 0, False
+    events = 0
     for i in range(frames.shape[1]):
         s = frames[0, i]
         if s < 0:
@@ -607,9 +1119,9 @@ def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, si
         c, f, bits, h, missing = _judge_one(p, ints[s], last[s], fill_age[s], cal_sum[s],
                                             cal_frames[s], rest[s], frames[1, i], frames[2, i],
                                             m[i], now_ns)  # fmt: skip
-        frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
         tally[_N_MISSING + 1] += missing
         if c:
+            frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
             tally[c] += 1
             events += 1
             continue
@@ -619,23 +1131,15 @@ def _judge(p, ints, last, fill_age, cal_sum, cal_frames, rest, watch, orient, si
         tally[_N_RESTART + 1] += (f & _RESTART) != 0
         tally[_N_RELABELLED + 1] += (f & _RELABELLED) != 0
         tally[_N_CLOCK_JUMP + 1] += (f & _CLOCK_JUMP) != 0
-        events += (f & (_CALIBRATE | _RESET)) != 0
-        calibrated |= (f & _CALIBRATE) != 0
-    if calibrated:
-        return events, True
-    for i in range(frames.shape[1]):  # after the judging, in order, as Python would
-        s = frames[0, i]
-        if s >= 0 and frames[3, i] == 0 and watch[s]:
-            side = decide_step(m[i], orient[s])
-            if side != 0:
-                watch[s], pending[s], sign[s] = False, False, side
-                frames[4, i] |= _DECIDED
-                events += 1
-    for i in range(frames.shape[1]):
-        s = frames[0, i]
-        if s >= 0:
-            heights[i] *= sign[s]
-    return events, False
+        if watching[s] and not f & _CALIBRATE:
+            ev = watch_step(m[i], heater[0, i], heater[1, i], heater[2, i], frames[2, i] * 1e-9,
+                            wst[s], wblk[s], wring[s], wp)  # fmt: skip
+            if ev:
+                wev[i] = ev
+                f |= _WATCHED
+        frames[3, i], frames[4, i], frames[5, i], heights[i] = c, f, bits, h
+        events += (f & (_CALIBRATE | _RESET | _WATCHED | _UNFIT)) != 0
+    return events
 
 
 @nb.njit(cache=True)
@@ -695,8 +1199,12 @@ def _judge_one(p, st, last, fill_age, cal_sum, cal_frames, rest, seq, t_ns, m, n
         fill_age[k] = fill_age[k] + 1 if bits >> k & 1 else 0
     st[_ACTIVE], st[_SEQ], st[_T], st[_SEEN], st[_CAND_N] = 1, seq, t_ns, max(now_ns, t_ns), 0
     last[:] = m
-    if first or (f & (_RESTART | _GAP) and _moved(m, rest, moved)):
+    if first and st[_KNOWN] and _moved(m, rest, moved):
+        st[_KNOWN] = 0  # a calibration file's rest that this pouch no longer fits
+        f |= _UNFIT
+    if (first and not st[_KNOWN]) or (f & (_RESTART | _GAP) and _moved(m, rest, moved)):
         st[_CAL_N] = 0
+        st[_RING_I] = 0
         cal_sum[:] = 0.0
     if st[_CAL_N] < pose_frames:
         cal_sum += m
@@ -704,6 +1212,9 @@ def _judge_one(p, st, last, fill_age, cal_sum, cal_frames, rest, seq, t_ns, m, n
         st[_CAL_N] += 1
         if st[_CAL_N] == 1 or st[_CAL_N] == pose_frames:
             f |= _CALIBRATE | _RESET
+    else:  # settled: the ring of the latest frames, for a rest taken again
+        cal_frames[st[_RING_I] % int(pose_frames)] = m
+        st[_RING_I] += 1
     if st[_CAL_N] < pose_frames:
         f |= _UNSETTLED
     return 0, f, bits, h, missing

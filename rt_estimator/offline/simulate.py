@@ -3,7 +3,11 @@
 :func:`record_offline` drives each pouch with the commands its actuator would publish
 (schedule or any decision source, heartbeats and safety included) and writes markers,
 heater (and truth) on their keys, log time = capture time, as fast as the CPU allows;
-:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`).
+:func:`record_variant` does the same for a plant variant (:mod:`..plant.variants`). Both
+take a heater wiring (:class:`..plant.wiring.Wiring`): the commands are recorded on their
+keys as the actuator sent them, and each pouch is heated by whatever its wiring says. With a
+``drawing`` (the recorder's, :func:`..services.recorder.foxglove_drawing`), the file gets
+the Foxglove 3D channels a live recording of the same run would.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ from ..plant.drift import DRIFTS, Drift, simulate_drifting
 from ..plant.schedule import DecisionSource, Schedule, ScheduleSource
 from ..plant.twin import Run, draw_pouch, save_runs, simulate_offline, truth_message
 from ..plant.variants import VARIANTS, Variant, VariantRun, simulate_variant
-from ..recording.writer import RecordingWriter
+from ..plant.wiring import Wiring
+from ..recording.writer import Drawing, RecordingWriter
 
 __all__ = ["record_offline", "record_variant"]
 
@@ -60,6 +65,15 @@ def _heater_inputs(
     return cmds, heater
 
 
+def _wired(heater: dict[str, np.ndarray], wiring: Wiring | None) -> dict[str, np.ndarray]:
+    """The duty heating each pouch, from the duty on each key and the wiring."""
+    if wiring is None:
+        return heater
+    wiring.check(list(heater))
+    off = np.zeros_like(next(iter(heater.values())))
+    return {p: heater[d] if (d := wiring.driver(p)) else off for p in heater}
+
+
 def _write(
     path: Path,
     meta: dict[str, str],
@@ -67,6 +81,7 @@ def _write(
     runs: dict[str, Run],
     truth: bool,
     progress: Progress | None = None,
+    drawing: Drawing | None = None,
 ) -> None:
     """Heater commands, markers (and truth) of ``runs`` in log-time order, log time = capture
     time; frames a variant's capture never delivered are not written."""
@@ -78,7 +93,7 @@ def _write(
         events += [(int(r.t_ns[i]), 1, p, "markers", i) for i in frames]
     events.sort()
     keys = {(p, t): key(p, t) for p in runs for t in ("heater", "markers", "truth")}
-    with RecordingWriter(path, metadata=meta) as w:
+    with RecordingWriter(path, metadata=meta, drawing=drawing) as w:
         for n, (t_ns, _, p, kind, i) in enumerate(events):
             if progress is not None and progress.due():
                 progress.show(f"writing {path.name}: {n} of {len(events)} events", n / len(events))
@@ -105,6 +120,8 @@ def record_offline(
     truth: bool = True,
     t0_ns: int | None = None,
     progress: Progress | None = None,
+    drawing: Drawing | None = None,
+    wiring: Wiring | None = None,
     drift: Drift | str | None = None,
 ) -> dict[str, Run]:
     """Simulate a schedule run of ``pouches`` and record it as the live system would.
@@ -122,6 +139,7 @@ def record_offline(
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
     cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    heater = _wired(heater, wiring)
     runs = {}
     for p in pouches:
         if drift is None:
@@ -142,10 +160,12 @@ def record_offline(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
+    if wiring is not None and wiring.faulty:
+        meta["wiring"] = msgspec.json.encode(wiring).decode()
     if drift is not None:
         d = DRIFTS[drift] if isinstance(drift, str) else drift
         meta["drift"] = msgspec.json.encode(d).decode()
-    _write(path, meta, cmds, runs, truth, progress)
+    _write(path, meta, cmds, runs, truth, progress, drawing)
     return runs
 
 
@@ -160,6 +180,8 @@ def record_variant(
     capture: CaptureParams | None = None,
     truth: bool = True,
     t0_ns: int | None = None,
+    drawing: Drawing | None = None,
+    wiring: Wiring | None = None,
 ) -> dict[str, VariantRun]:
     """Simulate ``pouches`` of ``variant`` on their schedules; record them as the live system would.
 
@@ -176,6 +198,7 @@ def record_variant(
     t0_ns = time.time_ns() if t0_ns is None else t0_ns
     capture = capture or CaptureParams()
     cmds, heater = _heater_inputs(pouches, schedules, seed, t0_ns, duration_s, capture)
+    heater = _wired(heater, wiring)
     runs = {p: simulate_variant(v, heater[p], seed=seed, pouch=p, capture=capture, t0_ns=t0_ns)
             for p in pouches}  # fmt: skip
     meta = {
@@ -186,5 +209,7 @@ def record_variant(
         "duration_s": str(duration_s),
         "capture": msgspec.json.encode(capture).decode(),
     }
-    _write(path, meta, cmds, runs, truth)
+    if wiring is not None and wiring.faulty:
+        meta["wiring"] = msgspec.json.encode(wiring).decode()
+    _write(path, meta, cmds, runs, truth, drawing=drawing)
     return runs

@@ -17,7 +17,7 @@ import logging
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,6 +28,7 @@ import zenoh
 from .. import __version__
 from ..bus.keys import estimator_key, key, parse_key, parse_rig_key, rig_key
 from ..bus.messages import (
+    CalibrationState,
     Estimate,
     Health,
     HeaterCommand,
@@ -40,6 +41,12 @@ from ..bus.messages import (
 )
 from ..bus.session import BusOptions, open_session
 from ..core.model import ModelError, load_model
+from ..estimation.calibration import (
+    CalibrationError,
+    RigCalibration,
+    load_calibration,
+    save_calibration,
+)
 from ..estimation.config import EstimatorConfig
 from ..estimation.estimator import Estimator
 from ..estimation.intake import REJECTIONS, REPAIRS, Rejected
@@ -51,6 +58,7 @@ from ..ops.stages import NullClock, StageClock
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
 from .recorder import RecorderSupervisor
+from .learning import Learning, adapted_dir, latest_adapted
 from .reload import find_model, public_error, reload_dirs
 from .signals import handle_signals
 
@@ -88,22 +96,43 @@ class Daemon:
         self.config = config
         self.bus = bus
         self.model_path = Path(config.model)
-        self.estimator = Estimator(load_model(self.model_path), config)
+        self.calibration_path = config.calibration_path()
+        self.calibration_error: str | None = None
+        self._calibration = self._read_calibration()
+        self.calibration_written_ns = 0
+        base = load_model(self.model_path)
+        served, self.adapted_path = base, None
+        if config.adapt.enabled:
+            directory = adapted_dir(config.adapt, self.model_path)
+            latest = latest_adapted(directory, base)
+            if latest is not None:  # a restart goes on from the last adopted readout
+                served, self.adapted_path = latest
+                log.info("adapt: serving %s, adapted from %s", latest[1].name, base.model_id)
+        self.estimator = Estimator(served, config, self._calibration)
         self.started = time.monotonic()
         self.frames_in = 0
         self.estimates_out = 0
         self.late = 0
         self.reloads = 0
         self.last_reload_error: str | None = None
-        self._latencies: list[float] = []
+        self._latencies: list[int] = []
+        """Capture → publish of each answer since the last Health, ns."""
+        self._receive_latencies: list[int] = []
+        """Receive → publish, likewise: what ``late`` holds against the budget."""
         self._budget_ns = int(config.latency_budget_ms * 1e6)
-        self._rig_publishers: dict[str, zenoh.Publisher] = {}
+        self._rig_publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        """Bounded as the intake's rig table is: a new rig name on every tick declares no
+        more than that many publishers."""
         self._heater_sub: zenoh.Subscriber | None = None
         self._estimate_pouches = frozenset(config.estimate_pouches)
         self.heater_refused: Counter = Counter()
         self.take_over = take_over
         self._lock = threading.Lock()
         """Held while a frame is estimated, and while a reload swaps the model."""
+        self.learning: Learning | None = None
+        """Learning while serving (``run --adapt``), or None."""
+        if config.adapt.enabled:
+            self.learning = Learning(self.estimator, config.adapt, directory, self._lock, base)
         self._stopping = threading.Event()
         self._reload_asked = threading.Event()
         self._rate_log = RateLimitedLog(log)
@@ -115,6 +144,7 @@ class Daemon:
         self.rigs_beat = Heartbeat("rigs")
         self.watchdog = Watchdog(self.notifier, (self.frames_beat, self.rigs_beat))
         self.latency_histogram = LatencyHistogram()
+        self.receive_latency_histogram = LatencyHistogram()
         self.last_health: Health | None = None
 
     @property
@@ -144,6 +174,8 @@ class Daemon:
             gc.freeze()
             self._claim_name(out)
             health = self._start(out)
+            if self.learning is not None:
+                self.learning.start()
             with open_session(self.bus.sibling()) as inputs:
                 workers = self._subscribe(inputs)
                 self.notifier.ready(f"serving {self.config.key} with model {self.model_id}")
@@ -247,10 +279,13 @@ class Daemon:
         """The input session is closed: the frames thread drains its queue, then ends."""
         for t in workers:
             t.join(10)
+        if self.learning is not None:
+            self.learning.stop()
         self._health_thread.join(10)  # it ends with the stop; the last Health is this one
         if self._recorder is not None:
             self._recorder.stop()
         self._publish_health(health)
+        self._keep_calibration()
 
     # ---- the latency path -------------------------------------------------------------------
 
@@ -261,10 +296,11 @@ class Daemon:
         beat.idle()  # waiting for frames is healthy, however long
         for sample in sub:  # ends when the input session closes and the queue is empty
             beat.busy()
+            received = time.time_ns()
             samples = [sample]
             while len(samples) < DRAIN and (more := sub.try_recv()) is not None:
                 samples.append(more)
-            self._guarded(self._frames, samples)
+            self._guarded(self._frames, samples, received)
             beat.idle()
 
     def _rigs_loop(self, sub: zenoh.Subscriber) -> None:
@@ -273,17 +309,17 @@ class Daemon:
         beat.idle()
         for sample in sub:
             beat.busy()
-            self._guarded(self._rig, sample)
+            self._guarded(self._rig, sample, time.time_ns())
             beat.idle()
 
-    def _guarded(self, work: Callable, arg) -> None:
+    def _guarded(self, work: Callable, *args) -> None:
         try:
-            work(arg)
+            work(*args)
         except Exception:  # a bug must not take the rig down; it is counted and logged
             log.exception("estimating frames failed")
             self.estimator.intake.count("internal_error")
 
-    def _frames(self, samples: list) -> None:
+    def _frames(self, samples: list, received_ns: int) -> None:
         intake = self.estimator.intake
         frames = []
         for sample in samples:
@@ -299,11 +335,11 @@ class Daemon:
             self._take_heater_commands()
             batches = self.estimator.process_frames(frames, time.time_ns())
         for stepped in batches:
-            for r in stepped.batch.rejected:
+            for r in stepped.batch.first_refusals():
                 self._refused(r)
-            self._publish_estimates(self.estimator.estimates(stepped))
+            self._publish_estimates(self.estimator.estimates(stepped), received_ns)
 
-    def _rig(self, sample: zenoh.Sample) -> None:
+    def _rig(self, sample: zenoh.Sample, received_ns: int) -> None:
         clock = self.stage_clock
         clock.start()
         key_expr, est = str(sample.key_expr), self.estimator
@@ -318,14 +354,12 @@ class Daemon:
             return
         clock.lap()
         self.frames_in += len(batch.pouches)
-        for r in batch.rejected:
+        for r in batch.first_refusals():  # one of each reason: the log is rate-limited anyway
             self._refused(r)
         rig = parse_rig_key(key_expr)[0]
         small = len(batch.pouches) <= self.config.small_rig_pouches
         msg = est.rig_estimate(rig, st, markers=small)
-        pub = self._rig_publishers.get(rig)
-        if pub is None:
-            pub = self._rig_publishers[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
+        pub = self._rig_publisher(rig)
         wanted = []
         if small or self._estimate_pouches:
             wanted = est.estimates(st)
@@ -344,7 +378,19 @@ class Daemon:
         for p, payload in out:
             p.put(payload)
         clock.done(msg.seq, msg.t_ns)
-        self._count_latency(now - msg.t_ns, len(st))
+        self._count_latency(now - msg.t_ns, now - received_ns, len(st))
+
+    def _rig_publisher(self, rig: str) -> zenoh.Publisher:
+        pubs = self._rig_publishers
+        pub = pubs.get(rig)
+        if pub is None:
+            while len(pubs) >= self.estimator.intake.options.max_rigs:
+                with contextlib.suppress(zenoh.ZError):
+                    pubs.popitem(last=False)[1].undeclare()
+            pub = pubs[rig] = self._out.declare_publisher(rig_key(rig, "estimate"))
+        else:
+            pubs.move_to_end(rig)
+        return pub
 
     def _publisher(self, pouch: str) -> zenoh.Publisher:
         pub = self._publishers.get(pouch)
@@ -352,17 +398,20 @@ class Daemon:
             pub = self._publishers[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
         return pub
 
-    def _publish_estimates(self, estimates: list[Estimate]) -> None:
+    def _publish_estimates(self, estimates: list[Estimate], received_ns: int) -> None:
         for out in estimates:
             pub = self._publisher(out.pouch)
-            out.publish_ns = time.time_ns()
+            out.publish_ns = now = time.time_ns()
             pub.put(encode(out))
-            self._count_latency(out.publish_ns - out.t_ns, 1)
+            self._count_latency(now - out.t_ns, now - received_ns, 1)
 
-    def _count_latency(self, latency_ns: int, estimates: int) -> None:
+    def _count_latency(self, capture_ns: int, receive_ns: int, estimates: int) -> None:
+        """One answer's two latencies: capture → publish (the rig and us), receive → publish
+        (us: what ``late`` holds against the budget)."""
         self.estimates_out += estimates
-        self._latencies.append(latency_ns)
-        if latency_ns > self._budget_ns:
+        self._latencies.append(capture_ns)
+        self._receive_latencies.append(receive_ns)
+        if receive_ns > self._budget_ns:
             self.late += estimates
 
     def _refused(self, r: Rejected) -> None:
@@ -391,7 +440,7 @@ class Daemon:
                 if allow and cmd.pouch not in allow:
                     self._heater_refused("unknown_pouch", f"{cmd.pouch!r} is not served here")
                     continue
-                track.add(cmd.pouch, cmd.t_ns, cmd.level)
+                track.add(cmd.pouch, cmd.t_ns, cmd.level, heartbeat=cmd.reason == "heartbeat")
         except zenoh.ZError:  # the input session closed
             self._heater_sub = None
 
@@ -444,7 +493,67 @@ class Daemon:
                 self._take_heater_commands()
             self._publish_health(pub)
 
+    # ---- the calibration file ---------------------------------------------------------------
+
+    def _read_calibration(self) -> RigCalibration | None:
+        """The rig's calibration file, or None (missing, unusable: every pouch is learnt)."""
+        path = self.calibration_path
+        if path is None:
+            return None
+        if not path.exists():
+            log.info("no calibration file at %s: learning every pouch (it is kept there)", path)
+            return None
+        try:
+            cal = load_calibration(path, self.config.name)
+        except CalibrationError as exc:
+            self.calibration_error = str(exc)
+            log.warning("%s: learning every pouch afresh (the file is kept as %s.rejected)", exc,
+                        path.name)  # fmt: skip
+            return None
+        log.info("calibration of %d pouches from %s", len(cal.pouches), path)
+        return cal
+
+    def _keep_calibration(self) -> None:
+        """Write what was learnt into the calibration file when it changed (health thread, and
+        at the stop): the file's other pouches are kept; a file that could not be read at
+        start is kept aside as ``<name>.rejected`` first."""
+        path, intake = self.calibration_path, self.estimator.intake
+        with self._lock:
+            notices = _drain(intake.notices)
+            learnt = intake.learnt() if path is not None and intake.dirty else None
+        for what, pouch, detail in notices:
+            level = logging.INFO if what in ("decided", "rest") else logging.WARNING
+            log.log(level, "%s: %s", pouch, detail)
+        if learnt is None:
+            return
+        base = self._calibration
+        pouches = {**(base.pouches if base else {}), **learnt}
+        if not pouches:
+            return
+        cal = RigCalibration(name=self.config.name, written_by="run", pouches=pouches)
+        try:
+            if self.calibration_error and path.exists() and base is None:
+                path.replace(path.with_name(path.name + ".rejected"))
+            save_calibration(path, cal)
+        except OSError as exc:
+            self.calibration_error = f"{path}: cannot write: {exc.strerror}"
+            self._rate_log.warning("calibration-write", self.calibration_error)
+            return
+        self._calibration = cal
+        self.calibration_error = None
+        self.calibration_written_ns = time.time_ns()
+
+    def calibration_state(self) -> CalibrationState:
+        intake = self.estimator.intake
+        return CalibrationState(
+            file=self.calibration_path.name if self.calibration_path else None,
+            pouches=len(self._calibration.pouches) if self._calibration else 0,
+            error=self.calibration_error, written_ns=self.calibration_written_ns,
+            pending=intake.pending_pouches(), sources=dict(intake.sources()),
+        )  # fmt: skip
+
     def _publish_health(self, pub: zenoh.Publisher) -> None:
+        self._keep_calibration()
         self.last_health = health = self.health()
         with contextlib.suppress(zenoh.ZError):  # the session may be closing
             pub.put(encode(health))
@@ -455,9 +564,13 @@ class Daemon:
 
     def health(self) -> Health:
         lat, self._latencies = self._latencies, []
+        rec_lat, self._receive_latencies = self._receive_latencies, []
         self.latency_histogram.add(lat)
+        self.receive_latency_histogram.add(rec_lat)
         counts = self.estimator.intake.counts
         rec: RecorderStatus | None = self._recorder.status if self._recorder else None
+        stream = self.estimator._stream  # its running check of the served precision
+        check = stream.check
         return Health(
             name=self.config.name,
             t_ns=time.time_ns(),
@@ -475,11 +588,22 @@ class Daemon:
             missing=counts["missing"],
             late=self.late,
             latency=_latency(lat),
+            receive_latency=_latency(rec_lat),
+            calibration={
+                **{k: counts[k] for k in _CALIBRATION_COUNTS if counts[k]},
+                "pending": len(self.estimator.intake.pending_pouches()),
+            },
             recording=rec,
+            precision=stream.precision,
+            precision_checks=check.checks if check else 0,
+            precision_worst_mm=check.worst_mm if check else 0.0,
+            precision_fallbacks=check.fallbacks if check else 0,
+            adapt=self.learning.state() if self.learning is not None else None,
         )
 
     def status(self) -> Status:
         counts = self.estimator.intake.counts
+        last = self.last_health
         model = self.estimator.model
         return Status(
             name=self.config.name,
@@ -497,6 +621,11 @@ class Daemon:
             rejected={r: counts[r] for r in REJECTIONS if counts[r]},
             reloads=self.reloads,
             last_reload_error=self.last_reload_error,
+            calibration=self.calibration_state(),
+            late=self.late,
+            latency=last.latency if last else Latency(),
+            receive_latency=last.receive_latency if last else Latency(),
+            adapt=self.learning.state() if self.learning is not None else None,
         )
 
     # ---- hot reload -------------------------------------------------------------------------
@@ -521,6 +650,10 @@ class Daemon:
         except (ModelError, OSError, ValueError) as exc:
             self.last_reload_error = public_error(exc, path)  # answered on the bus
             log.error("reload refused, still serving %s: %s", self.model_id, exc)
+            return self.last_reload_error
+        except Exception as exc:  # out of memory, or a bug: refused and said, never unanswered
+            self.last_reload_error = public_error(exc, path)
+            log.exception("reload refused, still serving %s", self.model_id)
             return self.last_reload_error
         with self._lock:
             self.estimator.use(model, stream)
@@ -550,6 +683,16 @@ class Daemon:
         from .metrics import DaemonCollector
 
         return MetricsServer(self.config.metrics, DaemonCollector(self))
+
+
+_CALIBRATION_COUNTS = ("decided", "contradicted", "rest_low", "rest_recalibrated", "unfit")
+
+
+def _drain(q) -> list:
+    out = []
+    while q:
+        out.append(q.popleft())
+    return out
 
 
 def _start_threads(*jobs: tuple) -> list[threading.Thread]:
