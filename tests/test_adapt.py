@@ -42,8 +42,9 @@ def drifted(tmp_path_factory):
 
 
 def _adaptation(model, runs, **adapt):
-    cfg = EstimatorConfig(pouches=list(runs), orientation="+1",
-                          adapt=AdaptConfig(**{**FAST, **adapt}))
+    cfg = EstimatorConfig(
+        pouches=list(runs), orientation="+1", adapt=AdaptConfig(**{**FAST, **adapt})
+    )
     est = Estimator(model, cfg)
     return est, Adaptation(est, cfg.adapt)
 
@@ -81,8 +82,9 @@ def test_adapts_to_a_drifted_twin_and_swaps_in_place(model, drifted):
     assert state.swaps == ad.swaps and state.solves == len(js) and state.pairs == ad.tap.pairs
     assert state.last_swap_model_id == est.model.model_id and state.last_outcome
     # Health and Status carry it, and it survives the wire.
-    h = decode(Health, encode(Health(name="e", t_ns=1, uptime_s=1.0, model_id="m", pouches=2,
-                                     frames_in=1, estimates_out=1, rejected={}, adapt=state)))  # fmt: skip
+    health = Health(name="e", t_ns=1, uptime_s=1.0, model_id="m", pouches=2, frames_in=1,
+                    estimates_out=1, rejected={}, adapt=state)  # fmt: skip
+    h = decode(Health, encode(health))
     assert h.adapt == state
     assert "adapt" in Status.__struct_fields__
 
@@ -93,8 +95,8 @@ def test_bad_frames_a_frozen_pouch_and_a_stuck_heater_never_swap_for_the_worse(m
     rng = np.random.default_rng(0)
     # frozen: the capture repeats one frame for ever (heater commands go on)
     fr = runs["frozen"]
-    runs["frozen"] = dataclasses.replace(fr, markers=np.broadcast_to(fr.markers[50],
-                                                                     fr.markers.shape).copy())  # fmt: skip
+    still = np.broadcast_to(fr.markers[50], fr.markers.shape).copy()
+    runs["frozen"] = dataclasses.replace(fr, markers=still)
     # stuck heater: commanded as scheduled, the plant never heated
     st = runs["stuck"]
     cold = simulate_offline(draw_pouch(7, "stuck"), np.zeros(len(st.heater)), seed=7,
@@ -122,8 +124,9 @@ def test_bad_frames_a_frozen_pouch_and_a_stuck_heater_never_swap_for_the_worse(m
 def test_learning_thread_writes_adopted_files_and_a_restart_serves_the_latest(
     model, drifted, tmp_path
 ):
-    cfg = EstimatorConfig(pouches=list(drifted), orientation="+1",
-                          adapt=AdaptConfig(**FAST, dir=str(tmp_path)))
+    cfg = EstimatorConfig(
+        pouches=list(drifted), orientation="+1", adapt=AdaptConfig(**FAST, dir=str(tmp_path))
+    )
     est = Estimator(model, cfg)
     lock = threading.Lock()
     learning = Learning(est, cfg.adapt, tmp_path, lock, model)

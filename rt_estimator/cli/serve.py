@@ -39,7 +39,7 @@ def add_run(sub: Sub) -> None:
                    "$XDG_STATE_HOME/rt-estimator/calibration/<name>.json)")  # fmt: skip
     p.add_argument("--adapt", action="store_true",
                    help="learn while serving: the readout follows the rig, every adopted one "
-                   "kept as a model file (the config's [adapt] enabled = true; docs/adapt.md)")  # fmt: skip
+                   "kept as a model file ([adapt] enabled = true; docs/adapt.md)")  # fmt: skip
     p.add_argument("--take-over", action="store_true",
                    help="if an estimator of this name already serves, stop it and serve instead "
                    "(default: refuse to start)")  # fmt: skip

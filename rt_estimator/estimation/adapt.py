@@ -71,6 +71,11 @@ CENTRE_Z = 3 * 2 + 2
 ROLES = ("train", "train", "train", "train", "validation", "held_back")
 """What each block of a pouch's frames serves, in turn (block k of slot s: ROLES[(k + s) % 6])."""
 
+EVERY = 16
+"""Frames between two rows of a pouch by default (7.5 rows/s at 120 Hz): frames a few ms
+apart are nearly the same row, and each row reads the pouch's whole state (measured:
+bench/results/adapt.md, the cost at N = 1000)."""
+
 MAX_PAIRS = 1 << 14
 """Pairs the frame path buffers for the background at most (then they are dropped, counted)."""
 
@@ -85,7 +90,7 @@ def space_of(config: AdaptConfig, model: Model) -> Space:
 
 
 def _every(config: AdaptConfig, space: Space) -> int:
-    return config.every or (1 if space == "modes" else 8)
+    return config.every or EVERY
 
 
 # ---- the frame path --------------------------------------------------------------------------
@@ -171,13 +176,17 @@ class Tap:
         after the stream stepped them (each slot at most once a batch for its features)."""
         if self.stale:
             return
-        self._observe(slots, frames, markers, heater, stream.ring, stream.t, stream.poses,
-                      stream.rest_locals)
+        self._observe(
+            slots, frames, markers, heater, stream.ring, stream.t, stream.poses, stream.rest_locals
+        )
 
     def _observe(self, slots, frames, markers, heater, ring, t, poses, rest_locals) -> None:
         # One type per argument (a read-only or strided array would compile anew).
         slots, frames = np.require(slots, np.int64, "CW"), np.require(frames, np.int64, "CW")
-        markers, heater = np.require(markers, np.float64, "CW"), np.require(heater, np.float64, "CW")
+        markers, heater = (
+            np.require(markers, np.float64, "CW"),
+            np.require(heater, np.float64, "CW"),
+        )
         with self.lock:
             _observe(slots, frames, markers, heater, ring, t, poses,
                      rest_locals, self._left, self._direct, self._scale, self.horizons,
@@ -220,10 +229,11 @@ def _features(ring, t, slot, u, left, direct, work, out):
         return
     n_f = work.shape[0]
     for k in range(out.shape[0]):
-        v = left[n_f, k]  # the bias row
-        for c in range(n_f):
-            v += work[c] * left[c, k]
-        out[k] = v
+        out[k] = left[n_f, k]  # the bias row
+    for c in range(n_f):  # row by row: the modes' sums side by side, in vector registers
+        w = work[c]
+        for k in range(out.shape[0]):
+            out[k] += w * left[c, k]
 
 
 @nb.njit(cache=True)
@@ -423,8 +433,8 @@ class Learner:
         gain = 1.0 - math.sqrt(mse_h["candidate"].mean() / max(mse_h["serving"].mean(), 1e-300))
         out = Judgement(False, "", candidate, beta, nrmse["serving"].tolist(),
                         nrmse["candidate"].tolist(), nrmse["persistence"].tolist(), rmse, gain,
-                        {"train": float(self.train.n_rows),
-                         "validation": float(self.validation.n_rows), "held_back": float(n)})  # fmt: skip
+                        {"train": float(self.train.n_rows), "held_back": float(n),
+                         "validation": float(self.validation.n_rows)})  # fmt: skip
         worse = np.flatnonzero(mse_h["candidate"] >= mse_h["persistence"])
         if len(worse):
             out.reason = (f"kept: the candidate is no better than persistence at horizon "
@@ -455,8 +465,11 @@ class Adaptation:
     def __init__(self, estimator: Any, config: AdaptConfig, root: Model | None = None) -> None:
         self.estimator, self.config = estimator, config
         served = estimator.model
-        self.root_id = root.model_id if root is not None else str(
-            served.provenance.get("adapted", {}).get("root_model_id", served.model_id))
+        self.root_id = (
+            root.model_id
+            if root is not None
+            else str(served.provenance.get("adapted", {}).get("root_model_id", served.model_id))
+        )
         self.solves = self.swaps = 0
         self.last_solve_t_ns = self.last_swap_t_ns = 0
         self.last: Judgement | None = None
@@ -532,16 +545,25 @@ class Adaptation:
             "every": self.every,
             "pairs": ln.pairs,
             "rows": j.rows,
-            "window": {"forget_s": self.config.forget_s, "window_s": self.config.window_s,
-                       "block_s": self.config.block_s, "first_t_ns": ln.first_t_ns,
-                       "last_t_ns": ln.t_ns},  # fmt: skip
-            "score": {"nrmse_candidate": j.nrmse_candidate, "nrmse_serving": j.nrmse_serving,
-                      "nrmse_persistence": j.nrmse_persistence, "rmse_mm": j.rmse_mm,
-                      "gain": j.gain, "on": "held-back window, centre height coordinate"},
+            "window": {
+                "forget_s": self.config.forget_s,
+                "window_s": self.config.window_s,
+                "block_s": self.config.block_s,
+                "first_t_ns": ln.first_t_ns,
+                "last_t_ns": ln.t_ns,
+            },
+            "score": {
+                "nrmse_candidate": j.nrmse_candidate,
+                "nrmse_serving": j.nrmse_serving,
+                "nrmse_persistence": j.nrmse_persistence,
+                "rmse_mm": j.rmse_mm,
+                "gain": j.gain,
+                "on": "held-back window, centre height coordinate",
+            },
             "beta_per_output": [] if j.beta is None else j.beta.tolist(),
             "reason": j.reason,
             "date": _iso(ln.t_ns or 0),
-        }  # fmt: skip
+        }
         root = base.provenance.get("root") or {
             "model_id": self.root_id, **{k: base.provenance[k] for k in ("recordings", "date")
                                          if k in base.provenance}}  # fmt: skip

@@ -91,8 +91,8 @@ class AdaptConfig(_Section):
     outputs (r + 1 features: tiny, but it cannot leave the served modes); "auto": modes for
     a reduced-rank readout, else full (bench/results/adapt.md)."""
     every: Annotated[int, msgspec.Meta(ge=0, le=1200)] = 0
-    """Frames between two rows a pouch adds (0: 8 for "full", 1 for "modes"): 120 Hz frames
-    a few ms apart are nearly the same row, and a full row costs O(N²)."""
+    """Frames between two rows a pouch adds (0: 16): 120 Hz frames a few ms apart are nearly
+    the same row, and a row reads the pouch's whole state (a full one also costs O(N²))."""
     forget_s: Annotated[float, msgspec.Meta(ge=10, le=1e7)] = 3600.0
     """Time constant of the forgetting: a row this old weighs 1/e of a new one."""
     window_s: Annotated[float, msgspec.Meta(ge=10, le=1e7)] = 900.0

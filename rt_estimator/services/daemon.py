@@ -57,8 +57,8 @@ from ..ops.sdnotify import Notifier
 from ..ops.stages import NullClock, StageClock
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
-from .recorder import RecorderSupervisor
 from .learning import Learning, adapted_dir, latest_adapted
+from .recorder import RecorderSupervisor
 from .reload import find_model, public_error, reload_dirs
 from .signals import handle_signals
 

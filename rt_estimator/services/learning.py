@@ -57,8 +57,13 @@ def latest_adapted(directory: Path, root: Model) -> tuple[Model, Path] | None:
         except (ModelError, OSError, ValueError) as exc:
             log.warning("adapted readout %s skipped: %s", path.name, exc)
             continue
-        if (model.spec != root.spec or model.encoding != root.encoding
-                or model.horizons != root.horizons or model.w_out.shape != root.w_out.shape):  # fmt: skip
+        same = (
+            model.spec == root.spec
+            and model.encoding == root.encoding
+            and model.horizons == root.horizons
+            and model.w_out.shape == root.w_out.shape
+        )
+        if not same:
             log.warning("adapted readout %s skipped: not of model %s's reservoir", path.name,
                         root.model_id)  # fmt: skip
             continue
