@@ -56,7 +56,7 @@ def _check_safe(judgements: list[Judgement]) -> None:
             continue
         assert j.gain >= FAST.get("min_gain", 0.01)
         assert np.all(np.array(j.nrmse_candidate) < np.array(j.nrmse_persistence))
-        assert np.mean(np.square(j.nrmse_candidate)) < np.mean(np.square(j.nrmse_serving))
+        assert np.all(np.array(j.nrmse_candidate) <= np.array(j.nrmse_serving))
         assert j.rmse_mm["candidate"] <= j.rmse_mm["serving"]
 
 

@@ -444,6 +444,10 @@ class Learner:
         elif gain < self.config.min_gain:
             out.reason = (f"kept: the candidate is {gain:+.1%} against the serving readout on "
                           f"the held-back window (needs {self.config.min_gain:+.1%})")  # fmt: skip
+        elif np.any(mse_h["candidate"] > mse_h["serving"]):
+            h = int(np.flatnonzero(mse_h["candidate"] > mse_h["serving"])[0])
+            out.reason = (f"kept: the candidate is worse than the serving readout at horizon "
+                          f"{h} on the held-back window")  # fmt: skip
         elif rmse["candidate"] > rmse["serving"]:
             out.reason = "kept: the candidate's other coordinates are worse than the serving's"
         else:
