@@ -1,9 +1,9 @@
 """Learning while serving (issue 26): drift, a rig never seen, and what it costs.
 
-    python bench/bench_adapt.py [--quick]
+    python bench/bench_adapt.py [--all] [--quick]
 
 Every scenario starts from the shipped model (``recordings/model.npz``, N = 1000, rank 11)
-on two pouches of a plant it was not trained on, fed frame by frame through the estimator
+on four pouches of a plant it was not trained on, fed frame by frame through the estimator
 (simulated time, faster than real time), the heater commands as the daemon hears them:
 
 - **drift**: the named drifts of :mod:`rt_estimator.plant.drift`, in force from the start
@@ -12,7 +12,8 @@ on two pouches of a plant it was not trained on, fed frame by frame through the 
 - **unseen**: the ``superheat`` variant (other physics: two thermal masses, boiling past a
   nucleation superheat).
 
-The first ``--adapt-s`` (15 min) adapt live; the next ``--eval-s`` (5 min) score, the
+The first minutes (15 on the unseen rig, ``--adapt-s``; 10 on a drift, ``--drift-adapt-s``)
+adapt live; the next ``--eval-s`` (3 min) score, the
 readouts frozen, the 1 s-ahead NRMSE of the centre height: the shipped model as it is
 (no adaptation), the readout adopted in the mode space (what ``run --adapt`` serves by
 default: the real :class:`~rt_estimator.estimation.adapt.Adaptation` swapping into the
@@ -55,7 +56,7 @@ from rt_estimator.plant.variants import simulate_variant
 
 MODEL = Path(__file__).resolve().parent.parent / "recordings" / "model.npz"
 T0 = 10**18
-POUCHES = ["a", "b"]
+POUCHES = ["a", "b", "c", "d"]
 
 
 def ended(d: Drift) -> Drift:
@@ -177,48 +178,63 @@ def scenario(model, kind: str, adapt_s: float, eval_s: float, seed: int) -> dict
     }  # fmt: skip
 
 
-def cost(model, pouches: int = 64, seconds: float = 8.0) -> dict:
-    """Frame path and background per tick of a P-pouch rig, without and with each tap."""
+def cost(model, pouches: int = 64, seconds: float = 20.0) -> dict:
+    """Frame path and background per tick of a P-pouch rig, without and with each tap.
+
+    The three estimators take the same ticks in turn (the order rotating), so the machine's
+    other load falls on all three alike: the ratios are what to read.
+    """
     rng = np.random.default_rng(0)
     ticks = int(seconds * model.fps)
     names = [f"p{i}" for i in range(pouches)]
     rest = np.asarray(model.encoding.rest).reshape(5, 3)
     wiggle = np.sin(np.arange(ticks) / 60.0)[:, None, None, None] * np.array([0, 0, 0.5])
     markers = rest + wiggle + rng.normal(0, 0.05, (ticks, pouches, 5, 3))
-    out = {}
-    for mode in ("off", "modes", "full"):
+    modes = ("off", "modes", "full")
+    ests, ads = {}, {}
+    for mode in modes:
         space = "modes" if mode == "off" else mode
         adapt = AdaptConfig(enabled=mode != "off", space=space)
         cfg = EstimatorConfig(pouches=names, orientation="+1", max_pouches=pouches, adapt=adapt)
-        est = Estimator(model, cfg)
-        ad = Adaptation(est, cfg.adapt) if mode != "off" else None
-        times, pull_s = [], 0.0
-        for i in range(ticks):
-            batch = est.intake.judge_frames(names, [i] * pouches,
-                                            [T0 + i * 8_333_333] * pouches,
-                                            markers[i].tolist())  # fmt: skip
+        ests[mode] = est = Estimator(model, cfg)
+        ads[mode] = Adaptation(est, cfg.adapt) if mode != "off" else None
+    times = {m: [] for m in modes}
+    pull_s = dict.fromkeys(modes, 0.0)
+    for i in range(ticks):
+        t_ns = [T0 + i * 8_333_333] * pouches
+        frames = markers[i].tolist()
+        for k in range(3):
+            mode = modes[(i + k) % 3]
+            est, ad = ests[mode], ads[mode]
+            batch = est.intake.judge_frames(names, [i] * pouches, t_ns, frames)
             t = time.perf_counter_ns()
             est.step(batch)
-            times.append(time.perf_counter_ns() - t)
+            times[mode].append(time.perf_counter_ns() - t)
             if ad is not None and i % 60 == 59:
                 t = time.perf_counter()
                 ad.pull()
-                pull_s += time.perf_counter() - t
+                pull_s[mode] += time.perf_counter() - t
+    out = {}
+    for mode in modes:
+        ad = ads[mode]
         solve_s = 0.0
         if ad is not None:
             ad.learner.config = AdaptConfig(enabled=True, min_held_s=1.0)
             t = time.perf_counter()
             ad.solve()
             solve_s = time.perf_counter() - t
-        a = np.asarray(times[ticks // 4 :], dtype=np.float64) / 1e3  # past the warm-up
-        out[mode] = {"tick_us": float(a.mean()), "p99_us": float(np.percentile(a, 99)),
-                     "pull_s_per_s": pull_s / seconds, "solve_s": solve_s,
+        a = np.asarray(times[mode][ticks // 4 :], dtype=np.float64) / 1e3  # past the warm-up
+        out[mode] = {"tick_us": float(a.mean()), "median_us": float(np.median(a)),
+                     "p99_us": float(np.percentile(a, 99)),
+                     "pull_s_per_s": pull_s[mode] / seconds, "solve_s": solve_s,
                      "pairs": ad.tap.pairs if ad else 0}  # fmt: skip
     base = out["off"]["tick_us"] * model.fps / 1e6  # CPU seconds per second of frames
     for mode in ("modes", "full"):
         o = out[mode]
         frame = (o["tick_us"] - out["off"]["tick_us"]) * model.fps / 1e6
         background = o["pull_s_per_s"] + o["solve_s"] / AdaptConfig().solve_s
+        o["frame_extra"] = frame / base
+        o["background_extra"] = background / base
         o["extra_cpu"] = (frame + background) / base
         o["p99_vs_off"] = o["p99_us"] / out["off"]["p99_us"] - 1
     return {"pouches": pouches, "n_units": model.spec.n_units, **out}
@@ -226,22 +242,22 @@ def cost(model, pouches: int = 64, seconds: float = 8.0) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--adapt-s", type=float, default=900.0, help="the unseen rig's minutes")
-    ap.add_argument(
-        "--drift-adapt-s",
-        type=float,
-        default=360.0,
-        help="each drift's adapting seconds (the 8-minute budget)",
-    )
-    ap.add_argument("--eval-s", type=float, default=120.0)
-    ap.add_argument("--quick", action="store_true", help="5 + 2 minutes, one drift")
+    ap.add_argument("--adapt-s", type=float, default=900.0, help="the unseen rig's seconds")
+    ap.add_argument("--drift-adapt-s", type=float, default=600.0,
+                    help="a drift's adapting seconds (the 8-minute budget)")  # fmt: skip
+    ap.add_argument("--eval-s", type=float, default=180.0)
+    ap.add_argument("--all", action="store_true",
+                    help="every drift (by default liquid-loss only: 8 minutes)")  # fmt: skip
+    ap.add_argument("--quick", action="store_true", help="5 + 2 minutes each")
     ap.add_argument("--seed", type=int, default=11)
     args = ap.parse_args()
     model = load_model(MODEL)
-    kinds = ["liquid-loss", "ambient-step", "heater-loss", "variant:superheat"]
+    kinds = ["liquid-loss", "variant:superheat"]
+    if args.all:
+        kinds = ["liquid-loss", "ambient-step", "heater-loss", "variant:superheat"]
     if args.quick:
         args.adapt_s = args.drift_adapt_s = 300.0
-        kinds = ["heater-loss", "variant:superheat"]
+        args.eval_s = 120.0
     t0 = time.perf_counter()
     c = cost(model)
     print(f"cost done in {time.perf_counter() - t0:.0f} s", flush=True)

@@ -162,3 +162,39 @@ def test_learning_thread_writes_adopted_files_and_a_restart_serves_the_latest(
     assert d.estimator.model.model_id == kept.model_id
     assert d.learning is not None and d.learning.state().root_model_id == model.model_id
     assert d.health().adapt.root_model_id == model.model_id
+
+
+def test_run_adapt_on_a_real_bus_reports_the_adaptation(sessions, hub, procs, tmp_path):
+    import signal
+
+    import zenoh
+
+    from rt_estimator.bus.messages import Status
+
+    from .harness import Pouch, drain, make_model, query_one, start_daemon, wait_alive, wait_for
+
+    small = make_model()
+    path = save_model(tmp_path / "m.npz", small)
+    cfg = tmp_path / "est.toml"
+    cfg.write_text('orientation = "+1"\ncalibration = "none"\n[adapt]\nsolve_s = 1.0\n')
+    bus = sessions(listen=True)
+    health_sub = bus.declare_subscriber("lpm/@estimator/est/health", zenoh.handlers.RingChannel(8))
+    d = start_daemon(procs, hub, path, "--adapt", "--config", str(cfg))
+    alive = wait_alive(bus, timeout=90)  # a first start compiles the kernels
+    assert alive, d.stdout.read() if d.poll() is not None else "daemon not alive"
+    pouches = [Pouch(bus, "p1", 1), Pouch(bus, "p2", 2)]
+    for _ in range(20):
+        for p in pouches:
+            p.send(40)
+
+    def adapting():
+        samples = drain(health_sub, 0.1)
+        h = decode(Health, samples[-1].payload.to_bytes()) if samples else None
+        return h if h and h.adapt and h.adapt.pairs > 0 and h.frames_in == 1600 else None
+
+    h = wait_for(adapting, 10)
+    assert h is not None and h.adapt.space == "full" and h.adapt.root_model_id == small.model_id
+    assert h.adapt.dropped == 0
+    status = decode(Status, query_one(bus, "lpm/@estimator/est/status"))
+    assert status.adapt is not None and status.adapt.pairs >= h.adapt.pairs
+    assert procs.stop(d, signal.SIGTERM) == 0

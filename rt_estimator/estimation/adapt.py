@@ -6,15 +6,16 @@ frames later. Three parts, none doing I/O or starting a thread:
 
 - :class:`Tap`, on the frame path (:attr:`.estimator.Estimator.adapt`): per pouch, a ring of
   its last max(H) + 1 frames — their encoded coordinates, the features the readout saw (every
-  ``every``-th frame) and whether each is a *measured* frame — and, as frame t + max(H)
+  ``every``-th frame, read from the served stream's state after its step) and whether each
+  is a *measured* frame — and, as frame t + max(H)
   arrives, the (features(t), targets(t + H) for every H, coordinates(t)) pair it completes,
   into a buffer. One Numba call per batch; nothing else.
 - :class:`Learner`, in the background: the pairs into three ridge sums with exponential
   forgetting (a time constant in seconds of frames), dealt out by blocks of time per pouch:
   4 of 6 blocks train, 1 chooses each output's β, 1 is held back to judge on. A solve fits
   a candidate readout and judges it on the held-back window against the serving readout and
-  persistence (:class:`Judgement`); only a candidate that beats the first and is never worse
-  than the second there is adopted.
+  persistence (:class:`Judgement`); only a candidate that beats the first (and is worse at
+  no horizon) and beats the second at every horizon there is adopted.
 - :class:`Adaptation`: both for one :class:`.estimator.Estimator`, the adopted readout as a
   :class:`~..core.model.Model` with its provenance, and :meth:`Adaptation.run_offline`, the
   same code over recorded frames faster than real time (offline = live).
@@ -25,7 +26,7 @@ from the warming-up one on); a target must also have no marker filled in. Target
 encoded local coordinates, what the readout was trained on.
 
 Two spaces (``[adapt] space``): ``full`` refits the readout from the reservoir's features
-(O(F²) per row, F = N + 1: rows are taken every 8th frame) and reduces it to the served
+(O(F²) per row, F = N + 1: rows are taken every 16th frame) and reduces it to the served
 rank; ``modes`` refits only the map from a reduced-rank readout's r modes to the outputs
 (r + 1 features: nearly free, but it cannot leave the modes the base model chose). The
 numbers behind the default are in docs/adapt.md.

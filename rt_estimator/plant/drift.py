@@ -82,10 +82,10 @@ class Drift(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=Tru
         return max((c.start_s + c.ramp_s for c in self.changes), default=0.0)
 
 
-LIQUID_LOSS_FILL = 0.62
-"""The fill left after the ``liquid-loss`` drift: on the twin's pouches the largest
-inflation then drops by 30 % (measured: 27–33 % on the paper's schedule; the pouch is
-liquid-limited below ≈ 0.8 of its fill, saturated by its film above)."""
+LIQUID_LOSS_FILL = 0.55
+"""The fill left after the ``liquid-loss`` drift: the largest inflation then drops by 30 %
+(measured on 10 min of the paper's schedule: 31 % on the nominal pouch, 31 % and 28 % on two
+drawn ones; 16 % on a third, whose film limits it before its liquid does)."""
 
 
 DRIFTS: dict[str, Drift] = {
