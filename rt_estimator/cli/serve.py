@@ -37,6 +37,9 @@ def add_run(sub: Sub) -> None:
                    help="the rig's calibration file, read at start and kept up to date; 'none' "
                    "for no file (default: the config's `calibration`, else "
                    "$XDG_STATE_HOME/rt-estimator/calibration/<name>.json)")  # fmt: skip
+    p.add_argument("--adapt", action="store_true",
+                   help="learn while serving: the readout follows the rig, every adopted one "
+                   "kept as a model file ([adapt] enabled = true; docs/adapt.md)")  # fmt: skip
     p.add_argument("--take-over", action="store_true",
                    help="if an estimator of this name already serves, stop it and serve instead "
                    "(default: refuse to start)")  # fmt: skip
@@ -63,6 +66,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.record_no_3d:
         rec = over.get("recording", cfg.recording)
         over["recording"] = msgspec.structs.replace(rec, foxglove=False)
+    if args.adapt:
+        over["adapt"] = msgspec.structs.replace(cfg.adapt, enabled=True)
     cfg = apply_run_arguments(msgspec.structs.replace(cfg, **over), args)
     cfg = check_config(cfg, "the config with its flags")
     bus = over_config(cfg.bus.options(), args)  # each flag replaces its key, no more

@@ -369,6 +369,24 @@ def _padded(k: int) -> int:
     return -(-k // LANE_COLUMNS) * LANE_COLUMNS
 
 
+def _readout_arrays(model: Model, store_t: type) -> tuple[np.ndarray, np.ndarray]:
+    """(W_out, right) as the kernels read them, columns padded to the lane tiles: a
+    reduced-rank readout's left factor in W_out's place, then [modes, 1] · right."""
+    n_f, k = model.w_out.shape
+    kp = _padded(k)
+    if model.readout_rank:
+        left, right = model.readout_factors
+        mp = _padded(len(right))
+        w_out = _aligned((n_f, mp), store_t)
+        w_out[:, : len(right)] = left
+        right_t = _aligned((mp, kp), store_t)
+        right_t[: len(right), :k] = right
+        return w_out, right_t
+    w_out = _aligned((n_f, kp), store_t)
+    w_out[:, :k] = model.w_out
+    return w_out, _aligned((0, kp), store_t)
+
+
 class StreamingModel:
     """Per-frame predictions for up to ``capacity`` pouches, one slot each, any number per call.
 
@@ -460,26 +478,55 @@ class StreamingModel:
             ring = _aligned(self.ring.shape, arith)
             ring[...] = self.ring
             self.ring = ring
-        model, res = self.model, self.model.reservoir
-        n_f, k = model.w_out.shape
-        kp = _padded(k)
-        if model.readout_rank:  # the left factor in W_out's place, then [modes, 1] · right
-            left, right = model.readout_factors
-            mp = _padded(len(right))
-            self._w_out = _aligned((n_f, mp), store_t)
-            self._w_out[:, : len(right)] = left
-            self._right = _aligned((mp, kp), store_t)
-            self._right[: len(right), :k] = right
-        else:
-            self._w_out = _aligned((n_f, kp), store_t)
-            self._w_out[:, :k] = model.w_out
-            self._right = _aligned((0, kp), store_t)
+        res = self.model.reservoir
+        self._w_out, self._right = _readout_arrays(self.model, store_t)
         kind, w_in, aux, params = res.kernel_args_for(arith)
         self.weight_bytes = (w_in.nbytes + sum(a.nbytes for a in aux) + self._w_out.nbytes
                              + self._right.nbytes)  # fmt: skip
         """Bytes of the weights a batch reads from memory, whatever its size."""
         self._model_args = (kind, w_in, aux, params, self._w_out, self._right, self._scale)
         self._scratch = {th: self._new_scratch(th) for th in {1, self.threads}}
+
+    def prepare_readout(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
+        """``model``'s readout as this stream serves it, for :meth:`use_readout` (the
+        allocations and copies happen here, off the frame path).
+
+        ``model`` must be a readout of this stream's reservoir: same reservoir, input
+        weights, encoding, horizons and direct input (learning while serving,
+        :mod:`..estimation.adapt`); else ValueError.
+        """
+        old = self.model
+        same = (model.spec == old.spec and model.encoding == old.encoding
+                and model.horizons == old.horizons and model.direct_input == old.direct_input
+                and model.w_out.shape == old.w_out.shape
+                and np.array_equal(model.w_in, old.w_in))  # fmt: skip
+        if not same:
+            raise ValueError("a new readout must be of the served reservoir, encoding and "
+                             "horizons")  # fmt: skip
+        model.__dict__.setdefault("reservoir", old.reservoir)  # the same one: not built again
+        return _readout_arrays(model, _DTYPES[self.precision][0])
+
+    def use_readout(
+        self, model: Model, prepared: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> None:
+        """Serve ``model``'s readout from the next frame on, every slot's state kept (no
+        reset, no washout): ``prepared`` is :meth:`prepare_readout`'s (made again here if
+        the precision changed since, or if it is None). The running precision check
+        follows the new readout."""
+        store_t = _DTYPES[self.precision][0]
+        if prepared is None or prepared[0].dtype != store_t:
+            prepared = self.prepare_readout(model)
+        rebuild = len(prepared[1]) != len(self._right)
+        self.model = model
+        self._w_out, self._right = prepared
+        kind, w_in, aux, params = self._model_args[:4]
+        self._model_args = (kind, w_in, aux, params, self._w_out, self._right, self._scale)
+        self.bounds_mm = readout_bounds_mm(model)
+        if rebuild:  # another rank: the modes' scratch has another size
+            self._scratch = {th: self._new_scratch(th) for th in {1, self.threads}}
+        check = self.check
+        if check is not None and check._shadow is not None:
+            check._shadow.use_readout(model)
 
     def _new_scratch(self, threads: int) -> tuple[np.ndarray, ...]:
         """Per thread: u (D, LANES), x and z (N, LANES), work (5, LANES), act (LANES,),

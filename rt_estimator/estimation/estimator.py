@@ -103,6 +103,9 @@ class PouchState(NamedTuple):
 class Estimator:
     """Frames in, estimates out; one reservoir slot per pouch (the intake's slot)."""
 
+    adapt = None
+    """A :class:`.adapt.Tap` that sees every estimated frame (None: no learning while serving)."""
+
     def __init__(self, model: Model, config: EstimatorConfig | None = None,
                  calibration: RigCalibration | None = None) -> None:  # fmt: skip
         self.config = config or EstimatorConfig()
@@ -132,6 +135,19 @@ class Estimator:
         self._horizons_s = [h / model.fps for h in model.horizons]
         self._heated = model.encoding.heater
         self.intake.forget()
+        if self.adapt is not None:
+            self.adapt.forget()
+
+    def prepare_readout(self, model: Model) -> tuple[np.ndarray, np.ndarray]:
+        """``model``'s readout as the served stream takes it, for :meth:`use_readout`
+        (slow only here: call it off the frame path)."""
+        return self._stream.prepare_readout(model)
+
+    def use_readout(self, model: Model, prepared: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Serve ``model``, a readout of the served reservoir (learning while serving,
+        :mod:`.adapt`), from the next frame on, every pouch's state kept: no washout."""
+        self._stream.use_readout(model, prepared)
+        self.model = model
 
     def warm(self) -> None:
         """Send synthetic frames down every path once (per-pouch and rig), on scratch state.
@@ -229,14 +245,16 @@ class Estimator:
                 stream.reset(s, cal.rot, cal.origin, cal.rest_height_mm, cal.rest_local)
                 self._since_reset[s] = 0
                 self._dv_dh[s] = volume_per_mm(self.config.geometry_of(pouch))
-        markers, heights = self._update(
-            slots, batch.markers if every else batch.markers[rows], self._heater(batch, rows)
-        )
-        return Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
-                                             stream.rest_heights, self._dv_dh,
-                                             self.intake.orientation_pending,
-                                             self.intake.rest_pending, ints,
-                                             batch.height_mm, markers, heights))  # fmt: skip
+        frames, heater = batch.markers if every else batch.markers[rows], self._heater(batch, rows)
+        markers, heights = self._update(slots, frames, heater)
+        st = Stepped(batch, rows, *_settle(self._since_reset, self.model.washout, rows,
+                                           stream.rest_heights, self._dv_dh,
+                                           self.intake.orientation_pending,
+                                           self.intake.rest_pending, ints,
+                                           batch.height_mm, markers, heights))  # fmt: skip
+        if self.adapt is not None:
+            self.adapt.observe(stream, slots, frames, heater, st.frames)
+        return st
 
     def _heater(self, batch: Batch, rows: np.ndarray) -> np.ndarray:
         """Each accepted frame's heater level (0 for every frame until a command is heard)."""

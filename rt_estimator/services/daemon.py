@@ -57,6 +57,7 @@ from ..ops.sdnotify import Notifier
 from ..ops.stages import NullClock, StageClock
 from ..ops.summary import health_line
 from ..ops.watchdog import Heartbeat, Watchdog
+from .learning import Learning, adapted_dir, latest_adapted
 from .recorder import RecorderSupervisor
 from .reload import find_model, public_error, reload_dirs
 from .signals import handle_signals
@@ -100,7 +101,15 @@ class Daemon:
         self.calibration_error: str | None = None
         self._calibration = self._read_calibration()
         self.calibration_written_ns = 0
-        self.estimator = Estimator(load_model(self.model_path), config, self._calibration)
+        base = load_model(self.model_path)
+        served, self.adapted_path = base, None
+        if config.adapt.enabled:
+            directory = adapted_dir(config.adapt, self.model_path)
+            latest = latest_adapted(directory, base)
+            if latest is not None:  # a restart goes on from the last adopted readout
+                served, self.adapted_path = latest
+                log.info("adapt: serving %s, adapted from %s", latest[1].name, base.model_id)
+        self.estimator = Estimator(served, config, self._calibration)
         self.started = time.monotonic()
         self.frames_in = 0
         self.estimates_out = 0
@@ -121,6 +130,10 @@ class Daemon:
         self.take_over = take_over
         self._lock = threading.Lock()
         """Held while a frame is estimated, and while a reload swaps the model."""
+        self.learning: Learning | None = None
+        """Learning while serving (``run --adapt``), or None."""
+        if config.adapt.enabled:
+            self.learning = Learning(self.estimator, config.adapt, directory, self._lock, base)
         self._stopping = threading.Event()
         self._reload_asked = threading.Event()
         self._rate_log = RateLimitedLog(log)
@@ -163,6 +176,8 @@ class Daemon:
             gc.freeze()
             self._claim_name(out)
             health = self._start(out)
+            if self.learning is not None:
+                self.learning.start()
             with open_session(self.bus.sibling()) as inputs:
                 workers = self._subscribe(inputs)
                 self.notifier.ready(f"serving {self.config.key} with model {self.model_id}")
@@ -266,6 +281,8 @@ class Daemon:
         """The input session is closed: the frames thread drains its queue, then ends."""
         for t in workers:
             t.join(10)
+        if self.learning is not None:
+            self.learning.stop()
         self._health_thread.join(10)  # it ends with the stop; the last Health is this one
         if self._recorder is not None:
             self._recorder.stop()
@@ -583,6 +600,7 @@ class Daemon:
             precision_checks=check.checks if check else 0,
             precision_worst_mm=check.worst_mm if check else 0.0,
             precision_fallbacks=check.fallbacks if check else 0,
+            adapt=self.learning.state() if self.learning is not None else None,
         )
 
     def status(self) -> Status:
@@ -610,6 +628,7 @@ class Daemon:
             latency=last.latency if last else Latency(),
             receive_latency=last.receive_latency if last else Latency(),
             bus=self.bus_name,
+            adapt=self.learning.state() if self.learning is not None else None,
         )
 
     # ---- hot reload -------------------------------------------------------------------------
