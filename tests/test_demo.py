@@ -66,7 +66,7 @@ def start_demo(model: Path, out: Path) -> tuple[subprocess.Popen, str]:
         env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,
     )  # fmt: skip
     first = p.stdout.readline()
-    hub = re.search(r"bus (tcp/\S+):", first)
+    hub = re.search(r"bus \S+ at (tcp/\S+):", first)
     assert hub, first
     return p, hub.group(1)
 

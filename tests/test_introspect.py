@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import signal
 import subprocess
 import sys
+
+from rt_estimator.bus.session import BUS_ENV
 
 from .harness import ROOT, start_daemon, wait_alive, wait_for
 
@@ -36,15 +39,16 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
     # status: every service, one row each, found by its liveliness token.
     def all_up():
         out = cli("status", "--connect", hub)
-        rows = [line.split()[:3] for line in out.stdout.splitlines()[1:]]
+        rows = [line.split()[:3] for line in out.stdout.splitlines()[2:]]
         kinds = {r[0] for r in rows}
         return out if {"estimator", "recorder", "controller"} <= kinds else None
 
     out = wait_for(all_up, 40, 0.5)
     assert out is not None, cli("status", "--connect", hub)
     lines = out.stdout.splitlines()
-    assert lines[0].split() == ["KIND", "NAME", "STATE", "STATUS"]
-    rows = {tuple(line.split()[:2]): line for line in lines[1:]}
+    assert lines[0].startswith(f"bus {os.environ[BUS_ENV]}: ") and "services" in lines[0]
+    assert lines[1].split() == ["KIND", "NAME", "STATE", "STATUS"]
+    rows = {tuple(line.split()[:2]): line for line in lines[2:]}
     assert "ok" in rows["estimator", "est"] and "model" in rows["estimator", "est"]
     assert "recording into" in next(v for k, v in rows.items() if k[0] == "recorder")
     assert "predictive" in rows["controller", "p1"]
@@ -61,7 +65,7 @@ def test_status_topics_echo_and_info_on_a_live_bus(sessions, hub, procs, model_f
 
     out = wait_for(controller_ok, 30, 0.5)
     assert out is not None, cli("status", "controller/*", "--connect", hub)
-    assert len(out.stdout.splitlines()) == 2 and "p1" in out.stdout, out
+    assert len(out.stdout.splitlines()) == 3 and "p1" in out.stdout, out
     out = cli("status", "nobody", "--wait", "0.5", "--connect", hub)
     assert out.returncode == 1 and "no services matching 'nobody'" in out.stderr
 

@@ -187,13 +187,23 @@ def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("connect/retry", RECONNECT)
-    if not opts.config_file or "name" in opts.explicit or not _namespace(cfg):
-        cfg.insert_json5("namespace", json.dumps(opts.name))  # a file's own namespace stays
     try:
         _apply(cfg, opts, wanted)
     except zenoh.ZError as exc:  # what the checks above did not foresee
         raise ValueError(f"bus options: {_zenoh_text(exc)}") from None
+    # A router routes every bus (its access control sees their keys whole); a file's own
+    # namespace stays unless the name was given.
+    named = not opts.config_file or "name" in opts.explicit or not _namespace(cfg)
+    if named and _mode(cfg) != "router":
+        cfg.insert_json5("namespace", json.dumps(opts.name))
     return cfg
+
+
+def _mode(cfg: zenoh.Config) -> str:
+    try:
+        return str(json.loads(cfg.get_json("mode")) or "peer")
+    except (zenoh.ZError, ValueError):
+        return "peer"
 
 
 def _apply(cfg: zenoh.Config, opts: BusOptions, wanted: frozenset[str] | set[str]) -> None:

@@ -38,7 +38,8 @@ def bus_line(session: zenoh.Session) -> str:
     :func:`bus.session.open_session`: which bus first, since two can share a hub."""
     listen = ", ".join(listening_on(session)) or "nothing"
     connect = ", ".join(connect_endpoints(session)) or "nothing"
-    return f"bus {bus_name(session) or '(no name)'}, listening on {listen}, connecting to {connect}"
+    bus = f"bus {name}" if (name := bus_name(session)) else "every bus"
+    return f"{bus}, listening on {listen}, connecting to {connect}"
 
 
 def ready(command: str, session: zenoh.Session, serves: str) -> threading.Timer | None:
