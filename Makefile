@@ -16,7 +16,7 @@ demo: $(STAMP)
 	$(BIN)/rt-estimator demo
 
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
