@@ -188,7 +188,10 @@ def start_daemon(procs, hub, model, *extra, name="est"):
     return p
 
 
-def wait_alive(session, name="est", timeout=30.0) -> bool:
+def wait_alive(session, name="est", timeout=120.0) -> bool:
+    """Whether estimator ``name`` is up within ``timeout``: long, since on a clean checkout its
+    first start compiles the kernels, maybe beside another worker compiling them too."""
+
     def alive():
         return any(r.ok is not None for r in session.liveliness().get(f"lpm/@estimator/{name}"))
 
