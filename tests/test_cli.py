@@ -213,9 +213,9 @@ def test_each_service_says_where_it_listens_connects_what_it_serves_and_warns_wh
     }
     lines = {name: Lines(p) for name, p in started.items()}
     ready = {}
-    bus = os.environ[BUS_ENV]
     for name, out in lines.items():
-        line = out.find(f"rt-estimator {name}: bus {bus}, listening on ")
+        bus = "every bus" if name == "router" else f"bus {os.environ[BUS_ENV]}"  # it routes all
+        line = out.find(f"rt-estimator {name}: {bus}, listening on ")
         assert line and line.rstrip().endswith("; ready"), (name, out.lines)
         ready[name] = line
         port = int(line.split("listening on tcp/127.0.0.1:")[1].split(",")[0])

@@ -313,8 +313,9 @@ def recording(tmp_path_factory):
     model = make_model(n_units=32, horizons=(1, 30, 60, 120))
     est = Estimator(model, EstimatorConfig(orientation="+1"))
     twins = {p: Twin(draw_pouch(14, p), seed=14, pouch=p) for p in ("gripper-L", "gripper-R")}
+    # Small chunks: a file rotates on the bytes written, however fast (not at a flush).
     with RotatingRecorder(out, "fx", max_bytes=150_000, flush_interval_s=0.2,
-                          drawing=Converter()) as rec:  # fmt: skip
+                          chunk_size=16_384, drawing=Converter()) as rec:  # fmt: skip
         for i in range(600):  # 5 s at 120 Hz
             t_ns = T0 + i * DT
             for p, twin in twins.items():

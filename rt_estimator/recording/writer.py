@@ -113,6 +113,9 @@ class RecordingWriter:
         self.rejected = 0
         self.size = 0
         """Bytes on disk as of the last flush."""
+        self.written = 0
+        """Bytes handed to the file (whole chunks), flushed or not: what rotation goes by, so
+        a file rotates at the same message however fast they come."""
         self._interval_ns = int(flush_interval_s * 1e9)
         self._channels: dict[str, int] = {}
         self._schemaless: dict[str, int] = {}
@@ -161,6 +164,7 @@ class RecordingWriter:
         )
         if self._drawn is not None:
             self._drawn.write(topic, payload, log_time_ns)
+        self.written = self._file.tell()  # the chunks written so far, flushed or not
         now = time.monotonic_ns()
         if now >= self._flush_at:
             self.flush(now)
@@ -359,7 +363,7 @@ class RotatingRecorder:
         if self.error is not None and w.flushed:  # a file that reached the disk: it works again
             log.warning("recording resumed into %s (%d messages lost so far)", w.path, self.lost)
             self.error = None
-        if w.size >= self._max_bytes or w.flushed_ns - w.opened_ns >= self._max_ns:
+        if max(w.size, w.written) >= self._max_bytes or w.flushed_ns - w.opened_ns >= self._max_ns:
             self._close_current()
         self._retain()
 
