@@ -165,8 +165,10 @@ class BusOptions:
         )
 
 
-def zenoh_config(opts: BusOptions = BusOptions()) -> zenoh.Config:
-    """Build the Zenoh config for ``opts``; a ValueError saying which option is wrong."""
+def zenoh_config(opts: BusOptions | None = None) -> zenoh.Config:
+    """Build the Zenoh config for ``opts`` (default: :class:`BusOptions` as of now, its bus
+    name from the environment at the call); a ValueError saying which option is wrong."""
+    opts = opts or BusOptions()
     wanted = opts.explicit if opts.config_file else {"mode", "connect", "listen", "lowlatency"}
     if "mode" in wanted and opts.mode not in MODES:
         raise ValueError(f"bus mode {opts.mode!r}: expected one of {', '.join(MODES)}")
@@ -221,13 +223,13 @@ def _apply(cfg: zenoh.Config, opts: BusOptions, wanted: frozenset[str] | set[str
         cfg.insert_json5("transport/unicast/qos/enabled", "false")
 
 
-def open_session(opts: BusOptions = BusOptions()) -> zenoh.Session:
+def open_session(opts: BusOptions | None = None) -> zenoh.Session:
     """Open a Zenoh session; use it as a context manager so it is always closed.
 
     A bus that cannot be joined (a port in use, no router for a client) is a ValueError
     that says which endpoint and what is wrong, not a Zenoh traceback.
     """
-    cfg = zenoh_config(opts)
+    cfg = zenoh_config(opts or BusOptions())
     zenoh.init_log_from_env_or("error")
     before = _listen_sockets()
     try:
