@@ -105,7 +105,8 @@ def test_two_buses_on_one_hub_do_not_mix(hub: str) -> None:
             a.put("lpm/p1/markers", b"1")
             b.put("lpm/p2/markers", b"2")
             time.sleep(0.05)
-            return bool(heard["a2"] and heard["b"])
+            wire = {"a/lpm/p1/markers", "b/lpm/p2/markers"} <= set(heard["wire"])
+            return bool(heard["a2"] and heard["b"] and wire)
 
         assert wait_for(put_both, 10)
         assert set(heard["a"]) == set(heard["a2"]) == {"lpm/p1/markers"}

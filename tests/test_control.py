@@ -284,7 +284,8 @@ def test_live_loop_holds_the_target_refuses_the_unreachable_and_survives_an_esti
     procs.start("simulate", "--pouch", pouch, "--seed", "3", "--truth", "--connect", hub)
     est = procs.start(*est_args)
     procs.start("actuate", "--pouch", pouch, "--target-volume", str(target), "--connect", hub)
-    tracking = wait_for(lambda: [s for s in heard.control if s.status == "tracking"], 60)
+    # Long: on a clean checkout the estimator's first start compiles its kernels.
+    tracking = wait_for(lambda: [s for s in heard.control if s.status == "tracking"], 180)
     assert tracking, "the controller never received a valid estimate"
     t0 = tracking[0].t_ns
 

@@ -99,6 +99,9 @@ def test_hot_reload_swaps_the_model_and_refuses_a_bad_file(sessions, hub, procs,
     save_model(path, make_model(seed=1))
     d = start_daemon(procs, hub, path)
     assert wait_alive(bus)
+    # Declared now: a subscriber declared just before the frames may miss the first estimate
+    # (its declaration reaches the daemon after that frame did).
+    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(1000))
     first = decode(Status, query_one(bus, "lpm/@estimator/est/status")).model_id
 
     save_model(path, make_model(seed=2))
@@ -117,7 +120,7 @@ def test_hot_reload_swaps_the_model_and_refuses_a_bad_file(sessions, hub, procs,
     assert reply["ok"] is False and "bad.npz" in reply["error"]
     assert reply["model_id"] == s.model_id
 
-    est_sub = bus.declare_subscriber("lpm/*/estimate", zenoh.handlers.FifoChannel(1000))
+    drain(est_sub, 0.1)
     Pouch(bus).send(30)
     got = estimates(drain(est_sub))
     assert len(got) == 30 and {e.model_id for e in got} == {s.model_id}
