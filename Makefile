@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(BIN)/rt-estimator demo
 
 test: $(STAMP) lint
+	$(BIN)/python -m tests.warm_kernels  # once, before two workers race to compile them
 	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 lint: $(STAMP)

@@ -286,7 +286,8 @@ def test_live_loop_holds_the_target_refuses_the_unreachable_and_survives_an_esti
     procs.start("actuate", "--pouch", pouch, "--target-volume", str(target), "--connect", hub)
     # Long: on a clean checkout the estimator's first start compiles its kernels.
     tracking = wait_for(lambda: [s for s in heard.control if s.status == "tracking"], 180)
-    assert tracking, "the controller never received a valid estimate"
+    seen = sorted({(s.status, s.note) for s in heard.control})
+    assert tracking, f"the controller never received a valid estimate; it said {seen}"
     t0 = tracking[0].t_ns
 
     # One step from rest (the full sequence, beside a thermostat, is in bench/bench_control.py):
