@@ -60,6 +60,7 @@ REJECTIONS = (
     "occluded_start",
     "occluded",
     "degenerate",
+    "admission_rate",
 )
 """Reasons a frame gets no estimate."""
 REPAIRS = ("filled", "relabelled", "gap", "restart", "clock_jump", "reoriented")
@@ -84,7 +85,7 @@ COUNTED = (*REJECTIONS, *REPAIRS, "accepted", "missing")
     _OCCLUDED_START,
     _OCCLUDED,
     _DEGENERATE,
-) = (REJECTIONS.index(r) + 1 for r in REJECTIONS[4:])
+) = (REJECTIONS.index(r) + 1 for r in REJECTIONS[4:14])
 (_N_FILLED, _N_RELABELLED, _N_GAP, _N_RESTART, _N_CLOCK_JUMP, _N_REORIENTED, _N_ACCEPTED,
  _N_MISSING) = range(len(REJECTIONS), len(COUNTED))  # fmt: skip
 # Flags of an accepted frame.
@@ -92,11 +93,13 @@ _RESET, _GAP, _RESTART, _RELABELLED, _CLOCK_JUMP, _CALIBRATE, _UNSETTLED, _WATCH
     1 << i for i in range(9)
 )
 RESET, GAP, RELABELLED, UNSETTLED = _RESET, _GAP, _RELABELLED, _UNSETTLED
-_MALFORMED, _UNKNOWN_POUCH, _CAPACITY = (
-    REJECTIONS.index(r) + 1 for r in ("malformed", "unknown_pouch", "capacity")
+_MALFORMED, _UNKNOWN_POUCH, _CAPACITY, _ADMISSION_RATE = (
+    REJECTIONS.index(r) + 1 for r in ("malformed", "unknown_pouch", "capacity", "admission_rate")
 )
 _WORDS = {"capacity": "no slot free, nor one silent long enough to give",
-          "unknown_pouch": "not served here"}  # fmt: skip
+          "unknown_pouch": "not served here",
+          "admission_rate": "more new pouches than the admission rate lets in; a pouch that "
+                            "keeps coming goes first on a later frame"}  # fmt: skip
 _KEYS = 4096
 """Key expressions remembered by :meth:`Intake.decode_frame` (then it starts afresh)."""
 
@@ -153,6 +156,14 @@ class IntakeOptions:
     max_rigs: int = 256
     """Rig names remembered (least recently heard forgotten first: a rig's entry is only
     what its last tick taught, its pouches keep their slots)."""
+    admit_burst: int = 64
+    """New pouches one source may be given slots for at once; then ``admit_rate_hz``."""
+    admit_rate_hz: float = 480.0
+    """New pouches one source may be given slots for per second, sustained. Each costs
+    about 0.3 ms (a calibration, a reservoir reset), so this bounds what a flood of new
+    ids costs, however many a tick it lists: four a tick at 120 Hz. Sources that serve no
+    settled pouch yet (a new rig name) also share one more such budget, so a new name a
+    tick buys nothing. A 1000-pouch rig is served in full 2 s after its first tick."""
 
     @property
     def source_pouches(self) -> int:
@@ -387,6 +398,10 @@ class Intake:
         """Each slot's source: its rig's name, or "" for per-pouch frames."""
         self._held: Counter = Counter()
         """Slots held, by source (bounded: ``options.source_pouches`` each)."""
+        self._frames_budget = _Budget()
+        """The per-pouch frames' admission budget (a rig's is its own)."""
+        self._shared_budget = _Budget()
+        """What sources with no settled pouch yet draw on too."""
         self._rigs: OrderedDict[str, _Rig] = OrderedDict()
         """What each rig's last tick taught (bounded: ``options.max_rigs``)."""
         self._rig_keys: dict[str, str | None] = {}
@@ -845,8 +860,11 @@ class Intake:
         when none is free, a newcomer takes the slot of a pouch silent for ``idle_s``, or of
         one silent for longer than a gap before it ever settled (a flood of new ids each
         tick): never a pouch being served. Pouches refused for room last tick go first, so a
-        real pouch that keeps coming gets a slot before a flood's ids that come once. The
-        Python runs per slot given; the refused cost one array operation.
+        real pouch that keeps coming gets a slot before a flood's ids that come once. At
+        most the source's admission budget is given (``admit_burst``, ``admit_rate_hz``;
+        offline, without a clock, no limit): the rest are refused (``admission_rate``) and
+        wait, first in line, too. The Python runs per slot given; the refused cost one
+        array operation.
         """
         opts = self.options
         source = "" if src is None else src.name
@@ -859,6 +877,8 @@ class Intake:
             first = [k for k in order if names[k] in src.waiting]
             if first:
                 order = first + [k for k in order if names[k] not in src.waiting]
+        budget = self._frames_budget if src is None else src.budget
+        grant = self._grant(budget, source, now_ns) if now_ns else len(order)
         free, held, limit = self._free, self._held, opts.source_pouches
         victims: list | None = None  # evictable slots, the longest silent first
         own: list | None = None  # the source's own
@@ -866,6 +886,9 @@ class Intake:
         given = set()
         refused = len(order)
         for j, k in enumerate(order):
+            if j >= grant:
+                refused = j
+                break
             if held[source] >= limit:
                 if own is None:
                     own = self._evictable(now_ns, source)
@@ -883,14 +906,32 @@ class Intake:
             given.add(s)
             admitted.append(s)
             slots[rows[k]] = s
+        if now_ns:
+            self._spend(budget, len(admitted))
         if refused < len(order):
             rest = [rows[k] for k in order[refused:]]
-            codes[rest] = _CAPACITY
+            codes[rest] = _ADMISSION_RATE if refused >= grant else _CAPACITY
             if src is not None:
                 src.waiting = {names[k] for k in order[refused:]}
         elif src is not None:
             src.waiting = set()
         return admitted
+
+    def _grant(self, budget: _Budget, source: str, now_ns: int) -> int:
+        """How many new pouches ``source`` may be given slots for now: its own budget's,
+        and the shared budget's too until it serves a settled pouch."""
+        opts = self.options
+        if not budget.established:
+            settled = self._ints[:, _CAL_N] >= opts.pose_frames
+            by = self._source_of
+            budget.established = any(by[s] == source for s in np.flatnonzero(settled).tolist())
+        own = budget.available(now_ns, opts)
+        return own if budget.established else min(own, self._shared_budget.available(now_ns, opts))
+
+    def _spend(self, budget: _Budget, n: int) -> None:
+        budget.tokens -= n
+        if not budget.established:
+            self._shared_budget.tokens -= n
 
     def _evictable(self, now_ns: int, source: str | None) -> list[tuple[int, str]]:
         """(slot, pouch) of the slots a newcomer may take (of ``source`` only, unless None),
@@ -1043,6 +1084,23 @@ class Intake:
         return Rejected(reason, detail, pouch)
 
 
+@dataclass(slots=True)
+class _Budget:
+    """A source's admission budget (a token bucket): new pouches it may still be given
+    slots for, as of ``at_ns``."""
+
+    tokens: float = math.inf
+    at_ns: int = 0
+    established: bool = False
+    """It has served a settled pouch: it draws on its own budget only, not the shared one."""
+
+    def available(self, now_ns: int, opts: IntakeOptions) -> int:
+        refill = (now_ns - self.at_ns) * 1e-9 * opts.admit_rate_hz
+        self.tokens = min(float(opts.admit_burst), self.tokens + max(refill, 0.0))
+        self.at_ns = now_ns
+        return int(self.tokens)
+
+
 @dataclass(slots=True, eq=False)
 class _Rig:
     """What a rig's last tick taught the intake: its clock, and its pouches' slots (reused
@@ -1059,6 +1117,7 @@ class _Rig:
     details: dict[int, str] = field(default_factory=dict)
     waiting: set[str] = field(default_factory=set)
     """Pouches refused for room on the last tick: first in line on this one."""
+    budget: _Budget = field(default_factory=lambda: _Budget())
 
 
 def _stamp(params: np.ndarray, t_ns: int, now_ns: int) -> int:
