@@ -136,7 +136,7 @@ def sound(it: Intake) -> dict[str, int]:
 
 
 def test_a_pouch_listed_twice_is_refused_and_touches_no_slot():
-    it = Intake(IntakeOptions(max_pouches=16))
+    it = Intake(IntakeOptions(max_pouches=16, admit_burst=64))  # every row read
     degenerate = {"pouch": "flat", "markers": [[0.0, 0.0, 0.0]] * 5}  # admitted, then refused
     junk = [f"j{k}" for k in range(30)]  # more than there are slots
     for seq in range(3):
@@ -254,10 +254,11 @@ def test_junk_floods_leave_a_served_pouch_alone_and_a_new_one_gets_in(model):
 def test_new_pouches_get_slots_at_the_admission_rate_and_a_new_rig_name_buys_none():
     """What a flood of new ids costs is bounded: a source is given slots for at most
     ``admit_burst`` new pouches at once and ``admit_rate_hz`` after (the rest refused,
-    ``admission_rate``); sources serving no settled pouch share one more such budget, so
-    a new rig name a tick buys nothing; a served rig's own newcomer is not held up."""
-    opts = IntakeOptions(max_pouches=1024, admit_burst=8, admit_rate_hz=240.0, stale_s=10.0,
-                         future_s=1.0, orientation="+1")  # fmt: skip
+    ``admission_rate``); sources serving no settled pouch share a budget of
+    ``shared_admit_rate_hz`` too, so a new rig name a tick buys nothing, and their rows
+    beyond it are refused unread; a served rig's own newcomer is not held up."""
+    opts = IntakeOptions(max_pouches=1024, admit_burst=8, admit_rate_hz=480.0, stale_s=10.0,
+                         shared_admit_rate_hz=120.0, future_s=1.0, orientation="+1")  # fmt: skip
     it, t = Intake(opts), T0
 
     def given(batch) -> int:
@@ -266,11 +267,13 @@ def test_new_pouches_get_slots_at_the_admission_rate_and_a_new_rig_name_buys_non
     for seq in range(30):  # rig r serves p1, settled
         assert given(it.judge_rig("lpm/rig/r/markers", tick(seq, "p1", t_ns=t), t)) == 1
         t += DT
-    junk, names, p2 = [], [], []
+    junk, names, p2, read = [], [], [], []
     for seq in range(30, 150):  # one second: 100 new ids a tick, and a new rig name a tick
         ids = [f"j{seq}-{k}" for k in range(100)]
-        flood = tick(seq, *ids, rig="junk", t_ns=t)
-        junk.append(given(it.judge_rig("lpm/rig/junk/markers", flood, t)))
+        b = it.judge_rig("lpm/rig/junk/markers", tick(seq, *ids, rig="junk", t_ns=t), t)
+        junk.append(given(b))
+        read.append(len(b.pouches))
+        assert b.left_out == 100 - len(b.pouches) and len(b.refused()["admission_rate"]) >= 92
         name = tick(seq, f"n{seq}", rig=f"n{seq}", t_ns=t)
         names.append(given(it.judge_rig(f"lpm/rig/n{seq}/markers", name, t)))
         listed = ("p1", "p2") if seq >= 90 else ("p1",)
@@ -280,10 +283,10 @@ def test_new_pouches_get_slots_at_the_admission_rate_and_a_new_rig_name_buys_non
         t += DT
         sound(it)
     # The junk rig and the new names share one budget (neither serves a settled pouch):
-    # 8 at once, then 2 a tick, whoever asks first.
-    assert junk[0] == 8 and names[0] == 0
-    assert sum(junk) + sum(names) <= 8 + 240 * (len(junk) - 1) / 120 + 1
-    assert sum(junk) + sum(names) >= 8 + 240 * (len(junk) - 1) / 120 - 2
+    # 8 at once, then one a tick, whoever asks first; the rest of the junk is not read.
+    assert junk[0] == 8 and sum(names) == 0
+    assert abs(sum(junk) - (8 + 120 * (len(junk) - 1) / 120)) <= 2
+    assert read == junk
     assert it.counts["admission_rate"] == 120 * 101 - sum(junk) - sum(names)
     assert p2 == list(range(90, 150))  # r's own budget: p2 is given its slot at once
 

@@ -34,7 +34,7 @@ from .messages import (
     TimeNs,
 )
 
-__all__ = ["BAD_POUCH", "RigColumns", "decode_rig", "decode_rig_reference"]
+__all__ = ["BAD_POUCH", "RigColumns", "RigRows", "decode_rig", "decode_rig_reference", "rig_rows"]
 
 BAD_POUCH = (
     "",
@@ -85,6 +85,67 @@ class _Envelope(msgspec.Struct):
 
 
 _envelope = msgspec.json.Decoder(_Envelope)
+
+
+class _IdOnly(msgspec.Struct):
+    pouch: object = None
+
+
+class _Ids(msgspec.Struct):
+    pouches: list[_IdOnly]
+
+
+_ids = msgspec.json.Decoder(_Ids)
+
+
+@dataclass(slots=True)
+class RigRows:
+    """A rig frame's envelope and each row's pouch id, its markers not read (msgspec skips
+    them): what deciding which rows to read costs."""
+
+    rig: str
+    seq: int
+    t_ns: int
+    rows: list[msgspec.Raw]
+    ids: list[object]
+    """Each row's ``pouch`` as it came (None where the row has none)."""
+
+    def subset(self, keep: list[int]) -> bytes:
+        """The frame with only rows ``keep``, for :func:`decode_rig`."""
+        head = b'{"rig":"%s","seq":%d,"t_ns":%d,"pouches":[' % (
+            self.rig.encode(), self.seq, self.t_ns)  # fmt: skip
+        return head + b",".join(bytes(self.rows[i]) for i in keep) + b"]}"
+
+
+def rig_rows(payload: bytes) -> RigRows | None:
+    """The envelope and the rows' ids of a rig frame, or None where the frame or a row is
+    not one to read this way (:func:`decode_rig` then reads it all, and says what is wrong)."""
+    if len(payload) > MAX_RIG_BYTES:
+        return None
+    errors = (msgspec.ValidationError, msgspec.DecodeError, RecursionError)
+    try:
+        env = _envelope.decode(payload)
+    except errors:
+        return None
+    if len(env.pouches) > MAX_RIG_POUCHES:
+        return None
+    try:
+        ids = [r.pouch for r in _ids.decode(payload).pouches]
+    except errors:  # a row that is not an object: row by row, then
+        ids = [_id_of(raw) for raw in env.pouches]
+    return RigRows(env.rig, env.seq, env.t_ns, env.pouches, ids)
+
+
+_id_row = msgspec.json.Decoder(_IdOnly)
+
+
+def _id_of(raw: msgspec.Raw) -> object:
+    try:
+        return _id_row.decode(raw).pouch
+    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+        return None
+
+
 _pouch = msgspec.json.Decoder(RigPouch)
 
 

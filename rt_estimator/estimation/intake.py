@@ -22,7 +22,7 @@ import numpy as np
 
 from ..bus.keys import parse_key, parse_rig_key
 from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, decode
-from ..bus.rigframe import RigColumns, decode_rig
+from ..bus.rigframe import RigColumns, decode_rig, rig_rows
 from ..core import orientation as ori
 from ..core.geometry import Calibration, calibrate, height, pouch_frame, to_global
 from ..core.orientation import BLOCK_MAX, RING, WATCH, OrientationOptions, flip, lift, watch_step
@@ -156,14 +156,17 @@ class IntakeOptions:
     max_rigs: int = 256
     """Rig names remembered (least recently heard forgotten first: a rig's entry is only
     what its last tick taught, its pouches keep their slots)."""
-    admit_burst: int = 64
+    admit_burst: int = 16
     """New pouches one source may be given slots for at once; then ``admit_rate_hz``."""
     admit_rate_hz: float = 480.0
     """New pouches one source may be given slots for per second, sustained. Each costs
     about 0.3 ms (a calibration, a reservoir reset), so this bounds what a flood of new
-    ids costs, however many a tick it lists: four a tick at 120 Hz. Sources that serve no
-    settled pouch yet (a new rig name) also share one more such budget, so a new name a
-    tick buys nothing. A 1000-pouch rig is served in full 2 s after its first tick."""
+    ids costs, however many a tick it lists: four a tick at 120 Hz. A 1000-pouch rig is
+    served in full about 2 s after its first tick."""
+    shared_admit_rate_hz: float = 120.0
+    """What sources serving no settled pouch yet (a rig name never heard before) share, on
+    top of their own budget (``admit_burst`` at once): a new name a tick buys nothing, and
+    such a source's ticks are read only for the rows it can be served for."""
 
     @property
     def source_pouches(self) -> int:
@@ -233,6 +236,10 @@ class Batch:
     """Words for refused rows, where the code alone does not say it (a bad pouch's)."""
     tick: tuple[int, int] | None = None
     """A rig frame's (seq, t_ns): its answer's, even when it lists no pouch."""
+    left_out: int = 0
+    """A rig frame's rows refused unread (``admission_rate``): not among ``pouches``."""
+    left_out_pouches: list[str] = field(default_factory=list)
+    """Their pouches (each once)."""
 
     slots = property(lambda self: self.ints[0])
     seq = property(lambda self: self.ints[1])
@@ -257,23 +264,29 @@ class Batch:
 
     def refused(self) -> dict[str, list[str]]:
         """The refused pouches by reason (a pouch without a valid id is counted, not named)."""
-        if not self.events:
+        if not self.events and not self.left_out:
             return {}
         code, out = self.ints[3], {}
         for c in np.unique(code[code > 0]).tolist():
             names = [self.pouches[i] for i in np.flatnonzero(code == c).tolist()]
             if named := [n for n in names if n]:
                 out[REJECTIONS[c - 1]] = named
+        if self.left_out_pouches:
+            out.setdefault("admission_rate", []).extend(self.left_out_pouches)
         return out
 
     def first_refusals(self) -> list[Rejected]:
         """One refused row per reason (what a rate-limited log needs of a flood's tick)."""
-        if not self.events:
+        if not self.events and not self.left_out:
             return []
         code = self.ints[3]
         reasons, first = np.unique(code, return_index=True)
-        return [self._rejected_row(int(i)) for c, i in zip(reasons.tolist(), first.tolist(),
-                                                          strict=True) if c]  # fmt: skip
+        out = [self._rejected_row(int(i)) for c, i in zip(reasons.tolist(), first.tolist(),
+                                                         strict=True) if c]  # fmt: skip
+        if self.left_out and _ADMISSION_RATE not in reasons:
+            pouch = self.left_out_pouches[0] if self.left_out_pouches else None
+            out.append(Rejected("admission_rate", _WORDS["admission_rate"], pouch))
+        return out
 
     def _rejected_row(self, i: int) -> Rejected:
         seq, t_ns, reason = self.ints[1, i], self.ints[2, i], REJECTIONS[self.ints[3, i] - 1]
@@ -500,6 +513,10 @@ class Intake:
             self._rig_keys[key_expr] = rig
         if rig is None:
             return self._reject("bad_key", f"a rig frame on {key_expr!r}")
+        left, left_out = 0, set()
+        known = self._rigs.get(rig)
+        if now_ns and (known is None or not known.budget.established):
+            payload, left, left_out = self._leave_out(rig, payload, now_ns)
         try:
             cols = decode_rig(payload)
         except MessageError as exc:
@@ -512,9 +529,43 @@ class Intake:
                                 f"{cols.t_ns} ns, the receiver's clock {now_ns} ns")  # fmt: skip
         self._sweep(now_ns)
         src = self._rig(rig)
-        if not cols.pouches:
-            return self._empty_tick(src, cols)
-        return self._judge_rig(src, cols, now_ns)
+        batch = (
+            self._empty_tick(src, cols) if not cols.pouches else self._judge_rig(src, cols, now_ns)
+        )
+        if left and isinstance(batch, Batch):
+            batch.left_out, batch.left_out_pouches = left, sorted(left_out)
+            src.waiting |= left_out
+        return batch
+
+    def _leave_out(self, rig: str, payload: bytes, now_ns: int) -> tuple[bytes, int, set[str]]:
+        """A tick of a rig that serves no settled pouch yet, with only the rows it can be
+        served for now: its pouches, and new ones up to its admission budget (those waiting
+        first). The rest are refused (``admission_rate``) unread: a flood of new ids costs
+        an id each, not a pouch's frame each (about 0.4 µs against 5 µs). Returns the tick
+        to read, the rows left out and their pouches."""
+        rows = rig_rows(payload)
+        if rows is None or rows.rig != rig or _stamp(self._params, rows.t_ns, now_ns):
+            return payload, 0, set()  # read whole: the frame's own answer says what is wrong
+        get, ids = self._slot_of.get, rows.ids
+        new = list(dict.fromkeys(p for p in ids if isinstance(p, str) and get(p) is None))
+        src = self._rig(rig)
+        grant = self._grant(src.budget, rig, now_ns)
+        if len(new) <= grant:
+            return payload, 0, set()
+        waiting = src.waiting
+        chosen = {p for p in new if p in waiting}
+        chosen = set(list(chosen)[:grant]) if len(chosen) > grant else chosen
+        for p in new:
+            if len(chosen) >= grant:
+                break
+            chosen.add(p)
+        # Kept: the pouches it holds and those chosen. A row without an id of any kind is
+        # left out too: under a flood it is read for nothing.
+        keep = [i for i, p in enumerate(ids)
+                if isinstance(p, str) and (p in chosen or get(p) is not None)]  # fmt: skip
+        left = len(ids) - len(keep)
+        self._tally[_ADMISSION_RATE] += left
+        return rows.subset(keep), left, {p for p in new if p not in chosen}
 
     def _rig(self, rig: str) -> _Rig:
         rigs = self._rigs
@@ -925,8 +976,11 @@ class Intake:
             settled = self._ints[:, _CAL_N] >= opts.pose_frames
             by = self._source_of
             budget.established = any(by[s] == source for s in np.flatnonzero(settled).tolist())
-        own = budget.available(now_ns, opts)
-        return own if budget.established else min(own, self._shared_budget.available(now_ns, opts))
+        own = budget.available(now_ns, opts.admit_burst, opts.admit_rate_hz)
+        if budget.established:
+            return own
+        shared = self._shared_budget.available(now_ns, opts.admit_burst, opts.shared_admit_rate_hz)
+        return min(own, shared)
 
     def _spend(self, budget: _Budget, n: int) -> None:
         budget.tokens -= n
@@ -1094,9 +1148,9 @@ class _Budget:
     established: bool = False
     """It has served a settled pouch: it draws on its own budget only, not the shared one."""
 
-    def available(self, now_ns: int, opts: IntakeOptions) -> int:
-        refill = (now_ns - self.at_ns) * 1e-9 * opts.admit_rate_hz
-        self.tokens = min(float(opts.admit_burst), self.tokens + max(refill, 0.0))
+    def available(self, now_ns: int, burst: int, rate_hz: float) -> int:
+        refill = (now_ns - self.at_ns) * 1e-9 * rate_hz
+        self.tokens = min(float(burst), self.tokens + max(refill, 0.0))
         self.at_ns = now_ns
         return int(self.tokens)
 

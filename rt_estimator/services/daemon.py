@@ -137,7 +137,7 @@ class Daemon:
         self._stopping = threading.Event()
         self._reload_asked = threading.Event()
         self._rate_log = RateLimitedLog(log)
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._recorder = self._recorder_for(config)
         # systemd: READY once serving, the watchdog pets only while the frames loop is alive
         self.notifier = notifier or Notifier()
@@ -355,11 +355,11 @@ class Daemon:
             self._refused(batch)
             return
         clock.lap()
-        self.frames_in += len(batch.pouches)
+        self.frames_in += len(batch.pouches) + batch.left_out
         for r in batch.first_refusals():  # one of each reason: the log is rate-limited anyway
             self._refused(r)
         rig = parse_rig_key(key_expr)[0]
-        small = len(batch.pouches) <= self.config.small_rig_pouches
+        small = len(batch.pouches) + batch.left_out <= self.config.small_rig_pouches
         msg = est.rig_estimate(rig, st, markers=small)
         pub = self._rig_publisher(rig)
         wanted = []
@@ -395,9 +395,17 @@ class Daemon:
         return pub
 
     def _publisher(self, pouch: str) -> zenoh.Publisher:
-        pub = self._publishers.get(pouch)
+        """The pouch's estimate publisher: one per pouch served, the least recently used
+        undeclared beyond ``max_pouches`` (a flood of ids once kept one for every id)."""
+        pubs = self._publishers
+        pub = pubs.get(pouch)
         if pub is None:
-            pub = self._publishers[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
+            while len(pubs) >= self.config.max_pouches:
+                with contextlib.suppress(zenoh.ZError):
+                    pubs.popitem(last=False)[1].undeclare()
+            pub = pubs[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
+        else:
+            pubs.move_to_end(pouch)
         return pub
 
     def _publish_estimates(self, estimates: list[Estimate], received_ns: int) -> None:

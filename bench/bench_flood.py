@@ -1,0 +1,258 @@
+"""Hostile rig floods against a live daemon: what a served pouch keeps, and what they cost.
+
+    python bench/bench_flood.py [--seconds 20] [--junk 1024,4096] [--names 10]
+
+Issue 24's probes, live. Each phase is a fresh ``rt-estimator run`` (the shipped model)
+fed at 120 Hz the same frames with the same capture stamps: rig ``r`` carries the served
+pouch ``p1`` from the start and ``p2`` from halfway (a pouch that starts during the flood).
+
+- **quiet**: nothing else.
+- **junk N**: a rig ``junk`` beside it, listing N new pouch ids a tick, never listed
+  before. A neighbour cannot put pouches into rig ``r``'s own frames; tests/test_rigframe.py
+  checks that case, offline.
+- **names**: ``--names`` empty frames a tick, each from a rig name never seen before.
+
+Per phase: p1's and p2's estimates (complete? identical to the quiet phase's, field for
+field but the publish time?), p1's capture → publish latency (its frames are stamped as
+they are sent, so this is the bus, the daemon's intake of the whole tick and the step),
+the daemon's CPU-seconds per second and memory, and a status query every 0.5 s (answered
+within 1 s?). Writes ``bench/results/flood.json`` and ``flood.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT))
+
+from common import cpu_seconds, table, write  # noqa: E402
+
+FPS = 120
+DT = 1_000_000_000 // FPS
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase (20)")
+    ap.add_argument("--junk", default="1024,4096", help="junk ids a tick, per junk phase")
+    ap.add_argument("--names", type=int, default=10, help="new rig names a tick (10)")
+    ap.add_argument("--model", type=Path, default=ROOT / "recordings" / "model.npz")
+    args = ap.parse_args()
+    ticks = int(args.seconds * FPS)
+    served = served_frames(ticks)
+    phases = [("quiet", {})] + [(f"junk {n}", {"junk": int(n)}) for n in args.junk.split(",")]
+    phases.append(("names", {"names": args.names}))
+    results = {}
+    for name, flood in phases:
+        print(f"{name}: {args.seconds:g} s", flush=True)
+        results[name] = run_phase(args.model, served, **flood)
+        print(f"  {summary(results[name])}", flush=True)
+    quiet = results["quiet"]
+    for r in results.values():
+        r["identical_to_quiet"] = {
+            p: r["estimates"][p] == quiet["estimates"][p] for p in ("p1", "p2")
+        }
+        r["p99_vs_quiet"] = r["latency_us"]["p99"] / quiet["latency_us"]["p99"]
+    for r in results.values():
+        del r["estimates"]  # compared above; 2 × ticks documents are no result
+    rows = [
+        [
+            name,
+            f"{r['received']['p1']} / {ticks}",
+            f"{r['received']['p2']} (joined {ticks // 2}, first {r['p2_first']})",
+            "yes" if all(r["identical_to_quiet"].values()) else "NO",
+            round(r["latency_us"]["p50"]),
+            round(r["latency_us"]["p99"]),
+            f"{r['p99_vs_quiet']:.2f}×",
+            f"{r['cpu_per_s']:.2f}",
+            f"{r['status_answered']} / {r['status_asked']} (max {r['status_max_ms']:.0f} ms)",
+            f"{r['rss_mib'][0]:.0f} → {r['rss_mib'][1]:.0f}",
+            r["refused"],
+        ]
+        for name, r in results.items()
+    ]
+    body = f"""
+A fresh daemon per phase, the shipped model (`{args.model.name}`), {args.seconds:g} s of
+rig `r` at {FPS} Hz: `p1` from the first tick, `p2` from tick {ticks // 2}. Junk phases add
+a rig `junk` listing N new pouch ids a tick; the names phase adds
+{args.names} empty frames a tick from rig names never seen before. "identical": p1's and
+p2's estimates equal the quiet phase's, every field but the publish time (stamps taken
+from the phase's start). Latency: p1's
+capture (= send) → publish, µs. CPU: the daemon's CPU-seconds per second, from the first
+tick until p1's last estimate (a backlog counts).
+Status: queries every 0.5 s, answered within 1 s.
+
+{table(["phase", "p1 estimates", "p2 estimates", "identical", "p50 µs", "p99 µs",
+        "p99 vs quiet", "CPU s/s", "status answered", "RSS MiB", "refused (daemon)"], rows)}
+
+Target (issue 24): under any flood, a served pouch's estimates identical to a quiet run's,
+none lost, its p99 within 2× of the quiet run's, and status answered.
+"""  # fmt: skip
+    write("flood", "Rig floods against a live daemon: the served pouch and the cost", results, body)
+    ok = all(
+        all(r["identical_to_quiet"].values()) and r["received"]["p1"] == ticks
+        for r in results.values()
+    )
+    return 0 if ok else 1
+
+
+def served_frames(ticks: int) -> dict[str, list]:
+    """The served pouches' markers, tick by tick (the same in every phase; an occluded
+    marker is null, as a capture system sends it)."""
+    from rt_estimator.plant.capture_model import marker_frame
+    from rt_estimator.plant.twin import Twin, draw_pouch
+
+    out = {}
+    for seed, p in ((1, "p1"), (2, "p2")):
+        twin = Twin(draw_pouch(seed, p), seed=seed, pouch=p)
+        out[p] = [marker_frame(p, k, 0, twin.step(0.0)).markers for k in range(ticks)]
+    return out
+
+
+def _row(pouch: bytes, markers: bytes) -> bytes:
+    return b'{"pouch":"' + pouch + b'","markers":' + markers + b"}"
+
+
+def _frame(rig: str, seq: int, t_ns: int, rows: list[bytes]) -> bytes:
+    head = b'{"rig":"%s","seq":%d,"t_ns":%d,"pouches":[' % (rig.encode(), seq, t_ns)
+    return head + b",".join(rows) + b"]}"
+
+
+def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 0) -> dict:
+    import msgspec
+    import zenoh
+
+    from rt_estimator.bus.messages import Status, decode
+    from rt_estimator.bus.session import BusOptions, open_session
+    from tests.harness import (
+        Procs,
+        free_port,
+        query_one,
+        rss_mib,
+        start_daemon,
+        wait_alive,
+        wait_for,
+    )
+
+    ticks = len(served["p1"])
+    join = ticks // 2
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    rest = msgspec.json.encode(next(m for m in served["p1"] if None not in m))
+    # The junk tick's rows, cut where the tick's number goes (the flood's own cost is not
+    # ours to measure: a join a tick): ids j<tick>-<i>, never listed before.
+    pieces = b"".join(b',{"pouch":"j\0-%d","markers":%s}' % (i, rest) for i in range(junk))
+    pieces = pieces[1:].split(b"\0")
+    procs = Procs()
+    got: dict[str, list] = {"p1": [], "p2": []}
+    status_ms: list[float] = []
+    asked = 0
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        open_session(BusOptions(listen=(hub,), explicit=frozenset({"listen"}))) as bus,
+    ):
+        config = Path(tmp) / "est.toml"
+        config.write_text('orientation = "+1"\nestimate_pouches = ["p1", "p2"]\n')
+        subs = {p: bus.declare_subscriber(f"lpm/{p}/estimate", zenoh.handlers.FifoChannel(1 << 20))
+                for p in got}  # fmt: skip
+        try:
+            d = start_daemon(procs, hub, model, "--config", str(config))
+            assert wait_alive(bus), "the daemon did not come up"
+            block = zenoh.CongestionControl.BLOCK
+            pub_r = bus.declare_publisher("lpm/rig/r/markers", congestion_control=block)
+            pub_j = bus.declare_publisher("lpm/rig/junk/markers", congestion_control=block)
+            time.sleep(1.0)
+            stop = threading.Event()
+
+            def ask_status() -> None:
+                nonlocal asked
+                while not stop.wait(0.5):
+                    asked += 1
+                    t = time.monotonic()
+                    if query_one(bus, "lpm/@estimator/est/status", timeout=1.0) is not None:
+                        status_ms.append((time.monotonic() - t) * 1e3)
+
+            asker = threading.Thread(target=ask_status, daemon=True)
+            cpu0, rss0 = cpu_seconds(d.pid), rss_mib(d.pid)
+            mono0, wall0 = time.monotonic(), time.time_ns()
+            asker.start()
+            for k in range(ticks):
+                wait = mono0 + k * DT / 1e9 - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                t_ns = wall0 + k * DT
+                rows = [_row(b"p1", msgspec.json.encode(served["p1"][k]))]
+                if k >= join:
+                    rows.append(_row(b"p2", msgspec.json.encode(served["p2"][k])))
+                pub_r.put(_frame("r", k, t_ns, rows))
+                if junk:
+                    pub_j.put(_frame("junk", k, t_ns, [str(k).encode().join(pieces)]))
+                for n in range(names):
+                    bus.put(f"lpm/rig/n{k}x{n}/markers", _frame(f"n{k}x{n}", k, t_ns, []))
+            sent_s = time.monotonic() - mono0
+            wait_for(lambda: _drain(subs, got) >= ticks, 10)  # p1 answered to the last tick
+            seconds = time.monotonic() - mono0  # the CPU of a backlog the flood left counts too
+            cpu = (cpu_seconds(d.pid) - cpu0) / seconds
+            rss = (rss0, rss_mib(d.pid))
+            stop.set()
+            asker.join(3)
+            status = decode(Status, query_one(bus, "lpm/@estimator/est/status", timeout=5.0))
+            assert procs.stop(d) == 0
+        finally:
+            procs.close()
+    p1 = got["p1"]
+    lat = np.array([(e.publish_ns - e.t_ns) / 1e3 for e in p1]) if p1 else np.zeros(1)
+    plain = {p: [msgspec.structs.replace(e, publish_ns=0, t_ns=e.t_ns - wall0) for e in v]
+             for p, v in got.items()}  # fmt: skip
+    return {
+        "junk_per_tick": junk,
+        "names_per_tick": names,
+        "sent_seconds": sent_s,
+        "seconds": seconds,
+        "received": {p: len(v) for p, v in got.items()},
+        "p1_complete": [e.seq for e in p1] == list(range(ticks)),
+        "p2_first": got["p2"][0].seq if got["p2"] else None,
+        "p2_none_lost_after": bool(got["p2"])
+        and [e.seq for e in got["p2"]] == list(range(got["p2"][0].seq, ticks)),
+        "estimates": {p: [msgspec.json.encode(e).decode() for e in v] for p, v in plain.items()},
+        "latency_us": {q: float(np.percentile(lat, v)) for q, v in (("p50", 50), ("p99", 99))}
+        | {"max": float(lat.max())},
+        "cpu_per_s": cpu,
+        "rss_mib": rss,
+        "status_asked": asked,
+        "status_answered": len(status_ms),
+        "status_max_ms": max(status_ms, default=float("nan")),
+        "refused": sum(status.rejected.values()),
+        "rejected": dict(status.rejected),
+        "daemon_receive_p99_us": status.receive_latency.p99_us,
+        "daemon_latency_p99_us": status.latency.p99_us,
+    }
+
+
+def _drain(subs, got) -> int:
+    """Move what arrived into ``got``; p1's count so far."""
+    from rt_estimator.bus.messages import Estimate, decode
+
+    for p, sub in subs.items():
+        while (s := sub.try_recv()) is not None:
+            got[p].append(decode(Estimate, s.payload.to_bytes()))
+    return len(got["p1"])
+
+
+def summary(r: dict) -> str:
+    return (f"p1 {r['received']['p1']} (complete {r['p1_complete']}), p2 {r['received']['p2']} "
+            f"from {r['p2_first']}; p99 {r['latency_us']['p99']:.0f} µs; CPU {r['cpu_per_s']:.2f}"
+            f" s/s; status {r['status_answered']}/{r['status_asked']}; RSS {r['rss_mib'][0]:.0f}"
+            f" → {r['rss_mib'][1]:.0f} MiB; refused {r['refused']}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    sys.exit(main())
