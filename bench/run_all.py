@@ -9,7 +9,7 @@ Each benchmark runs in its own process (so its peak memory is its own) and write
 ``BENCHMARKS.md`` is rebuilt from the JSON files there. Paper-scale training takes
 ≈ 2.5 min on 2 cores, so ``all`` runs ``bench_train.py --small`` (a quick check that
 prints and keeps the last full result) unless ``--full-train`` is given. The long
-ones (control, faults, fuzz, soak, commission, train_cluster: minutes each) run only by
+ones (control, faults, fuzz, flood, soak, commission, train_cluster: minutes each) run only by
 name.
 """
 
@@ -40,6 +40,7 @@ LONG = {
     "control": "bench_control.py",
     "faults": "bench_faults.py",
     "fuzz": "bench_fuzz.py",
+    "flood": "bench_flood.py",
     "soak": "bench_soak.py",
     "commission": "bench_commission.py",
     "train_cluster": "bench_train_cluster.py",
