@@ -353,6 +353,10 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
                               finite=True)  # fmt: skip
         run.wait_alive(TOKEN.format("publish"))  # publishing from now on
         time.sleep(WARMUP_S)
+        # What warm-up refused (new pouches come in at the admission rate: docs/intake.md) is
+        # not held against the count; from here on every frame must be answered.
+        first = None if echo else run.wait_for(health.try_recv, "a Health", 5)
+        h0 = decode(Health, first.payload.to_bytes()) if first is not None else None
         pids = {"estimator": est.pid, "publish": publisher.pid, "count": counter.pid}
         cpu0, t0 = {k: cpu_seconds(p) for k, p in pids.items()}, time.monotonic()
         run.wait_for(lambda: not publisher.running(), "the run", total + 60)
@@ -368,10 +372,13 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
     lat = tails(np.load(count_out + ".npy", allow_pickle=False))
     sampled = count if args.layout == "rig" else sum(1 for i in range(count) if i % 10 == 0)
     expected = sampled * (pub["per_pouch"] - round(WARMUP_S * RATE))
-    answered_all = echo or (h is not None and h.estimates_out == pub["frames_sent"])
+    before = h0.rejected if h0 is not None else {}
+    refused = echo or h is None or h0 is None or {
+        r: n - before.get(r, 0) for r, n in h.rejected.items() if n > before.get(r, 0)
+    }  # fmt: skip
     ok = {
-        "every_frame_answered": answered_all and got["answered"] == expected and not got["holes"],
-        "no_missing_or_rejected": echo or (h is not None and h.missing == 0 and not h.rejected),
+        "every_frame_answered": got["answered"] == expected and not got["holes"],
+        "no_missing_or_rejected": echo or (not refused and h.missing == h0.missing),
         "p99_le_5ms": lat.get("p99_us", np.inf) <= GOAL_P99_US,
         "cpu_le_1_core": cpu["estimator"] <= 1.0,
     }

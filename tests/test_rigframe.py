@@ -39,6 +39,15 @@ def same(a, b) -> bool:
     )
 
 
+def test_a_pouch_left_to_msgspec_keeps_its_id_in_the_ticks_ids():
+    """Found by the 10k-case fuzz: a number the scanner cannot round (a subnormal) leaves its
+    pouch to msgspec, and the tick's ids (what the intake's slot cache compares) lost it."""
+    odd = {"pouch": "a", "markers": [None, None, None, None, [0.0, 0.0, 5e-324]]}
+    payload = frame(odd, {"pouch": "b", "markers": GOOD})
+    cols, ref = decode_rig(payload), decode_rig_reference(payload)
+    assert cols.ids == ref.ids == b"a\0b" and same(cols, ref)
+
+
 def test_a_valid_frame_gives_msgspecs_floats_bit_for_bit():
     payload = frame(*({"pouch": f"p{i}", "markers": GOOD} for i in range(3)))
     cols, ref = decode_rig(payload), decode(RigFrame, payload)

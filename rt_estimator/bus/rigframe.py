@@ -165,8 +165,11 @@ def decode_rig(payload: bytes | bytearray | memoryview) -> RigColumns:
     errors: dict[int, str] = {}
     if n and bad.any():
         view = memoryview(payload)
-        for i in np.flatnonzero(bad == _DEFER).tolist():
+        deferred = np.flatnonzero(bad == _DEFER).tolist()
+        for i in deferred:
             _one_pouch(bytes(view[spans[i, 0] : spans[i, 1]]), i, pouches, markers, bad, errors)
+        if deferred:  # the scanner left their ids out too: the ids are the pouches' again
+            ids = "\0".join(pouches).encode("ascii")
     rig = bytes(payload[head[2] : head[3]]).decode("ascii")
     return RigColumns(rig, int(head[0]), int(head[1]), pouches, markers, bad, ids, errors)
 
