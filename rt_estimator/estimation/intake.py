@@ -541,8 +541,8 @@ class Intake:
         """A tick of a rig that serves no settled pouch yet, with only the rows it can be
         served for now: its pouches, and new ones up to its admission budget (those waiting
         first). The rest are refused (``admission_rate``) unread: a flood of new ids costs
-        an id each, not a pouch's frame each (about 0.4 µs against 5 µs). Returns the tick
-        to read, the rows left out and their pouches."""
+        about a microsecond a row, not the 5 µs of reading each in full. Returns the tick to
+        read, the rows left out and their pouches."""
         rows = rig_rows(payload)
         if rows is None or rows.rig != rig or _stamp(self._params, rows.t_ns, now_ns):
             return payload, 0, set()  # read whole: the frame's own answer says what is wrong
@@ -552,13 +552,9 @@ class Intake:
         grant = self._grant(src.budget, rig, now_ns)
         if len(new) <= grant:
             return payload, 0, set()
-        waiting = src.waiting
-        chosen = {p for p in new if p in waiting}
-        chosen = set(list(chosen)[:grant]) if len(chosen) > grant else chosen
-        for p in new:
-            if len(chosen) >= grant:
-                break
-            chosen.add(p)
+        waiting = src.waiting  # first in line, then in the tick's order, as _admit_many
+        order = [p for p in new if p in waiting] + [p for p in new if p not in waiting]
+        chosen = set(order[:grant])
         # Kept: the pouches it holds and those chosen. A row without an id of any kind is
         # left out too: under a flood it is read for nothing.
         keep = [i for i, p in enumerate(ids)
@@ -1171,7 +1167,7 @@ class _Rig:
     details: dict[int, str] = field(default_factory=dict)
     waiting: set[str] = field(default_factory=set)
     """Pouches refused for room on the last tick: first in line on this one."""
-    budget: _Budget = field(default_factory=lambda: _Budget())
+    budget: _Budget = field(default_factory=_Budget)
 
 
 def _stamp(params: np.ndarray, t_ns: int, now_ns: int) -> int:

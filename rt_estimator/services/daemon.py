@@ -405,7 +405,8 @@ class Daemon:
                     pubs.popitem(last=False)[1].undeclare()
             pub = pubs[pouch] = self._out.declare_publisher(key(pouch, "estimate"))
         else:
-            pubs.move_to_end(pouch)
+            with contextlib.suppress(KeyError):  # the other frames thread may just drop it
+                pubs.move_to_end(pouch)
         return pub
 
     def _publish_estimates(self, estimates: list[Estimate], received_ns: int) -> None:
