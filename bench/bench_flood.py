@@ -54,7 +54,7 @@ def main() -> int:
     results = {}
     for name, flood in phases:
         print(f"{name}: {args.seconds:g} s", flush=True)
-        results[name] = run_phase(args.model, served, **flood)
+        results[name] = run_phase(args.model.resolve(), served, **flood)
         print(f"  {summary(results[name])}", flush=True)
     quiet = results["quiet"]
     for r in results.values():
@@ -83,13 +83,12 @@ def main() -> int:
     body = f"""
 A fresh daemon per phase, the shipped model (`{args.model.name}`), {args.seconds:g} s of
 rig `r` at {FPS} Hz: `p1` from the first tick, `p2` from tick {ticks // 2}. Junk phases add
-a rig `junk` listing N new pouch ids a tick; the names phase adds
-{args.names} empty frames a tick from rig names never seen before. "identical": p1's and
-p2's estimates equal the quiet phase's, every field but the publish time (stamps taken
-from the phase's start). Latency: p1's
-capture (= send) → publish, µs. CPU: the daemon's CPU-seconds per second, from the first
-tick until p1's last estimate (a backlog counts).
-Status: queries every 0.5 s, answered within 1 s.
+a rig `junk` listing N new pouch ids a tick; the names phase adds {args.names} empty frames
+a tick from rig names never seen before. "identical": p1's and p2's estimates equal the
+quiet phase's, every field but the publish time (stamps taken from the phase's start).
+Latency: p1's capture (= send) → publish, µs. CPU: the daemon's CPU-seconds per second,
+from the first tick until p1's last estimate (a backlog counts). Status: queries every
+0.5 s, answered within 1 s.
 
 {table(["phase", "p1 estimates", "p2 estimates", "identical", "p50 µs", "p99 µs",
         "p99 vs quiet", "CPU s/s", "status answered", "RSS MiB", "refused (daemon)"], rows)}
