@@ -59,8 +59,8 @@ def main() -> int:
             max(drift.values()) <= DRIFT,
         "no frame lost (Health.missing = 0, none skipped by the twin)":
             r["missing"] == 0 and r["skipped_by_twin"] == 0,
-        "every frame received answered": r["estimates_out"] == r["frames_in"]
-            and not r["rejected"],
+        "every frame received after warm-up answered": r["answered_after_warmup"]
+            and not r["rejected_after_warmup"],
         "every tick's RigEstimate seen by the subscriber": lost == 0
             and r["tick_holes_seen"] == 0,
     }  # fmt: skip
@@ -89,7 +89,9 @@ Minute by minute:
 
 Frames: {r["frames_sent"]:,} sent by the twin ({r["skipped_by_twin"]} skipped), {r["frames_in"]:,}
 received by the daemon, {r["estimates_out"]:,} answered, {r["missing"]} missing, rejected
-{r["rejected"] or "none"}; {r["late"]:,} estimates later than the 5 ms budget. The
+{r["rejected"] or "none"} (after the warm-up: {r["rejected_after_warmup"] or "none"}; a rig
+of over 64 pouches comes in at the admission rate, docs/intake.md); {r["late"]:,} estimates
+later than the 5 ms budget. The
 subscriber saw {r["ticks_seen"]:,} RigEstimates with {r["estimates_seen"]:,} pouch-estimates
 ({lost:,} not seen, {r["tick_holes_seen"]} ticks missing from its sequence; estimates are
 published with Zenoh's "drop" congestion control: a subscriber that falls behind loses

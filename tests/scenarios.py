@@ -845,6 +845,11 @@ class _RigStamp(msgspec.Struct):
     pouches: list[str]
 
 
+def _after(before: dict[str, int], now: dict[str, int]) -> dict[str, int]:
+    """Counts by reason since ``before``."""
+    return {r: n - before.get(r, 0) for r, n in now.items() if n > before.get(r, 0)}
+
+
 def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> dict:
     """One twin process with ``pouches`` pouches at 120 Hz (one RigFrame a tick) into one
     daemon for ``seconds``.
@@ -935,6 +940,8 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
 
     span = min(60.0, (seconds - warmup_s) / 3)
     first, final = window(warmup_s, warmup_s + span), window(seconds - span, seconds)
+    # A rig of over admit_burst pouches comes in at the admission rate (docs/intake.md).
+    warm = next((h for t, h in reports if t >= warmup_s), last)
     minutes = [window(a, min(a + 60.0, seconds)) | {"from_s": a}
                for a in np.arange(warmup_s, seconds - 1.0, 60.0).tolist()]  # fmt: skip
     return {
@@ -950,6 +957,9 @@ def soak(procs, model_file, seconds: float, pouches: int, warmup_s: float) -> di
         "tick_holes_seen": seen["holes"],
         "missing": last.missing,
         "rejected": last.rejected,
+        "rejected_after_warmup": _after(warm.rejected, last.rejected),
+        "answered_after_warmup": last.estimates_out - warm.estimates_out
+        == last.frames_in - warm.frames_in,
         "late": last.late,
         "window_s": span,
         "first": first,

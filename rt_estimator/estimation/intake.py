@@ -156,17 +156,21 @@ class IntakeOptions:
     max_rigs: int = 256
     """Rig names remembered (least recently heard forgotten first: a rig's entry is only
     what its last tick taught, its pouches keep their slots)."""
-    admit_burst: int = 16
-    """New pouches one source may be given slots for at once; then ``admit_rate_hz``."""
+    admit_burst: int = 64
+    """New pouches one source may be given slots for at once (a rig of up to 64 starts
+    whole); then ``admit_rate_hz``."""
     admit_rate_hz: float = 480.0
     """New pouches one source may be given slots for per second, sustained. Each costs
     about 0.3 ms (a calibration, a reservoir reset), so this bounds what a flood of new
-    ids costs, however many a tick it lists: four a tick at 120 Hz. A 1000-pouch rig is
-    served in full about 2 s after its first tick."""
+    ids costs, however many a tick it lists: four a tick at 120 Hz."""
     shared_admit_rate_hz: float = 120.0
     """What sources serving no settled pouch yet (a rig name never heard before) share, on
     top of their own budget (``admit_burst`` at once): a new name a tick buys nothing, and
     such a source's ticks are read only for the rows it can be served for."""
+    total_admit_rate_hz: float = 960.0
+    """What every source shares (``admit_burst`` at once): however many sources there are,
+    new pouches cost at most 8 × 0.3 ms a tick. Five rigs of 200 are served in full
+    1.3 s after their first tick, a rig of 100 in 0.2 s."""
 
     @property
     def source_pouches(self) -> int:
@@ -415,6 +419,8 @@ class Intake:
         """The per-pouch frames' admission budget (a rig's is its own)."""
         self._shared_budget = _Budget()
         """What sources with no settled pouch yet draw on too."""
+        self._total_budget = _Budget()
+        """What every source draws on too."""
         self._rigs: OrderedDict[str, _Rig] = OrderedDict()
         """What each rig's last tick taught (bounded: ``options.max_rigs``)."""
         self._rig_keys: dict[str, str | None] = {}
@@ -972,14 +978,18 @@ class Intake:
             settled = self._ints[:, _CAL_N] >= opts.pose_frames
             by = self._source_of
             budget.established = any(by[s] == source for s in np.flatnonzero(settled).tolist())
-        own = budget.available(now_ns, opts.admit_burst, opts.admit_rate_hz)
+        burst = opts.admit_burst
+        grant = min(
+            budget.available(now_ns, burst, opts.admit_rate_hz),
+            self._total_budget.available(now_ns, burst, opts.total_admit_rate_hz),
+        )
         if budget.established:
-            return own
-        shared = self._shared_budget.available(now_ns, opts.admit_burst, opts.shared_admit_rate_hz)
-        return min(own, shared)
+            return grant
+        return min(grant, self._shared_budget.available(now_ns, burst, opts.shared_admit_rate_hz))
 
     def _spend(self, budget: _Budget, n: int) -> None:
         budget.tokens -= n
+        self._total_budget.tokens -= n
         if not budget.established:
             self._shared_budget.tokens -= n
 
