@@ -519,7 +519,7 @@ class Intake:
             self._rig_keys[key_expr] = rig
         if rig is None:
             return self._reject("bad_key", f"a rig frame on {key_expr!r}")
-        left, left_out = 0, set()
+        left, left_out = 0, []
         known = self._rigs.get(rig)
         if now_ns and (known is None or not known.budget.established):
             payload, left, left_out = self._leave_out(rig, payload, now_ns)
@@ -539,11 +539,11 @@ class Intake:
             self._empty_tick(src, cols) if not cols.pouches else self._judge_rig(src, cols, now_ns)
         )
         if left and isinstance(batch, Batch):
-            batch.left_out, batch.left_out_pouches = left, sorted(left_out)
-            src.waiting |= left_out
+            batch.left_out, batch.left_out_pouches = left, left_out
+            src.waiting.update(left_out)
         return batch
 
-    def _leave_out(self, rig: str, payload: bytes, now_ns: int) -> tuple[bytes, int, set[str]]:
+    def _leave_out(self, rig: str, payload: bytes, now_ns: int) -> tuple[bytes, int, list[str]]:
         """A tick of a rig that serves no settled pouch yet, with only the rows it can be
         served for now: its pouches, and new ones up to its admission budget (those waiting
         first). The rest are refused (``admission_rate``) unread: a flood of new ids costs
@@ -551,13 +551,13 @@ class Intake:
         read, the rows left out and their pouches."""
         rows = rig_rows(payload)
         if rows is None or rows.rig != rig or _stamp(self._params, rows.t_ns, now_ns):
-            return payload, 0, set()  # read whole: the frame's own answer says what is wrong
+            return payload, 0, []  # read whole: the frame's own answer says what is wrong
         get, ids = self._slot_of.get, rows.ids
         new = list(dict.fromkeys(p for p in ids if isinstance(p, str) and get(p) is None))
         src = self._rig(rig)
         grant = self._grant(src.budget, rig, now_ns)
         if len(new) <= grant:
-            return payload, 0, set()
+            return payload, 0, []
         waiting = src.waiting  # first in line, then in the tick's order, as _admit_many
         order = [p for p in new if p in waiting] + [p for p in new if p not in waiting]
         chosen = set(order[:grant])
@@ -567,7 +567,7 @@ class Intake:
                 if isinstance(p, str) and (p in chosen or get(p) is not None)]  # fmt: skip
         left = len(ids) - len(keep)
         self._tally[_ADMISSION_RATE] += left
-        return rows.subset(keep), left, {p for p in new if p not in chosen}
+        return rows.subset(keep), left, order[grant:]
 
     def _rig(self, rig: str) -> _Rig:
         rigs = self._rigs
