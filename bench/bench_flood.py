@@ -7,10 +7,11 @@ fed at 120 Hz the same frames with the same capture stamps: rig ``r`` carries th
 pouch ``p1`` from the start and ``p2`` from halfway (a pouch that starts during the flood).
 
 - **quiet**: nothing else.
-- **junk N**: a rig ``junk`` beside it, listing N new pouch ids a tick, never listed
-  before. A neighbour cannot put pouches into rig ``r``'s own frames; tests/test_rigframe.py
-  checks that case, offline.
-- **names**: ``--names`` empty frames a tick, each from a rig name never seen before.
+- **junk N**: from the second second (p1 is served by then), a rig ``junk`` beside it,
+  listing N new pouch ids a tick, never listed before. A neighbour cannot put pouches into
+  rig ``r``'s own frames; tests/test_rigframe.py checks that case, offline.
+- **names**: from the second second, ``--names`` empty frames a tick, each from a rig name
+  never seen before.
 
 Per phase: p1's and p2's estimates (complete? identical to the quiet phase's, field for
 field but the publish time?), p1's capture → publish latency (its frames are stamped as
@@ -38,6 +39,8 @@ from common import cpu_seconds, table, write  # noqa: E402
 
 FPS = 120
 DT = 1_000_000_000 // FPS
+LEAD = FPS
+"""Ticks of rig ``r`` alone before a flood starts: p1 is a pouch already served."""
 
 
 def main() -> int:
@@ -82,13 +85,15 @@ def main() -> int:
     ]
     body = f"""
 A fresh daemon per phase, the shipped model (`{args.model.name}`), {args.seconds:g} s of
-rig `r` at {FPS} Hz: `p1` from the first tick, `p2` from tick {ticks // 2}. Junk phases add
-a rig `junk` listing N new pouch ids a tick; the names phase adds {args.names} empty frames
-a tick from rig names never seen before. "identical": p1's and p2's estimates equal the
-quiet phase's, every field but the publish time (stamps taken from the phase's start).
-Latency: p1's capture (= send) → publish, µs. CPU: the daemon's CPU-seconds per second,
-from the first tick until p1's last estimate (a backlog counts). Status: queries every
-0.5 s, answered within 1 s.
+rig `r` at {FPS} Hz: `p1` from the first tick, `p2` from tick {ticks // 2}. From tick {LEAD}
+(p1 is served by then), junk phases add a rig `junk` listing N new pouch ids a tick (each
+row with p1's markers, about 330 bytes: 1.35 MB a tick at 4096); the names phase
+adds {args.names} empty frames a tick from rig names never seen before. "identical": p1's
+and p2's estimates equal the quiet phase's, every field but the publish time (stamps taken
+from the phase's start). Latency: p1's capture (= its scheduled send) → publish, µs, from
+tick {LEAD} on in every phase (the publisher's own lateness is in the JSON, `send_late_us`).
+CPU: the daemon's CPU-seconds per second, from the first tick until p1's last estimate (a
+backlog counts). Status: queries every 0.5 s, answered within 1 s.
 
 {table(["phase", "p1 estimates", "p2 estimates", "identical", "p50 µs", "p99 µs",
         "p99 vs quiet", "CPU s/s", "status answered", "RSS MiB", "refused (daemon)"], rows)}
@@ -143,7 +148,7 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
     )
 
     ticks = len(served["p1"])
-    join = ticks // 2
+    join, lead = ticks // 2, LEAD
     hub = f"tcp/127.0.0.1:{free_port()}"
     rest = msgspec.json.encode(next(m for m in served["p1"] if None not in m))
     # The junk tick's rows, cut where the tick's number goes (the flood's own cost is not
@@ -152,6 +157,7 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
     pieces = pieces[1:].split(b"\0")
     procs = Procs()
     got: dict[str, list] = {"p1": [], "p2": []}
+    late: list[int] = []
     status_ms: list[float] = []
     asked = 0
     with (
@@ -188,13 +194,14 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
                 if wait > 0:
                     time.sleep(wait)
                 t_ns = wall0 + k * DT
+                late.append(time.time_ns() - t_ns)
                 rows = [_row(b"p1", msgspec.json.encode(served["p1"][k]))]
                 if k >= join:
                     rows.append(_row(b"p2", msgspec.json.encode(served["p2"][k])))
                 pub_r.put(_frame("r", k, t_ns, rows))
-                if junk:
+                if junk and k >= lead:
                     pub_j.put(_frame("junk", k, t_ns, [str(k).encode().join(pieces)]))
-                for n in range(names):
+                for n in range(names if k >= lead else 0):
                     bus.put(f"lpm/rig/n{k}x{n}/markers", _frame(f"n{k}x{n}", k, t_ns, []))
             sent_s = time.monotonic() - mono0
             wait_for(lambda: _drain(subs, got) >= ticks, 10)  # p1 answered to the last tick
@@ -208,7 +215,7 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         finally:
             procs.close()
     p1 = got["p1"]
-    lat = np.array([(e.publish_ns - e.t_ns) / 1e3 for e in p1]) if p1 else np.zeros(1)
+    lat = np.array([(e.publish_ns - e.t_ns) / 1e3 for e in p1 if e.seq >= lead] or [0.0])
     plain = {p: [msgspec.structs.replace(e, publish_ns=0, t_ns=e.t_ns - wall0) for e in v]
              for p, v in got.items()}  # fmt: skip
     return {
@@ -224,6 +231,9 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         "estimates": {p: [msgspec.json.encode(e).decode() for e in v] for p, v in plain.items()},
         "latency_us": {q: float(np.percentile(lat, v)) for q, v in (("p50", 50), ("p99", 99))}
         | {"max": float(lat.max())},
+        "send_late_us": {
+            q: float(np.percentile(late, v)) / 1e3 for q, v in (("p50", 50), ("p99", 99))
+        },
         "cpu_per_s": cpu,
         "rss_mib": rss,
         "status_asked": asked,

@@ -10,7 +10,8 @@ and a long live run of random garbage against a real daemon.
    between; every payload answered or rejected and counted once, every estimate finite,
    and the pouch's estimates identical to those it gets without the garbage.
 3. The rig path (tests/test_rigframe.py): the columnar decoder is msgspec, row for row and
-   float for float; after any sequence of rig frames, empty ticks and per-pouch frames the
+   float for float; the shallow read of a newcomer rig's first rows is msgspec's, byte for
+   byte; after any sequence of rig frames, empty ticks and per-pouch frames the
    slots held are the pouches served; a rig's pouch gets the estimates it gets alone
    whatever is listed beside it (duplicated, malformed, extra) or sent between its ticks.
 4. Live: ``--live`` garbage messages (the CI test sends 400) published to a running
@@ -59,6 +60,7 @@ def main() -> int:
         ("frame path", lambda: rel.test_garbage_between_frames_changes_nothing_and_is_counted(
             model)),
         ("rig decoder", rigs.test_the_columns_are_msgspecs_whatever_arrives),
+        ("rig rows", rigs.test_the_rows_read_to_decide_are_msgspecs_whatever_arrives),
         ("rig slots", rigs.test_after_any_frames_the_slots_held_are_the_pouches_served),
         ("rig path", lambda: rigs.test_garbage_around_a_rig_changes_nothing_for_its_pouch(model)),
     )  # fmt: skip

@@ -1,5 +1,6 @@
 """Rig frames decoded into columns (bus/rigframe.py): the same answer as msgspec, pouch by pouch."""
 
+import contextlib
 import math
 import struct
 
@@ -9,8 +10,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rt_estimator.bus.messages import MarkerFrame, MessageError, RigFrame, decode
-from rt_estimator.bus.rigframe import decode_rig, decode_rig_reference
+from rt_estimator.bus import rigframe
+from rt_estimator.bus.messages import MAX_RIG_POUCHES, MarkerFrame, MessageError, RigFrame, decode
+from rt_estimator.bus.rigframe import decode_rig, decode_rig_reference, rig_rows
 from rt_estimator.estimation.estimator import Estimator, EstimatorConfig
 from rt_estimator.estimation.intake import REJECTIONS, Batch, Intake, IntakeOptions, Rejected
 
@@ -119,6 +121,34 @@ def test_the_columns_are_msgspecs_whatever_arrives(payload):
     if not cols.bad.any():  # a valid frame: what decode(RigFrame) says, too
         whole = decode(RigFrame, payload)
         assert [p.pouch for p in whole.pouches] == cols.pouches
+
+
+@fuzz
+@given(payload=rig_payloads(), limit=st.integers(0, 12))
+def test_the_rows_read_to_decide_are_msgspecs_whatever_arrives(payload, limit):
+    """:func:`rig_rows`, which reads a frame's first ``limit`` rows and skims the rest (for
+    a rig serving no settled pouch yet): on a frame msgspec reads, the same envelope, the
+    same rows byte for byte, their ids, and the rest counted; on any other, None, or rows
+    that :func:`decode_rig` then judges strictly. Never an error."""
+    rows = rig_rows(payload, limit)
+    try:
+        env = rigframe._envelope.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        if rows is not None:  # what it skimmed was not read; what it read is judged strictly
+            with contextlib.suppress(MessageError):
+                decode_rig(rows.subset(list(range(len(rows.ids)))))
+        OUTCOMES["rig rows: refused frame"] += 1
+        return
+    if len(env.pouches) > MAX_RIG_POUCHES:
+        assert rows is None
+        return
+    assert rows is not None and (rows.rig, rows.seq, rows.t_ns) == (env.rig, env.seq, env.t_ns)
+    n = len(rows.ids)
+    assert n + rows.unread == len(env.pouches) and (rows.unread == 0 or n >= limit)
+    for i in range(n):
+        assert bytes(rows.rows[i]) == bytes(env.pouches[i])
+        assert rows.ids[i] == rigframe._id_of(env.pouches[i])
+    OUTCOMES["rig rows: read"] += 1
 
 
 # ---- the rig path: judged pouch by pouch (issue 24) --------------------------------------------
@@ -282,7 +312,8 @@ def test_new_pouches_get_slots_at_the_admission_rate_and_a_new_rig_name_buys_non
         b = it.judge_rig("lpm/rig/junk/markers", tick(seq, *ids, rig="junk", t_ns=t), t)
         junk.append(given(b))
         read.append(len(b.pouches))
-        assert b.left_out == 100 - len(b.pouches) and len(b.refused()["admission_rate"]) >= 92
+        assert b.left_out == 100 - len(b.pouches)  # named as far as read (its first rows)
+        assert set(b.refused()["admission_rate"]) <= set(ids[len(b.pouches) :])
         name = tick(seq, f"n{seq}", rig=f"n{seq}", t_ns=t)
         names.append(given(it.judge_rig(f"lpm/rig/n{seq}/markers", name, t)))
         listed = ("p1", "p2") if seq >= 90 else ("p1",)
@@ -298,6 +329,61 @@ def test_new_pouches_get_slots_at_the_admission_rate_and_a_new_rig_name_buys_non
     assert read == junk
     assert it.counts["admission_rate"] == 120 * 101 - sum(junk) - sum(names)
     assert p2 == list(range(90, 150))  # r's own budget: p2 is given its slot at once
+
+
+def test_a_rig_serving_no_settled_pouch_over_its_cpu_share_has_its_ticks_refused_unread():
+    """Whatever a flood sends, it costs at most ``newcomer_cpu`` of a core: the daemon
+    charges each tick of a rig serving no settled pouch to that rig's share, in the part
+    its refused rows stand for, and once it is spent the rig's ticks are refused unread
+    (``admission_rate``) until it refills. The charge of one rig spends no other's own
+    share, all such rigs share one more (so new names buy nothing), a rig that serves a
+    settled pouch is never refused for it, and a rig given every pouch it lists spends
+    nothing."""
+    opts = IntakeOptions(newcomer_cpu=0.1, newcomer_cpu_burst_s=0.05, stale_s=10.0,
+                         future_s=1.0, orientation="+1", admit_burst=1)  # fmt: skip
+    it, t = Intake(opts), T0
+    for seq in range(30):  # rig r serves p1, settled
+        assert it.judge_rig("lpm/rig/r/markers", tick(seq, "p1", t_ns=t), t).slots[0] >= 0
+        t += DT
+    it.charge_rig("lpm/rig/r/markers", 1.0)  # a served rig is not charged
+    shed = []
+    for seq in range(30, 90):  # half a second of junk, each tick 20 ms, 99-100 % refused
+        ids = [f"j{seq}-{k}" for k in range(100)]
+        b = it.judge_rig("lpm/rig/junk/markers", tick(seq, *ids, rig="junk", t_ns=t), t)
+        shed.append(isinstance(b, Rejected))
+        if not shed[-1]:
+            it.charge_rig("lpm/rig/junk/markers", 0.020)
+        else:
+            assert b.reason == "admission_rate" and "CPU share" in b.detail
+        assert it.judge_rig("lpm/rig/r/markers", tick(seq, "p1", t_ns=t), t).slots[0] >= 0
+        t += DT
+    # The first tick of a rig never heard of, then 50 ms at once (the shared share's burst
+    # too, so three ticks in all), then 0.1 s/s: a tick in 24 (20 ms / (0.1 × 8.3 ms)).
+    assert shed[:3] == [False] * 3 and shed[3]
+    assert 60 - sum(shed) == pytest.approx(1 + (0.05 + 59 * DT * 1e-9 * 0.1) / 0.020, abs=1.0)
+    before = it.counts["admission_rate"]
+    b = it.judge_rig("lpm/rig/other/markers", tick(90, "q1", rig="other", t_ns=t), t)
+    assert not isinstance(b, Rejected) and b.slots[0] >= 0  # junk's spending is junk's own
+    assert it.counts["admission_rate"] == before
+    # New names share one CPU budget: 30 in a tick, each charged 11 ms, get 50 ms read.
+    read = 0
+    for n in range(30):
+        key = f"lpm/rig/n{n}/markers"
+        if not isinstance(it.judge_rig(key, tick(91, rig=f"n{n}", t_ns=t), t), Rejected):
+            read += 1
+            it.charge_rig(key, 0.011)
+    assert read == 5 and it.counts["admission_rate"] == before + 25
+    assert it.judge_rig("lpm/rig/r/markers", tick(91, "p1", t_ns=t), t).slots[0] >= 0
+    # A rig of 8 starting whole, however dear its ticks: never refused for its CPU.
+    it, t = Intake(IntakeOptions(newcomer_cpu=0.1, newcomer_cpu_burst_s=0.05, stale_s=10.0,
+                                 future_s=1.0, orientation="+1")), T0  # fmt: skip
+    pouches = [f"s{k}" for k in range(8)]
+    for seq in range(30):
+        b = it.judge_rig("lpm/rig/s/markers", tick(seq, *pouches, rig="s", t_ns=t), t)
+        assert not isinstance(b, Rejected) and (b.slots >= 0).all()
+        it.charge_rig("lpm/rig/s/markers", 0.5)
+        t += DT
+    assert it.counts["admission_rate"] == 0
 
 
 POOL = [f"p{k}" for k in range(12)]

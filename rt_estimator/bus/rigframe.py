@@ -18,6 +18,7 @@ the very floats ``decode`` gives (tests/test_rigframe.py checks both on random i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import msgspec
@@ -87,43 +88,94 @@ class _Envelope(msgspec.Struct):
 _envelope = msgspec.json.Decoder(_Envelope)
 
 
-class _IdOnly(msgspec.Struct):
-    pouch: object = None
+class _IdOnly(msgspec.Struct, gc=False):  # a flood's tick makes thousands: no GC passes for them
+    pouch: str = ""
 
 
-class _Ids(msgspec.Struct):
+class _Ids(msgspec.Struct, gc=False):
     pouches: list[_IdOnly]
 
 
 _ids = msgspec.json.Decoder(_Ids)
 
 
+class _Head(msgspec.Struct, gc=False):
+    rig: PouchId
+    seq: Seq
+    t_ns: TimeNs
+
+
+_head = msgspec.json.Decoder(_Head)
+
+
 @dataclass(slots=True)
 class RigRows:
-    """A rig frame's envelope and each row's pouch id, its markers not read (msgspec skips
-    them): what deciding which rows to read costs."""
+    """A rig frame's envelope and the pouch ids of its first rows, their markers not read:
+    what deciding which rows to read costs."""
 
     rig: str
     seq: int
     t_ns: int
-    rows: list[msgspec.Raw]
-    ids: list[object]
-    """Each row's ``pouch`` as it came (None where the row has none)."""
+    rows: Sequence[bytes | memoryview]
+    """Each row read's JSON."""
+    ids: list[str]
+    """Each row read's ``pouch`` ("" where the row has none that is a string)."""
+    unread: int = 0
+    """Rows after those, not read at all."""
 
     def subset(self, keep: list[int]) -> bytes:
         """The frame with only rows ``keep``, for :func:`decode_rig`."""
         head = b'{"rig":"%s","seq":%d,"t_ns":%d,"pouches":[' % (
             self.rig.encode(), self.seq, self.t_ns)  # fmt: skip
-        return head + b",".join(bytes(self.rows[i]) for i in keep) + b"]}"
+        return head + b",".join(self.rows[i] for i in keep) + b"]}"
 
 
-def rig_rows(payload: bytes) -> RigRows | None:
-    """The envelope and the rows' ids of a rig frame, or None where the frame or a row is
-    not one to read this way (:func:`decode_rig` then reads it all, and says what is wrong)."""
+class _Spans(Sequence):
+    """Rows as slices of the frame, made when asked (a flood's tick reads a few)."""
+
+    __slots__ = ("spans", "view")
+
+    def __init__(self, payload: bytes, spans: np.ndarray):
+        self.view, self.spans = memoryview(payload), spans
+
+    def __getitem__(self, i):
+        return self.view[self.spans[i, 0] : self.spans[i, 1]]
+
+    def __len__(self) -> int:
+        return len(self.spans)
+
+
+def rig_rows(payload: bytes, limit: int = MAX_RIG_POUCHES) -> RigRows | None:
+    """The envelope and the ids of the first ``limit`` rows of a rig frame, or None where
+    the frame is not one to read this way (:func:`decode_rig` then reads it all, and says
+    what is wrong).
+
+    The scanner (:func:`_shallow`) finds the envelope, each row and its id, and skips the
+    rest: the rows after ``limit`` and every row's markers cost a compare or four a byte. What
+    it reads is checked when it is decoded (the envelope here, by msgspec; the rows chosen by
+    :func:`decode_rig`); what it skips is never judged, which only a tick's refused rows
+    are. A frame it leaves (an escape in a key or an id, a key twice) msgspec reads.
+    """
     if len(payload) > MAX_RIG_BYTES:
         return None
+    buf = np.frombuffer(payload, dtype=np.uint8)
+    head = np.zeros(6, dtype=np.int64)
+    status, n, spans, idbuf, unread = _shallow(buf, head, _RIG, _SEQ, _T_NS, _POUCHES, _POUCH,
+                                               max(0, limit))  # fmt: skip
+    if status == _TOO_MANY:
+        return None
     errors = (msgspec.ValidationError, msgspec.DecodeError, RecursionError)
-    try:
+    if status == 0:
+        b = payload
+        env = b'{"rig":%s,"seq":%s,"t_ns":%s}' % (
+            b[head[0] : head[1]], b[head[2] : head[3]], b[head[4] : head[5]])  # fmt: skip
+        try:
+            h = _head.decode(env)
+        except errors:
+            return None
+        ids = idbuf.tobytes().decode("ascii").split("\0") if n else []
+        return RigRows(h.rig, h.seq, h.t_ns, _Spans(payload, spans), ids, unread)
+    try:  # exotic: msgspec reads it all
         env = _envelope.decode(payload)
     except errors:
         return None
@@ -131,7 +183,7 @@ def rig_rows(payload: bytes) -> RigRows | None:
         return None
     try:
         ids = [r.pouch for r in _ids.decode(payload).pouches]
-    except errors:  # a row that is not an object: row by row, then
+    except errors:  # a row that is not an object, or an id not a string: row by row, then
         ids = [_id_of(raw) for raw in env.pouches]
     return RigRows(env.rig, env.seq, env.t_ns, env.pouches, ids)
 
@@ -139,11 +191,11 @@ def rig_rows(payload: bytes) -> RigRows | None:
 _id_row = msgspec.json.Decoder(_IdOnly)
 
 
-def _id_of(raw: msgspec.Raw) -> object:
+def _id_of(raw: msgspec.Raw) -> str:
     try:
         return _id_row.decode(raw).pouch
     except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
-        return None
+        return ""
 
 
 _pouch = msgspec.json.Decoder(RigPouch)
@@ -749,3 +801,184 @@ def _pouch_row(buf, i, m, idbuf, idlen, pow10, exact, bits, fbits, k_pouch, k_ma
         idbuf[idlen] = buf[k]
         idlen += 1
     return 0, i + 1, idlen
+
+
+# ---- the shallow scanner (what deciding which rows to read needs) ----------------------------
+
+_TOO_MANY = 2
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _quote_end(buf, i):
+    """(just past the string at ``i``, plain: no escape and ASCII), bounded by the buffer."""
+    n, j, plain = buf.shape[0], i + 1, True
+    while j < n and buf[j] != 34:
+        if buf[j] == 92:
+            plain = False
+            j += 2
+        else:
+            plain = plain and buf[j] < 128
+            j += 1
+    return min(j, n - 1) + 1, plain and j < n
+
+
+@nb.njit(cache=True, nogil=True)
+def _skim(buf, i, count):
+    """Past the value at ``i`` (a bracket's, up to its match; a string; a token), and, with
+    ``count``, how many elements the list that ``i`` is inside has from ``i`` on (then it
+    returns just past that list's closing bracket). -1 where the bytes end first. A compare
+    or four a byte: the markers are most of a frame."""
+    n, depth, items = buf.shape[0], 0, 1
+    c = buf[i]
+    if not count and c != 123 and c != 91:  # a scalar
+        if c == 34:
+            return _quote_end(buf, i)[0], 0
+        while i < n and not _token_end(buf[i]):
+            i += 1
+        return i, 0
+    while i < n:
+        c = buf[i]
+        if c == 123 or c == 91:
+            depth += 1
+        elif c == 125 or c == 93:
+            depth -= 1
+            if depth == 0 and not count:
+                return i + 1, 0
+            if depth < 0:
+                return i + 1, items
+        elif c == 44:
+            items += depth == 0
+        elif c == 34:
+            i = _quote_end(buf, i)[0] - 1
+        i += 1
+    return -1, 0
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _token_end(c):
+    return (c == 44 or c == 93 or c == 125 or c == 32 or c == 10 or c == 13 or c == 9
+            or c == 58)  # fmt: skip
+
+
+@nb.njit(cache=True, nogil=True)
+def _shallow(buf, head, k_rig, k_seq, k_t, k_pouches, k_pouch, limit):
+    """A rig frame's envelope spans (into ``head``: rig, seq, t_ns values, [a, b) each) and
+    its first ``limit`` rows: (status, n, spans (n, 2), ids joined by NUL, rows unread).
+    Status 1: not read here (not an object; a key or an id with an escape or twice;
+    ``pouches`` not a list; bytes that end too soon); :data:`_TOO_MANY`: over
+    :data:`MAX_RIG_POUCHES` rows."""
+    n = buf.shape[0]
+    cap = min(MAX_RIG_POUCHES, limit, n // 2 + 1)
+    spans = np.empty((cap, 2), dtype=np.int64)
+    idbuf = np.empty(n, dtype=np.uint8)
+    bad = (1, 0, spans[:0], idbuf[:0], 0)
+    count, idlen, unread, seen = 0, 0, 0, 0
+    i = _ws(buf, 0)
+    if i >= n or buf[i] != 123:
+        return bad
+    i = _ws(buf, i + 1)
+    while True:
+        if i >= n or buf[i] != 34:
+            return bad
+        a = i + 1
+        i, plain = _quote_end(buf, i)
+        if not plain:
+            return bad
+        b = i - 1
+        i = _ws(buf, i)
+        if i >= n or buf[i] != 58:
+            return bad
+        i = _ws(buf, i + 1)
+        if i >= n:
+            return bad
+        field = 1 if _is(buf, a, b, k_rig) else 2 if _is(buf, a, b, k_seq) else 0
+        if not field:
+            field = 4 if _is(buf, a, b, k_t) else 8 if _is(buf, a, b, k_pouches) else 0
+        if field & seen:
+            return bad
+        seen |= field
+        if field == 8:
+            if buf[i] != 91:
+                return bad
+            i = _ws(buf, i + 1)
+            empty = i < n and buf[i] == 93
+            if empty:
+                i += 1
+            while not empty:  # the rows, until the list's end
+                if i >= n:
+                    return bad
+                if count == limit:
+                    i, unread = _skim(buf, i, True)
+                    if i < 0:
+                        return bad
+                    break
+                if count == MAX_RIG_POUCHES:
+                    return _TOO_MANY, 0, spans[:0], idbuf[:0], 0
+                if count:
+                    idbuf[idlen] = 0
+                    idlen += 1
+                spans[count, 0] = i
+                if buf[i] == 123:  # an object: its keys, for a "pouch" string
+                    i = _ws(buf, i + 1)
+                    has_id = False
+                    while i < n and buf[i] != 125:
+                        if buf[i] != 34:
+                            return bad
+                        a = i + 1
+                        i, plain = _quote_end(buf, i)
+                        b = i - 1
+                        i = _ws(buf, i)
+                        if not plain or i >= n or buf[i] != 58:
+                            return bad
+                        i = _ws(buf, i + 1)
+                        if i >= n:
+                            return bad
+                        if _is(buf, a, b, k_pouch):
+                            if has_id:
+                                return bad
+                            has_id = True
+                            if buf[i] == 34:
+                                e, plain = _quote_end(buf, i)
+                                if not plain:
+                                    return bad
+                                for k in range(i + 1, e - 1):
+                                    idbuf[idlen] = buf[k]
+                                    idlen += 1
+                        i, _ = _skim(buf, i, False)
+                        if i < 0:
+                            return bad
+                        i = _ws(buf, i)
+                        if i < n and buf[i] == 44:
+                            i = _ws(buf, i + 1)
+                    i += 1
+                else:
+                    i, _ = _skim(buf, i, False)
+                    if i < 0:
+                        return bad
+                spans[count, 1] = min(i, n)
+                count += 1
+                i = _ws(buf, i)
+                if i < n and buf[i] == 44:
+                    i = _ws(buf, i + 1)
+                elif i < n and buf[i] == 93:
+                    i += 1
+                    break
+                else:
+                    return bad
+            if count + unread > MAX_RIG_POUCHES:
+                return _TOO_MANY, 0, spans[:0], idbuf[:0], 0
+        else:
+            j, _ = _skim(buf, i, False)
+            if j < 0 or j == i:
+                return bad
+            if field:
+                k = 0 if field == 1 else 1 if field == 2 else 2
+                head[2 * k], head[2 * k + 1] = i, j
+            i = j
+        i = _ws(buf, i)
+        if i < n and buf[i] == 44:
+            i = _ws(buf, i + 1)
+            continue
+        if i < n and buf[i] == 125 and _ws(buf, i + 1) == n and seen == 15:
+            return 0, count, spans[:count], idbuf[:idlen], unread
+        return bad

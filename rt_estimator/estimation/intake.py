@@ -171,6 +171,18 @@ class IntakeOptions:
     """What every source shares (``admit_burst`` at once): however many sources there are,
     new pouches cost at most 8 × 0.3 ms a tick. Five rigs of 200 are served in full
     1.3 s after their first tick, a rig of 100 in 0.2 s."""
+    newcomer_cpu: float = 0.2
+    """The share of a core a rig serving no settled pouch yet may spend on refusals (live,
+    as the daemon measures its ticks, :meth:`Intake.charge_rig`); beyond it its ticks are
+    refused unread (``admission_rate``). A tick of 4096 junk ids costs 2–5 ms in the daemon,
+    a third of a core or more at 120 Hz; a rig given every pouch it lists spends nothing."""
+    shared_newcomer_cpu: float = 0.3
+    """What all such rigs share (a new rig name's first tick draws on this only): whatever
+    a flood sends, under however many names, it costs at most this, and a rig that serves a
+    settled pouch is never refused for it."""
+    newcomer_cpu_burst_s: float = 0.03
+    """What may be spent at once before those shares apply: a larger burst lets a flood's
+    first ticks delay a served rig's (bench_flood)."""
 
     @property
     def source_pouches(self) -> int:
@@ -243,7 +255,7 @@ class Batch:
     left_out: int = 0
     """A rig frame's rows refused unread (``admission_rate``): not among ``pouches``."""
     left_out_pouches: list[str] = field(default_factory=list)
-    """Their pouches (each once)."""
+    """Their pouches, each once, as far as they were read (the first rows of the tick)."""
 
     slots = property(lambda self: self.ints[0])
     seq = property(lambda self: self.ints[1])
@@ -421,6 +433,8 @@ class Intake:
         """What sources with no settled pouch yet draw on too."""
         self._total_budget = _Budget()
         """What every source draws on too."""
+        self._shared_cpu = _CpuShare()
+        """The CPU rigs with no settled pouch yet share (their own shares are their _Rig's)."""
         self._rigs: OrderedDict[str, _Rig] = OrderedDict()
         """What each rig's last tick taught (bounded: ``options.max_rigs``)."""
         self._rig_keys: dict[str, str | None] = {}
@@ -510,15 +524,11 @@ class Intake:
         tick's stamp gets the per-pouch frames' checks (``future``, ``stale``; an empty
         tick also ``duplicate``, ``out_of_order``, ``backwards`` against the rig's last).
         """
-        rig = self._rig_keys.get(key_expr, self._rig_keys)
-        if rig is self._rig_keys:
-            if len(self._rig_keys) >= _KEYS:
-                self._rig_keys.clear()
-            parsed = parse_rig_key(key_expr)
-            rig = parsed[0] if parsed and parsed[1] == "markers" else None
-            self._rig_keys[key_expr] = rig
+        rig = self._rig_of(key_expr)
         if rig is None:
             return self._reject("bad_key", f"a rig frame on {key_expr!r}")
+        if shed := self.sheds(key_expr, now_ns):
+            return shed
         left, left_out = 0, []
         known = self._rigs.get(rig)
         if now_ns and (known is None or not known.budget.established):
@@ -541,33 +551,83 @@ class Intake:
         if left and isinstance(batch, Batch):
             batch.left_out, batch.left_out_pouches = left, left_out
             src.waiting.update(left_out)
+        if isinstance(batch, Batch) and not src.budget.established:
+            rows = len(batch.pouches) + left
+            refused = left + (int(np.count_nonzero(batch.code)) if batch.events else 0)
+            src.refused_share = refused / rows if rows else 1.0
         return batch
+
+    def sheds(self, key_expr: str, now_ns: int) -> Rejected | None:
+        """A rig frame's refusal before it is read (``admission_rate``), if its rig serves
+        no settled pouch yet and is over its CPU share (live only): the daemon asks before
+        it copies the frame out of the bus, :meth:`judge_rig` again."""
+        rig = self._rig_of(key_expr)
+        known = None if rig is None else self._rigs.get(rig)
+        if not now_ns or rig is None or (known is not None and known.budget.established):
+            return None
+        if self._cpu_allows(known, now_ns):
+            return None
+        why = "a tick refused unread (no settled pouch yet, over its CPU share)"
+        return self._reject("admission_rate", f"rig {rig!r}: {why}")
+
+    def _rig_of(self, key_expr: str) -> str | None:
+        rig = self._rig_keys.get(key_expr, self._rig_keys)
+        if rig is self._rig_keys:
+            if len(self._rig_keys) >= _KEYS:
+                self._rig_keys.clear()
+            parsed = parse_rig_key(key_expr)
+            rig = parsed[0] if parsed and parsed[1] == "markers" else None
+            self._rig_keys[key_expr] = rig
+        return rig
+
+    def charge_rig(self, key_expr: str, seconds: float) -> None:
+        """What a rig's tick cost to serve (the daemon's measure, decode to publish): a rig
+        that serves no settled pouch yet spends from its CPU share (``newcomer_cpu``) the
+        part of it its refused rows stand for. A rig starting whole is given every pouch
+        it lists and spends nothing; a flood's tick, nearly all refused, spends all of it."""
+        src = self._rigs.get(self._rig_keys.get(key_expr) or "")
+        if src is not None and not src.budget.established:
+            spent = seconds * src.refused_share
+            src.cpu.tokens -= spent
+            self._shared_cpu.tokens -= spent
+
+    def _cpu_allows(self, src: _Rig | None, now_ns: int) -> bool:
+        """May a tick of ``src`` (None: a rig never heard of), serving no settled pouch, be
+        read? Both its own CPU share and the one such rigs share have some left."""
+        opts = self.options
+        burst = opts.newcomer_cpu_burst_s
+        shared = self._shared_cpu.allows(now_ns, opts.shared_newcomer_cpu, burst)
+        return shared and (src is None or src.cpu.allows(now_ns, opts.newcomer_cpu, burst))
 
     def _leave_out(self, rig: str, payload: bytes, now_ns: int) -> tuple[bytes, int, list[str]]:
         """A tick of a rig that serves no settled pouch yet, with only the rows it can be
-        served for now: its pouches, and new ones up to its admission budget (those waiting
-        first). The rest are refused (``admission_rate``) unread: a flood of new ids costs
-        about a microsecond a row, not the 5 µs of reading each in full. Returns the tick to
-        read, the rows left out and their pouches."""
-        rows = rig_rows(payload)
+        served for now: of its first rows (as many as it holds slots, its budget and a few
+        more: a rig lists its pouches in one order), its pouches and new ones up to its
+        admission budget, those waiting first. The rest are refused (``admission_rate``)
+        unread: a tick of 4096 new ids costs a skim of its bytes, not 4096 frames. Returns
+        the tick to read, the rows left out and the pouches of those read (each once)."""
+        src = self._rig(rig)
+        src.refused_share = 1.0  # until the tick is judged: a frame refused whole is all refusal
+        grant = self._grant(src.budget, rig, now_ns)
+        rows = rig_rows(payload, self._held[rig] + grant + 8)
         if rows is None or rows.rig != rig or _stamp(self._params, rows.t_ns, now_ns):
             return payload, 0, []  # read whole: the frame's own answer says what is wrong
-        get, ids = self._slot_of.get, rows.ids
-        new = list(dict.fromkeys(p for p in ids if isinstance(p, str) and get(p) is None))
-        src = self._rig(rig)
-        grant = self._grant(src.budget, rig, now_ns)
-        if len(new) <= grant:
+        ids = rows.ids
+        listed = set(ids)
+        listed.discard("")
+        held = listed.intersection(self._slot_of)
+        new = listed - held
+        if len(new) <= grant and not rows.unread:
             return payload, 0, []
-        waiting = src.waiting  # first in line, then in the tick's order, as _admit_many
-        order = [p for p in new if p in waiting] + [p for p in new if p not in waiting]
-        chosen = set(order[:grant])
-        # Kept: the pouches it holds and those chosen. A row without an id of any kind is
-        # left out too: under a flood it is read for nothing.
-        keep = [i for i, p in enumerate(ids)
-                if isinstance(p, str) and (p in chosen or get(p) is not None)]  # fmt: skip
-        left = len(ids) - len(keep)
+        chosen = _in_line(ids, new & src.waiting, grant)  # first in line, as _admit_many
+        chosen += _in_line(ids, new.difference(chosen), grant - len(chosen))
+        # Kept: the pouches it holds and those chosen. A row without a valid id is left out
+        # too: under a flood it is read for nothing.
+        keep = _rows_of(ids, held.union(chosen), len(listed) + ids.count("") < len(ids))
+        left = len(ids) - len(keep) + rows.unread
         self._tally[_ADMISSION_RATE] += left
-        return rows.subset(keep), left, order[grant:]
+        rest = new.difference(chosen)
+        return rows.subset(keep), left, _in_line(ids, rest, len(rest))
 
     def _rig(self, rig: str) -> _Rig:
         rigs = self._rigs
@@ -1144,6 +1204,32 @@ class Intake:
         return Rejected(reason, detail, pouch)
 
 
+def _in_line(ids: list[str], among: set[str], n: int) -> list[str]:
+    """The first ``n`` of ``among`` in the order ``ids`` lists them, each once."""
+    out: list[str] = []
+    if n <= 0 or not among:
+        return out
+    if n >= len(among):  # all of them: a pass in C
+        return list(dict.fromkeys(filter(among.__contains__, ids)))
+    taken: set[str] = set()
+    for p in ids:
+        if p in among and p not in taken:
+            taken.add(p)
+            out.append(p)
+            if len(out) == n:
+                break
+    return out
+
+
+def _rows_of(ids: list[str], want: set[str], repeated: bool) -> list[int]:
+    """The rows (ascending) whose id is in ``want``; ``repeated``: some id is listed twice."""
+    if not want:
+        return []
+    if not repeated and len(want) <= 32:  # a C search each beats a Python pass over ids
+        return sorted(ids.index(p) for p in want)
+    return [i for i, p in enumerate(ids) if p in want]
+
+
 @dataclass(slots=True)
 class _Budget:
     """A source's admission budget (a token bucket): new pouches it may still be given
@@ -1161,6 +1247,20 @@ class _Budget:
         return int(self.tokens)
 
 
+@dataclass(slots=True)
+class _CpuShare:
+    """A CPU budget for rigs serving no settled pouch yet: seconds that may still be spent."""
+
+    tokens: float = math.inf
+    at_ns: int = 0
+
+    def allows(self, now_ns: int, share: float, burst_s: float) -> bool:
+        refill = (now_ns - self.at_ns) * 1e-9 * share
+        self.tokens = min(burst_s, self.tokens + max(refill, 0.0))
+        self.at_ns = now_ns
+        return self.tokens > 0.0
+
+
 @dataclass(slots=True, eq=False)
 class _Rig:
     """What a rig's last tick taught the intake: its clock, and its pouches' slots (reused
@@ -1169,6 +1269,9 @@ class _Rig:
     name: str
     seq: int = -1
     t_ns: int = 0
+    cpu: _CpuShare = field(default_factory=_CpuShare)
+    refused_share: float = 1.0
+    """Of its last tick's rows, the part refused (what :meth:`Intake.charge_rig` charges)."""
     ids: bytes = b"\1"
     generation: int = -1
     slots: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))

@@ -342,12 +342,23 @@ class Daemon:
             self._publish_estimates(self.estimator.estimates(stepped), received_ns)
 
     def _rig(self, sample: zenoh.Sample, received_ns: int) -> None:
+        began = time.perf_counter()
+        key_expr = str(sample.key_expr)
+        try:
+            self._serve_rig(key_expr, sample, received_ns)
+        finally:  # what the tick cost, from a rig's CPU share while it serves no settled pouch
+            with self._lock:
+                self.estimator.intake.charge_rig(key_expr, time.perf_counter() - began)
+
+    def _serve_rig(self, key_expr: str, sample: zenoh.Sample, received_ns: int) -> None:
         clock = self.stage_clock
         clock.start()
-        key_expr, est = str(sample.key_expr), self.estimator
+        est = self.estimator
         with self._lock:
             self._take_heater_commands()
-            batch = est.intake.judge_rig(key_expr, sample.payload.to_bytes(), time.time_ns())
+            now = time.time_ns()
+            batch = est.intake.sheds(key_expr, now) or est.intake.judge_rig(
+                key_expr, sample.payload.to_bytes(), now)  # fmt: skip
             clock.lap()
             st = None if isinstance(batch, Rejected) else est.step(batch)
         if st is None:
