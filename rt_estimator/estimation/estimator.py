@@ -28,6 +28,7 @@ from ..bus.messages import (
     RigPouch,
     encode,
 )
+from ..bus.rigframe import rig_rows
 from ..core.geometry import volume_per_mm
 from ..core.model import Model
 from ..core.streaming import StreamingModel
@@ -176,6 +177,7 @@ class Estimator:
                 raise RuntimeError(f"warm-up rig frame {k} refused")
             encode(scratch.rig_estimate("warm-up", stepped, markers=True))
             scratch.estimates(stepped)
+        rig_rows(encode(rig), 0)  # the scanner a live newcomer rig's ticks are read with
 
     def pouch_state(self, pouch: str) -> PouchState | None:
         """A copy of one pouch's reservoir state and pose (None: not seen, or reset since its
