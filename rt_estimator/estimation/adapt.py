@@ -276,14 +276,16 @@ def _observe(slots, frames, markers, heater, ring, t, poses, rest_l, left, direc
                 z_r[s, i, 3 * k + a] = u[3 * k + a] = (v - rest_l[s, 3 * k + a]) / scale[3 * k + a]
         if scale.shape[0] > N_COORDS:
             u[N_COORDS] = heater[j] / scale[N_COORDS]
-        if measured and seq % every == 0 and last[s] == j:
-            fi = (seq // every) % f_ring
+        # Features every ``every`` frames, each slot at its own phase (seq + s): a tick of a
+        # large rig takes a 1/every of its pouches' features, not all of them every 16th.
+        if measured and (seq + s) % every == 0 and last[s] == j:
+            fi = ((seq + s) // every) % f_ring
             fseq_r[s, fi], fepoch_r[s, fi] = seq, epoch[s]
             _features(ring, t, s, u, left, direct, work, f_r[s, fi])
         o = seq - h_max
-        if o < 0 or o % every != 0:
+        if o < 0 or (o + s) % every != 0:
             continue
-        fi, io, e = (o // every) % f_ring, o % ring_n, epoch[s]
+        fi, io, e = ((o + s) // every) % f_ring, o % ring_n, epoch[s]
         if fseq_r[s, fi] != o or fepoch_r[s, fi] != e:
             continue
         complete = seq_r[s, io] == o and epoch_r[s, io] == e and good_r[s, io]
