@@ -139,6 +139,24 @@ def test_the_heater_reaches_the_model_input(model):
     assert a.predictions[0].height_mm != b.predictions[0].height_mm
 
 
+def test_the_first_heater_command_compiles_nothing(model):
+    """The intake's kernel sees the heater states as one array type with commands or
+    without: a writable array once compiled it a second time on the frames thread when the
+    first command came, a 1.5–2 s stall on a fresh machine (the demo's p99 was 1.1–1.6 s)."""
+    from inspect import signature
+
+    from rt_estimator.estimation import intake
+
+    arg = list(signature(intake._judge.py_func).parameters).index("heater")
+    est = Estimator(model, KNOWN)
+    est.warm()
+    for i, m, _ in twin_frames(40):
+        if i == 20:
+            est.heater.add("p1", 0, 1.0)
+        assert not isinstance(est.process("lpm/p1/markers", payload("p1", i, m)), Rejected)
+    assert {sig[arg].mutable for sig in intake._judge.signatures} == {False}
+
+
 coords = st.one_of(st.floats(-50, 50), st.floats(), st.sampled_from([1e7, -1e7, 0.0]))
 row = st.one_of(st.none(), st.lists(coords, min_size=3, max_size=3))
 

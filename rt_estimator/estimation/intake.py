@@ -877,7 +877,11 @@ class Intake:
                 out.flags.writeable = False
             return out
         of = self.options.heater_of
-        return track.states([of.get(p, p) for p in pouches] if of else pouches, t_ns)
+        out = track.states([of.get(p, p) for p in pouches] if of else pouches, t_ns)
+        # Read-only as the array above: one type for _judge, else its second compile runs on
+        # the frames thread when the first heater command comes (2 s on a fresh machine).
+        out.flags.writeable = False
+        return out
 
     def _watched(self, i: int, s: int, ev: int, flags: np.ndarray) -> None:
         """Row ``i``'s frame made slot ``s``'s watch report ``ev``; each change of what is
