@@ -623,7 +623,8 @@ class Intake:
         chosen += _in_line(ids, new.difference(chosen), grant - len(chosen))
         # Kept: the pouches it holds and those chosen. A row without a valid id is left out
         # too: under a flood it is read for nothing.
-        keep = _rows_of(ids, held.union(chosen), len(listed) + ids.count("") < len(ids))
+        kept = held.union(chosen)
+        keep = [i for i, p in enumerate(ids) if p in kept]
         left = len(ids) - len(keep) + rows.unread
         self._tally[_ADMISSION_RATE] += left
         rest = new.difference(chosen)
@@ -1209,29 +1210,9 @@ class Intake:
 
 
 def _in_line(ids: list[str], among: set[str], n: int) -> list[str]:
-    """The first ``n`` of ``among`` in the order ``ids`` lists them, each once."""
-    out: list[str] = []
-    if n <= 0 or not among:
-        return out
-    if n >= len(among):  # all of them: a pass in C
-        return list(dict.fromkeys(filter(among.__contains__, ids)))
-    taken: set[str] = set()
-    for p in ids:
-        if p in among and p not in taken:
-            taken.add(p)
-            out.append(p)
-            if len(out) == n:
-                break
-    return out
-
-
-def _rows_of(ids: list[str], want: set[str], repeated: bool) -> list[int]:
-    """The rows (ascending) whose id is in ``want``; ``repeated``: some id is listed twice."""
-    if not want:
-        return []
-    if not repeated and len(want) <= 32:  # a C search each beats a Python pass over ids
-        return sorted(ids.index(p) for p in want)
-    return [i for i, p in enumerate(ids) if p in want]
+    """The first ``n`` of ``among`` in the order ``ids`` lists them, each once (``ids`` are a
+    tick's first rows only: a pass over them is cheap)."""
+    return list(dict.fromkeys(p for p in ids if p in among))[: max(n, 0)]
 
 
 @dataclass(slots=True)
