@@ -7,9 +7,11 @@ fed at 120 Hz the same frames with the same capture stamps: rig ``r`` carries th
 pouch ``p1`` from the start and ``p2`` from halfway (a pouch that starts during the flood).
 
 - **quiet**: nothing else.
-- **junk N**: from the second second (p1 is served by then), a rig ``junk`` beside it,
-  listing N new pouch ids a tick, never listed before. A neighbour cannot put pouches into
-  rig ``r``'s own frames; tests/test_rigframe.py checks that case, offline.
+- **junk N**: from the second second (p1 is served by then), a neighbour's process
+  publishes a rig ``junk`` beside it, listing N new pouch ids a tick, never listed before,
+  each tick 1 ms ahead of rig ``r``'s: it is being read when ``r``'s comes in. A neighbour
+  cannot put pouches into rig ``r``'s own frames; tests/test_rigframe.py checks that case,
+  offline.
 - **names**: from the second second, ``--names`` empty frames a tick, each from a rig name
   never seen before.
 
@@ -23,6 +25,8 @@ within 1 s?). Writes ``bench/results/flood.json`` and ``flood.md``.
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -41,9 +45,54 @@ FPS = 120
 DT = 1_000_000_000 // FPS
 LEAD = FPS
 """Ticks of rig ``r`` alone before a flood starts: p1 is a pouch already served."""
+AHEAD_NS = 1_000_000
+"""How long before the served rig's tick the neighbour's is sent: it is being read when
+the served one comes in."""
+
+
+def role_estimator(stages: str, argv: list[str]) -> int:
+    """``rt-estimator run ARGV`` with the stage clock on (a tick served on the rigs thread:
+    received, judged, …, put); its table saved at exit."""
+    from rt_estimator.cli.main import main as cli
+    from rt_estimator.ops.stages import StageClock
+    from rt_estimator.services.daemon import Daemon
+
+    Daemon.stage_clock = clock = StageClock()
+    code = cli(["run", *argv])
+    np.save(stages, clock.table())
+    return code
+
+
+def role_neighbour(hub: str, junk: int, first: int, ticks: int, wall0: int, row: str) -> int:
+    """A neighbour's process: rig ``junk``, ``junk`` new pouch ids a tick (rows of ``row``'s
+    markers) from tick ``first`` to ``ticks``, each sent ``AHEAD_NS`` before the served
+    rig's tick of the same number (paced on the wall clock from ``wall0``)."""
+    import zenoh
+
+    from rt_estimator.bus.session import BusOptions, open_session
+
+    # The tick's rows, cut where its number goes (the flood's own cost is not ours to
+    # measure: a join a tick): ids j<tick>-<i>, never listed before.
+    pieces = b"".join(b',{"pouch":"j\0-%d","markers":%s}' % (i, row.encode()) for i in range(junk))
+    pieces = pieces[1:].split(b"\0")
+    with open_session(BusOptions(connect=(hub,), explicit=frozenset({"connect"}))) as bus:
+        pub = bus.declare_publisher("lpm/rig/junk/markers",
+                                    congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        for k in range(first, ticks):
+            t_ns = wall0 + k * DT
+            wait = (t_ns - AHEAD_NS - time.time_ns()) / 1e9
+            if wait > 0:
+                time.sleep(wait)
+            pub.put(_frame("junk", k, t_ns, [str(k).encode().join(pieces)]))
+    return 0
 
 
 def main() -> int:
+    if sys.argv[1:2] == ["--role-estimator"]:
+        return role_estimator(sys.argv[2], sys.argv[3:])
+    if sys.argv[1:2] == ["--role-neighbour"]:
+        hub, junk, first, ticks, wall0, row = sys.argv[2:8]
+        return role_neighbour(hub, int(junk), int(first), int(ticks), int(wall0), row)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase (20)")
     ap.add_argument("--junk", default="1024,4096", help="junk ids a tick, per junk phase")
@@ -65,6 +114,7 @@ def main() -> int:
             p: r["estimates"][p] == quiet["estimates"][p] for p in ("p1", "p2")
         }
         r["p99_vs_quiet"] = r["latency_us"]["p99"] / quiet["latency_us"]["p99"]
+        r["own_p99_vs_quiet"] = r["receive_publish_us"]["p99"] / quiet["receive_publish_us"]["p99"]
     for r in results.values():
         del r["estimates"]  # compared above; 2 × ticks documents are no result
     rows = [
@@ -76,6 +126,8 @@ def main() -> int:
             round(r["latency_us"]["p50"]),
             round(r["latency_us"]["p99"]),
             f"{r['p99_vs_quiet']:.2f}×",
+            round(r["receive_publish_us"]["p99"]),
+            f"{r['own_p99_vs_quiet']:.2f}×",
             f"{r['cpu_per_s']:.2f}",
             f"{r['status_answered']} / {r['status_asked']} (max {r['status_max_ms']:.0f} ms)",
             f"{r['rss_mib'][0]:.0f} → {r['rss_mib'][1]:.0f}",
@@ -87,16 +139,22 @@ def main() -> int:
 A fresh daemon per phase, the shipped model (`{args.model.name}`), {args.seconds:g} s of
 rig `r` at {FPS} Hz: `p1` from the first tick, `p2` from tick {ticks // 2}. From tick {LEAD}
 (p1 is served by then), junk phases add a rig `junk` listing N new pouch ids a tick (each
-row with p1's markers, about 330 bytes: 1.35 MB a tick at 4096); the names phase
-adds {args.names} empty frames a tick from rig names never seen before. "identical": p1's
-and p2's estimates equal the quiet phase's, every field but the publish time (stamps taken
-from the phase's start). Latency: p1's capture (= its scheduled send) → publish, µs, from
-tick {LEAD} on in every phase (the publisher's own lateness is in the JSON, `send_late_us`).
+row with p1's markers, about 330 bytes: 1.35 MB a tick at 4096), from a neighbour's
+process, each tick 1 ms ahead of rig `r`'s; the names phase adds {args.names} empty frames a
+tick from rig names never seen before. "identical": p1's and p2's estimates equal the quiet
+phase's, every field but the publish time (stamps taken from the phase's start).
+
+Latency, µs, from tick {LEAD} on in every phase: p1's capture (= its scheduled send) →
+publish, and "ours", rig `r`'s tick from the daemon's receive to its last put (the stage
+clock, as in bench_latency): what the daemon costs. The difference is the bus: this
+process is the hub, on the same cores as the daemon and the neighbour (the publisher's
+own lateness is in the JSON, `send_late_us`).
 CPU: the daemon's CPU-seconds per second, from the first tick until p1's last estimate (a
 backlog counts). Status: queries every 0.5 s, answered within 1 s.
 
 {table(["phase", "p1 estimates", "p2 estimates", "identical", "p50 µs", "p99 µs",
-        "p99 vs quiet", "CPU s/s", "status answered", "RSS MiB", "refused (daemon)"], rows)}
+        "p99 vs quiet", "ours p99 µs", "ours vs quiet", "CPU s/s", "status answered",
+        "RSS MiB", "refused (daemon)"], rows)}
 
 Target (issue 24): under any flood, a served pouch's estimates identical to a quiet run's,
 none lost, its p99 within 2× of the quiet run's, and status answered.
@@ -142,7 +200,6 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         free_port,
         query_one,
         rss_mib,
-        start_daemon,
         wait_alive,
         wait_for,
     )
@@ -151,10 +208,6 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
     join, lead = ticks // 2, LEAD
     hub = f"tcp/127.0.0.1:{free_port()}"
     rest = msgspec.json.encode(next(m for m in served["p1"] if None not in m))
-    # The junk tick's rows, cut where the tick's number goes (the flood's own cost is not
-    # ours to measure: a join a tick): ids j<tick>-<i>, never listed before.
-    pieces = b"".join(b',{"pouch":"j\0-%d","markers":%s}' % (i, rest) for i in range(junk))
-    pieces = pieces[1:].split(b"\0")
     procs = Procs()
     got: dict[str, list] = {"p1": [], "p2": []}
     late: list[int] = []
@@ -169,12 +222,21 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         subs = {p: bus.declare_subscriber(f"lpm/{p}/estimate", zenoh.handlers.FifoChannel(1 << 20))
                 for p in got}  # fmt: skip
         try:
-            d = start_daemon(procs, hub, model, "--config", str(config))
+            stages = Path(tmp) / "stages.npy"
+            d = subprocess.Popen(
+                [sys.executable, __file__, "--role-estimator", str(stages), "--model",
+                 str(model), "--connect", hub, "--name", "est", "--config", str(config)],
+                cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"}, text=True,
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+            procs.procs.append(d)
             assert wait_alive(bus), "the daemon did not come up"
             block = zenoh.CongestionControl.BLOCK
             pub_r = bus.declare_publisher("lpm/rig/r/markers", congestion_control=block)
-            pub_j = bus.declare_publisher("lpm/rig/junk/markers", congestion_control=block)
-            time.sleep(1.0)
+            wall0 = time.time_ns() + 3_000_000_000  # the neighbour is up by then
+            if junk:
+                procs.procs.append(subprocess.Popen(
+                    [sys.executable, __file__, "--role-neighbour", hub, str(junk), str(lead),
+                     str(ticks), str(wall0), rest.decode()], cwd=ROOT))  # fmt: skip
             stop = threading.Event()
 
             def ask_status() -> None:
@@ -186,21 +248,20 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
                         status_ms.append((time.monotonic() - t) * 1e3)
 
             asker = threading.Thread(target=ask_status, daemon=True)
+            time.sleep(max(0.0, (wall0 - time.time_ns()) / 1e9))
             cpu0, rss0 = cpu_seconds(d.pid), rss_mib(d.pid)
-            mono0, wall0 = time.monotonic(), time.time_ns()
+            mono0 = time.monotonic()
             asker.start()
             for k in range(ticks):
-                wait = mono0 + k * DT / 1e9 - time.monotonic()
+                t_ns = wall0 + k * DT
+                wait = (t_ns - time.time_ns()) / 1e9
                 if wait > 0:
                     time.sleep(wait)
-                t_ns = wall0 + k * DT
                 late.append(time.time_ns() - t_ns)
                 rows = [_row(b"p1", msgspec.json.encode(served["p1"][k]))]
                 if k >= join:
                     rows.append(_row(b"p2", msgspec.json.encode(served["p2"][k])))
                 pub_r.put(_frame("r", k, t_ns, rows))
-                if junk and k >= lead:
-                    pub_j.put(_frame("junk", k, t_ns, [str(k).encode().join(pieces)]))
                 for n in range(names if k >= lead else 0):
                     bus.put(f"lpm/rig/n{k}x{n}/markers", _frame(f"n{k}x{n}", k, t_ns, []))
             sent_s = time.monotonic() - mono0
@@ -212,8 +273,11 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
             asker.join(3)
             status = decode(Status, query_one(bus, "lpm/@estimator/est/status", timeout=5.0))
             assert procs.stop(d) == 0
+            clock = np.load(stages)
         finally:
             procs.close()
+    clock = clock[clock[:, 0] >= lead]  # rig r's ticks served on the rigs thread (seq, t_ns, …)
+    own = (clock[:, -1] - clock[:, 3]) / 1e3  # received → every put returned, µs
     p1 = got["p1"]
     lat = np.array([(e.publish_ns - e.t_ns) / 1e3 for e in p1 if e.seq >= lead] or [0.0])
     plain = {p: [msgspec.structs.replace(e, publish_ns=0, t_ns=e.t_ns - wall0) for e in v]
@@ -229,8 +293,8 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         "p2_none_lost_after": bool(got["p2"])
         and [e.seq for e in got["p2"]] == list(range(got["p2"][0].seq, ticks)),
         "estimates": {p: [msgspec.json.encode(e).decode() for e in v] for p, v in plain.items()},
-        "latency_us": {q: float(np.percentile(lat, v)) for q, v in (("p50", 50), ("p99", 99))}
-        | {"max": float(lat.max())},
+        "latency_us": _quantiles(lat) | {"max": float(lat.max())},
+        "receive_publish_us": _quantiles(own),
         "send_late_us": {
             q: float(np.percentile(late, v)) / 1e3 for q, v in (("p50", 50), ("p99", 99))
         },
@@ -244,6 +308,10 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
         "daemon_receive_p99_us": status.receive_latency.p99_us,
         "daemon_latency_p99_us": status.latency.p99_us,
     }
+
+
+def _quantiles(us: np.ndarray) -> dict[str, float]:
+    return {q: float(np.percentile(us, v)) for q, v in (("p50", 50), ("p99", 99))}
 
 
 def _drain(subs, got) -> int:

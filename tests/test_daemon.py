@@ -365,3 +365,67 @@ def test_heater_commands_take_the_key_s_pouch_and_the_rest_is_counted(
 
     assert wait_for(refused, 10), "both refusals are counted in Health"
     assert procs.stop(d, signal.SIGTERM) == 0
+
+
+def test_newcomer_ticks_keep_each_rigs_order_and_refuse_the_oldest_when_full():
+    """The ticks of rigs serving no settled pouch wait for their own thread; a rig with a
+    tick waiting has its next ones queued behind it, settled or not, and past ``size``
+    the oldest is refused (counted by the daemon), never a newer one."""
+    import threading
+
+    from rt_estimator.services.daemon import NewcomerTicks
+
+    refused: list[str] = []
+    settled = {"lpm/rig/a/markers"}
+    q = NewcomerTicks(refused.append, size=3)
+    is_settled = settled.__contains__
+    assert not q.take("lpm/rig/a/markers", "a0", 0, is_settled)  # settled, none waiting
+    assert q.take("lpm/rig/j/markers", "j0", 1, is_settled)
+    settled.add("lpm/rig/j/markers")  # settled while its tick j0 waits: j1 queues behind it
+    assert q.take("lpm/rig/j/markers", "j1", 2, is_settled)
+    assert q.take("lpm/rig/n/markers", "n0", 3, is_settled)
+    assert q.take("lpm/rig/n/markers", "n1", 4, is_settled)  # full: j0, the oldest, refused
+    assert refused == ["lpm/rig/j/markers"]
+    taken, queued = [], []
+    done = threading.Event()
+
+    def serve():
+        for _key, sample, received in q:
+            taken.append((sample, received))
+            if sample in ("n0", "n1"):  # j1 served: j's ticks are the rigs thread's again
+                queued.append(q.take("lpm/rig/j/markers", "j2", 5, is_settled))
+        done.set()
+
+    q.close()  # the iterator still yields those waiting, then ends
+    threading.Thread(target=serve, daemon=True).start()
+    assert done.wait(5)
+    assert taken == [("j1", 2), ("n0", 3), ("n1", 4)]
+    assert queued == [False, False]
+
+
+def test_newcomer_work_waits_for_the_slack_after_a_served_tick():
+    """The newcomers thread reads a flood's tick right after a served rig's tick, never
+    while one is being served; with no served rig lately it never waits."""
+    import threading
+
+    from rt_estimator.services.daemon import Slack
+
+    slack = Slack(window_s=0.003, lately_s=60.0, most_s=60.0)
+    slack.wait()  # nothing served yet: at once
+    slack.busy()
+    waited = threading.Event()
+
+    def newcomer():
+        slack.wait()
+        waited.set()
+
+    t = threading.Thread(target=newcomer, daemon=True)
+    t.start()
+    assert not waited.wait(0.2)  # a served tick is being served: the newcomer waits
+    slack.done()
+    assert waited.wait(5)  # and goes on once it is served
+    t.join(5)
+    after = Slack(window_s=60.0, lately_s=120.0, most_s=60.0)
+    after.busy()
+    after.done()
+    after.wait()  # within the window after a served tick: at once

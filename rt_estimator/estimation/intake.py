@@ -22,7 +22,7 @@ import numpy as np
 
 from ..bus.keys import parse_key, parse_rig_key
 from ..bus.messages import CENTRE, CORNERS, MarkerFrame, MessageError, decode
-from ..bus.rigframe import RigColumns, decode_rig, rig_rows
+from ..bus.rigframe import RigColumns, RigRows, decode_rig, rig_rows
 from ..core import orientation as ori
 from ..core.geometry import Calibration, calibrate, height, pouch_frame, to_global
 from ..core.orientation import BLOCK_MAX, RING, WATCH, OrientationOptions, flip, lift, watch_step
@@ -454,6 +454,10 @@ class Intake:
         out.update(self._other)
         return out
 
+    def refuse(self, reason: str, detail: str, pouch: str | None = None) -> Rejected:
+        """A frame the caller refuses for one of :data:`REJECTIONS` (counted as any)."""
+        return self._reject(reason, detail, pouch)
+
     def count(self, name: str, n: int = 1) -> None:
         """Count something the caller saw (e.g. ``internal_error``)."""
         self._other[name] += n
@@ -516,13 +520,17 @@ class Intake:
 
     # ---- many frames at once ---------------------------------------------------------------
 
-    def judge_rig(self, key_expr: str, payload: bytes, now_ns: int = 0) -> Batch | Rejected:
+    def judge_rig(
+        self, key_expr: str, payload: bytes, now_ns: int = 0, rows: RigRows | None = None
+    ) -> Batch | Rejected:
         """One rig frame (``lpm/rig/<rig>/markers``): every pouch of the tick, as a batch.
 
         Each pouch is judged on its own: a pouch that is not valid, or listed twice, is
         refused (``malformed``, ``duplicate``) and touches no slot; the others go on. The
         tick's stamp gets the per-pouch frames' checks (``future``, ``stale``; an empty
         tick also ``duplicate``, ``out_of_order``, ``backwards`` against the rig's last).
+        ``rows``: the tick's first rows scanned already (:meth:`rows_to_read`), if it is
+        one of a rig that serves no settled pouch yet.
         """
         rig = self._rig_of(key_expr)
         if rig is None:
@@ -532,7 +540,7 @@ class Intake:
         left, left_out = 0, []
         known = self._rigs.get(rig)
         if now_ns and (known is None or not known.budget.established):
-            payload, left, left_out = self._leave_out(rig, payload, now_ns)
+            payload, left, left_out = self._leave_out(rig, payload, now_ns, rows)
         try:
             cols = decode_rig(payload)
         except MessageError as exc:
@@ -599,7 +607,33 @@ class Intake:
         shared = self._shared_cpu.allows(now_ns, opts.shared_newcomer_cpu, burst)
         return shared and (src is None or src.cpu.allows(now_ns, opts.newcomer_cpu, burst))
 
-    def _leave_out(self, rig: str, payload: bytes, now_ns: int) -> tuple[bytes, int, list[str]]:
+    def rows_to_read(self, key_expr: str, now_ns: int) -> int | None:
+        """How many first rows of a rig's tick :meth:`judge_rig` would read now, if its rig
+        serves no settled pouch yet (None: it reads the whole tick). The daemon scans them
+        (:func:`rig_rows`, without the GIL) outside its lock, so that a flood's tick, read
+        on a thread of its own, holds up no served rig's."""
+        rig = self._rig_of(key_expr)
+        known = None if rig is None else self._rigs.get(rig)
+        if not now_ns or rig is None or (known is not None and known.budget.established):
+            return None
+        src = self._rig(rig)
+        return self._first_rows(src, self._grant(src.budget, rig, now_ns))
+
+    def _first_rows(self, src: _Rig, grant: int) -> int:
+        """How many first rows of ``src``'s tick to read: as far as its last tick's rows that
+        hold slots or were given them (a rig lists its pouches in one order; a flood's ids,
+        never listed again, then cost nothing), its budget and a few more."""
+        held = self._held[src.name]
+        return (held if src.rows_held < 0 else min(src.rows_held, held + grant)) + grant + 8
+
+    def serves_settled(self, key_expr: str) -> bool:
+        """Does this rig serve a settled pouch (its ticks are read whole, never shed)?"""
+        known = self._rigs.get(self._rig_of(key_expr) or "")
+        return known is not None and known.budget.established
+
+    def _leave_out(
+        self, rig: str, payload: bytes, now_ns: int, rows: RigRows | None = None
+    ) -> tuple[bytes, int, list[str]]:
         """A tick of a rig that serves no settled pouch yet, with only the rows it can be
         served for now: of its first rows (as many as it holds slots, its budget and a few
         more: a rig lists its pouches in one order), its pouches and new ones up to its
@@ -609,7 +643,8 @@ class Intake:
         src = self._rig(rig)
         src.refused_share = 1.0  # until the tick is judged: a frame refused whole is all refusal
         grant = self._grant(src.budget, rig, now_ns)
-        rows = rig_rows(payload, self._held[rig] + grant + 8)
+        if rows is None:
+            rows = rig_rows(payload, self._first_rows(src, grant))
         if rows is None or rows.rig != rig or _stamp(self._params, rows.t_ns, now_ns):
             return payload, 0, []  # read whole: the frame's own answer says what is wrong
         ids = rows.ids
@@ -618,6 +653,7 @@ class Intake:
         held = listed.intersection(self._slot_of)
         new = listed - held
         if len(new) <= grant and not rows.unread:
+            src.rows_held = len(ids)
             return payload, 0, []
         chosen = _in_line(ids, new & src.waiting, grant)  # first in line, as _admit_many
         chosen += _in_line(ids, new.difference(chosen), grant - len(chosen))
@@ -625,6 +661,7 @@ class Intake:
         # too: under a flood it is read for nothing.
         kept = held.union(chosen)
         keep = [i for i, p in enumerate(ids) if p in kept]
+        src.rows_held = keep[-1] + 1 if keep else 0
         left = len(ids) - len(keep) + rows.unread
         self._tally[_ADMISSION_RATE] += left
         rest = new.difference(chosen)
@@ -1266,6 +1303,9 @@ class _Rig:
     waiting: set[str] = field(default_factory=set)
     """Pouches refused for room on the last tick: first in line on this one."""
     budget: _Budget = field(default_factory=_Budget)
+    rows_held: int = -1
+    """Of its last tick read in part, the rows up to the last one holding a slot or given one
+    (−1: none read yet: as many as it holds slots)."""
 
 
 def _stamp(params: np.ndarray, t_ns: int, now_ns: int) -> int:

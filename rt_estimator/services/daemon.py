@@ -3,7 +3,8 @@
 Three phases — start (outputs, recorder, control threads), serve (inputs, then the
 liveliness token; SIGHUP reloads), stop (close the inputs, drain, final Health) — and
 threads that each do one thing, none inside a Zenoh callback: **frames** and **rigs** (the
-latency path: receive, take the heater commands waiting, estimate, publish), **control**
+latency path: receive, take the heater commands waiting, estimate, publish), **newcomers**
+(the ticks of rigs serving no settled pouch yet, a flood's among them, off that path), **control**
 (status and reload queries), **health**. Closing the input session is how it stops: the
 frames thread drains what is queued while the output session is still open to publish
 those last estimates.
@@ -14,10 +15,11 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import math
 import signal
 import threading
 import time
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -39,6 +41,7 @@ from ..bus.messages import (
     decode,
     encode,
 )
+from ..bus.rigframe import rig_rows
 from ..bus.session import BusOptions, bus_name, open_session
 from ..core.model import ModelError, load_model
 from ..estimation.calibration import (
@@ -143,7 +146,12 @@ class Daemon:
         self.notifier = notifier or Notifier()
         self.frames_beat = Heartbeat("frames")
         self.rigs_beat = Heartbeat("rigs")
-        self.watchdog = Watchdog(self.notifier, (self.frames_beat, self.rigs_beat))
+        self.newcomers_beat = Heartbeat("newcomers")
+        beats = (self.frames_beat, self.rigs_beat, self.newcomers_beat)
+        self.watchdog = Watchdog(self.notifier, beats)
+        # As many as the rig frames' ring holds: a start-up stall that ring rides out, so does this.
+        self._newcomers = NewcomerTicks(self._no_room, max(16, config.queue // 16))
+        self._slack = Slack()
         self.latency_histogram = LatencyHistogram()
         self.receive_latency_histogram = LatencyHistogram()
         self.last_health: Health | None = None
@@ -252,8 +260,8 @@ class Daemon:
         if c.rig_key:
             # A queued sample pins its receive buffer whatever its size; 1/16 of the queue (256
             # rig frames, 1 s of 2 rigs) rides out stalls that 64 did not (bench_capacity).
-            rigs = inputs.declare_subscriber(c.rig_key, ring(max(16, c.queue // 16)))
-            jobs.append((self._rigs_loop, rigs))
+            rigs = inputs.declare_subscriber(c.rig_key, ring(self._newcomers.size))
+            jobs += [(self._rigs_loop, rigs), (self._newcomers_loop,)]
         self._token = inputs.liveliness().declare_token(estimator_key(c.name))
         workers = _start_threads(*jobs)
         keys = " and ".join(k for k in (c.key, c.rig_key) if k)
@@ -306,13 +314,42 @@ class Daemon:
             beat.idle()
 
     def _rigs_loop(self, sub: zenoh.Subscriber) -> None:
-        """Rig frames: a rig's tick is one batch."""
-        beat = self.rigs_beat
+        """Rig frames: a rig's tick is one batch. The ticks of a rig that serves no settled
+        pouch yet (one starting, or a flood of new ids) go to the newcomers thread, so that
+        reading them never holds up a served rig's tick."""
+        beat, waiting, slack = self.rigs_beat, self._newcomers, self._slack
+        settled = self.estimator.intake.serves_settled
         beat.idle()
-        for sample in sub:
+        try:
+            for sample in sub:
+                beat.busy()
+                received, key_expr = time.time_ns(), str(sample.key_expr)
+                if not waiting.take(key_expr, sample, received, settled):
+                    slack.busy()
+                    self._guarded(self._rig, key_expr, sample, received)
+                    slack.done()
+                beat.idle()
+        finally:
+            waiting.close()
+
+    def _newcomers_loop(self) -> None:
+        """Ticks of rigs that serve no settled pouch yet, in arrival order, each in the slack
+        after a served rig's tick (:class:`Slack`)."""
+        beat, slack = self.newcomers_beat, self._slack
+        beat.idle()
+        for key_expr, sample, received in self._newcomers:
             beat.busy()
-            self._guarded(self._rig, sample, time.time_ns())
+            slack.wait()
+            self._guarded(self._rig, key_expr, sample, received, True)
             beat.idle()
+
+    def _no_room(self, key_expr: str) -> None:
+        """A newcomer rig's tick that waited too long: refused unread."""
+        why = f"a tick refused unread (no settled pouch yet, {self._newcomers.size} ticks waiting)"
+        with self._lock:
+            r = self.estimator.intake.refuse("admission_rate", f"{key_expr!r}: {why}")
+        self.frames_in += 1
+        self._refused(r)
 
     def _guarded(self, work: Callable, *args) -> None:
         try:
@@ -341,24 +378,40 @@ class Daemon:
                 self._refused(r)
             self._publish_estimates(self.estimator.estimates(stepped), received_ns)
 
-    def _rig(self, sample: zenoh.Sample, received_ns: int) -> None:
-        began = time.perf_counter()
-        key_expr = str(sample.key_expr)
+    def _rig(
+        self, key_expr: str, sample: zenoh.Sample, received_ns: int, newcomer: bool = False
+    ) -> None:
+        began = time.thread_time()
         try:
-            self._serve_rig(key_expr, sample, received_ns)
+            self._serve_rig(key_expr, sample, received_ns, newcomer)
         finally:  # what the tick cost, from a rig's CPU share while it serves no settled pouch
             with self._lock:
-                self.estimator.intake.charge_rig(key_expr, time.perf_counter() - began)
+                self.estimator.intake.charge_rig(key_expr, time.thread_time() - began)
 
-    def _serve_rig(self, key_expr: str, sample: zenoh.Sample, received_ns: int) -> None:
-        clock = self.stage_clock
-        clock.start()
+    def _serve_rig(
+        self, key_expr: str, sample: zenoh.Sample, received_ns: int, newcomer: bool = False
+    ) -> None:
         est = self.estimator
+        clock = NullClock() if newcomer else self.stage_clock
+        clock.start()
+        payload = rows = None
+        if newcomer:  # its first rows scanned outside the lock (and the GIL): served rigs go on
+            with self._lock:
+                now = time.time_ns()
+                shed = est.intake.sheds(key_expr, now)
+                limit = None if shed else est.intake.rows_to_read(key_expr, now)
+            if shed:
+                self.frames_in += 1
+                self._refused(shed)
+                return
+            payload = sample.payload.to_bytes()
+            rows = None if limit is None else rig_rows(payload, limit)
+            self._slack.wait()  # a served tick came in meanwhile: it goes first
         with self._lock:
             self._take_heater_commands()
             now = time.time_ns()
             batch = est.intake.sheds(key_expr, now) or est.intake.judge_rig(
-                key_expr, sample.payload.to_bytes(), now)  # fmt: skip
+                key_expr, payload or sample.payload.to_bytes(), now, rows)  # fmt: skip
             clock.lap()
             st = None if isinstance(batch, Rejected) else est.step(batch)
         if st is None:
@@ -716,6 +769,100 @@ def _drain(q) -> list:
     while q:
         out.append(q.popleft())
     return out
+
+
+class Slack:
+    """The time just after the rigs thread serves a tick, given to the newcomers thread: a
+    flood's tick read then is done before the next served one comes in (a rig ticks every
+    8.3 ms, and is served in about 1). Read while a served tick comes in, the two share the
+    cores and the interpreter: bench_flood measured the served p99 ≈ 2× the quiet one's."""
+
+    def __init__(self, window_s: float = 0.003, lately_s: float = 0.05, most_s: float = 0.01):
+        self.window_s, self.lately_s, self.most_s = window_s, lately_s, most_s
+        self._ready = threading.Condition()
+        self._busy = False
+        self._done = 0
+        self._at = -math.inf
+
+    def busy(self) -> None:
+        """The rigs thread serves a tick."""
+        with self._ready:
+            self._busy = True
+
+    def done(self) -> None:
+        """It served it."""
+        with self._ready:
+            self._busy, self._at = False, time.monotonic()
+            self._done += 1
+            self._ready.notify_all()
+
+    def wait(self) -> None:
+        """Return in the slack: at once within ``window_s`` of a served tick's end, or when
+        none was served for ``lately_s``; else when the next is served (``most_s`` at most)."""
+        with self._ready:
+            if not self._busy:
+                since = time.monotonic() - self._at
+                if since < self.window_s or since > self.lately_s:
+                    return
+            done = self._done
+            self._ready.wait_for(lambda: self._done != done, self.most_s)
+
+
+class NewcomerTicks:
+    """Rig ticks waiting for the newcomers thread, oldest first, at most ``size`` of them
+    (past that the oldest is refused, ``admission_rate``). A rig with a tick waiting here
+    has its next ones queued behind it, settled or not: a rig's ticks are served in order."""
+
+    def __init__(self, refuse: Callable[[str], None], size: int) -> None:
+        self.size = size
+        self._refuse = refuse
+        self._ticks: deque[tuple[str, zenoh.Sample, int]] = deque()
+        self._waiting: Counter[str] = Counter()
+        self._ready = threading.Condition()
+        self._closed = False
+
+    def take(
+        self, key_expr: str, sample: zenoh.Sample, received_ns: int,
+        settled: Callable[[str], bool],
+    ) -> bool:  # fmt: skip
+        """Queue the tick unless its rig serves a settled pouch and has none waiting here:
+        False, the caller serves it."""
+        oldest = None
+        with self._ready:
+            if not self._waiting[key_expr] and settled(key_expr):
+                return False
+            if len(self._ticks) >= self.size:
+                oldest = self._ticks.popleft()[0]
+                self._forget(oldest)
+            self._ticks.append((key_expr, sample, received_ns))
+            self._waiting[key_expr] += 1
+            self._ready.notify()
+        if oldest is not None:
+            self._refuse(oldest)
+        return True
+
+    def close(self) -> None:
+        """No more ticks: the iterator ends once those waiting are taken."""
+        with self._ready:
+            self._closed = True
+            self._ready.notify_all()
+
+    def __iter__(self):
+        while True:
+            with self._ready:
+                while not self._ticks and not self._closed:
+                    self._ready.wait()
+                if not self._ticks:
+                    return
+                tick = self._ticks.popleft()
+            yield tick
+            with self._ready:  # served: the rig's next tick may be the rigs thread's again
+                self._forget(tick[0])
+
+    def _forget(self, key_expr: str) -> None:
+        self._waiting[key_expr] -= 1
+        if not self._waiting[key_expr]:
+            del self._waiting[key_expr]
 
 
 def _start_threads(*jobs: tuple) -> list[threading.Thread]:
