@@ -2,7 +2,7 @@
 
     python bench/bench_capacity.py [--layout rig|pouch] [--counts 50,100,150,200,250,300,400]
                                    [--seconds 10] [--rig-size 200] [--phase spread|burst]
-                                   [--no-echo] [--threads 1] [--lowlatency]
+                                   [--no-echo] [--threads auto] [--lowlatency]
 
 Two layouts. ``rig`` (default): N pouches as R rigs of ``--rig-size`` pouches each (the
 last one smaller), one RigFrame per rig and tick on ``lpm/rig/<rig>/markers`` and one
@@ -338,7 +338,8 @@ def step(count: int, args: argparse.Namespace, model: Path, workdir: Path, echo:
             est = run.start("echo", "--role", "echo", *layout, script=me)
         else:
             conf = d / "estimator.toml"
-            conf.write_text(f"threads = {args.threads}\n")
+            th = args.threads
+            conf.write_text(f"threads = {th if th.isdigit() else repr(th)}\n")
             est = run.start("estimator", "run", "--model", str(model), "--name", "cap",
                             "--config", str(conf))  # fmt: skip
         count_out = str(d / "count.json")
@@ -574,9 +575,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pouches per rig in the rig layout (200)")  # fmt: skip
     ap.add_argument(
         "--threads",
-        type=int,
-        default=1,
-        help="the estimator's Numba threads for large batches (1: its default)",
+        default="auto",
+        help="the estimator's Numba threads for large batches (auto: its default)",
     )
     from rt_estimator.cli.common import add_bus_arguments
 

@@ -101,3 +101,20 @@ def test_values_flags_set_are_checked_too():
     with pytest.raises(ConfigError, match="flags: `name` = 'bad name'"):
         check_config(c, "flags")
     assert check_config(load_config(EXAMPLE)) == load_config(EXAMPLE)
+
+
+def test_threads_are_chosen_from_the_cores_unless_set(tmp_path):
+    """The default leaves two cores to the bus and the estimating thread: 1 on 2 cores (where
+    2 threads lost to 1), up to 4; a number given is taken as is."""
+    from rt_estimator.estimation.config import kernel_threads
+
+    assert load_config(None).threads == "auto"
+    assert [kernel_threads("auto", c) for c in (1, 2, 3, 4, 6, 64)] == [1, 1, 1, 2, 4, 4]
+    assert kernel_threads(3, 2) == 3
+    assert 1 <= kernel_threads("auto") <= 4
+    p = tmp_path / "c.toml"
+    p.write_text("threads = 2")
+    assert load_config(p).threads == 2
+    p.write_text("threads = 'many'")
+    with pytest.raises(ConfigError, match="threads"):
+        load_config(p)

@@ -11,6 +11,7 @@ error names the key, the value and what is allowed.
 from __future__ import annotations
 
 import copy
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -118,6 +119,25 @@ class AdaptConfig(_Section):
 Orientation = Literal["auto", "+1", "-1"]
 
 
+AUTO_THREADS_MAX = 4
+"""Where "auto" stops: a parallel region waits for its slowest thread, and a tick of 1000
+pouches is 1 ms of kernel on one core."""
+
+
+def kernel_threads(setting: int | str, cores: int | None = None) -> int:
+    """The kernel's threads for ``threads = setting``: "auto" is the cores this process may
+    run on less two, 1 to :data:`AUTO_THREADS_MAX`. The two are for the bus (Zenoh's
+    receive and transmit threads) and the estimating thread's own work between kernel
+    calls: on a 2-core machine, 2 threads lost to 1 at 200 and 400 pouches (BENCHMARKS.md,
+    capacity), and larger machines have not been measured."""
+    if setting != "auto":
+        return int(setting)
+    if cores is None:
+        affinity = getattr(os, "sched_getaffinity", None)
+        cores = len(affinity(0)) if affinity else os.cpu_count() or 1
+    return max(1, min(cores - 2, AUTO_THREADS_MAX))
+
+
 class EstimatorConfig(_Section):
     name: PouchId = "estimator"
     key: str = "lpm/*/markers"
@@ -154,9 +174,9 @@ class EstimatorConfig(_Section):
     health_period_s: Annotated[float, msgspec.Meta(ge=0.05, le=3600)] = 1.0
     queue: Annotated[int, msgspec.Meta(ge=1, le=1 << 20)] = 4096
     """Frames buffered between Zenoh and the estimating thread."""
-    threads: Annotated[int, msgspec.Meta(ge=1, le=256)] = 1
+    threads: Annotated[int, msgspec.Meta(ge=1, le=256)] | Literal["auto"] = "auto"
     """Numba threads stepping a batch of 32 pouches or more (a large rig's tick); the same
-    numbers whatever the count. 1: measured best on a shared 2-core machine (BENCHMARKS.md)."""
+    numbers whatever the count. "auto": :func:`kernel_threads`."""
     metrics: str | None = None
     """Serve Prometheus metrics on this IP:PORT (e.g. ``127.0.0.1:9464``); None: off."""
     geometry: PouchGeometry = PouchGeometry()

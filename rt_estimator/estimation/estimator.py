@@ -33,7 +33,7 @@ from ..core.geometry import volume_per_mm
 from ..core.model import Model
 from ..core.streaming import StreamingModel
 from .calibration import RigCalibration
-from .config import EstimatorConfig
+from .config import EstimatorConfig, kernel_threads
 from .heater import HeaterTrack
 from .intake import GAP, RELABELLED, RESET, UNSETTLED, Batch, Intake, Rejected
 
@@ -124,8 +124,11 @@ class Estimator:
 
     def prepare(self, model: Model) -> StreamingModel:
         """Per-pouch state for ``model``, its kernels compiled and run once (slow only here)."""
+        threads = kernel_threads(self.config.threads)
+        if self.config.threads == "auto":  # NUMBA_NUM_THREADS may allow fewer
+            threads = min(threads, nb.config.NUMBA_NUM_THREADS)
         stream = StreamingModel(model, self.config.max_pouches, max_batch=MAX_BATCH,
-                                threads=self.config.threads)  # fmt: skip
+                                threads=threads)  # fmt: skip
         stream.warm()
         return stream
 
