@@ -109,7 +109,10 @@ Outcomes, by type and reason:
 """  # fmt: skip
         ok = live["daemon_alive"] and live["twin_alive"] and live["all_answered"] and live["match"]
     name = "fuzz" + (f"_{args.only.replace(' ', '_')}" if args.only else "")
-    write(name, "Fuzzing and garbage: zero crashes, every case counted", result, body)
+    command = "python " + " ".join(
+        ["bench/bench_fuzz.py", *(repr(a) if " " in a else a for a in sys.argv[1:])]
+    )
+    write(name, "Fuzzing and garbage: zero crashes, every case counted", result, body, command)
     return 0 if ok else 1
 
 
