@@ -273,7 +273,7 @@ def run_phase(model: Path, served: dict[str, list], junk: int = 0, names: int = 
             asker.join(3)
             status = decode(Status, query_one(bus, "lpm/@estimator/est/status", timeout=5.0))
             assert procs.stop(d) == 0
-            clock = np.load(stages)
+            clock = np.load(stages, allow_pickle=False)
         finally:
             procs.close()
     clock = clock[clock[:, 0] >= lead]  # rig r's ticks served on the rigs thread (seq, t_ns, …)
