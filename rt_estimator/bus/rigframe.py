@@ -18,6 +18,7 @@ the very floats ``decode`` gives (tests/test_rigframe.py checks both on random i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -292,6 +293,7 @@ _POW10 = _powers_of_ten()
 _EXACT = np.array([10.0**k for k in range(23)])
 """Powers of ten a float64 holds exactly (Clinger's fast path)."""
 
+_TWO53 = np.uint64(1 << 53)
 _U32 = np.uint64(0xFFFFFFFF)
 _U9 = np.uint64(0x1FF)
 
@@ -311,16 +313,16 @@ def _mul64(a, b):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _to_float(w, q, neg, pow10, exact, bits, fbits):
+def _to_float(w, q, neg):
     """w × 10^q (w ≤ 19 digits) rounded to the nearest float64, and whether it could be
     done exactly here (else the caller asks msgspec)."""
     zero = np.uint64(0)
     one = np.uint64(1)
     if w == zero:
         return (-0.0 if neg else 0.0), True
-    if w <= np.uint64(1 << 53) and -22 <= q <= 22:  # both exact: one rounding, the right one
+    if w <= _TWO53 and -22 <= q <= 22:  # both exact: one rounding, the right one
         x = float(w)
-        x = x * exact[q] if q >= 0 else x / exact[-q]
+        x = x * _EXACT[q] if q >= 0 else x / _EXACT[-q]
         return (-x if neg else x), True
     if q < -348 or q > 347:
         return 0.0, False
@@ -330,9 +332,9 @@ def _to_float(w, q, neg, pow10, exact, bits, fbits):
     man = w << np.uint64(clz)
     exp2 = ((217706 * q) >> 16) + 64 + 1023 - clz
     row = q + 348
-    x_hi, x_lo = _mul64(man, pow10[row, 0])
+    x_hi, x_lo = _mul64(man, _POW10[row, 0])
     if (x_hi & _U9) == _U9 and x_lo + man < man:
-        y_hi, y_lo = _mul64(man, pow10[row, 1])
+        y_hi, y_lo = _mul64(man, _POW10[row, 1])
         m_hi, m_lo = x_hi, x_lo + y_hi
         if m_lo < x_lo:
             m_hi += one
@@ -351,10 +353,8 @@ def _to_float(w, q, neg, pow10, exact, bits, fbits):
         exp2 += 1
     if exp2 <= 0 or exp2 >= 0x7FF:
         return 0.0, False
-    bits[0] = (np.uint64(exp2) << np.uint64(52)) | (mant & np.uint64(0x000FFFFFFFFFFFFF))
-    if neg:
-        bits[0] |= np.uint64(0x8000000000000000)
-    return fbits[0], True
+    x = math.ldexp(float(mant), exp2 - 1075)  # mant < 2^53 with its leading bit: exact
+    return (-x if neg else x), True
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -570,15 +570,16 @@ def _uint(buf, a, b):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _parse_number(buf, i, pow10, exact, bits, fbits):
+def _parse_number(buf, i):
     """The number at ``i`` (its grammar already checked): (value, end, exact)."""
+    n = buf.shape[0]
     neg = buf[i] == 45
     if neg:
         i += 1
     w = np.uint64(0)
     digits, q, exact_ok = 0, 0, True
     ten = np.uint64(10)
-    while _digit(buf[i]) if i < buf.shape[0] else False:
+    while i < n and _digit(buf[i]):
         if digits or buf[i] != 48:
             if digits < 19:
                 w = w * ten + np.uint64(buf[i] - 48)
@@ -587,10 +588,10 @@ def _parse_number(buf, i, pow10, exact, bits, fbits):
                 exact_ok = False
         i += 1
     integer = True  # msgspec reads "-0" as the integer 0: +0.0
-    if i < buf.shape[0] and buf[i] == 46:
+    if i < n and buf[i] == 46:
         integer = False
         i += 1
-        while _digit(buf[i]) if i < buf.shape[0] else False:
+        while i < n and _digit(buf[i]):
             if digits or buf[i] != 48:
                 if digits < 19:
                     w = w * ten + np.uint64(buf[i] - 48)
@@ -601,28 +602,28 @@ def _parse_number(buf, i, pow10, exact, bits, fbits):
             else:
                 q -= 1
             i += 1
-    if i < buf.shape[0] and (buf[i] == 101 or buf[i] == 69):
+    if i < n and (buf[i] == 101 or buf[i] == 69):
         integer = False
         i += 1
         eneg = buf[i] == 45
         if buf[i] == 45 or buf[i] == 43:
             i += 1
         e = 0
-        while _digit(buf[i]) if i < buf.shape[0] else False:
+        while i < n and _digit(buf[i]):
             if e < 100000:
                 e = e * 10 + (buf[i] - 48)
             i += 1
         q += -e if eneg else e
     if not exact_ok:
         return 0.0, i, False
-    x, ok = _to_float(w, q, neg and not integer, pow10, exact, bits, fbits)
+    x, ok = _to_float(w, q, neg and not integer)
     if integer and neg:
         x = -x if w != np.uint64(0) else x
     return x, i, ok
 
 
 @nb.njit(cache=True, nogil=True)
-def _markers(buf, i, out, pow10, exact, bits, fbits):
+def _markers(buf, i, out):
     """The markers value at ``i`` into ``out`` (5, 3): (code, end)."""
     if buf[i] != 91:
         return _BAD_MARKERS, _skip(buf, i)
@@ -645,7 +646,7 @@ def _markers(buf, i, out, pow10, exact, bits, fbits):
                 c = buf[j]
                 if not (c == 45 or _digit(c)):
                     return _BAD_MARKER, _skip(buf, start)
-                x, j, ok = _parse_number(buf, j, pow10, exact, bits, fbits)
+                x, j, ok = _parse_number(buf, j)
                 if not ok:
                     return _DEFER, _skip(buf, start)
                 if not -1e6 <= x <= 1e6:
@@ -678,12 +679,12 @@ _POUCH, _MARKERS = (np.frombuffer(w, dtype=np.uint8) for w in (b"pouch", b"marke
 
 
 def _scan(buf: np.ndarray, head: np.ndarray):
-    return _scan_kernel(buf, head, _POW10, _EXACT, _TRUE, _FALSE, _NULL, _RIG, _SEQ, _T_NS,
+    return _scan_kernel(buf, head, _TRUE, _FALSE, _NULL, _RIG, _SEQ, _T_NS,
                         _POUCHES, _POUCH, _MARKERS)  # fmt: skip
 
 
 @nb.njit(cache=True, nogil=True)
-def _scan_kernel(buf, head, pow10, exact, true_, false_, null_, k_rig, k_seq, k_t, k_pouches,
+def _scan_kernel(buf, head, true_, false_, null_, k_rig, k_seq, k_t, k_pouches,
                  k_pouch, k_markers):  # fmt: skip
     """(status, n, markers (n, 5, 3), bad (n,), spans (n, 2), ids): status 0 when read here,
     1 when msgspec must read the frame; ``head`` gets seq, t_ns and the rig name's span."""
@@ -692,8 +693,6 @@ def _scan_kernel(buf, head, pow10, exact, true_, false_, null_, k_rig, k_seq, k_
     bad = np.zeros(cap, dtype=np.uint8)
     spans = np.empty((cap, 2), dtype=np.int64)
     idbuf = np.empty(buf.shape[0], dtype=np.uint8)
-    bits = np.zeros(1, dtype=np.uint64)
-    fbits = bits.view(np.float64)
     if not _valid(buf, true_, false_, null_):
         return 1, 0, markers[:0], bad[:0], spans[:0], idbuf[:0]
     i = _ws(buf, 0)
@@ -737,8 +736,7 @@ def _scan_kernel(buf, head, pow10, exact, true_, false_, null_, k_rig, k_seq, k_
                     idbuf[idlen] = 0
                     idlen += 1
                 spans[n, 0] = i
-                code, i, idlen = _pouch_row(buf, i, markers[n], idbuf, idlen, pow10, exact,
-                                            bits, fbits, k_pouch, k_markers)  # fmt: skip
+                code, i, idlen = _pouch_row(buf, i, markers[n], idbuf, idlen, k_pouch, k_markers)
                 if code == 254:
                     return 1, 0, markers[:0], bad[:0], spans[:0], idbuf[:0]
                 spans[n, 1] = i
@@ -759,7 +757,7 @@ def _scan_kernel(buf, head, pow10, exact, true_, false_, null_, k_rig, k_seq, k_
 
 
 @nb.njit(cache=True, nogil=True)
-def _pouch_row(buf, i, m, idbuf, idlen, pow10, exact, bits, fbits, k_pouch, k_markers):
+def _pouch_row(buf, i, m, idbuf, idlen, k_pouch, k_markers):
     """One pouch at ``i`` into ``m`` and its id onto ``idbuf``: (code, end, idlen); code 254:
     a repeated key (msgspec reads the frame)."""
     if buf[i] != 123:
@@ -784,7 +782,7 @@ def _pouch_row(buf, i, m, idbuf, idlen, pow10, exact, bits, fbits, k_pouch, k_ma
                 code = _BAD_ID
             i = _skip(buf, i)
         elif field == 2:
-            c, i = _markers(buf, i, m, pow10, exact, bits, fbits)
+            c, i = _markers(buf, i, m)
             if c and (code == 0 or c < code):
                 code = c
         else:
