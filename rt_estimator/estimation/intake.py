@@ -613,8 +613,7 @@ class Intake:
         (:func:`rig_rows`, without the GIL) outside its lock, so that a flood's tick, read
         on a thread of its own, holds up no served rig's."""
         rig = self._rig_of(key_expr)
-        known = None if rig is None else self._rigs.get(rig)
-        if not now_ns or rig is None or (known is not None and known.budget.established):
+        if not now_ns or rig is None or self.serves_settled(key_expr):
             return None
         src = self._rig(rig)
         return self._first_rows(src, self._grant(src.budget, rig, now_ns))
@@ -635,9 +634,8 @@ class Intake:
         self, rig: str, payload: bytes, now_ns: int, rows: RigRows | None = None
     ) -> tuple[bytes, int, list[str]]:
         """A tick of a rig that serves no settled pouch yet, with only the rows it can be
-        served for now: of its first rows (as many as it holds slots, its budget and a few
-        more: a rig lists its pouches in one order), its pouches and new ones up to its
-        admission budget, those waiting first. The rest are refused (``admission_rate``)
+        served for now: of its first rows (:meth:`_first_rows`), its pouches and new ones up
+        to its admission budget, those waiting first. The rest are refused (``admission_rate``)
         unread: a tick of 4096 new ids costs a skim of its bytes, not 4096 frames. Returns
         the tick to read, the rows left out and the pouches of those read (each once)."""
         src = self._rig(rig)

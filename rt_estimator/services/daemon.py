@@ -410,8 +410,7 @@ class Daemon:
         with self._lock:
             self._take_heater_commands()
             now = time.time_ns()
-            batch = est.intake.sheds(key_expr, now) or est.intake.judge_rig(
-                key_expr, payload or sample.payload.to_bytes(), now, rows)  # fmt: skip
+            batch = est.intake.judge_rig(key_expr, payload or sample.payload.to_bytes(), now, rows)
             clock.lap()
             st = None if isinstance(batch, Rejected) else est.step(batch)
         if st is None:
